@@ -1,0 +1,1 @@
+"""bench sub-package of dinoreg_edge."""

@@ -1,0 +1,51 @@
+"""Calibrate KPConv neighbour limits on real frames (prints JSON and a table).
+
+    python -m dinoreg_edge.bench.calibrate_neighbors [--data ../shared/data]
+
+Indoor: redkitchen depth frames 0-380 (every 20th), 2.5 cm voxels. Outdoor: KITTI velodyne scans,
+30 cm voxels. The results are the limits written in ``runtime/geometry/config.py``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..runtime.geometry.config import INDOOR_PYRAMID, OUTDOOR_PYRAMID, PyramidConfig
+from ..runtime.geometry.depth import depth_to_points
+from ..runtime.geometry.pyramid import calibrate_neighbor_limits
+from ..runtime.geometry.voxel import voxel_subsample
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    args = parser.parse_args()
+    scan = args.data / "redkitchen"
+    K = np.loadtxt(scan / "camera-intrinsics.txt")
+    indoor = []
+    for i in range(0, 400, 20):
+        depth = cv2.imread(str(scan / f"frame-{i:06d}.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
+        indoor.append(voxel_subsample(depth_to_points(depth, K), INDOOR_PYRAMID.voxel_size))
+    outdoor = [
+        voxel_subsample(np.fromfile(f, dtype=np.float32).reshape(-1, 4)[:, :3], OUTDOOR_PYRAMID.voxel_size)
+        for f in sorted((args.data / "kitti-object" / "velodyne").glob("*.bin"))
+    ]
+    wide = 128
+    result = {
+        "indoor": calibrate_neighbor_limits(indoor, PyramidConfig(4, INDOOR_PYRAMID.voxel_size, INDOOR_PYRAMID.init_radius, (wide,) * 4)),
+        "outdoor": calibrate_neighbor_limits(outdoor, PyramidConfig(5, OUTDOOR_PYRAMID.voxel_size, OUTDOOR_PYRAMID.init_radius, (wide,) * 5)),
+        "indoor_frames": len(indoor),
+        "outdoor_frames": len(outdoor),
+    }
+    print(json.dumps(result))
+    print(f"{'set':8s} {'frames':>6s}  limits per stage")
+    print(f"{'indoor':8s} {len(indoor):6d}  {result['indoor']}")
+    print(f"{'outdoor':8s} {len(outdoor):6d}  {result['outdoor']}")
+
+
+if __name__ == "__main__":
+    main()

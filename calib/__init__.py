@@ -1,0 +1,1 @@
+"""calib sub-package of dinoreg_edge."""

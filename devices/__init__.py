@@ -1,0 +1,1 @@
+"""devices sub-package of dinoreg_edge."""

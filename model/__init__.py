@@ -1,0 +1,1 @@
+"""model sub-package of dinoreg_edge."""

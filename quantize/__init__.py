@@ -1,0 +1,1 @@
+"""quantize sub-package of dinoreg_edge."""

@@ -1,0 +1,1 @@
+"""Torch-free geometry preprocessing: depth to points, voxel subsampling, the KPConv pyramid."""

@@ -1,0 +1,65 @@
+"""Depth map -> 3D points in the camera frame (pinhole back-projection)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import GeometryError, InputError
+
+
+def check_intrinsics(K: np.ndarray, name: str = "intrinsics") -> np.ndarray:
+    """Validate a 3x3 pinhole matrix and return it as float64.
+
+    Raises :class:`InputError` for a wrong shape, non-finite entries or non-positive focal lengths.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise InputError(f"{name}: expected a 3x3 camera matrix, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise InputError(f"{name}: camera matrix contains NaN or inf: {K.tolist()}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(f"{name}: focal lengths must be > 0, got fx={K[0, 0]}, fy={K[1, 1]}")
+    return K
+
+
+def depth_to_points(
+    depth: np.ndarray,
+    K: np.ndarray,
+    min_depth: float = 0.1,
+    max_depth: float = 6.0,
+    return_pixels: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Back-project a depth map into camera-frame points.
+
+    Args:
+        depth: (H, W) depth in metres; 0, NaN, inf and values outside [min_depth, max_depth] are invalid.
+        K: (3, 3) pinhole intrinsics in pixels (distortion-free: the depth is assumed rectified).
+        min_depth, max_depth: valid depth range in metres.
+        return_pixels: also return the (u, v) pixel of each point.
+
+    Returns:
+        points (N, 3) float32 metres in the camera frame (x right, y down, z forward), and with
+        ``return_pixels`` also pixels (N, 2) float32 (u = column, v = row, pixel centres at integers).
+
+    Raises:
+        GeometryError: depth is not 2-D, or has no valid pixel.
+    """
+    depth = np.asarray(depth)
+    if depth.ndim != 2 or depth.size == 0:
+        raise GeometryError(f"depth: expected an (H, W) depth map, got shape {depth.shape}")
+    K = check_intrinsics(K)
+    d = depth.astype(np.float32, copy=False)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(d) & (d >= min_depth) & (d <= max_depth)
+    if not valid.any():
+        raise GeometryError(
+            f"depth: no valid pixel in the {depth.shape[1]}x{depth.shape[0]} depth map "
+            f"(all zero, NaN or outside [{min_depth}, {max_depth}] m; is the depth scale right?)"
+        )
+    v, u = np.nonzero(valid)
+    z = d[v, u]
+    x = (u - K[0, 2]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    points = np.stack([x, y, z], axis=1).astype(np.float32)
+    if return_pixels:
+        return points, np.stack([u, v], axis=1).astype(np.float32)
+    return points

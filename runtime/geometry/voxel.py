@@ -1,0 +1,53 @@
+"""Voxel-grid subsampling (one barycentre per occupied voxel)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import GeometryError
+
+
+def check_points(points: np.ndarray, name: str = "points") -> np.ndarray:
+    """Validate an (N, 3) finite cloud and return it as float32."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise GeometryError(f"{name}: expected an (N, 3) array of points, got shape {points.shape}")
+    if points.shape[0] == 0:
+        raise GeometryError(f"{name}: the point cloud is empty")
+    points = points.astype(np.float32, copy=False)
+    bad = ~np.isfinite(points).all(axis=1)
+    if bad.any():
+        raise GeometryError(
+            f"{name}: {int(bad.sum())} of {points.shape[0]} points contain NaN or inf "
+            f"(first at index {int(np.argmax(bad))})"
+        )
+    return points
+
+
+def voxel_subsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Barycentres of the points falling in each occupied voxel of a grid anchored at the origin.
+
+    Args:
+        points: (N, 3) finite points in metres.
+        voxel_size: voxel edge length in metres (> 0).
+
+    Returns:
+        (M, 3) float32 barycentres, M <= N, ordered by voxel key (deterministic).
+    """
+    points = check_points(points)
+    if not voxel_size > 0:
+        raise GeometryError(f"voxel_size must be > 0 metres, got {voxel_size}")
+    keys = np.floor(points / voxel_size).astype(np.int64)
+    # Shift to non-negative and pack into one int64 key so np.unique works on a 1-D array.
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    if np.prod(span.astype(np.float64)) >= 2.0**62:
+        raise GeometryError(f"points span too large a volume for voxel size {voxel_size} m")
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    # np.bincount sums in float64 and is much faster than np.add.at for large clouds.
+    sums = np.stack(
+        [np.bincount(inverse, weights=points[:, axis], minlength=counts.shape[0]) for axis in range(3)],
+        axis=1,
+    )
+    return (sums / counts[:, None]).astype(np.float32)
