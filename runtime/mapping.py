@@ -1,8 +1,9 @@
 """Spatial mapping of superpoints to DINOv2 patch cells and K x K window gather (DESIGN step 5).
 
 A superpoint at pixel (u, v) of an H x W image falls in feature-grid cell
-(row, col) = (floor(v * H' / H), floor(u * W' / W)) of the H' x W' patch-feature map (the paper's
-appendix, eq. 2dscale). Its visual feature is the K x K window of cells centred there, zero-padded
+(row, col) = (floor((v + 1/2) * H' / H), floor((u + 1/2) * W' / W)) of the H' x W' patch-feature map:
+the paper's floor of the scaled position (appendix, eq. 2dscale), written for continuous positions
+with pixel centres at integers (pixel u covers [u - 1/2, u + 1/2)); for integer pixels both agree. Its visual feature is the K x K window of cells centred there, zero-padded
 outside the grid; the fusion network aggregates the window with one linear map (a K x K conv).
 """
 from __future__ import annotations
@@ -22,7 +23,7 @@ class SpatialMapping:
     Attributes:
         valid: (N,) bool, superpoint projects inside the image with positive depth.
         uv: (N, 2) float64 pixel positions (u = column, v = row) in the input image; NaN if behind.
-        uv_norm: (N, 2) float32 normalised positions (u / W, v / H) in [0, 1) for valid points.
+        uv_norm: (N, 2) float32 normalised positions ((u + 1/2) / W, (v + 1/2) / H) in [0, 1) for valid points.
         cells: (N, 2) int64 grid cell (row, col) of valid points (garbage for invalid ones).
         window_index: (N, K*K) int64 flat indices into the (H'*W') grid, row-major window order
             (row offset outer, column offset inner, both -r..r); cells outside the grid hold the
@@ -52,8 +53,8 @@ def pixels_to_cells(uv: np.ndarray, image_hw: tuple[int, int], grid_hw: tuple[in
     """
     H, W = image_hw
     Hg, Wg = grid_hw
-    col = np.floor(uv[:, 0] * (Wg / W))
-    row = np.floor(uv[:, 1] * (Hg / H))
+    col = np.floor((uv[:, 0] + 0.5) * (Wg / W))
+    row = np.floor((uv[:, 1] + 0.5) * (Hg / H))
     return np.stack([row, col], axis=1).astype(np.int64)
 
 
@@ -106,10 +107,12 @@ def spatial_mapping(
     if pixel_noise is not None:
         uv = uv + np.asarray(pixel_noise, dtype=np.float64)
     with np.errstate(invalid="ignore"):
-        valid = (z > 0) & np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+        # The image spans [-1/2, W - 1/2) x [-1/2, H - 1/2) with pixel centres at integers.
+        valid = (z > 0) & np.isfinite(uv).all(axis=1)
+        valid &= (uv[:, 0] >= -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < H - 0.5)
     safe_uv = np.where(valid[:, None], uv, 0.0)
     cells = pixels_to_cells(safe_uv, image_hw, grid_hw)
-    uv_norm = (safe_uv / np.array([W, H], dtype=np.float64)).astype(np.float32)
+    uv_norm = ((safe_uv + 0.5) / np.array([W, H], dtype=np.float64)).astype(np.float32)
     return SpatialMapping(valid, uv, uv_norm, cells, window_indices(cells, grid_hw, window))
 
 
