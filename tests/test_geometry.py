@@ -135,3 +135,16 @@ def test_bad_inputs_raise_clear_errors():
         build_pyramid([tiny], INDOOR_PYRAMID, min_superpoints=4)
     with pytest.raises(ValueError, match="neighbor_limits"):
         PyramidConfig(4, 0.025, 0.0625, (10, 10))
+
+
+def test_stacking_single_pyramids_equals_joint_build():
+    rng = np.random.default_rng(3)
+    a = voxel_subsample(rng.uniform(0, 1.5, size=(4000, 3)).astype(np.float32), 0.025)
+    b = voxel_subsample(rng.uniform(0, 1.0, size=(3000, 3)).astype(np.float32), 0.025)
+    from dinoreg_edge.runtime.geometry.pyramid import stack_pyramids
+
+    joint = build_pyramid([a, b], INDOOR_PYRAMID)
+    stacked = stack_pyramids([build_pyramid([a], INDOOR_PYRAMID), build_pyramid([b], INDOOR_PYRAMID)])
+    for name in ("points", "lengths", "neighbors", "subsampling", "upsampling"):
+        for x, y in zip(getattr(joint, name), getattr(stacked, name)):
+            assert np.array_equal(x, y), name

@@ -162,3 +162,26 @@ def calibrate_neighbor_limits(
         cum = np.cumsum(hist)
         limits.append(int(np.searchsorted(cum, keep_ratio * cum[-1])) + 0)
     return tuple(max(1, n) for n in limits)
+
+
+def stack_pyramids(pyramids: list[Pyramid]) -> Pyramid:
+    """Stack single- or multi-cloud pyramids into one (indices re-based, shadow index = new total).
+
+    ``stack_pyramids([build_pyramid([a]), build_pyramid([b])])`` equals ``build_pyramid([a, b])``:
+    each cloud is processed on its own, so a stream can build a frame's pyramid once and pair it later.
+    """
+    if len(pyramids) == 1:
+        return pyramids[0]
+    S = pyramids[0].num_stages
+    if any(p.num_stages != S for p in pyramids):
+        raise GeometryError("stack_pyramids: pyramids have different stage counts")
+    sizes = [[p.points[i].shape[0] for p in pyramids] for i in range(S)]
+    offsets = [np.concatenate([[0], np.cumsum(s)[:-1]]).tolist() for s in sizes]
+    totals = [int(sum(s)) for s in sizes]
+    points = [np.concatenate([p.points[i] for p in pyramids]) for i in range(S)]
+    lengths = [np.concatenate([p.lengths[i] for p in pyramids]) for i in range(S)]
+    neighbors = [_stack([p.neighbors[i] for p in pyramids], offsets[i], totals[i], sizes[i]) for i in range(S)]
+    subsampling = [_stack([p.subsampling[i] for p in pyramids], offsets[i], totals[i], sizes[i]) for i in range(S - 1)]
+    upsampling = [_stack([p.upsampling[i] for p in pyramids], offsets[i + 1], totals[i + 1], sizes[i + 1])
+                  for i in range(S - 1)]
+    return Pyramid(points, lengths, neighbors, subsampling, upsampling)
