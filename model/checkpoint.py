@@ -93,3 +93,29 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     if all(isinstance(v, torch.Tensor) for v in payload.values()):
         return {"state_dict": payload, "config": None, "extra": {}}
     raise InputError(f"checkpoint {path}: no state dict found (keys: {sorted(payload)[:10]})")
+
+
+def save_model(path: str | Path, model: nn.Module, extra: dict[str, Any] | None = None) -> None:
+    """Save a :class:`~dinoreg_edge.model.dinoreg.DINOReg` with its config (rebuildable by :func:`load_model`)."""
+    save_checkpoint(path, model, model.config.to_dict(), extra)
+
+
+def load_model(path: str | Path, preset: str | None = None, strict: bool = True):
+    """Rebuild a DINOReg model from a checkpoint (``weights_only=True``).
+
+    The config stored in the checkpoint is used; a bare state dict needs ``preset``. Returns
+    ``(model, report)``; with ``strict`` a key mismatch raises :class:`InputError` naming the keys.
+    """
+    from .config import DINORegConfig, build_preset
+    from .dinoreg import DINOReg
+
+    payload = read_checkpoint(path)
+    if payload.get("config"):
+        config = DINORegConfig.from_dict(payload["config"])
+    elif preset is not None:
+        config = build_preset(preset)
+    else:
+        raise InputError(f"checkpoint {path} carries no model config: pass the preset it was trained with")
+    model = DINOReg(config)
+    report = load_state_dict_checked(model, payload["state_dict"], strict=strict)
+    return model.eval(), report

@@ -1,0 +1,47 @@
+"""Shared helpers for benchmark scripts: thread pinning, peak memory, JSON + table output."""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import statistics
+from pathlib import Path
+from typing import Any
+
+DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def pin_threads(threads: int) -> None:
+    """Limit every math library to ``threads`` (call before heavy imports where possible)."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(threads)
+    try:
+        import torch
+
+        torch.set_num_threads(threads)
+        torch.set_num_interop_threads(1)
+    except (ImportError, RuntimeError):
+        pass
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process so far, MiB (Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def summarize(samples: list[float]) -> dict[str, float]:
+    """Median, min and max of a list of timings."""
+    return {"median": statistics.median(samples), "min": min(samples), "max": max(samples)}
+
+
+def emit(result: dict[str, Any], rows: list[tuple[str, ...]], header: tuple[str, ...], json_path: Path | None) -> None:
+    """Print the JSON result (one line), then an aligned table; optionally write the JSON to a file."""
+    text = json.dumps(result)
+    print(text)
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(result, indent=2) + "\n")
+    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
+    print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
+    for r in rows:
+        print("  ".join(str(c).ljust(w) for c, w in zip(r, widths)))

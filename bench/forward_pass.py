@@ -1,0 +1,88 @@
+"""Time and peak memory of one PyTorch reference forward pass on real RGB-D pairs.
+
+    python -m dinoreg_edge.bench.forward_pass [--preset standard] [--threads 2] [--pairs 3]
+        [--repeats 3] [--data ../shared/data] [--json OUT]
+
+Random weights (fixed seed): this measures cost, not accuracy. Pairs are redkitchen frames
+(i, i + 20). Prints one JSON object and a table of per-stage medians (ms).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from .common import DEFAULT_DATA, emit, peak_rss_mb, pin_threads, summarize
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="standard")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--pairs", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    pin_threads(args.threads)
+
+    import cv2
+    import numpy as np
+    import torch
+
+    from ..model.config import build_preset
+    from ..model.dinoreg import build_model, describe
+    from ..model.inputs import frame_from_rgbd
+
+    scan = args.data / "redkitchen"
+    if not scan.is_dir():
+        raise SystemExit(f"forward_pass: real data not found at {scan}")
+    K = np.loadtxt(scan / "camera-intrinsics.txt")
+
+    def load(i: int):
+        color = cv2.imread(str(scan / f"frame-{i:06d}.color.jpg"), cv2.IMREAD_COLOR)
+        depth = cv2.imread(str(scan / f"frame-{i:06d}.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
+        return color, depth, np.loadtxt(scan / f"frame-{i:06d}.pose.txt")
+
+    cfg = build_preset(args.preset)
+    model = build_model(cfg, seed=0)
+    rss_model = peak_rss_mb()
+    stage_samples: dict[str, list[float]] = {}
+    totals, prep, points, superpoints = [], [], [], []
+    for p in range(args.pairs):
+        i = 40 * p
+        (c0, d0, pose0), (c1, d1, pose1) = load(i), load(i + 20)
+        t0 = time.perf_counter()
+        ref, src = frame_from_rgbd(c0, d0, K, cfg), frame_from_rgbd(c1, d1, K, cfg)
+        prep.append((time.perf_counter() - t0) * 1e3 / 2)
+        points.append(int(ref.geometry.pyramid.points[0].shape[0]))
+        superpoints.append(ref.geometry.num_superpoints)
+        T = np.linalg.inv(pose0) @ pose1
+        for r in range(args.repeats + 1):  # first run is a warm-up
+            with torch.inference_mode():
+                t0 = time.perf_counter()
+                out = model(ref, src, transform=None)
+                total = (time.perf_counter() - t0) * 1e3
+            if r == 0:
+                continue
+            totals.append(total)
+            for k, v in out.timings_ms.items():
+                stage_samples.setdefault(k, []).append(v)
+    stages = {k: summarize(v) for k, v in stage_samples.items()}
+    result = {
+        "preset": args.preset, "threads": args.threads, "pairs": args.pairs, "repeats": args.repeats,
+        "params": describe(model), "points_per_cloud_median": float(np.median(points)),
+        "superpoints_per_cloud_median": float(np.median(superpoints)),
+        "preprocess_ms_per_frame": summarize(prep), "forward_ms": summarize(totals),
+        "stages_ms": stages, "peak_rss_mb": peak_rss_mb(), "rss_after_model_build_mb": rss_model,
+    }
+    rows = [(k, f"{v['median']:.1f}", f"{v['min']:.1f}", f"{v['max']:.1f}") for k, v in stages.items()]
+    rows.append(("forward (total)", f"{result['forward_ms']['median']:.1f}", f"{result['forward_ms']['min']:.1f}",
+                 f"{result['forward_ms']['max']:.1f}"))
+    rows.append(("preprocess / frame", f"{result['preprocess_ms_per_frame']['median']:.1f}", "", ""))
+    rows.append(("peak RSS (MiB)", f"{result['peak_rss_mb']:.0f}", "", ""))
+    emit(result, rows, ("stage", "median ms", "min", "max"), args.json)
+
+
+if __name__ == "__main__":
+    main()
