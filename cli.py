@@ -1,14 +1,97 @@
-"""The ``dinoreg-edge`` console command (subcommands are added module by module)."""
+"""The ``dinoreg-edge`` console command.
+
+Every command turns bad input (:class:`~dinoreg_edge.runtime.errors.InputError`) into one clear
+line on stderr and exit code 2, never a traceback.
+"""
 from __future__ import annotations
+
+import functools
+import json
+import sys
+from pathlib import Path
+from typing import Callable, Optional
 
 import typer
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="DINOReg edge deployment toolkit.")
+from .runtime.errors import InputError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="DINOReg edge deployment toolkit.",
+                  pretty_exceptions_enable=False)
+
+
+def clean_errors(fn: Callable) -> Callable:
+    """Exit 2 with one line for bad input."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except InputError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(code=2) from None
+
+    return wrapper
 
 
 @app.callback()
 def _root() -> None:
     """DINOReg edge deployment toolkit."""
+
+
+@app.command()
+@clean_errors
+def demo(
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object instead of tables."),
+    preset: str = typer.Option("tiny", help="Model preset (standard, super, tiny, kitti, geometric)."),
+    pairs: int = typer.Option(3, min=1, help="Number of pairs."),
+    scan: Optional[Path] = typer.Option(None, help="3DMatch-format scan folder to take real pairs from."),
+    threads: int = typer.Option(2, min=1, help="CPU threads."),
+) -> None:
+    """Register a few RGB-D pairs end to end and report errors against ground truth and timings."""
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from .demo import run_demo
+
+    console = Console(stderr=json_out, width=None if sys.stdout.isatty() else 120)
+    if not json_out:
+        console.print(
+            "[bold yellow]No trained model exists yet[/] (it arrives with the trained default, issue M5): "
+            f"this runs the full pipeline with a fixed-seed [bold]random-weight[/] '{preset}' model, so the "
+            "transforms are not expected to be right."
+        )
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task("registering pairs", total=pairs)
+        summary = run_demo(preset, pairs, scan, threads, progress=lambda: bar.advance(task))
+    if json_out:
+        sys.stdout.write(json.dumps(summary) + "\n")
+        return
+    from rich.table import Table
+
+    table = Table(title=f"{summary['model']} on {summary['data']}")
+    for col in ("pair", "overlap", "superpoints", "corr", "inliers", "status", "GT rot (deg)", "GT trans (m)",
+                "RRE (deg)", "RTE (m)", "ms"):
+        table.add_column(col)
+    for r in summary["pairs"]:
+        table.add_row(r["pair"], "-" if r["overlap"] is None else f"{r['overlap']:.2f}",
+                      f"{r['superpoints'][0]}/{r['superpoints'][1]}", str(r["correspondences"]), str(r["inliers"]),
+                      r["status"], f"{r['gt_rotation_deg']:.1f}", f"{r['gt_translation_m']:.3f}",
+                      f"{r['RRE']:.1f}", f"{r['RTE']:.3f}", f"{r['timings_ms']['total']:.0f}")
+    console.print(table)
+    stages = [k for k in summary["pairs"][0]["timings_ms"] if k != "total"] if summary["pairs"] else []
+    t2 = Table(title="median per-stage time (ms)")
+    for k in stages:
+        t2.add_column(k)
+    t2.add_row(*[f"{np.median([r['timings_ms'][k] for r in summary['pairs']]):.0f}" for k in stages])
+    console.print(t2)
+    for r in summary["pairs"]:
+        console.print(f"{r['pair']}: estimated T (src -> ref) =\n{np.array2string(np.array(r['T']), precision=3, suppress_small=True)}")
+    console.print("GT rot / GT trans: the true motion, i.e. the error an identity estimate would have.")
+    console.print(f"registered {summary['RR']:.0%} (RRE < 15 deg, RTE < 0.3 m), median RRE {summary['RRE']:.1f} deg, "
+                  f"median RTE {summary['RTE']:.3f} m, {summary['ms_per_pair']:.0f} ms per pair")
+
+
+import numpy as np  # noqa: E402  (used by the table code above; kept out of the import-time path of --help)
 
 
 def main() -> None:
