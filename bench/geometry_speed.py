@@ -1,0 +1,70 @@
+"""Geometry preprocessing speed (torch-free) for 2k / 10k / 30k-point clouds on pinned threads.
+
+    python -m dinoreg_edge.bench.geometry_speed [--threads 2] [--repeats 5] [--json OUT]
+
+Per size: a real redkitchen frame back-projected, voxelised at the voxel size that gives about
+that many points, then the 4-stage KPConv pyramid, the superpoint mapping and the patch partition
+(``runtime.frame_geometry.prepare_frame_geometry``). Prints JSON and a table of medians (ms).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from .common import DEFAULT_DATA, emit, pin_threads, summarize
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    pin_threads(args.threads)
+    import cv2
+    import numpy as np
+
+    from ..runtime.frame_geometry import prepare_frame_geometry
+    from ..runtime.geometry.config import INDOOR_PYRAMID
+    from ..runtime.geometry.depth import depth_to_points
+    from ..runtime.geometry.voxel import voxel_subsample
+
+    scan = args.data / "redkitchen"
+    K = np.loadtxt(scan / "camera-intrinsics.txt")
+    depth = cv2.imread(str(scan / "frame-000000.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
+    dense = depth_to_points(depth, K)
+    result = {"threads": args.threads, "sizes": {}}
+    rows = []
+    for target in (2000, 10000, 30000):
+        # choose the voxel whose cloud is closest to the target size (the pyramid keeps 2.5 cm radii)
+        voxels = np.geomspace(0.005, 0.08, 40)
+        counts = np.array([voxel_subsample(dense, v).shape[0] for v in voxels])
+        voxel = float(voxels[np.argmin(np.abs(counts - target))])
+        backproject, vox, geom = [], [], []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            pts = depth_to_points(depth, K)
+            t1 = time.perf_counter()
+            cloud = voxel_subsample(pts, voxel)
+            t2 = time.perf_counter()
+            g = prepare_frame_geometry(cloud, INDOOR_PYRAMID, 64, 8, K, depth.shape, (24, 32), 3,
+                                       workers=args.threads)
+            t3 = time.perf_counter()
+            backproject.append((t1 - t0) * 1e3)
+            vox.append((t2 - t1) * 1e3)
+            geom.append((t3 - t2) * 1e3)
+        entry = {"points": int(cloud.shape[0]), "voxel_m": voxel, "superpoints": g.num_superpoints,
+                 "backproject_ms": summarize(backproject), "voxelise_ms": summarize(vox),
+                 "pyramid_mapping_partition_ms": summarize(geom)}
+        result["sizes"][str(target)] = entry
+        rows.append((str(entry["points"]), f"{voxel * 100:.2f}", f"{np.median(backproject):.1f}",
+                     f"{np.median(vox):.1f}", f"{np.median(geom):.1f}",
+                     f"{np.median(backproject) + np.median(vox) + np.median(geom):.1f}"))
+    emit(result, rows, ("points", "voxel cm", "back-project ms", "voxelise ms", "pyramid+map+partition ms", "total ms"),
+         args.json)
+
+
+if __name__ == "__main__":
+    main()
