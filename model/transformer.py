@@ -93,7 +93,9 @@ def _split_heads(x: torch.Tensor, num_heads: int) -> torch.Tensor:
     """(*, L, C) -> (H, *, L, C/H): heads are contiguous slices of the channel axis (like GeoTransformer)."""
     *lead, c = x.shape
     x = x.reshape(*lead, num_heads, c // num_heads)
-    return x.movedim(-2, 0)
+    # explicit non-negative permutation: the ONNX exporter mishandles movedim's negative axes
+    nd = x.dim()
+    return x.permute(nd - 2, *range(nd - 2), nd - 1)
 
 
 def _merge_heads(x: torch.Tensor) -> torch.Tensor:
@@ -199,7 +201,8 @@ class GeometricStructureEmbedding(nn.Module):
             return d_idx, dist.new_zeros((n, n, 0))
         # Exclude self explicitly (GeoTransformer drops the first neighbour, which is only self when the
         # cloud has no duplicate points).
-        eye = torch.eye(n, dtype=torch.bool, device=points.device)
+        idx = torch.arange(n, device=points.device)
+        eye = idx.unsqueeze(1) == idx.unsqueeze(0)  # not torch.eye: ONNX Runtime has no bool EyeLike
         knn = dist.masked_fill(eye, float("inf")).topk(k, dim=1, largest=False).indices  # (N, k)
         ref_vec = torch.gather(diff, 1, knn.unsqueeze(-1).expand(n, k, 3))  # (N, k, 3) x_knn - x_i
         a = ref_vec.unsqueeze(1)  # (N, 1, k, 3)
@@ -210,6 +213,9 @@ class GeometricStructureEmbedding(nn.Module):
         cz = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
         sin_v = torch.sqrt(cx * cx + cy * cy + cz * cz)  # (N, N, k)
         cos_v = (a * b).sum(dim=-1)  # (N, N, k)
+        # atan2(0, 0) is 0 in torch but NaN in ONNX's atan(y / x) decomposition (the i == j anchor
+        # vector is zero): give those entries x = 1, which yields the same 0 in both.
+        cos_v = torch.where((sin_v == 0) & (cos_v == 0), torch.ones_like(cos_v), cos_v)
         a_idx = torch.atan2(sin_v, cos_v) * self.factor_a
         return d_idx, a_idx
 

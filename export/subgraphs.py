@@ -1,0 +1,137 @@
+"""The four exportable subgraphs of a DINOReg model (DESIGN.md "Bundle").
+
+Each wrapper is a thin ``nn.Module`` over the reference model's own modules, with flat tensor
+inputs and outputs so it exports to ONNX with dynamic point / superpoint / patch-pair counts:
+
+- ``visual``: image (1, 3, H, W) -> feature_map (1, C, H', W')           (fixed image size)
+- ``geometric``: the KPConv pyramid of one cloud (or a stacked pair for 'pair' normalisation)
+  -> coarse (N_S, C_c), fine (N_1, C_f)
+- ``fusion``: per cloud coarse features of the kept superpoints, gathered K x K visual windows,
+  superpoint coordinates and normalised pixel positions -> L2-normalised superpoint features
+- ``fine``: per selected patch pair, fine features of both patches + masks -> Sinkhorn log-probs
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..model.dinoreg import DINOReg
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    """Name, dtype and shape (ints or symbolic names) of one subgraph input or output."""
+
+    name: str
+    dtype: str
+    shape: tuple[int | str, ...]
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "dtype": self.dtype, "shape": list(self.shape)}
+
+
+class VisualGraph(nn.Module):
+    def __init__(self, model: DINOReg) -> None:
+        super().__init__()
+        self.vit = model.vit
+        self.vit.freeze_pos_embed_for_export()
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self.vit(image)
+
+    @staticmethod
+    def specs(model: DINOReg) -> tuple[list[TensorSpec], list[TensorSpec]]:
+        H, W = model.config.vit.input_size
+        Hg, Wg = model.config.vit.grid_size
+        return ([TensorSpec("image", "float32", (1, 3, H, W))],
+                [TensorSpec("feature_map", "float32", (1, model.config.vit.embed_dim, Hg, Wg))])
+
+
+class GeometricGraph(nn.Module):
+    """KPConv-FPN over flat pyramid tensors: points_i, neighbors_i, subsampling_i, upsampling_i.
+
+    ``upsampling_0`` is not an input: the decoder stops at stage 1, where the fine features live.
+    """
+
+    def __init__(self, model: DINOReg) -> None:
+        super().__init__()
+        self.backbone = model.backbone
+        self.num_stages = model.config.pyramid.num_stages
+
+    def forward(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        S = self.num_stages
+        points = list(tensors[:S])
+        neighbors = list(tensors[S:2 * S])
+        subsampling = list(tensors[2 * S:3 * S - 1])
+        upsampling = [points[0].new_zeros((0, 1), dtype=torch.long)] + list(tensors[3 * S - 1:4 * S - 3])
+        feats = torch.ones_like(points[0][:, :1])  # GeoTransformer feeds a constant 1 per point
+        return self.backbone(feats, points, neighbors, subsampling, upsampling, None)
+
+    @staticmethod
+    def specs(model: DINOReg) -> tuple[list[TensorSpec], list[TensorSpec]]:
+        S = model.config.pyramid.num_stages
+        lim = model.config.pyramid.neighbor_limits
+        ins = [TensorSpec(f"points_{i}", "float32", (f"n{i}", 3)) for i in range(S)]
+        ins += [TensorSpec(f"neighbors_{i}", "int64", (f"n{i}", lim[i])) for i in range(S)]
+        ins += [TensorSpec(f"subsampling_{i}", "int64", (f"n{i + 1}", lim[i])) for i in range(S - 1)]
+        ins += [TensorSpec(f"upsampling_{i}", "int64", (f"n{i}", lim[i + 1])) for i in range(1, S - 1)]
+        outs = [TensorSpec("coarse_feats", "float32", (f"n{S - 1}", model.backbone.coarse_dim)),
+                TensorSpec("fine_feats", "float32", ("n1", model.backbone.fine_dim))]
+        return ins, outs
+
+
+class FusionGraph(nn.Module):
+    """Window fusion (if visual) + visual-geometric transformer + L2 normalisation, for a pair."""
+
+    def __init__(self, model: DINOReg) -> None:
+        super().__init__()
+        self.fusion = model.fusion
+        self.transformer = model.transformer
+        self.visual = model.fusion is not None
+
+    def forward(self, ref_coarse, src_coarse, ref_points, src_points, *visual):
+        if self.visual:
+            ref_windows, src_windows, ref_uv, src_uv = visual
+            ref_in = self.fusion(ref_coarse, ref_windows)
+            src_in = self.fusion(src_coarse, src_windows)
+        else:
+            ref_in, src_in, ref_uv, src_uv = ref_coarse, src_coarse, None, None
+        ref, src = self.transformer(ref_points, src_points, ref_in, src_in, ref_uv, src_uv)
+        return F.normalize(ref, p=2, dim=1), F.normalize(src, p=2, dim=1)
+
+    @staticmethod
+    def specs(model: DINOReg) -> tuple[list[TensorSpec], list[TensorSpec]]:
+        cc = model.backbone.coarse_dim
+        ins = [TensorSpec("ref_coarse", "float32", ("n", cc)), TensorSpec("src_coarse", "float32", ("m", cc)),
+               TensorSpec("ref_points", "float32", ("n", 3)), TensorSpec("src_points", "float32", ("m", 3))]
+        if model.fusion is not None:
+            w = model.config.fusion.window ** 2 * model.config.vit.embed_dim
+            ins += [TensorSpec("ref_windows", "float32", ("n", w)), TensorSpec("src_windows", "float32", ("m", w)),
+                    TensorSpec("ref_uv", "float32", ("n", 2)), TensorSpec("src_uv", "float32", ("m", 2))]
+        d = model.config.transformer.output_dim
+        return ins, [TensorSpec("ref_feats", "float32", ("n", d)), TensorSpec("src_feats", "float32", ("m", d))]
+
+
+class FineGraph(nn.Module):
+    """Point-feature scores of patch pairs -> learnable Sinkhorn log matching probabilities."""
+
+    def __init__(self, model: DINOReg) -> None:
+        super().__init__()
+        self.optimal_transport = model.optimal_transport
+
+    def forward(self, ref_knn_feats, src_knn_feats, ref_knn_masks, src_knn_masks):
+        scores = torch.einsum("pkc,plc->pkl", ref_knn_feats, src_knn_feats) / ref_knn_feats.shape[-1] ** 0.5
+        return self.optimal_transport(scores, ref_knn_masks, src_knn_masks)
+
+    @staticmethod
+    def specs(model: DINOReg) -> tuple[list[TensorSpec], list[TensorSpec]]:
+        k, c = model.config.matching.point_limit, model.backbone.fine_dim
+        return ([TensorSpec("ref_knn_feats", "float32", ("p", k, c)), TensorSpec("src_knn_feats", "float32", ("p", k, c)),
+                 TensorSpec("ref_knn_masks", "bool", ("p", k)), TensorSpec("src_knn_masks", "bool", ("p", k))],
+                [TensorSpec("log_probs", "float32", ("p", k + 1, k + 1))])
+
+
+SUBGRAPHS = {"visual": VisualGraph, "geometric": GeometricGraph, "fusion": FusionGraph, "fine": FineGraph}
