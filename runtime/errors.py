@@ -1,14 +1,6 @@
-"""Error types shared by the torch-free packages.
-
-Every error a user can trigger with bad input derives from :class:`InputError` (a ``ValueError``),
-so the command line can print one clear line and exit with code 2 instead of a traceback.
-"""
+"""Error types of the runtime (re-exported from :mod:`dinoreg_edge.errors`, shared by all packages)."""
 from __future__ import annotations
 
+from ..errors import GeometryError, InputError
 
-class InputError(ValueError):
-    """Bad user input: a file, field or value that is not what was expected."""
-
-
-class GeometryError(InputError):
-    """A point cloud or depth map that cannot be processed (empty, NaN, too small for the pyramid)."""
+__all__ = ["GeometryError", "InputError"]
