@@ -91,6 +91,67 @@ def demo(
                   f"median RTE {summary['RTE']:.3f} m, {summary['ms_per_pair']:.0f} ms per pair")
 
 
+@app.command("export")
+@clean_errors
+def export_cmd(
+    checkpoint: Optional[Path] = typer.Argument(None, help="Checkpoint (.pt); omit with --random-init."),
+    out: Path = typer.Option(..., "--out", help="Bundle folder to write."),
+    preset: Optional[str] = typer.Option(None, help="Preset (for --random-init or a bare state dict)."),
+    image_size: Optional[tuple[int, int]] = typer.Option(None, help="ViT input size H W (multiples of 14)."),
+    random_init: bool = typer.Option(False, "--random-init", help="Export an untrained model of --preset."),
+    seed: int = typer.Option(0, help="Seed of --random-init weights."),
+    verify_scan: Optional[Path] = typer.Option(None, help="3DMatch scan folder for parity checks (default: shared redkitchen, else synthetic)."),
+    verify_pairs: int = typer.Option(2, min=1, help="Pairs used for the parity check."),
+    threads: int = typer.Option(2, min=1, help="CPU threads."),
+) -> None:
+    """Export a checkpoint to a bundle of ONNX subgraphs, verified against PyTorch."""
+    import torch
+
+    torch.set_num_threads(threads)
+    from .export.command import run_export
+
+    manifest = run_export(checkpoint, out, preset, image_size, random_init, seed, verify_scan, verify_pairs,
+                          progress=lambda msg: typer.echo(msg, err=True))
+    for sub in manifest["subgraphs"]:
+        errs = ", ".join(f"{k} {v:.2e}" for k, v in sub["verification"]["max_relative_error"].items())
+        typer.echo(f"{sub['name']:10s} {sub['file']:15s} max relative error vs PyTorch: {errs}")
+    typer.echo(f"bundle written to {out} (manifest.json, {len(manifest['subgraphs'])} subgraphs)")
+
+
+@app.command()
+@clean_errors
+def register(
+    bundle: Path = typer.Option(..., help="Bundle folder."),
+    ref_color: Path = typer.Option(..., help="Reference colour image."),
+    ref_depth: Path = typer.Option(..., help="Reference depth PNG."),
+    src_color: Path = typer.Option(..., help="Source colour image."),
+    src_depth: Path = typer.Option(..., help="Source depth PNG."),
+    intrinsics: Path = typer.Option(..., help="Camera calibration (3DMatch txt, ROS / OpenCV / Kalibr YAML)."),
+    depth_scale: float = typer.Option(1000.0, help="Raw depth units per metre (1000 = mm, TUM: 5000)."),
+    threads: int = typer.Option(2, min=1, help="CPU threads."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Register one RGB-D pair: the transform mapping source points into the reference frame."""
+    from .runtime.image_io import read_color, read_depth
+    from .runtime.intrinsics import read_intrinsics
+    from .runtime.pipeline import Registrar
+
+    K = read_intrinsics(intrinsics)
+    images = [read_color(ref_color), read_depth(ref_depth, depth_scale), read_color(src_color), read_depth(src_depth, depth_scale)]
+    for color, depth, cp, dp in ((images[0], images[1], ref_color, ref_depth), (images[2], images[3], src_color, src_depth)):
+        if color.shape[:2] != depth.shape[:2]:
+            raise InputError(f"{dp} is {depth.shape[1]}x{depth.shape[0]} but {cp} is {color.shape[1]}x{color.shape[0]}: "
+                             "depth must be registered to the colour image (same size)")
+    result = Registrar(bundle, threads=threads).register_rgbd(images[0], images[1], images[2], images[3], K)
+    if json_out:
+        sys.stdout.write(json.dumps(result.to_json()) + "\n")
+        return
+    typer.echo(f"status: {result.status}" + (f" ({result.reason})" if result.reason else ""))
+    typer.echo("T (src -> ref):\n" + np.array2string(result.T, precision=4, suppress_small=True))
+    typer.echo(f"inliers {result.inliers} / {result.num_correspondences} correspondences, confidence {result.confidence:.2f}")
+    typer.echo("timings (ms): " + ", ".join(f"{k} {v:.0f}" for k, v in result.timings_ms.items()))
+
+
 import numpy as np  # noqa: E402  (used by the table code above; kept out of the import-time path of --help)
 
 

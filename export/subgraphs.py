@@ -86,10 +86,11 @@ class GeometricGraph(nn.Module):
 class FusionGraph(nn.Module):
     """Window fusion (if visual) + visual-geometric transformer + L2 normalisation, for a pair."""
 
-    def __init__(self, model: DINOReg) -> None:
+    def __init__(self, model: DINOReg, transformer: nn.Module | None = None) -> None:
         super().__init__()
         self.fusion = model.fusion
-        self.transformer = model.transformer
+        # the export may substitute a tabulated copy of the transformer (export.tabulate)
+        self.transformer = model.transformer if transformer is None else transformer
         self.visual = model.fusion is not None
 
     def forward(self, ref_coarse, src_coarse, ref_points, src_points, *visual):

@@ -1,0 +1,27 @@
+"""Calibration file readers and writers (3DMatch, ROS camera_info, OpenCV FileStorage, Kalibr, KITTI).
+
+YAML is parsed with ``yaml.safe_load`` only; OpenCV files with ``cv2.FileStorage``.
+"""
+from __future__ import annotations
+
+from .dispatch import FORMATS, detect_format, load_calibration, load_camera, save_calibration
+from .kalibr import KalibrCamera, read_kalibr_camchain, read_kalibr_camera, write_kalibr_camchain
+from .kitti import (
+    KittiCalib,
+    image_size_of,
+    kitti_from_camera_lidar,
+    load_kitti_calibration,
+    read_kitti_calib,
+    write_kitti_calib,
+)
+from .opencv import read_opencv_yaml, write_opencv_yaml
+from .ros import parse_ros_camera_info, read_ros_camera_info, write_ros_camera_info
+from .threedmatch import read_3dmatch_intrinsics, write_3dmatch_intrinsics
+
+__all__ = [
+    "FORMATS", "KalibrCamera", "KittiCalib", "detect_format", "image_size_of", "kitti_from_camera_lidar",
+    "load_calibration", "load_camera", "load_kitti_calibration", "parse_ros_camera_info", "read_3dmatch_intrinsics",
+    "read_kalibr_camchain", "read_kalibr_camera", "read_kitti_calib", "read_opencv_yaml", "read_ros_camera_info",
+    "save_calibration", "write_3dmatch_intrinsics", "write_kalibr_camchain", "write_kitti_calib",
+    "write_opencv_yaml", "write_ros_camera_info",
+]

@@ -1,0 +1,318 @@
+"""The torch-free registration pipeline over an exported bundle (DESIGN.md steps 2-10).
+
+``Registrar.prepare_*`` does the per-frame work (geometry, visual and geometric subgraphs,
+spatial mapping + window gather); ``Registrar.register`` does the per-pair work (fusion
+subgraph, coarse matching, fine subgraph, correspondences, LGR). With a per-frame-normalised
+model a stream prepares each frame once (:class:`StreamRegistrar`).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .bundle import Bundle
+from .errors import GeometryError, InputError
+from .frame_geometry import FrameGeometry, prepare_frame_geometry
+from .geometry.pyramid import stack_pyramids
+from .geometry.voxel import voxel_subsample
+from .lgr import local_to_global_registration
+from .mapping import gather_windows
+from .matching import extract_correspondences, superpoint_matching
+from .model_spec import RuntimeModelSpec
+from .preprocess import prepare_rgbd_frame, preprocess_image
+
+MIN_INLIERS = 3
+
+
+class _Clock:
+    def __init__(self, into: dict[str, float]) -> None:
+        self.into = into
+        self.t = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.into[name] = self.into.get(name, 0.0) + (now - self.t) * 1e3
+        self.t = now
+
+
+@dataclass
+class PreparedFrame:
+    """Per-frame results, reusable across pairs (steps 2-5).
+
+    Attributes:
+        geometry: pyramid, kept superpoints, mapping and patch partition.
+        image: (1, 3, H_in, W_in) normalised image or None.
+        coarse: (M, C_c) geometric features of the kept superpoints (None for 'pair' models).
+        fine: (N_1, C_f) fine point features (None for 'pair' models).
+        windows: (M, K*K*C_v) gathered visual windows or None.
+        timings_ms: cost of each per-frame stage.
+    """
+
+    geometry: FrameGeometry
+    image: np.ndarray | None
+    coarse: np.ndarray | None = None
+    fine: np.ndarray | None = None
+    windows: np.ndarray | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class RegistrationResult:
+    """Outcome of one pair: ``T`` maps src points into the ref frame (p_ref = R p_src + t).
+
+    Attributes:
+        status: 'ok' or 'failed'; ``reason`` says why it failed (empty when ok).
+        T: (4, 4) float64 (identity when failed).
+        ref_points, src_points: (C, 3) correspondences (metres, each in its own frame); scores (C,).
+        inlier_mask: (C,) bool, correspondences within the acceptance radius under ``T``.
+        inliers: inlier count; num_correspondences: C.
+        confidence: inlier ratio in [0, 1] (0 when failed).
+        superpoint_pairs: (P, 2) selected (ref, src) superpoint indices.
+        timings_ms: per-stage wall time, including the per-frame stages of both frames.
+    """
+
+    status: str
+    reason: str
+    T: np.ndarray
+    ref_points: np.ndarray
+    src_points: np.ndarray
+    scores: np.ndarray
+    inlier_mask: np.ndarray
+    inliers: int
+    num_correspondences: int
+    confidence: float
+    superpoint_pairs: np.ndarray
+    timings_ms: dict[str, float]
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    def to_json(self) -> dict[str, Any]:
+        return {"status": self.status, "reason": self.reason, "T": self.T.tolist(), "inliers": int(self.inliers),
+                "num_correspondences": int(self.num_correspondences), "confidence": float(self.confidence),
+                "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()}}
+
+    @classmethod
+    def failed(cls, reason: str, timings_ms: dict[str, float] | None = None,
+               superpoint_pairs: np.ndarray | None = None) -> "RegistrationResult":
+        z3 = np.zeros((0, 3))
+        return cls("failed", reason, np.eye(4), z3, z3, np.zeros(0), np.zeros(0, bool), 0, 0, 0.0,
+                   np.zeros((0, 2), np.int64) if superpoint_pairs is None else superpoint_pairs, timings_ms or {})
+
+
+class Registrar:
+    """Pairwise registration with a bundle on the CPU thread budget.
+
+    Args:
+        bundle: a :class:`Bundle` or a bundle folder.
+        threads: ONNX Runtime intra-op threads (ignored when a Bundle is given).
+        max_points: cap on the voxelised cloud per frame (seeded random subset).
+    """
+
+    def __init__(self, bundle: Bundle | str | Path, threads: int = 2, max_points: int | None = 30000) -> None:
+        self.bundle = bundle if isinstance(bundle, Bundle) else Bundle(bundle, threads=threads)
+        self.spec = RuntimeModelSpec.from_config(self.bundle.config)
+        self.max_points = max_points
+        # the exported embedding tables cover superpoint distances up to this (metres)
+        self.max_extent_m = float(self.bundle.manifest.model.get("max_superpoint_distance_m") or np.inf)
+
+    # ------------------------------------------------------------------ per frame
+    def prepare_rgbd(self, color_bgr: np.ndarray | None, depth_m: np.ndarray, K: np.ndarray,
+                     pixel_noise: np.ndarray | None = None, seed: int = 0,
+                     min_depth: float = 0.1, max_depth: float = 6.0) -> PreparedFrame:
+        """Colour (H, W, 3) uint8 BGR + depth (H, W) m + K (3, 3) -> :class:`PreparedFrame`."""
+        timings: dict[str, float] = {}
+        clock = _Clock(timings)
+        if self.spec.has_visual and color_bgr is None:
+            raise InputError("this bundle has a visual branch: a colour image is needed")
+        rgbd = prepare_rgbd_frame(color_bgr if self.spec.has_visual else None, depth_m, K, self.spec.pyramid.voxel_size,
+                                  self.spec.input_hw, min_depth, max_depth, self.max_points, seed)
+        geometry = self._geometry(rgbd.points, rgbd.K, rgbd.image_hw, None, pixel_noise)
+        clock.lap("geometry")
+        return self._finish(geometry, None if rgbd.image is None else rgbd.image[None], timings, clock)
+
+    def prepare_lidar(self, color_bgr: np.ndarray | None, points_lidar: np.ndarray, K: np.ndarray,
+                      T_cam_lidar: np.ndarray, image_hw: tuple[int, int] | None = None,
+                      pixel_noise: np.ndarray | None = None, seed: int = 0) -> PreparedFrame:
+        """Camera + LiDAR frame: points (N, 3) in the LiDAR frame, cropped to the camera's field of view.
+
+        The registration then runs in the LiDAR frame; superpoints are mapped into the image through
+        ``T_cam_lidar`` (4, 4, LiDAR -> camera) and ``K``.
+        """
+        from ..calib.projection import project_points
+
+        timings: dict[str, float] = {}
+        clock = _Clock(timings)
+        if image_hw is None:
+            if color_bgr is None:
+                raise InputError("prepare_lidar needs the image size when no colour image is given")
+            image_hw = color_bgr.shape[:2]
+        pts = np.asarray(points_lidar, dtype=np.float32)
+        if pts.ndim != 2 or pts.shape[1] < 3:
+            raise InputError(f"LiDAR points: expected (N, 3+) array, got shape {pts.shape}")
+        pts = pts[:, :3][np.isfinite(pts[:, :3]).all(axis=1)]
+        uv, z = project_points(pts, K, T_cam_lidar)
+        H, W = image_hw
+        with np.errstate(invalid="ignore"):
+            fov = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < H - 0.5)
+        if not fov.any():
+            raise GeometryError("no LiDAR point falls inside the camera image: check T_cam_lidar and K")
+        cloud = voxel_subsample(pts[fov], self.spec.pyramid.voxel_size)
+        if self.max_points is not None and cloud.shape[0] > self.max_points:
+            keep = np.sort(np.random.default_rng(seed).choice(cloud.shape[0], self.max_points, replace=False))
+            cloud = cloud[keep]
+        geometry = self._geometry(cloud, np.asarray(K, np.float64), (int(H), int(W)), T_cam_lidar, pixel_noise)
+        image = None
+        if self.spec.has_visual:
+            if color_bgr is None:
+                raise InputError("this bundle has a visual branch: a colour image is needed")
+            image = preprocess_image(color_bgr, self.spec.input_hw, self.spec.patch_size)[None]
+        clock.lap("geometry")
+        return self._finish(geometry, image, timings, clock)
+
+    def _geometry(self, points, K, image_hw, T_cam_points, pixel_noise) -> FrameGeometry:
+        s = self.spec
+        return prepare_frame_geometry(
+            points, s.pyramid, s.point_limit, s.min_superpoints, K=K if s.has_visual else None,
+            image_hw=image_hw, grid_hw=s.grid_hw, window=s.window, T_cam_points=T_cam_points, pixel_noise=pixel_noise,
+            workers=self.bundle.threads,
+        )
+
+    def _finish(self, geometry: FrameGeometry, image, timings, clock) -> PreparedFrame:
+        frame = PreparedFrame(geometry, image, timings_ms=timings)
+        if image is not None:
+            fmap = self.bundle.run("visual", {"image": image})[0][0]
+            clock.lap("visual")
+            frame.windows = gather_windows(fmap, geometry.mapping.window_index)
+            clock.lap("mapping")
+        if self.spec.norm_mode == "frame":
+            frame.coarse, frame.fine = self._geometric([frame])[0]
+            clock.lap("geometric")
+        return frame
+
+    def _geometric(self, frames: list[PreparedFrame]) -> list[tuple[np.ndarray, np.ndarray]]:
+        p = stack_pyramids([f.geometry.pyramid for f in frames])
+        sub = self.bundle.manifest.subgraph("geometric")
+        arrays = [*p.points, *p.neighbors, *p.subsampling, *p.upsampling[1:]]
+        coarse, fine = self.bundle.run("geometric", {s.name: a for s, a in zip(sub.inputs, arrays)})
+        out, c0, f0 = [], 0, 0
+        for f in frames:
+            nc, nf = f.geometry.pyramid.points[-1].shape[0], f.geometry.pyramid.points[1].shape[0]
+            out.append((coarse[c0:c0 + nc][f.geometry.superpoint_index], fine[f0:f0 + nf]))
+            c0, f0 = c0 + nc, f0 + nf
+        return out
+
+    # ------------------------------------------------------------------ per pair
+    def register(self, ref: PreparedFrame, src: PreparedFrame) -> RegistrationResult:
+        """Register ``src`` to ``ref`` (steps 6-10); data-dependent failures give a 'failed' result."""
+        timings = {f"ref_{k}": v for k, v in ref.timings_ms.items()}
+        timings.update({f"src_{k}": v for k, v in src.timings_ms.items()})
+        clock = _Clock(timings)
+        s = self.spec
+        if s.norm_mode == "frame":
+            (rc, rf), (sc, sf) = (ref.coarse, ref.fine), (src.coarse, src.fine)
+        else:
+            (rc, rf), (sc, sf) = self._geometric([ref, src])
+            clock.lap("geometric")
+        rg, sg = ref.geometry, src.geometry
+        for which, g in (("reference", rg), ("source", sg)):
+            extent = float(np.linalg.norm(g.superpoints.max(axis=0) - g.superpoints.min(axis=0)))
+            if extent > self.max_extent_m:
+                return RegistrationResult.failed(
+                    f"the {which} cloud spans {extent:.1f} m, more than the {self.max_extent_m:.0f} m this bundle's "
+                    "embedding tables cover (crop the cloud or re-export with a larger max distance)", timings)
+        feeds = {"ref_coarse": rc, "src_coarse": sc, "ref_points": rg.superpoints, "src_points": sg.superpoints}
+        if s.has_visual:
+            feeds.update(ref_windows=ref.windows, src_windows=src.windows, ref_uv=rg.mapping.uv_norm,
+                         src_uv=sg.mapping.uv_norm)
+        ref_c, src_c = self.bundle.run("fusion", feeds)
+        clock.lap("fusion")
+        ri, si, _ = superpoint_matching(ref_c, src_c, s.num_correspondences, s.dual_normalization,
+                                        rg.node_masks, sg.node_masks)
+        pairs = np.stack([ri, si], axis=1).astype(np.int64)
+        clock.lap("coarse_matching")
+        if len(ri) == 0:
+            return RegistrationResult.failed("no superpoint pair could be matched", timings, pairs)
+        pad = lambda f: np.concatenate([f, np.zeros((1, f.shape[1]), f.dtype)])  # noqa: E731
+        ref_knn = rg.node_knn_indices[ri]
+        src_knn = sg.node_knn_indices[si]
+        ref_masks, src_masks = rg.node_knn_masks[ri], sg.node_knn_masks[si]
+        log_probs = self.bundle.run("fine", {"ref_knn_feats": pad(rf)[ref_knn], "src_knn_feats": pad(sf)[src_knn],
+                                             "ref_knn_masks": ref_masks, "src_knn_masks": src_masks})[0]
+        clock.lap("fine_matching")
+        ref_pts = np.concatenate([rg.fine_points, np.zeros((1, 3), np.float32)])[ref_knn]
+        src_pts = np.concatenate([sg.fine_points, np.zeros((1, 3), np.float32)])[src_knn]
+        corr = extract_correspondences(log_probs, ref_pts, src_pts, ref_masks, src_masks, topk=s.topk,
+                                       threshold=s.confidence_threshold, mutual=s.mutual)
+        clock.lap("correspondences")
+        if len(corr) < MIN_INLIERS:
+            return RegistrationResult.failed(f"only {len(corr)} point correspondences passed the confidence threshold "
+                                             f"{s.confidence_threshold} (need {MIN_INLIERS})", timings, pairs)
+        lgr = local_to_global_registration(corr, s.acceptance_radius, s.correspondence_threshold, s.refinement_steps,
+                                           raise_on_failure=False)
+        clock.lap("lgr")
+        status = "ok" if lgr.success else "failed"
+        return RegistrationResult(status, "" if lgr.success else lgr.message, lgr.T, corr.ref_points, corr.src_points,
+                                  corr.scores, lgr.inlier_mask, int(lgr.inlier_count), len(corr),
+                                  float(lgr.inlier_ratio) if lgr.success else 0.0, pairs, timings)
+
+    def register_rgbd(self, ref_color, ref_depth, src_color, src_depth, K) -> RegistrationResult:
+        """One RGB-D pair end to end. Too few superpoints etc. give a 'failed' result with the reason."""
+        try:
+            ref = self.prepare_rgbd(ref_color, ref_depth, K)
+            src = self.prepare_rgbd(src_color, src_depth, K)
+        except GeometryError as exc:
+            return RegistrationResult.failed(str(exc))
+        return self.register(ref, src)
+
+
+class StreamRegistrar:
+    """Streaming registration that prepares each frame once (per-frame-normalised bundles).
+
+    ``add(key, ...)`` prepares and caches a frame; ``register(ref_key, src_key)`` costs only the
+    per-pair steps. The cache keeps the ``capacity`` most recent frames (keyframes can be pinned).
+    With a 'pair'-normalised bundle the geometric subgraph runs per pair (no backbone caching).
+    """
+
+    def __init__(self, registrar: Registrar, capacity: int = 4) -> None:
+        self.registrar = registrar
+        self.capacity = max(2, int(capacity))
+        self.frames: dict[Any, PreparedFrame] = {}
+        self.pinned: set[Any] = set()
+
+    @property
+    def caches_backbone(self) -> bool:
+        return self.registrar.spec.norm_mode == "frame"
+
+    def add_rgbd(self, key: Any, color_bgr, depth_m, K, **kwargs) -> PreparedFrame:
+        frame = self.registrar.prepare_rgbd(color_bgr, depth_m, K, **kwargs)
+        self._store(key, frame)
+        return frame
+
+    def add_prepared(self, key: Any, frame: PreparedFrame) -> None:
+        self._store(key, frame)
+
+    def pin(self, key: Any) -> None:
+        """Keep ``key`` (e.g. the current keyframe) in the cache; unpins the previous pin."""
+        self.pinned = {key}
+
+    def _store(self, key: Any, frame: PreparedFrame) -> None:
+        self.frames[key] = frame
+        while len(self.frames) > self.capacity:
+            victim = next(k for k in self.frames if k not in self.pinned and k != key)
+            del self.frames[victim]
+
+    def register(self, ref_key: Any, src_key: Any) -> RegistrationResult:
+        try:
+            ref, src = self.frames[ref_key], self.frames[src_key]
+        except KeyError as exc:
+            raise InputError(f"frame {exc.args[0]!r} is not in the stream cache") from None
+        result = self.registrar.register(ref, src)
+        # per-frame work was already paid when the frame was added: report only this pair's cost
+        result.timings_ms = {k: v for k, v in result.timings_ms.items() if not k.startswith(("ref_", "src_"))}
+        return result
