@@ -157,3 +157,7 @@ import numpy as np  # noqa: E402  (used by the table code above; kept out of the
 
 def main() -> None:
     app()
+
+
+if __name__ == "__main__":
+    main()

@@ -17,6 +17,7 @@ import numpy as np
 from .bundle import Bundle
 from .errors import GeometryError, InputError
 from .frame_geometry import FrameGeometry, prepare_frame_geometry
+from .geometry.depth import check_intrinsics
 from .geometry.pyramid import stack_pyramids
 from .geometry.voxel import voxel_subsample
 from .lgr import local_to_global_registration
@@ -136,6 +137,20 @@ class Registrar:
         clock.lap("geometry")
         return self._finish(geometry, None if rgbd.image is None else rgbd.image[None], timings, clock)
 
+    def prepare_cloud(self, points_cam: np.ndarray, color_bgr: np.ndarray | None, K: np.ndarray,
+                      image_hw: tuple[int, int], pixel_noise: np.ndarray | None = None) -> PreparedFrame:
+        """A ready-made camera-frame cloud (N, 3) metres (used as stage 0 as given) + its colour image."""
+        timings: dict[str, float] = {}
+        clock = _Clock(timings)
+        geometry = self._geometry(np.asarray(points_cam, np.float32), np.asarray(K, np.float64), image_hw, None, pixel_noise)
+        image = None
+        if self.spec.has_visual:
+            if color_bgr is None:
+                raise InputError("this bundle has a visual branch: a colour image is needed")
+            image = preprocess_image(color_bgr, self.spec.input_hw, self.spec.patch_size)[None]
+        clock.lap("geometry")
+        return self._finish(geometry, image, timings, clock)
+
     def prepare_lidar(self, color_bgr: np.ndarray | None, points_lidar: np.ndarray, K: np.ndarray,
                       T_cam_lidar: np.ndarray, image_hw: tuple[int, int] | None = None,
                       pixel_noise: np.ndarray | None = None, seed: int = 0) -> PreparedFrame:
@@ -177,6 +192,7 @@ class Registrar:
 
     def _geometry(self, points, K, image_hw, T_cam_points, pixel_noise) -> FrameGeometry:
         s = self.spec
+        K = check_intrinsics(K)
         return prepare_frame_geometry(
             points, s.pyramid, s.point_limit, s.min_superpoints, K=K if s.has_visual else None,
             image_hw=image_hw, grid_hw=s.grid_hw, window=s.window, T_cam_points=T_cam_points, pixel_noise=pixel_noise,

@@ -1,0 +1,220 @@
+"""Export to a bundle and the torch-free runtime, against the PyTorch reference on real frames."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from realdata import KITTI, REDKITCHEN, load_rgbd, require
+
+from dinoreg_edge.export.command import run_export
+from dinoreg_edge.model.config import build_preset
+from dinoreg_edge.model.dinoreg import build_model
+from dinoreg_edge.model.inputs import frame_from_rgbd
+from dinoreg_edge.runtime.bundle import Bundle, BundleError
+from dinoreg_edge.runtime.errors import InputError
+from dinoreg_edge.runtime.geometry.depth import depth_to_points
+from dinoreg_edge.runtime.geometry.voxel import voxel_subsample
+from dinoreg_edge.runtime.image_io import read_depth
+from dinoreg_edge.runtime.lgr import relative_rotation_error_deg
+from dinoreg_edge.runtime.pipeline import Registrar, StreamRegistrar
+
+torch.set_num_threads(2)
+PAIRS = [(0, 20), (100, 120), (200, 220), (300, 330), (400, 420)]
+SEED = 7
+
+
+@pytest.fixture(scope="module")
+def tiny_bundle(tmp_path_factory):
+    require(REDKITCHEN)
+    out = tmp_path_factory.mktemp("bundle") / "tiny"
+    manifest = run_export(None, out, "tiny", None, True, SEED, REDKITCHEN, 2)
+    return out, manifest
+
+
+def test_manifest_records_parity_and_hashes(tiny_bundle):
+    out, manifest = tiny_bundle
+    names = [s["name"] for s in manifest["subgraphs"]]
+    assert names == ["visual", "geometric", "fusion", "fine"]
+    for sub in manifest["subgraphs"]:
+        errors = sub["verification"]["max_relative_error"]
+        assert errors and max(errors.values()) <= 1e-3, (sub["name"], errors)
+        assert (out / sub["file"]).is_file() and len(sub["sha256"]) == 64
+    # point / superpoint / patch counts are dynamic axes
+    geo = next(s for s in manifest["subgraphs"] if s["name"] == "geometric")
+    assert geo["inputs"][0]["shape"] == ["n0", 3]
+    assert manifest["provenance"]["random_init"] is True
+
+
+def test_runtime_matches_pytorch_end_to_end_on_real_pairs(tiny_bundle):
+    out, _ = tiny_bundle
+    cfg = build_preset("tiny")
+    model = build_model(cfg, seed=SEED)
+    registrar = Registrar(out, threads=2)
+    same_pairs, rot_err, trans_err = [], [], []
+    for i, j in PAIRS:
+        c0, d0, K, _ = load_rgbd(REDKITCHEN, i)
+        c1, d1, _, _ = load_rgbd(REDKITCHEN, j)
+        with torch.no_grad():
+            ref_out = model(frame_from_rgbd(c0, d0, K, cfg), frame_from_rgbd(c1, d1, K, cfg))
+        result = registrar.register(registrar.prepare_rgbd(c0, d0, K), registrar.prepare_rgbd(c1, d1, K))
+        torch_pairs = set(zip(ref_out.ref_node_corr.tolist(), ref_out.src_node_corr.tolist()))
+        ort_pairs = set(map(tuple, result.superpoint_pairs.tolist()))
+        same_pairs.append(len(torch_pairs & ort_pairs) / len(torch_pairs))
+        T_ref, T_ort = ref_out.transform, result.T
+        rot_err.append(float(relative_rotation_error_deg(T_ort[:3, :3], T_ref[:3, :3])))
+        trans_err.append(float(np.linalg.norm(T_ort[:3, 3] - T_ref[:3, 3])))
+    print(f"superpoint pairs identical: {same_pairs}; rotation diff deg {rot_err}; translation diff m {trans_err}")
+    assert min(same_pairs) >= 0.95
+    assert max(rot_err) < 0.1 and max(trans_err) < 1e-3
+
+
+def test_same_bundle_runs_2k_10k_30k_points(tiny_bundle):
+    out, _ = tiny_bundle
+    registrar = Registrar(out, threads=2, max_points=None)
+    color, depth, K, _ = load_rgbd(REDKITCHEN, 0)
+    dense = depth_to_points(depth, K)
+    counts = []
+    for voxel in (0.075, 0.03, 0.0155):
+        cloud = voxel_subsample(dense, voxel)
+        frame = registrar.prepare_cloud(cloud, color, K, depth.shape)
+        counts.append(cloud.shape[0])
+        assert frame.fine.shape[0] == frame.geometry.fine_points.shape[0]
+        result = registrar.register(frame, frame)
+        assert result.ok, result.reason
+        assert np.allclose(result.T, np.eye(4), atol=1e-3)  # a cloud registered to itself
+    assert counts[0] <= 2500 and 8000 <= counts[1] <= 12000 and counts[2] >= 28000, counts
+
+
+def test_stream_caches_per_frame_work_and_matches_pairwise(tiny_bundle):
+    out, _ = tiny_bundle
+    registrar = Registrar(out, threads=2)
+    stream = StreamRegistrar(registrar, capacity=3)
+    assert stream.caches_backbone
+    frames = {i: load_rgbd(REDKITCHEN, i) for i in (0, 10, 20)}
+    for i, (c, d, K, _) in frames.items():
+        stream.add_rgbd(i, c, d, K)
+    stream.pin(0)
+    a = stream.register(0, 10)
+    b = registrar.register_rgbd(frames[0][0], frames[0][1], frames[10][0], frames[10][1], frames[0][2])
+    assert np.allclose(a.T, b.T, atol=1e-9)
+    assert not any(k.startswith(("ref_", "src_")) for k in a.timings_ms)
+    assert "fusion" in a.timings_ms and "ref_geometric" in b.timings_ms
+    stream.add_rgbd(30, *load_rgbd(REDKITCHEN, 30)[:3])
+    assert 0 in stream.frames and 10 not in stream.frames  # pinned keyframe kept, oldest dropped
+    with pytest.raises(InputError, match="not in the stream cache"):
+        stream.register(0, 10)
+
+
+def test_lidar_frames_are_cropped_to_the_camera_and_mapped(tiny_bundle, kitti):
+    from dinoreg_edge.calib.formats import load_calibration
+
+    out, _ = tiny_bundle
+    registrar = Registrar(out, threads=2)
+    color = cv2.imread(str(kitti / "image_2" / "000000.png"))
+    calib = load_calibration(kitti / "calib" / "000000.txt", image_path=kitti / "image_2" / "000000.png")
+    points = np.fromfile(kitti / "velodyne" / "000000.bin", dtype=np.float32).reshape(-1, 4)
+    frame = registrar.prepare_lidar(color, points, calib.camera.K, calib.T_cam_lidar)
+    g = frame.geometry
+    assert g.mapping.valid.all() and g.num_superpoints >= 8
+    uv, z, inside = calib.project_lidar(g.superpoints)
+    assert inside.all() and np.abs(uv - g.mapping.uv).max() < 1e-6
+    assert frame.windows.shape == (g.num_superpoints, 9 * 192)
+    # a 70 m LiDAR cloud exceeds the indoor bundle's 16 m embedding table: a failed result, not a crash
+    result = registrar.register(frame, frame)
+    assert result.status == "failed" and "embedding tables" in result.reason
+
+
+def test_geometry_only_checkpoint_exports_and_runs(tmp_path):
+    require(REDKITCHEN)
+    from dinoreg_edge.model.checkpoint import save_model
+
+    import dataclasses
+
+    # geometry only (GeoTransformer-style), at the tiny preset's widths to keep the test fast
+    tiny = build_preset("tiny")
+    config = dataclasses.replace(tiny, name="tiny-geometric", vit=None,
+                                 transformer=dataclasses.replace(tiny.transformer, pe="geometric"))
+    ckpt = tmp_path / "geo.pt"
+    save_model(ckpt, build_model(config, seed=1))
+    out = tmp_path / "geo-bundle"
+    manifest = run_export(ckpt, out, None, None, False, 0, REDKITCHEN, 1)
+    assert [s["name"] for s in manifest["subgraphs"]] == ["geometric", "fusion", "fine"]
+    assert len(manifest["provenance"]["checkpoint_sha256"]) == 64
+    c0, d0, K, _ = load_rgbd(REDKITCHEN, 0)
+    c1, d1, _, _ = load_rgbd(REDKITCHEN, 20)
+    result = Registrar(out).register_rgbd(None, d0, None, d1, K)
+    assert result.T.shape == (4, 4) and result.num_correspondences > 0
+
+
+def test_bad_inputs_give_clear_errors_or_failed_results(tiny_bundle, tmp_path):
+    out, _ = tiny_bundle
+    registrar = Registrar(out, threads=2)
+    color, depth, K, _ = load_rgbd(REDKITCHEN, 0)
+    # all-zero depth, and a cloud with too few superpoints: failed results naming the cause
+    r = registrar.register_rgbd(color, np.zeros_like(depth), color, depth, K)
+    assert r.status == "failed" and "no valid pixel" in r.reason
+    speck = np.zeros_like(depth)
+    speck[100:110, 100:110] = 1.5
+    r = registrar.register_rgbd(color, speck, color, depth, K)
+    assert r.status == "failed" and "superpoints" in r.reason
+    # NaN in intrinsics: a clear error
+    bad_K = K.copy()
+    bad_K[1, 1] = np.nan
+    with pytest.raises(InputError, match="NaN"):
+        registrar.prepare_rgbd(color, depth, bad_K)
+    # depth of the wrong size
+    with pytest.raises(InputError, match="one pixel grid"):
+        registrar.prepare_rgbd(color, depth[:240, :320], K)
+    # truncated PNG
+    data = (REDKITCHEN / "frame-000000.depth.png").read_bytes()
+    (tmp_path / "trunc.png").write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match="trunc.png"):
+        read_depth(tmp_path / "trunc.png")
+
+
+def test_corrupted_bundle_is_named(tiny_bundle, tmp_path):
+    import shutil
+
+    src, _ = tiny_bundle
+    bad = tmp_path / "bad"
+    shutil.copytree(src, bad)
+    data = bytearray((bad / "fusion.onnx").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (bad / "fusion.onnx").write_bytes(bytes(data))
+    with pytest.raises(BundleError, match="fusion.onnx is corrupt or was modified"):
+        Bundle(bad)
+    (bad / "fusion.onnx").unlink()
+    with pytest.raises(BundleError, match="fusion.onnx is missing"):
+        Bundle(bad)
+    (bad / "manifest.json").write_text("{not json")
+    with pytest.raises(BundleError, match="not valid JSON"):
+        Bundle(bad)
+    manifest = json.loads((src / "manifest.json").read_text())
+    del manifest["subgraphs"][0]["sha256"]
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match="sha256"):
+        Bundle(bad)
+
+
+def test_register_cli_json_and_exit_codes(tiny_bundle, tmp_path):
+    out, _ = tiny_bundle
+    f = lambda i, kind: str(REDKITCHEN / f"frame-{i:06d}.{kind}")  # noqa: E731
+    base = [sys.executable, "-m", "dinoreg_edge.cli", "register", "--bundle", str(out),
+            "--intrinsics", str(REDKITCHEN / "camera-intrinsics.txt")]
+    args = ["--ref-color", f(0, "color.jpg"), "--ref-depth", f(0, "depth.png"),
+            "--src-color", f(20, "color.jpg"), "--src-depth", f(20, "depth.png")]
+    proc = subprocess.run([*base, *args, "--json"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert set(result) == {"status", "reason", "T", "inliers", "num_correspondences", "confidence", "timings_ms"}
+    assert np.array(result["T"]).shape == (4, 4)
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), np.zeros((240, 320), np.uint16))
+    proc = subprocess.run([*base, *args[:2], "--ref-depth", str(small), *args[4:]], capture_output=True, text=True)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "small.png is 320x240" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
