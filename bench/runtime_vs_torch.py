@@ -1,0 +1,123 @@
+"""FP32 ONNX runtime vs PyTorch eager, end to end and per stage, on the same real RGB-D pairs.
+
+    python -m dinoreg_edge.bench.runtime_vs_torch [--preset standard] [--bundle DIR] [--threads 2]
+        [--pairs 3] [--repeats 3] [--data ../shared/data] [--json OUT]
+
+Without ``--bundle`` a random-init bundle of ``--preset`` (seed 0) is exported to a temporary folder
+and compared with the identical PyTorch model. Both sides get the same frames and preprocessing;
+the two run alternately within one process so machine noise hits both. Prints JSON and a table of
+medians (ms) with the PyTorch / runtime ratio.
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+from .common import DEFAULT_DATA, emit, peak_rss_mb, pin_threads
+
+# runtime stage -> comparable PyTorch stage
+STAGES = {
+    "preprocess+geometry": (("ref_geometry", "src_geometry"), ("preprocess",)),
+    "visual": (("ref_visual", "src_visual", "ref_mapping", "src_mapping"), ("visual",)),
+    "geometric": (("ref_geometric", "src_geometric", "geometric"), ("geometric",)),
+    "fusion+transformer": (("fusion",), ("fusion", "transformer")),
+    "coarse_matching": (("coarse_matching",), ("coarse_matching",)),
+    "fine_matching": (("fine_matching",), ("fine_matching",)),
+    "correspondences+lgr": (("correspondences", "lgr"), ("registration",)),
+}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="standard")
+    parser.add_argument("--bundle", type=Path, default=None)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--pairs", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    pin_threads(args.threads)
+
+    import numpy as np
+    import torch
+
+    from ..export.command import run_export
+    from ..model.checkpoint import load_model
+    from ..model.config import build_preset
+    from ..model.dinoreg import build_model
+    from ..model.inputs import frame_from_rgbd
+    from ..runtime.image_io import read_color, read_depth
+    from ..runtime.pipeline import Registrar
+
+    scan = args.data / "redkitchen"
+    if not scan.is_dir():
+        raise SystemExit(f"runtime_vs_torch: real data not found at {scan}")
+    tmp = None
+    if args.bundle is None:
+        tmp = tempfile.TemporaryDirectory()
+        bundle = Path(tmp.name) / "bundle"
+        run_export(None, bundle, args.preset, None, True, 0, scan, 1)
+        model = build_model(build_preset(args.preset), seed=0)
+    else:
+        bundle = args.bundle
+        import json
+
+        manifest = json.loads((bundle / "manifest.json").read_text())
+        ckpt = manifest["provenance"].get("checkpoint")
+        if manifest["provenance"].get("random_init"):
+            model = build_model(build_preset(manifest["model"]["preset"]), seed=manifest["provenance"]["seed"])
+        else:
+            model, _ = load_model(ckpt)
+    registrar = Registrar(bundle, threads=args.threads)
+    cfg = model.config
+    K = np.loadtxt(scan / "camera-intrinsics.txt")
+
+    def load(i: int):
+        return read_color(scan / f"frame-{i:06d}.color.jpg"), read_depth(scan / f"frame-{i:06d}.depth.png")
+
+    rt_stage: dict[str, list[float]] = {k: [] for k in STAGES}
+    pt_stage: dict[str, list[float]] = {k: [] for k in STAGES}
+    rt_total, pt_total = [], []
+    for p in range(args.pairs):
+        (c0, d0), (c1, d1) = load(60 * p), load(60 * p + 20)
+        for r in range(args.repeats + 1):  # the first round warms up both
+            t0 = time.perf_counter()
+            with torch.inference_mode():
+                ref, src = frame_from_rgbd(c0, d0, K, cfg), frame_from_rgbd(c1, d1, K, cfg)
+                prep = (time.perf_counter() - t0) * 1e3
+                out = model(ref, src)
+            pt = (time.perf_counter() - t0) * 1e3
+            t0 = time.perf_counter()
+            result = registrar.register(registrar.prepare_rgbd(c0, d0, K), registrar.prepare_rgbd(c1, d1, K))
+            rt = (time.perf_counter() - t0) * 1e3
+            if r == 0:
+                continue
+            rt_total.append(rt)
+            pt_total.append(pt)
+            pt_times = {**out.timings_ms, "preprocess": prep}
+            for stage, (rt_keys, pt_keys) in STAGES.items():
+                rt_stage[stage].append(sum(result.timings_ms.get(k, 0.0) for k in rt_keys))
+                pt_stage[stage].append(sum(pt_times.get(k, 0.0) for k in pt_keys))
+    med = lambda v: float(np.median(v))  # noqa: E731
+    stages = {s: {"runtime_ms": med(rt_stage[s]), "pytorch_ms": med(pt_stage[s]),
+                  "ratio": med(pt_stage[s]) / max(med(rt_stage[s]), 1e-9)} for s in STAGES}
+    result_json = {
+        "preset": cfg.name, "threads": args.threads, "pairs": args.pairs, "repeats": args.repeats,
+        "bundle": str(args.bundle) if args.bundle else "random-init export (seed 0)",
+        "end_to_end": {"runtime_ms": med(rt_total), "pytorch_ms": med(pt_total),
+                       "speedup": med(pt_total) / med(rt_total)},
+        "stages": stages, "peak_rss_mb": peak_rss_mb(),
+    }
+    rows = [(s, f"{v['pytorch_ms']:.1f}", f"{v['runtime_ms']:.1f}", f"{v['ratio']:.2f}x") for s, v in stages.items()]
+    e = result_json["end_to_end"]
+    rows.append(("END TO END", f"{e['pytorch_ms']:.1f}", f"{e['runtime_ms']:.1f}", f"{e['speedup']:.2f}x"))
+    emit(result_json, rows, ("stage", "PyTorch ms", "runtime ms", "PyTorch/runtime"), args.json)
+    if tmp is not None:
+        tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
