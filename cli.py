@@ -152,6 +152,41 @@ def register(
     typer.echo("timings (ms): " + ", ".join(f"{k} {v:.0f}" for k, v in result.timings_ms.items()))
 
 
+@app.command()
+@clean_errors
+def run(
+    deploy: Path = typer.Argument(..., help="deploy.yaml"),
+    max_frames: Optional[int] = typer.Option(None, min=1, help="Stop after this many frames."),
+    out: Optional[Path] = typer.Option(None, help="Output folder (overrides outputs.dir)."),
+    json_out: bool = typer.Option(False, "--json", help="Print the summary as one JSON object."),
+) -> None:
+    """Stream from the configured source, register each frame against the current keyframe, write a trajectory."""
+    import logging
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .deploy_config import load_deploy_config
+    from .run import run_stream
+
+    config = load_deploy_config(deploy)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    console = Console(stderr=True)
+    total = max_frames or config.source.options.get("num_frames")
+    with Progress(TextColumn("streaming"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, transient=True) as bar:
+        task = bar.add_task("frames", total=total)
+        summary = run_stream(config, max_frames, out, say=lambda m: console.print(m),
+                             on_frame=lambda n: bar.update(task, completed=n))
+    if json_out:
+        sys.stdout.write(json.dumps(summary) + "\n")
+        return
+    typer.echo(f"{summary['processed']} frames processed ({summary['registered']} registered, {summary['failed']} failed, "
+               f"{summary['bad_frames']} bad, {summary['errors']} errors, {summary['skipped_latest']} skipped to stay "
+               f"current), {summary['keyframes']} keyframes, {summary['fps']:.2f} frames/s; stopped by {summary['stopped_by']}")
+    typer.echo(f"trajectory: {Path(summary['out']) / config.outputs.trajectory}")
+
+
 import numpy as np  # noqa: E402  (used by the table code above; kept out of the import-time path of --help)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from realdata import KITTI, REDKITCHEN, require
+from realdata import KITTI, REDKITCHEN, TINY_SEED, require
 
 
 @pytest.fixture(scope="session")
@@ -15,3 +15,14 @@ def redkitchen() -> Path:
 @pytest.fixture(scope="session")
 def kitti() -> Path:
     return require(KITTI)
+
+
+@pytest.fixture(scope="session")
+def tiny_bundle(tmp_path_factory):
+    """A random-init tiny bundle (seed 7) exported once per test session and verified on real frames."""
+    from dinoreg_edge.export.command import run_export
+
+    require(REDKITCHEN)
+    out = tmp_path_factory.mktemp("bundle") / "tiny"
+    manifest = run_export(None, out, "tiny", None, True, TINY_SEED, REDKITCHEN, 2)
+    return out, manifest

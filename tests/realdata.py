@@ -9,6 +9,7 @@ import pytest
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 REDKITCHEN = DATA / "redkitchen"
 KITTI = DATA / "kitti-object"
+TINY_SEED = 7  # seed of the session-wide random-init tiny bundle (conftest.tiny_bundle)
 
 
 def require(path: Path) -> Path:

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from realdata import KITTI, REDKITCHEN, load_rgbd, require
+from realdata import REDKITCHEN, TINY_SEED, load_rgbd, require
 
 from dinoreg_edge.export.command import run_export
 from dinoreg_edge.model.config import build_preset
@@ -25,15 +25,7 @@ from dinoreg_edge.runtime.pipeline import Registrar, StreamRegistrar
 
 torch.set_num_threads(2)
 PAIRS = [(0, 20), (100, 120), (200, 220), (300, 330), (400, 420)]
-SEED = 7
-
-
-@pytest.fixture(scope="module")
-def tiny_bundle(tmp_path_factory):
-    require(REDKITCHEN)
-    out = tmp_path_factory.mktemp("bundle") / "tiny"
-    manifest = run_export(None, out, "tiny", None, True, SEED, REDKITCHEN, 2)
-    return out, manifest
+SEED = TINY_SEED  # the session bundle's seed (conftest.tiny_bundle)
 
 
 def test_manifest_records_parity_and_hashes(tiny_bundle):

@@ -1,0 +1,32 @@
+# The deployment that `dinoreg-edge run deploy.yaml` runs. Relative paths are relative to this file.
+#
+# bundle: an exported bundle folder. "untrained:tiny" exports a fixed-seed RANDOM-WEIGHT tiny bundle
+# once into ~/.cache/dinoreg-edge (needs the PyTorch extras) - a stand-in until the trained default
+# model is committed; its registrations are not meaningful.
+bundle: "untrained:tiny"
+
+source:
+  type: synthetic            # synthetic | 3dmatch | tum | kitti | redwood | oak | realsense | serial_lidar
+  # path: ../shared/data/redkitchen   # replay folder for 3dmatch / tum / kitti / redwood
+  options:                   # passed to the source (see devices/)
+    num_frames: 300
+    seed: 0
+    width: 320
+    height: 240
+
+# calibration: camera.yaml  # optional: ROS / OpenCV / Kalibr / KITTI / 3DMatch file overriding the source's
+
+runtime:
+  threads: 2                 # CPU budget (ONNX Runtime intra-op threads)
+  latency_budget_ms: 1500    # per frame; frames over it are counted in the summary
+  max_points: 30000
+  keep_latest_only: auto     # auto: drop stale frames for live / real-time sources
+
+keyframe:
+  min_inliers: 30            # below this against the keyframe, the frame becomes the new keyframe
+  min_confidence: 0.05       # inlier ratio
+  max_interval: 30           # frames
+
+outputs:
+  dir: out/run               # trajectory.txt (TUM), frames.jsonl, summary.json
+  record: false              # also record the stream as a 3DMatch scan folder

@@ -1,0 +1,90 @@
+"""``deploy.yaml``: the deployment (bundle, frame source, calibration, runtime budget, keyframing,
+outputs), validated with pydantic so an error names the field.
+
+Relative paths are relative to the YAML file's folder. Read with ``yaml.safe_load`` only.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from .errors import InputError
+
+SOURCE_TYPES = ("synthetic", "3dmatch", "tum", "kitti", "redwood", "oak", "realsense", "serial_lidar")
+LIVE_SOURCES = ("oak", "realsense", "serial_lidar")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SourceConfig(_Strict):
+    type: Literal["synthetic", "3dmatch", "tum", "kitti", "redwood", "oak", "realsense", "serial_lidar"]
+    path: Path | None = None                      # replay folder (replay types)
+    options: dict[str, Any] = Field(default_factory=dict)   # passed to the source's constructor
+
+
+class RuntimeConfig(_Strict):
+    threads: int = Field(2, ge=1)
+    latency_budget_ms: float = Field(1000.0, gt=0)          # per frame, end to end
+    stage_budgets_ms: dict[str, float] = Field(default_factory=dict)
+    max_points: int | None = Field(30000, ge=100)
+    keep_latest_only: Literal["auto", "always", "never"] = "auto"  # auto: for live or real-time sources
+
+
+class KeyframeConfig(_Strict):
+    min_inliers: int = Field(30, ge=3)            # fewer inliers against the keyframe -> new keyframe
+    min_confidence: float = Field(0.05, ge=0, le=1)  # inlier ratio (an overlap proxy)
+    max_interval: int = Field(30, ge=1)           # frames after which a new keyframe is taken anyway
+
+
+class OutputsConfig(_Strict):
+    dir: Path = Path("out/run")
+    trajectory: str = "trajectory.txt"
+    frames: str = "frames.jsonl"
+    summary: str = "summary.json"
+    record: bool = False                          # also record the stream as a 3DMatch scan folder
+
+
+class DeployConfig(_Strict):
+    bundle: str                                   # bundle folder, or "untrained:<preset>" (see run.resolve_bundle)
+    source: SourceConfig
+    calibration: Path | None = None               # overrides the source's own calibration
+    runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
+    keyframe: KeyframeConfig = Field(default_factory=KeyframeConfig)
+    outputs: OutputsConfig = Field(default_factory=OutputsConfig)
+    base_dir: Path = Path(".")                    # set by load_deploy_config: the YAML file's folder
+
+    @field_validator("bundle")
+    @classmethod
+    def _bundle_nonempty(cls, v: str) -> str:
+        if not v.strip():
+            raise ValueError("must name a bundle folder")
+        return v
+
+    def resolve(self, p: Path | str) -> Path:
+        p = Path(p)
+        return p if p.is_absolute() else (self.base_dir / p)
+
+
+def load_deploy_config(path: str | Path) -> DeployConfig:
+    """Parse and validate a deploy.yaml; errors name the file and the field."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"deploy config not found: {path}")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise InputError(f"{path}: not valid YAML ({exc})") from None
+    if not isinstance(raw, dict):
+        raise InputError(f"{path}: expected a mapping at the top level")
+    try:
+        config = DeployConfig.model_validate({**raw, "base_dir": path.resolve().parent})
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise InputError(f"{path}: field '{where}': {first['msg']}") from None
+    return config
