@@ -28,7 +28,9 @@ from typing import Iterator
 import cv2
 import numpy as np
 
+from ..calib.camera import Camera
 from ..errors import InputError
+from .base import Frame, FrameSource
 
 __all__ = [
     "SyntheticError",
@@ -1349,8 +1351,14 @@ def _cylinder_surface(cy: Cylinder, p: np.ndarray, faces: np.ndarray
 # ----------------------------------------------------------------------------------------------
 
 
-class SyntheticSource:
-    """Iterable of :class:`SyntheticFrame` along a smooth trajectory through one synthetic scene.
+class SyntheticSource(FrameSource):
+    """A :class:`~dinoreg_edge.devices.base.FrameSource` of synthetic RGB-D frames along a smooth
+    trajectory through one synthetic scene.
+
+    Yields :class:`~dinoreg_edge.devices.base.Frame` objects: ``color`` (H, W, 3) uint8 BGR,
+    ``depth`` (H, W) float32 metres, ``camera`` the scene's pinhole :class:`Camera` (no
+    distortion), ``pose`` the (4, 4) ground-truth camera-to-world transform, ``timestamp`` i / fps
+    seconds, ``source`` ``"synthetic:<seed>"``.
 
     Args:
         num_frames: length of the sequence.
@@ -1363,13 +1371,16 @@ class SyntheticSource:
         linear_speed, angular_speed: trajectory speeds (m/s, deg/s), see
             :meth:`SyntheticScene.smooth_trajectory`.
 
-    A context manager (``open`` / ``close`` are no-ops); ``dropped_frames`` is always 0.
+    ``open`` / ``close`` do nothing; ``dropped_frames`` and ``bad_frames`` stay 0.
     """
+
+    name = "synthetic"
 
     def __init__(self, num_frames: int = 100, seed: int = 0, fps: float = 30.0,
                  noise: SensorNoise | None = None, scene: SyntheticScene | None = None,
                  width: int = 640, height: int = 480, scale: float = 1.0,
                  linear_speed: float = 0.25, angular_speed: float = 20.0) -> None:
+        super().__init__()
         self.scene = scene if scene is not None else SyntheticScene(seed, width, height, scale=scale)
         self.seed = int(seed)
         self.fps = float(fps)
@@ -1378,7 +1389,8 @@ class SyntheticSource:
         self.poses = self.scene.smooth_trajectory(
             self.num_frames, self.fps, np.random.default_rng([self.seed, 4]),
             linear_speed=linear_speed, angular_speed=angular_speed)
-        self.dropped_frames = 0
+        self.camera = Camera(K=self.scene.K, image_size=(self.scene.width, self.scene.height),
+                             name=f"synthetic{self.seed}")
 
     @property
     def K(self) -> np.ndarray:
@@ -1388,25 +1400,19 @@ class SyntheticSource:
     def __len__(self) -> int:
         return self.num_frames
 
-    def frame(self, i: int) -> SyntheticFrame:
-        """Frame ``i`` (0 <= i < len): deterministic, independent of iteration order."""
+    def render(self, i: int) -> SyntheticFrame:
+        """The raw rendered frame ``i`` (0 <= i < len): deterministic, independent of iteration order."""
         if not 0 <= i < self.num_frames:
             raise SyntheticError(f"frame index {i} out of range [0, {self.num_frames})")
         rng = np.random.default_rng([self.seed, 5, i]) if self.noise is not None else None
         return self.scene.render(self.poses[i], self.noise, rng, index=i, timestamp=i / self.fps)
 
-    def __iter__(self) -> Iterator[SyntheticFrame]:
+    def frame(self, i: int) -> Frame:
+        """Frame ``i`` as a :class:`Frame` (same content as :meth:`render`)."""
+        f = self.render(i)
+        return Frame(index=f.index, timestamp=f.timestamp, color=f.color, depth=f.depth,
+                     camera=self.camera, pose=f.pose, source=f"synthetic:{self.seed}")
+
+    def _frames(self) -> Iterator[Frame]:
         for i in range(self.num_frames):
             yield self.frame(i)
-
-    def open(self) -> "SyntheticSource":
-        return self
-
-    def close(self) -> None:
-        return None
-
-    def __enter__(self) -> "SyntheticSource":
-        return self.open()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

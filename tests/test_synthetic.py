@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
+from dinoreg_edge.devices.base import Frame, FrameSource
 from dinoreg_edge.devices.synthetic import (
     Box,
     Cylinder,
@@ -362,11 +363,15 @@ def test_smooth_trajectory_is_smooth_and_collision_free(scene_small):
 
 def test_source_context_manager_and_fields():
     with SyntheticSource(num_frames=3, seed=1, scale=0.125) as src:
-        assert src.dropped_frames == 0
+        assert isinstance(src, FrameSource)
+        assert src.dropped_frames == 0 and src.bad_frames == 0
         frames = list(src)
-    assert all(isinstance(f, SyntheticFrame) for f in frames)
-    assert frames[0].depth.shape == (60, 80) and frames[0].K.shape == (3, 3)
+    assert all(isinstance(f, Frame) for f in frames)
+    assert frames[0].depth.shape == (60, 80) and frames[0].camera.K.shape == (3, 3)
+    assert frames[0].camera.image_size == (80, 60) and np.array_equal(frames[0].camera.K, src.K)
     assert np.array_equal(frames[1].pose, src.poses[1])
+    assert isinstance(src.render(1), SyntheticFrame)
+    assert np.array_equal(src.render(1).color, frames[1].color)
 
 
 def test_bad_inputs_raise_clear_errors(scene_small):

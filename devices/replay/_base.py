@@ -1,0 +1,329 @@
+"""Shared machinery of the replay readers: frame selection, real-time pacing, safe file decoding.
+
+Every reader is a :class:`ReplaySource`: it lists the recording's frames once at ``open()``
+(raising :class:`ReplayError` naming the path when the recording itself is unusable) and loads one
+frame at a time while iterating. A frame whose files are missing or corrupt is skipped through
+:meth:`FrameSource.skip_bad` (logged, counted in ``bad_frames``); iteration never raises for it.
+"""
+from __future__ import annotations
+
+import abc
+import math
+import os
+import re
+import time
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import cv2
+import numpy as np
+
+from ...errors import InputError
+from ..base import Frame, FrameSource
+
+__all__ = [
+    "FrameDecodeError",
+    "ReplayError",
+    "ReplaySource",
+    "read_color",
+    "read_depth_png",
+    "read_matrix_file",
+    "read_numeric_lines",
+    "require_dir",
+    "require_file",
+]
+
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"IEND\xaeB`\x82"
+_JPEG_SOI = b"\xff\xd8"
+_JPEG_EOI = b"\xff\xd9"
+# JPEG writers may pad a few bytes after the end-of-image marker; a truncated file has none at all.
+_JPEG_TAIL = 64
+# 7-Scenes / 3DMatch / TUM store invalid depth as 0; some 7-Scenes files also use 65535.
+INVALID_DEPTH_RAW = (0, 65535)
+
+
+class ReplayError(InputError):
+    """A recording that cannot be replayed: missing folder / index file, bad argument, unknown format."""
+
+
+class FrameDecodeError(InputError):
+    """One frame's file is missing, truncated or undecodable (the frame is skipped, not fatal)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Path and file helpers
+# ---------------------------------------------------------------------------------------------
+
+
+def require_dir(path: str | os.PathLike[str], what: str) -> Path:
+    """``path`` as a Path, or ReplayError ``"<what> <path> does not exist / is not a folder"``."""
+    p = Path(path)
+    if not p.exists():
+        raise ReplayError(f"{what} {p} does not exist")
+    if not p.is_dir():
+        raise ReplayError(f"{what} {p} is not a folder")
+    return p
+
+
+def require_file(path: Path, what: str) -> Path:
+    if not path.is_file():
+        raise ReplayError(f"{what}: missing required file {path}")
+    return path
+
+
+def _read_bytes(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise FrameDecodeError(f"{path}: file is missing") from None
+    except OSError as exc:
+        raise FrameDecodeError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+
+
+def _check_complete(path: Path, data: bytes) -> None:
+    """Refuse truncated PNG / JPEG files (OpenCV decodes a truncated JPEG to a half-grey image)."""
+    if not data:
+        raise FrameDecodeError(f"{path}: file is empty")
+    if data.startswith(_PNG_MAGIC):
+        if _PNG_IEND not in data[-64:]:
+            raise FrameDecodeError(f"{path}: truncated PNG (no IEND chunk at the end)")
+    elif data.startswith(_JPEG_SOI):
+        if _JPEG_EOI not in data[-_JPEG_TAIL:]:
+            raise FrameDecodeError(f"{path}: truncated JPEG (no end-of-image marker)")
+
+
+def read_color(path: Path) -> np.ndarray:
+    """Decode a colour image file to (H, W, 3) uint8 BGR (grey images are expanded to 3 channels).
+
+    Raises:
+        FrameDecodeError if the file is missing, truncated or not an image.
+    """
+    data = _read_bytes(path)
+    _check_complete(path, data)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise FrameDecodeError(f"{path}: OpenCV cannot decode it as an image")
+    return img
+
+
+def read_depth_png(path: Path, scale: float) -> np.ndarray:
+    """Decode a 16-bit depth PNG to (H, W) float32 metres: ``raw / scale``; raw 0 and 65535 -> 0.
+
+    Args:
+        path: the PNG file (single channel uint16).
+        scale: raw units per metre (1000 for millimetres, 5000 for TUM).
+
+    Raises:
+        FrameDecodeError if the file is missing, truncated, not a PNG or not single-channel uint16.
+    """
+    data = _read_bytes(path)
+    _check_complete(path, data)
+    raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise FrameDecodeError(f"{path}: OpenCV cannot decode it as an image")
+    if raw.ndim != 2 or raw.dtype != np.uint16:
+        raise FrameDecodeError(f"{path}: expected a single-channel 16-bit depth image, got "
+                               f"shape {raw.shape} dtype {raw.dtype}")
+    depth = raw.astype(np.float32) / np.float32(scale)
+    depth[(raw == 0) | (raw == 65535)] = 0.0
+    return depth
+
+
+def read_numeric_lines(path: Path, what: str, columns: int | Sequence[int] | None = None,
+                       ) -> list[tuple[int, list[str]]]:
+    """Whitespace-split lines of a text file, skipping blank lines and ``#`` comments.
+
+    Returns (line number, tokens) pairs. ``columns``: accepted token counts (ReplayError otherwise).
+    """
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ReplayError(f"{what} {path}: cannot read it ({exc.strerror or exc})") from None
+    allowed = None if columns is None else ({columns} if isinstance(columns, int) else set(columns))
+    out = []
+    for no, line in enumerate(text.splitlines(), 1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        tokens = s.replace(",", " ").split()
+        if allowed is not None and len(tokens) not in allowed:
+            raise ReplayError(f"{what} {path}, line {no}: expected {sorted(allowed)} columns, "
+                              f"got {len(tokens)}: {s!r}")
+        out.append((no, tokens))
+    return out
+
+
+def parse_floats(tokens: Sequence[str], path: Path, no: int, what: str) -> np.ndarray:
+    try:
+        return np.array([float(t) for t in tokens], dtype=np.float64)
+    except ValueError:
+        raise ReplayError(f"{what} {path}, line {no}: expected numbers, got {' '.join(tokens)!r}") from None
+
+
+def read_matrix_file(path: Path, shape: tuple[int, int] = (4, 4)) -> np.ndarray:
+    """A whitespace-separated matrix file (e.g. 3DMatch ``frame-*.pose.txt``) as float64 ``shape``.
+
+    Raises:
+        FrameDecodeError if the file is missing, unreadable or does not hold exactly the numbers.
+    """
+    data = _read_bytes(path)
+    try:
+        values = np.array([float(t) for t in data.decode("ascii").split()], dtype=np.float64)
+    except (UnicodeDecodeError, ValueError):
+        raise FrameDecodeError(f"{path}: expected {shape[0]}x{shape[1]} numbers, found non-numeric text") from None
+    if values.size != shape[0] * shape[1]:
+        raise FrameDecodeError(f"{path}: expected {shape[0] * shape[1]} numbers, got {values.size}")
+    return values.reshape(shape)
+
+
+_FRAME_NUMBER = re.compile(r"(\d+)")
+
+
+def frame_number(name: str) -> int | None:
+    """The last run of digits in a file stem (``frame-000012`` -> 12, ``00012`` -> 12), or None."""
+    found = _FRAME_NUMBER.findall(name)
+    return int(found[-1]) if found else None
+
+
+# ---------------------------------------------------------------------------------------------
+# Base class
+# ---------------------------------------------------------------------------------------------
+
+
+class ReplaySource(FrameSource):
+    """A recorded sequence replayed as a :class:`FrameSource`.
+
+    Args:
+        start, stop, step: which frames of the recording to yield, as the Python slice
+            ``frames[start:stop:step]`` over the recording's frame list (positions, not file
+            numbers). ``Frame.index`` stays the frame's position in the full recording.
+        realtime: pace the output by the recorded timestamps: frame k is yielded no earlier than
+            ``(t_k - t_first) / speed`` seconds after the first one (sleeping when ahead; never
+            dropping frames when behind).
+        speed: playback speed factor for ``realtime`` (2.0 = twice as fast).
+
+    Subclasses implement :meth:`_scan` (list the recording, called once by ``open``) and
+    :meth:`_load` (read one listed frame; raise :class:`FrameDecodeError` for a bad one).
+    """
+
+    name = "replay"
+
+    def __init__(self, start: int = 0, stop: int | None = None, step: int = 1,
+                 realtime: bool = False, speed: float = 1.0) -> None:
+        super().__init__()
+        if isinstance(start, bool) or not isinstance(start, (int, np.integer)) or start < 0:
+            raise ReplayError(f"start must be an integer >= 0, got {start!r}")
+        if stop is not None and (isinstance(stop, bool) or not isinstance(stop, (int, np.integer)) or stop < 0):
+            raise ReplayError(f"stop must be None or an integer >= 0, got {stop!r}")
+        if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 1:
+            raise ReplayError(f"step must be an integer >= 1, got {step!r}")
+        if not (isinstance(speed, (int, float)) and math.isfinite(speed) and speed > 0):
+            raise ReplayError(f"speed must be a finite number > 0, got {speed!r}")
+        self.start, self.stop, self.step = int(start), None if stop is None else int(stop), int(step)
+        self.realtime = bool(realtime)
+        self.speed = float(speed)
+        self._entries: list[Any] = []
+        self._sleep = time.sleep  # replaceable in tests
+        self._clock = time.monotonic
+
+    # -- for subclasses
+    @abc.abstractmethod
+    def _scan(self) -> list[Any]:
+        """List the recording's frames (any per-frame record); raise ReplayError if unusable."""
+
+    @abc.abstractmethod
+    def _load(self, position: int, entry: Any) -> Frame:
+        """Read one frame (``position`` = its index in the full list)."""
+
+    @abc.abstractmethod
+    def _timestamp(self, position: int, entry: Any) -> float:
+        """Recorded timestamp (seconds) of an entry, without loading it (for pacing)."""
+
+    # -- FrameSource
+    def _open(self) -> None:
+        self._entries = list(self._scan())
+
+    @property
+    def num_recorded(self) -> int:
+        """Frames in the whole recording (after ``open``)."""
+        self.open()
+        return len(self._entries)
+
+    def selected(self) -> range:
+        """Positions that iteration visits (the ``start:stop:step`` slice)."""
+        self.open()
+        return range(len(self._entries))[self.start:self.stop:self.step]
+
+    def __len__(self) -> int:
+        return len(self.selected())
+
+    def _frames(self) -> Iterator[Frame]:
+        t0 = w0 = None
+        for pos in self.selected():
+            entry = self._entries[pos]
+            if self.realtime:
+                ts = self._timestamp(pos, entry)
+                if t0 is None:
+                    t0, w0 = ts, self._clock()
+                else:
+                    wait = w0 + (ts - t0) / self.speed - self._clock()
+                    if wait > 0:
+                        self._sleep(wait)
+            try:
+                frame = self._load(pos, entry)
+            except (OSError, ValueError) as exc:  # FrameDecodeError / CalibrationError are ValueErrors
+                self.skip_bad(f"frame {pos} ({self._describe(entry)})", str(exc))
+                continue
+            yield frame
+
+    def _describe(self, entry: Any) -> str:
+        return str(entry)
+
+
+# ---------------------------------------------------------------------------------------------
+# Cameras
+# ---------------------------------------------------------------------------------------------
+
+# Calibration files a recording folder may carry, most informative first: a YAML keeps image size
+# and distortion (what the recorder writes next to camera-intrinsics.txt), the 3DMatch text only K.
+CALIBRATION_NAMES = ("calibration.yaml", "calibration.yml", "camera.yaml", "camera_info.yaml",
+                     "camera-intrinsics.txt")
+
+
+def find_calibration(folder: Path) -> Path | None:
+    """The first of :data:`CALIBRATION_NAMES` present in ``folder``, or None."""
+    for name in CALIBRATION_NAMES:
+        if (folder / name).is_file():
+            return folder / name
+    return None
+
+
+def camera_from_spec(spec: Any, image_size: tuple[int, int] | None, what: str) -> "Camera":
+    """A :class:`Camera` from a Camera, a calibration file path, or a (3, 3) K (needs ``image_size``).
+
+    ``image_size`` (width, height) is used for files without one (3DMatch text) and checked
+    against files that have one (a mismatch raises CalibrationError naming both sizes).
+    """
+    from ...calib.camera import Camera
+    from ...calib.formats import detect_format, load_camera
+
+    if isinstance(spec, Camera):
+        return spec
+    if isinstance(spec, (str, os.PathLike)):
+        path = Path(spec)
+        if not path.is_file():
+            raise ReplayError(f"{what}: calibration file {path} does not exist")
+        if detect_format(path) in ("3dmatch", "kitti"):
+            return load_camera(path, image_size=image_size)
+        return load_camera(path)
+    try:
+        K = np.asarray(spec, dtype=np.float64)
+    except (TypeError, ValueError):
+        K = None
+    if K is None or K.shape != (3, 3):
+        raise ReplayError(f"{what}: expected a Camera, a calibration file path or a (3, 3) K matrix, "
+                          f"got {type(spec).__name__}")
+    if image_size is None:
+        raise ReplayError(f"{what}: a bare K matrix needs the image size (no image found to read it from)")
+    return Camera(K=K, image_size=image_size)
