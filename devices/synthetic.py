@@ -1368,6 +1368,7 @@ class SyntheticSource(FrameSource):
             identical frames).
         scene: reuse an existing scene instead of building one from ``seed``.
         width, height, scale: camera of a scene built here (ignored with ``scene``).
+        realtime: deliver frame i no earlier than i / fps seconds after the start (a live camera's pace).
         linear_speed, angular_speed: trajectory speeds (m/s, deg/s), see
             :meth:`SyntheticScene.smooth_trajectory`.
 
@@ -1379,8 +1380,9 @@ class SyntheticSource(FrameSource):
     def __init__(self, num_frames: int = 100, seed: int = 0, fps: float = 30.0,
                  noise: SensorNoise | None = None, scene: SyntheticScene | None = None,
                  width: int = 640, height: int = 480, scale: float = 1.0,
-                 linear_speed: float = 0.25, angular_speed: float = 20.0) -> None:
+                 linear_speed: float = 0.25, angular_speed: float = 20.0, realtime: bool = False) -> None:
         super().__init__()
+        self.realtime = bool(realtime)  # pace frames at ``fps`` like a live camera
         self.scene = scene if scene is not None else SyntheticScene(seed, width, height, scale=scale)
         self.seed = int(seed)
         self.fps = float(fps)
@@ -1414,5 +1416,12 @@ class SyntheticSource(FrameSource):
                      camera=self.camera, pose=f.pose, source=f"synthetic:{self.seed}")
 
     def _frames(self) -> Iterator[Frame]:
+        import time
+
+        start = time.monotonic()
         for i in range(self.num_frames):
+            if self.realtime:
+                delay = start + i / self.fps - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
             yield self.frame(i)

@@ -148,6 +148,10 @@ class Bundle:
             options.inter_op_num_threads = 1
             options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
             options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            # Point and superpoint counts change every frame: ORT's CPU arena keeps every peak it has
+            # seen, so a long stream's memory would only grow (measured: +180 MB over 13 pairs, flat
+            # without the arena at the same speed). Plain allocations keep a stream's memory bounded.
+            options.enable_cpu_mem_arena = False
             try:
                 self._sessions[name] = ort.InferenceSession(str(self.dir / sub.file), options,
                                                             providers=["CPUExecutionProvider"])
