@@ -77,7 +77,7 @@ def make_source(config: DeployConfig):
         from .devices.realsense import RealSenseSource
 
         return RealSenseSource(**opts)
-    from .devices.serial_lidar import SerialLidarSource
+    from .devices.lidar import SerialLidarSource
 
     return SerialLidarSource(**opts)
 
