@@ -28,6 +28,19 @@ log = logging.getLogger("dinoreg_edge.run")
 UNTRAINED_PREFIX = "untrained:"
 
 
+def _release_freed_memory() -> Callable[[], None]:
+    """glibc's ``malloc_trim``: per-frame buffers of varying size are freed but glibc keeps the pages,
+    so a long stream's RSS drifts with the largest frames seen; trimming after each frame keeps RSS
+    equal to what is really in use (a no-op where glibc is absent)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        return lambda: libc.malloc_trim(0)
+    except (OSError, AttributeError):
+        return lambda: None
+
+
 def resolve_bundle(config: DeployConfig, say: Callable[[str], None] = print) -> Path:
     """The bundle folder; ``untrained:<preset>`` exports a fixed-seed random-weight bundle once (needs torch)
     into ``~/.cache/dinoreg-edge`` — a stand-in until a trained default model is committed."""
@@ -194,6 +207,7 @@ def run_stream(config: DeployConfig, max_frames: int | None = None, out_dir: Pat
     frames_log = open(out / config.outputs.frames, "w", buffering=1)
     key_id, T_world_key, T_world_last, since_key = None, np.eye(4), np.eye(4), 0
     t_start = time.perf_counter()
+    trim = _release_freed_memory()
     feeder = None
     try:
         source.open()
@@ -267,6 +281,7 @@ def run_stream(config: DeployConfig, max_frames: int | None = None, out_dir: Pat
             if latency > config.runtime.latency_budget_ms:
                 stats.over_budget += 1
             frames_log.write(json.dumps(record) + "\n")
+            trim()
             if on_frame is not None:
                 on_frame(stats.frames_in)
         if feeder is not None and feeder.error is not None and not isinstance(feeder.error, GeneratorExit):

@@ -152,6 +152,9 @@ class Bundle:
             # seen, so a long stream's memory would only grow (measured: +180 MB over 13 pairs, flat
             # without the arena at the same speed). Plain allocations keep a stream's memory bounded.
             options.enable_cpu_mem_arena = False
+            # Do not busy-wait between ops: on a 2-core box the spinning threads would steal the
+            # cores from the frame reader and numpy stages running beside the sessions.
+            options.add_session_config_entry("session.intra_op.allow_spinning", "0")
             try:
                 self._sessions[name] = ort.InferenceSession(str(self.dir / sub.file), options,
                                                             providers=["CPUExecutionProvider"])

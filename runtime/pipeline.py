@@ -125,15 +125,21 @@ class Registrar:
     # ------------------------------------------------------------------ per frame
     def prepare_rgbd(self, color_bgr: np.ndarray | None, depth_m: np.ndarray, K: np.ndarray,
                      pixel_noise: np.ndarray | None = None, seed: int = 0,
-                     min_depth: float = 0.1, max_depth: float = 6.0) -> PreparedFrame:
-        """Colour (H, W, 3) uint8 BGR + depth (H, W) m + K (3, 3) -> :class:`PreparedFrame`."""
+                     min_depth: float = 0.1, max_depth: float = 6.0,
+                     T_color_depth: np.ndarray | None = None) -> PreparedFrame:
+        """Colour (H, W, 3) uint8 BGR + depth (H, W) m + K (3, 3) -> :class:`PreparedFrame`.
+
+        ``T_color_depth`` (4, 4): depth-camera -> colour-camera extrinsics for sensors whose depth is
+        not registered to the colour image (identity when it is); superpoints are mapped through it.
+        ``pixel_noise`` (S, 2): offsets added to the superpoints' projected pixels (stress tests).
+        """
         timings: dict[str, float] = {}
         clock = _Clock(timings)
         if self.spec.has_visual and color_bgr is None:
             raise InputError("this bundle has a visual branch: a colour image is needed")
         rgbd = prepare_rgbd_frame(color_bgr if self.spec.has_visual else None, depth_m, K, self.spec.pyramid.voxel_size,
                                   self.spec.input_hw, min_depth, max_depth, self.max_points, seed)
-        geometry = self._geometry(rgbd.points, rgbd.K, rgbd.image_hw, None, pixel_noise)
+        geometry = self._geometry(rgbd.points, rgbd.K, rgbd.image_hw, T_color_depth, pixel_noise)
         clock.lap("geometry")
         return self._finish(geometry, None if rgbd.image is None else rgbd.image[None], timings, clock)
 
