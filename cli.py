@@ -187,6 +187,43 @@ def run(
     typer.echo(f"trajectory: {Path(summary['out']) / config.outputs.trajectory}")
 
 
+@app.command("stress")
+@clean_errors
+def stress_cmd(
+    pairs: Path = typer.Argument(..., help="Pairs file (dinoreg-edge pairs)."),
+    bundle: Path = typer.Option(..., help="Bundle folder."),
+    pixel_noise: Optional[str] = typer.Option("0,5,10", help="Sigmas (px) of Gaussian noise on mapped pixel positions."),
+    focal_error: Optional[str] = typer.Option(None, help="Relative focal-length errors, e.g. 0.01,0.03."),
+    principal_point_error: Optional[str] = typer.Option(None, help="Principal-point errors (px)."),
+    extrinsic_rotation: Optional[str] = typer.Option(None, help="Depth->colour extrinsic rotation errors (deg)."),
+    extrinsic_translation: Optional[str] = typer.Option(None, help="Depth->colour extrinsic translation errors (m)."),
+    depth_noise: Optional[str] = typer.Option(None, help="Sigmas (m) of Gaussian depth noise."),
+    root: Optional[Path] = typer.Option(None, help="Image root (default: the pairs file's folder)."),
+    bin: Optional[str] = typer.Option(None, help="Only this overlap bin (3DMatch / 3DLoMatch)."),
+    limit: Optional[int] = typer.Option(None, min=1, help="Fixed-seed sample of this many pairs."),
+    workers: int = typer.Option(2, min=1, help="Local worker processes (1 ONNX Runtime thread each)."),
+    ray: Optional[str] = typer.Option(None, help="Ray cluster address ('local' starts one here)."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
+    plot: Optional[Path] = typer.Option(None, help="Write a PNG of each metric against noise level."),
+) -> None:
+    """Registration metrics under calibration / mapping / depth noise (the paper's Table 4, extended)."""
+    from .bench.stress import stress_command
+
+    stress_command(pairs, bundle, pixel_noise, focal_error, principal_point_error, extrinsic_rotation,
+                   extrinsic_translation, depth_noise, root, bin, limit, 0, workers, ray, json_out, plot)
+
+
+def _register_bench_commands() -> None:
+    # Commands whose options are declared in their own modules (typer Annotated signatures).
+    from .bench.profile import profile_command
+
+    app.command("profile", help="Per-stage latency (p50/p90/p99), fps, memory and CPU on a pinned thread budget.")(
+        clean_errors(profile_command))
+
+
+_register_bench_commands()
+
+
 import numpy as np  # noqa: E402  (used by the table code above; kept out of the import-time path of --help)
 
 

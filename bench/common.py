@@ -12,16 +12,22 @@ DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
 def pin_threads(threads: int) -> None:
-    """Limit every math library to ``threads`` (call before heavy imports where possible)."""
+    """Limit every math library to ``threads`` (call before heavy imports where possible).
+
+    PyTorch is pinned only when the calling benchmark has already imported it: the torch-free
+    benchmarks must not pull it in.
+    """
+    import sys
+
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = str(threads)
-    try:
-        import torch
-
+    torch = sys.modules.get("torch")
+    if torch is not None:
         torch.set_num_threads(threads)
-        torch.set_num_interop_threads(1)
-    except (ImportError, RuntimeError):
-        pass
+        try:
+            torch.set_num_interop_threads(1)
+        except RuntimeError:  # only settable before torch starts its pools
+            pass
 
 
 def peak_rss_mb() -> float:

@@ -39,6 +39,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
+    import torch  # noqa: F401  (imported first so pin_threads pins it too)
+
     pin_threads(args.threads)
 
     import numpy as np

@@ -1,0 +1,798 @@
+"""Latency profiler: where the time, memory and CPU of a bundle go on a CPU thread budget.
+
+    dinoreg-edge profile --bundle DIR [--pairs PAIRS.json [--pairs-root DIR]] [--num-pairs N] [--threads 2] [--stream]
+        [--json OUT] [--plot OUT.png] [--vs DIR] [--warmup 2] [--repeats 5] [--deploy deploy.yaml]
+
+Reports per-stage latency (p50 / p90 / p99, ms), end-to-end latency, frames per second, peak RSS
+and CPU time of the torch-free runtime, pairwise and (``--stream``) streaming, and flags stages over
+the deployment's budgets. With ``--vs`` two bundles run alternately in one process (A, B, A, B, ...
+per pair, so machine noise hits both alike) and the ratios are reported.
+
+**What is pinned** (:func:`pin_process`, undone when :func:`run_profile` returns):
+
+* CPU affinity: every thread of the process is restricted to ``threads`` CPUs (the first ``threads``
+  of its current affinity set) with ``os.sched_setaffinity``; threads created later (ONNX Runtime's
+  pools, KD-tree workers) inherit it. Skipped where the platform lacks it; no-op when the process
+  already has no more than ``threads`` CPUs.
+* ONNX Runtime: ``threads`` intra-op threads, 1 inter-op thread per session (``Registrar(threads=)``);
+  the KD-tree neighbour queries use ``threads`` workers.
+* OpenBLAS (numpy's, scipy's and OpenCV's copies, when loaded): set to ``threads`` at run time via
+  their ``*_set_num_threads`` entry points (ctypes), previous counts restored afterwards.
+* ``OMP_NUM_THREADS`` / ``OPENBLAS_NUM_THREADS`` / ``MKL_NUM_THREADS``: set to ``threads``. They only
+  act on libraries loaded afterwards; :func:`profile_command` sets them before its heavy imports, but a
+  host process (the CLI, pytest) has usually loaded numpy already, hence the two items above.
+
+**Stages.** The runtime's timings are merged into profile stages (:data:`STAGES`); per-frame stages
+of the two frames of a pair (``ref_*`` / ``src_*``) are summed because a pair needs both:
+``preprocess+geometry`` (depth -> cloud, voxelisation, image resize/normalise, KPConv pyramid),
+``visual`` (DINOv2 subgraph), ``mapping`` (superpoint -> pixel mapping + window gather),
+``geometric`` (KPConv-FPN subgraph), ``fusion+transformer`` (fusion subgraph: window aggregation,
+fusion and the visual-geometric transformer), ``coarse_matching``, ``fine_matching`` (fine subgraph,
+Sinkhorn), ``correspondences``, ``lgr``. A stage a sample did not reach (a registration that failed
+early) counts as 0 ms in that sample; ``failed`` says how many samples that concerns.
+
+**Modes.** ``pairwise``: one sample = prepare ref + prepare src + register (``Registrar``), the cost
+of registering two fresh frames. ``stream`` (with ``--stream``, reported in addition to pairwise):
+the pair's ref frame is the keyframe, prepared once outside the timing; one sample = one new frame
+(the src) prepared once and registered against the keyframe (``StreamRegistrar``), i.e. the per-frame
+cost of ``dinoreg-edge run``: per-frame stages of one frame + the per-pair stages.
+
+**Numbers.** Latencies are wall-clock (``time.perf_counter``). ``fps = 1000 / end_to_end_ms.p50``
+(pairs per second pairwise, frames per second streaming); ``throughput_fps`` = samples / total timed
+wall time. ``cpu_s`` = process CPU time (user + sys, all threads) accumulated over the timed samples
+of that bundle and mode; ``cpu_util = cpu_s / wall_s`` (1.0 = one core busy, at most ``threads``).
+``peak_rss_mb`` = the process's peak resident set so far (``getrusage`` ``ru_maxrss``, MiB), read at
+the end of the run: with ``--vs`` both bundles are loaded in the process, so it covers both;
+``rss_added_mb`` is the resident memory that bundle's own work added (the sum of the increases of
+the current RSS over its load, warm-up and timed runs, read outside the timed window; Linux only;
+a lower bound: memory the process freed earlier (the other bundle's, an earlier profile's) is
+reused without growing the RSS, and frees are not subtracted). It grows over the first runs while
+ONNX Runtime's memory arenas expand, so few repeats understate the steady state; for a clean
+per-bundle figure profile one bundle per process and read ``peak_rss_mb``.
+
+``load_average`` gives the system's 1-minute load before and after: other processes compete for
+the pinned CPUs, so a load above ``threads`` means the latencies are inflated.
+
+**Budgets** come from ``deploy.yaml`` (:func:`~dinoreg_edge.deploy_config.load_deploy_config`;
+default: the repository's ``deploy.yaml`` when it exists): ``runtime.stage_budgets_ms`` (profile
+stage name -> ms; the runtime's raw names ``geometry`` and ``fusion`` are accepted as aliases) and
+``runtime.latency_budget_ms`` (end to end). The budgets are per frame as deployed; the pairwise
+mode, which pays two frames' per-frame stages, is checked against them too (the stricter view).
+``over_budget`` lists ``{stage, p50, budget}`` where the p50 exceeds the budget (``end_to_end`` for
+the latency budget). The deploy file also gives ``runtime.max_points`` and, when ``--threads`` is
+not given, ``runtime.threads``.
+
+**Data.** ``--pairs``: a pairs file (``shared/DESIGN.md``, read by :func:`dinoreg_edge.bench.pairs.load_pairs`
+with its ``depth_scale``; ``--pairs-root`` as there). Otherwise real redkitchen pairs (frames
+i, i + 20 for i = 0, 40, 80, ...) from ``shared/data/redkitchen`` when present, else synthetic pairs
+(``SyntheticScene(seed).sample_pair(overlap=0.5)``, seeds 0, 1, ...). ``--warmup`` untimed runs of
+the first pair per bundle and mode precede ``--repeats`` timed passes over all pairs.
+
+Torch-free: numpy, the runtime, devices, rich; matplotlib only for ``--plot``.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import os
+import resource
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any, Callable, Iterator, Optional
+
+import numpy as np
+import typer
+
+from ..errors import InputError
+
+if TYPE_CHECKING:
+    from ..runtime.pipeline import PreparedFrame, Registrar, RegistrationResult
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_DEPLOY = REPO / "deploy.yaml"
+DEFAULT_SCAN = Path(__file__).resolve().parents[2] / "shared" / "data" / "redkitchen"
+FRAME_GAP = 20          # default real pairs: frames (i, i + FRAME_GAP)
+PAIR_STRIDE = 40        # ... for i = 0, PAIR_STRIDE, 2 * PAIR_STRIDE, ...
+DEFAULT_NUM_PAIRS = 3
+DEFAULT_MAX_POINTS = 30000
+PERCENTILES = (50, 90, 99)
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+# profile stage -> runtime timing keys (without the ref_/src_ prefix) summed into it, in pipeline order
+STAGES: dict[str, tuple[str, ...]] = {
+    "preprocess+geometry": ("geometry",),
+    "visual": ("visual",),
+    "mapping": ("mapping",),
+    "geometric": ("geometric",),
+    "fusion+transformer": ("fusion",),
+    "coarse_matching": ("coarse_matching",),
+    "fine_matching": ("fine_matching",),
+    "correspondences": ("correspondences",),
+    "lgr": ("lgr",),
+}
+_RUNTIME_TO_STAGE = {key: stage for stage, keys in STAGES.items() for key in keys}
+END_TO_END = "end_to_end"
+
+
+# ---------------------------------------------------------------------------------------------
+# Stage bookkeeping and statistics
+# ---------------------------------------------------------------------------------------------
+
+
+def merge_stage_timings(timings_ms: dict[str, float]) -> dict[str, float]:
+    """Runtime timings (``ref_geometry``, ``src_visual``, ``fusion``, ...) -> profile stages, ms.
+
+    ``ref_``/``src_`` prefixes are dropped and the two frames' values summed; runtime keys with no
+    profile stage (a newer runtime) keep their own (prefix-free) name.
+    """
+    out: dict[str, float] = {}
+    for key, value in timings_ms.items():
+        base = key[4:] if key.startswith(("ref_", "src_")) else key
+        stage = _RUNTIME_TO_STAGE.get(base, base)
+        out[stage] = out.get(stage, 0.0) + float(value)
+    return out
+
+
+def percentiles(samples: list[float] | np.ndarray) -> dict[str, float]:
+    """``{"p50", "p90", "p99"}`` of ``samples`` (linear interpolation, so p50 <= p90 <= p99)."""
+    arr = np.asarray(samples, dtype=np.float64)
+    if arr.size == 0:
+        raise InputError("no timing samples to summarise (repeats and pairs must be >= 1)")
+    values = np.percentile(arr, PERCENTILES)
+    return {f"p{p}": round(float(v), 3) for p, v in zip(PERCENTILES, values)}
+
+
+def _ordered_stages(names: set[str]) -> list[str]:
+    known = [s for s in STAGES if s in names]
+    return known + sorted(names - set(STAGES))
+
+
+@dataclass
+class Sample:
+    """One timed run: end-to-end wall ms, process CPU seconds, merged stage ms, outcome."""
+
+    wall_ms: float
+    cpu_s: float
+    stages: dict[str, float]
+    status: str
+    reason: str = ""
+
+
+@dataclass
+class Budgets:
+    """Per-stage budgets (profile stage -> ms) and the end-to-end budget (ms or None)."""
+
+    stages: dict[str, float] = field(default_factory=dict)
+    end_to_end_ms: float | None = None
+    source: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"stages": dict(self.stages), "end_to_end_ms": self.end_to_end_ms, "source": self.source}
+
+
+def normalise_stage_budgets(raw: dict[str, float]) -> dict[str, float]:
+    """Map budget keys onto profile stage names (``geometry`` -> ``preprocess+geometry``, ...).
+
+    Raises:
+        InputError: a key that names no stage (a typo would otherwise silently disable a budget).
+    """
+    out: dict[str, float] = {}
+    for key, value in raw.items():
+        stage = key if key in STAGES else _RUNTIME_TO_STAGE.get(key)
+        if stage is None:
+            raise InputError(f"runtime.stage_budgets_ms: unknown stage '{key}'; expected one of "
+                             f"{', '.join(STAGES)} (or the runtime names geometry, fusion)")
+        if not (float(value) > 0):
+            raise InputError(f"runtime.stage_budgets_ms.{key}: a budget must be > 0 ms, got {value}")
+        out[stage] = float(value)
+    return out
+
+
+def load_budgets(deploy: Path | None) -> tuple[Budgets, Any]:
+    """Budgets (and the parsed config, or None) from ``deploy``; no file -> no budgets."""
+    if deploy is None:
+        return Budgets(), None
+    from ..deploy_config import load_deploy_config
+
+    config = load_deploy_config(deploy)
+    budgets = Budgets(normalise_stage_budgets(config.runtime.stage_budgets_ms),
+                      float(config.runtime.latency_budget_ms), str(deploy))
+    return budgets, config
+
+
+def flag_over_budget(block: dict[str, Any], budgets: Budgets) -> list[dict[str, Any]]:
+    """``[{stage, p50, budget}]`` for each stage (and ``end_to_end``) whose p50 exceeds its budget."""
+    flags = []
+    for stage, budget in budgets.stages.items():
+        stats = block["stages"].get(stage)
+        if stats is not None and stats["p50"] > budget:
+            flags.append({"stage": stage, "p50": stats["p50"], "budget": budget})
+    if budgets.end_to_end_ms is not None and block["end_to_end_ms"]["p50"] > budgets.end_to_end_ms:
+        flags.append({"stage": END_TO_END, "p50": block["end_to_end_ms"]["p50"], "budget": budgets.end_to_end_ms})
+    return flags
+
+
+# ---------------------------------------------------------------------------------------------
+# Process pinning and memory
+# ---------------------------------------------------------------------------------------------
+
+
+def _thread_ids() -> list[int]:
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:  # not Linux: only the calling thread (and threads it creates later)
+        return [0]
+
+
+def _set_affinity_all(cpus: set[int]) -> None:
+    for tid in _thread_ids():
+        with contextlib.suppress(OSError):  # a thread may exit between listing and setting
+            os.sched_setaffinity(tid, cpus)
+
+
+def _openblas_handles() -> list[tuple[str, Callable[[int], None], Callable[[], int]]]:
+    """(library, set_num_threads, get_num_threads) for every OpenBLAS loaded in this process."""
+    try:
+        with open("/proc/self/maps") as f:
+            paths = sorted({line.split()[-1] for line in f if "openblas" in line.lower() and ".so" in line})
+    except OSError:
+        return []
+    names = (("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
+             ("scipy_openblas_set_num_threads", "scipy_openblas_get_num_threads"),
+             ("openblas_set_num_threads", "openblas_get_num_threads"))
+    handles = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for set_name, get_name in names:
+            setter, getter = getattr(lib, set_name, None), getattr(lib, get_name, None)
+            if setter is not None and getter is not None:
+                setter.argtypes, getter.restype = [ctypes.c_int], ctypes.c_int
+                handles.append((Path(path).name, setter, getter))
+                break
+    return handles
+
+
+@contextlib.contextmanager
+def pin_process(threads: int) -> Iterator[dict[str, Any]]:
+    """Pin this process to a ``threads``-CPU budget for the duration; yields what was pinned.
+
+    See the module docstring for the list. Everything is restored on exit.
+    """
+    if threads < 1:
+        raise InputError(f"threads must be >= 1, got {threads}")
+    info: dict[str, Any] = {"threads": threads, "onnxruntime": {"intra_op_threads": threads, "inter_op_threads": 1},
+                            "kdtree_workers": threads}
+    old_env = {k: os.environ.get(k) for k in THREAD_ENV}
+    os.environ.update({k: str(threads) for k in THREAD_ENV})
+    info["env"] = {k: str(threads) for k in THREAD_ENV}
+    old_cpus = None
+    if hasattr(os, "sched_getaffinity") and hasattr(os, "sched_setaffinity"):
+        available = os.sched_getaffinity(0)
+        if len(available) > threads:
+            old_cpus = set(available)
+            cpus = set(sorted(available)[:threads])
+            _set_affinity_all(cpus)
+            info["affinity"] = {"cpus": sorted(cpus), "note": f"pinned from {len(available)} CPUs"}
+        else:
+            note = "process already limited to these CPUs"
+            if len(available) < threads:
+                note = f"only {len(available)} CPUs available: {threads} threads oversubscribe them"
+            info["affinity"] = {"cpus": sorted(available), "note": note}
+    else:
+        info["affinity"] = {"cpus": None, "note": "os.sched_setaffinity unavailable on this platform"}
+    blas, restore = [], []
+    for name, setter, getter in _openblas_handles():
+        with contextlib.suppress(Exception):
+            before = int(getter())
+            setter(threads)
+            restore.append((setter, before))
+            blas.append({"library": name, "threads": int(getter()), "was": before})
+    info["openblas"] = blas
+    try:
+        yield info
+    finally:
+        for setter, before in restore:
+            with contextlib.suppress(Exception):
+                setter(before)
+        if old_cpus is not None:
+            _set_affinity_all(old_cpus)
+        for k, v in old_env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _load_average() -> float | None:
+    """1-minute system load average (other work on the box competes for the pinned CPUs), or None."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except (AttributeError, OSError):
+        return None
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process so far, MiB (``ru_maxrss``: KiB on Linux, bytes on macOS)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
+
+
+def current_rss_mb() -> float | None:
+    """Current resident set size, MiB (Linux ``/proc/self/statm``), or None where unavailable."""
+    try:
+        with open("/proc/self/statm") as f:
+            pages = int(f.read().split()[1])
+    except (OSError, IndexError, ValueError):
+        return None
+    return pages * os.sysconf("SC_PAGE_SIZE") / (1024.0 * 1024.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Pairs
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class RGBDFrame:
+    """color (H, W, 3) uint8 BGR, depth (H, W) float32 metres, K (3, 3) float64 pixels."""
+
+    color: np.ndarray
+    depth: np.ndarray
+    K: np.ndarray
+
+
+@dataclass
+class ProfilePair:
+    name: str
+    ref: RGBDFrame
+    src: RGBDFrame
+
+
+def _read_rgbd(color: Path, depth: Path, K: np.ndarray, depth_scale: float = 1000.0) -> RGBDFrame:
+    from ..runtime.image_io import read_color, read_depth
+
+    c, d = read_color(color), read_depth(depth, depth_scale)
+    if c.shape[:2] != d.shape[:2]:
+        raise InputError(f"{depth} is {d.shape[1]}x{d.shape[0]} but {color} is {c.shape[1]}x{c.shape[0]}: "
+                         "depth must be registered to the colour image (same size)")
+    return RGBDFrame(c, d, np.asarray(K, dtype=np.float64))
+
+
+def load_profile_pairs(pairs: Path | None, num_pairs: int | None = None, scan: Path = DEFAULT_SCAN,
+                       pairs_root: Path | None = None) -> tuple[list[ProfilePair], str]:
+    """The pairs to time and a description of where they came from.
+
+    Args:
+        pairs: a pairs file (:func:`dinoreg_edge.bench.pairs.load_pairs`; all its pairs, or the first
+            ``num_pairs``); None -> real pairs (frames i, i + 20) of the 3DMatch-format ``scan``
+            when present, else synthetic pairs.
+        num_pairs: how many pairs (default: all of a file, 3 otherwise).
+        pairs_root: folder the file's relative image paths are resolved against (default: its folder).
+    """
+    if num_pairs is not None and num_pairs < 1:
+        raise InputError(f"num_pairs must be >= 1, got {num_pairs}")
+    if pairs is not None:
+        from .pairs import load_pairs
+
+        doc = load_pairs(pairs, pairs_root)
+        specs = doc.pairs[:num_pairs] if num_pairs else doc.pairs
+        loaded = [ProfilePair(p.name, _read_rgbd(p.ref_color, p.ref_depth, p.K, doc.depth_scale),
+                              _read_rgbd(p.src_color, p.src_depth, p.K, doc.depth_scale)) for p in specs]
+        return loaded, f"{pairs} (first {len(loaded)} of {len(doc.pairs)} pairs)"
+    n = num_pairs or DEFAULT_NUM_PAIRS
+    if (scan / "camera-intrinsics.txt").is_file():
+        from .pairs import read_scene_intrinsics
+
+        K = read_scene_intrinsics(scan)
+        frame = lambda i, kind: scan / f"frame-{i:06d}.{kind}"  # noqa: E731
+        starts = [i * PAIR_STRIDE for i in range(n)]
+        starts = [i for i in starts if frame(i + FRAME_GAP, "depth.png").is_file()]
+        if starts:
+            loaded = [ProfilePair(f"frames {i}/{i + FRAME_GAP}",
+                                  _read_rgbd(frame(i, "color.jpg"), frame(i, "depth.png"), K),
+                                  _read_rgbd(frame(i + FRAME_GAP, "color.jpg"), frame(i + FRAME_GAP, "depth.png"), K))
+                      for i in starts]
+            return loaded, f"real: {scan.name} frames (i, i+{FRAME_GAP}), i = {', '.join(map(str, starts))}"
+    from ..devices.synthetic import SyntheticScene
+
+    loaded = []
+    for seed in range(n):
+        ref, src, _T, _overlap = SyntheticScene(seed).sample_pair(overlap=0.5, rng=np.random.default_rng(seed))
+        loaded.append(ProfilePair(f"synthetic seed {seed}", RGBDFrame(ref.color, ref.depth, ref.K),
+                                  RGBDFrame(src.color, src.depth, src.K)))
+    return loaded, f"synthetic: {n} pairs (overlap 0.5, seeds 0..{n - 1})"
+
+
+# ---------------------------------------------------------------------------------------------
+# Timing
+# ---------------------------------------------------------------------------------------------
+
+
+class _Side:
+    """One bundle under test: its registrar, stream registrar, keyframe cache and samples."""
+
+    def __init__(self, bundle: Path, threads: int, max_points: int | None, label: str) -> None:
+        from ..runtime.pipeline import Registrar, StreamRegistrar
+
+        self.rss_added_mb: float | None = 0.0
+        rss0 = current_rss_mb()
+        self.bundle = Path(bundle)
+        self.label = label
+        self.registrar: Registrar = Registrar(self.bundle, threads=threads, max_points=max_points)
+        self.stream = StreamRegistrar(self.registrar)
+        self.preset = str(self.registrar.bundle.manifest.model.get("preset", "?"))
+        self.keyframes: dict[int, PreparedFrame] = {}
+        self.samples: dict[str, list[Sample]] = {"pairwise": [], "stream": []}
+        self._grew(rss0)
+
+    def _grew(self, before: float | None) -> None:
+        # resident memory this bundle's own work added (ONNX Runtime arenas grow over the first runs);
+        # read outside the timed window. None where /proc is unavailable.
+        now = current_rss_mb()
+        if before is None or now is None or self.rss_added_mb is None:
+            self.rss_added_mb = None
+        else:
+            self.rss_added_mb += max(0.0, now - before)
+
+    def _prepare(self, frame: RGBDFrame, pair: ProfilePair):
+        try:
+            return self.registrar.prepare_rgbd(frame.color, frame.depth, frame.K)
+        except InputError as exc:  # GeometryError etc.: say which pair and bundle
+            raise InputError(f"{pair.name} with bundle {self.bundle}: {exc}") from None
+
+    def run_pairwise(self, pair: ProfilePair) -> Sample:
+        rss0 = current_rss_mb()
+        c0, t0 = time.process_time(), time.perf_counter()
+        ref = self._prepare(pair.ref, pair)
+        src = self._prepare(pair.src, pair)
+        result = self.registrar.register(ref, src)
+        wall, cpu = (time.perf_counter() - t0) * 1e3, time.process_time() - c0
+        self._grew(rss0)
+        return Sample(wall, cpu, merge_stage_timings(result.timings_ms), result.status, result.reason)
+
+    def run_stream(self, index: int, pair: ProfilePair, count: int) -> Sample:
+        rss0 = current_rss_mb()
+        # the keyframe is paid for once per pair, outside the timing (a stream prepares it once)
+        if index not in self.keyframes:
+            self.keyframes[index] = self._prepare(pair.ref, pair)
+        key, new = ("keyframe", index), ("frame", index, count)
+        self.stream.add_prepared(key, self.keyframes[index])
+        self.stream.pin(key)
+        c0, t0 = time.process_time(), time.perf_counter()
+        try:
+            frame = self.stream.add_rgbd(new, pair.src.color, pair.src.depth, pair.src.K)
+        except InputError as exc:
+            raise InputError(f"{pair.name} with bundle {self.bundle}: {exc}") from None
+        result: RegistrationResult = self.stream.register(key, new)
+        wall, cpu = (time.perf_counter() - t0) * 1e3, time.process_time() - c0
+        self._grew(rss0)
+        timings = {**frame.timings_ms, **result.timings_ms}  # stream.register dropped the per-frame stages
+        return Sample(wall, cpu, merge_stage_timings(timings), result.status, result.reason)
+
+    def block(self, mode: str, threads: int) -> dict[str, Any]:
+        """The JSON summary of one mode (see the module docstring for each key)."""
+        samples = self.samples[mode]
+        names = _ordered_stages({s for sample in samples for s in sample.stages})
+        e2e = [s.wall_ms for s in samples]
+        wall_s, cpu_s = sum(e2e) / 1e3, sum(s.cpu_s for s in samples)
+        end_to_end = percentiles(e2e)
+        reasons: dict[str, int] = {}
+        for s in samples:
+            if s.status != "ok":
+                reasons[s.reason or s.status] = reasons.get(s.reason or s.status, 0) + 1
+        return {
+            "bundle": str(self.bundle), "label": self.label, "preset": self.preset, "mode": mode,
+            "threads": threads, "samples": len(samples),
+            "stages": {n: percentiles([s.stages.get(n, 0.0) for s in samples]) for n in names},
+            "end_to_end_ms": end_to_end,
+            "end_to_end_samples_ms": [round(v, 3) for v in e2e],
+            "fps": round(1000.0 / end_to_end["p50"], 4),
+            "throughput_fps": round(len(samples) / wall_s, 4),
+            "peak_rss_mb": None,
+            "rss_added_mb": None if self.rss_added_mb is None else round(self.rss_added_mb, 1),
+            "cpu_s": round(cpu_s, 4), "wall_s": round(wall_s, 4), "cpu_util": round(cpu_s / wall_s, 4),
+            "registered": sum(s.status == "ok" for s in samples), "failed": sum(s.status != "ok" for s in samples),
+            "failure_reasons": reasons, "over_budget": [],
+        }
+
+
+def _label(path: Path, taken: set[str]) -> str:
+    name = Path(path).resolve().name or str(path)
+    label, k = name, 2
+    while label in taken:  # --vs DIR with the same folder (or two folders of one name)
+        label, k = f"{name} #{k}", k + 1
+    return label
+
+
+def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = None, stream: bool = False,
+                vs: Path | None = None, warmup: int = 2, repeats: int = 5, deploy: Path | None = None,
+                num_pairs: int | None = None, json_out: Path | None = None, plot: Path | None = None,
+                pairs_root: Path | None = None, progress: Callable[[str, int], None] | None = None) -> dict[str, Any]:
+    """Profile ``bundle`` (and ``vs``, alternately) on a ``threads``-CPU budget; returns the JSON report.
+
+    Args:
+        bundle: bundle folder under test.
+        pairs: pairs file; None -> real redkitchen pairs, else synthetic (see the module docstring).
+        threads: CPU budget (None -> ``runtime.threads`` of the deploy file, else 2).
+        stream: also time the streaming mode.
+        vs: a second bundle folder, run alternately with ``bundle``; adds ``vs`` and ``speedup_p50``.
+        warmup: untimed runs of the first pair per bundle and mode.
+        repeats: timed passes over all pairs.
+        deploy: deploy.yaml with the budgets (None -> the repository's deploy.yaml if it exists).
+        num_pairs: number of pairs (default: all of a pairs file, 3 otherwise).
+        json_out, plot: also write the report as JSON / a PNG (:func:`plot_profile`).
+        pairs_root: folder the pairs file's relative paths are resolved against (default: its folder).
+        progress: called after every (warm-up or timed) run with a short message and the total
+            number of runs.
+
+    Returns:
+        The report: the pairwise block of ``bundle`` at the top level (``stages``, ``end_to_end_ms``,
+        ``fps``, ``peak_rss_mb``, ``cpu_s``, ``cpu_util``, ``threads``, ``mode``, ``over_budget``, ...),
+        ``stream`` (a block of the same shape) with ``stream``, ``vs`` (the other bundle's blocks) and
+        ``speedup_p50`` (its end-to-end p50 / this one's) with ``vs``, and the run's settings.
+    """
+    if warmup < 0:
+        raise InputError(f"warmup must be >= 0, got {warmup}")
+    if repeats < 1:
+        raise InputError(f"repeats must be >= 1, got {repeats}")
+    for path, what in ((bundle, "--bundle"), (vs, "--vs")):  # fail before the (slow) data loading
+        if path is not None and not (Path(path) / "manifest.json").is_file():
+            raise InputError(f"{what}: {path} is not a bundle folder (no manifest.json)")
+    if deploy is None and DEFAULT_DEPLOY.is_file():
+        deploy = DEFAULT_DEPLOY
+    budgets, config = load_budgets(deploy)
+    if threads is None:
+        threads = int(config.runtime.threads) if config is not None else 2
+    max_points = config.runtime.max_points if config is not None else DEFAULT_MAX_POINTS
+    modes = ["pairwise", "stream"] if stream else ["pairwise"]
+
+    load_before = _load_average()
+    with pin_process(threads) as pinning:
+        data, source = load_profile_pairs(pairs, num_pairs, pairs_root=pairs_root)
+        total = len(modes) * (2 if vs is not None else 1) * (warmup + repeats * len(data))
+        say = (lambda msg: progress(msg, total)) if progress is not None else (lambda _msg: None)
+        sides: list[_Side] = []
+        for path in [bundle] + ([vs] if vs is not None else []):
+            side = _Side(Path(path), threads, max_points, _label(Path(path), {s.label for s in sides}))
+            for mode in modes:  # warm-up: session creation, first-run allocations, caches
+                for w in range(warmup):
+                    if mode == "pairwise":
+                        side.run_pairwise(data[0])
+                    else:
+                        side.run_stream(0, data[0], -1 - w)
+                    say(f"warm-up {side.label} {mode}")
+            sides.append(side)
+        for rep in range(repeats):
+            for i, pair in enumerate(data):
+                for mode in modes:
+                    for side in sides:  # alternate: A, B, A, B, ...
+                        if mode == "pairwise":
+                            side.samples[mode].append(side.run_pairwise(pair))
+                        else:
+                            side.samples[mode].append(side.run_stream(i, pair, rep))
+                        say(f"{side.label} {mode} {pair.name}")
+        peak = round(peak_rss_mb(), 1)
+
+    reports = []
+    for side in sides:
+        blocks = {}
+        for mode in modes:
+            b = side.block(mode, threads)
+            b["peak_rss_mb"] = peak
+            b["over_budget"] = flag_over_budget(b, budgets)
+            blocks[mode] = b
+        report = blocks["pairwise"]
+        if stream:
+            report["stream"] = blocks["stream"]
+        reports.append(report)
+    report = reports[0]
+    if vs is not None:
+        other = reports[1]
+        report["vs"] = other
+        for mine, theirs in [(report, other)] + ([(report["stream"], other["stream"])] if stream else []):
+            mine["speedup_p50"] = round(theirs["end_to_end_ms"]["p50"] / mine["end_to_end_ms"]["p50"], 4)
+            mine["stage_speedup_p50"] = {
+                n: (round(theirs["stages"][n]["p50"] / st["p50"], 4) if st["p50"] > 0 else None)
+                for n, st in mine["stages"].items() if n in theirs["stages"]}
+    report.update(pairs=len(data), data=source, warmup=warmup, repeats=repeats, pinning=pinning,
+                  budgets=budgets.to_json(), peak_rss_scope="process" + (" (both bundles loaded)" if vs else ""),
+                  load_average={"before": load_before, "after": _load_average()})
+    if json_out is not None:
+        json_out = Path(json_out)
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(report, indent=2) + "\n")
+    if plot is not None:
+        plot_profile(report, Path(plot))
+    return report
+
+
+# ---------------------------------------------------------------------------------------------
+# Output: table and plot
+# ---------------------------------------------------------------------------------------------
+
+
+def report_blocks(report: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every (bundle, mode) block of a report, this bundle first: pairwise, stream, then vs's."""
+    out = []
+    for r in [report] + ([report["vs"]] if "vs" in report else []):
+        out.append(r)
+        if "stream" in r:
+            out.append(r["stream"])
+    return out
+
+
+def _fmt(stats: dict[str, float]) -> str:
+    return f"{stats['p50']:.0f} / {stats['p90']:.0f} / {stats['p99']:.0f}"
+
+
+def render_table(report: dict[str, Any]):
+    """A rich Table: stages x (bundle, mode), cells 'p50 / p90 / p99' ms; over-budget cells in red."""
+    from rich.table import Table
+
+    blocks = report_blocks(report)
+    budgets = report.get("budgets", {})
+    stage_budgets, e2e_budget = budgets.get("stages", {}), budgets.get("end_to_end_ms")
+    table = Table(title=f"latency ms (p50 / p90 / p99), {report['threads']} threads, {report['pairs']} pairs x "
+                        f"{report['repeats']} repeats")
+    table.add_column("stage")
+    for b in blocks:
+        table.add_column(f"{b['label']}\n{b['mode']}", justify="right")
+    table.add_column("budget", justify="right")
+    names = _ordered_stages({n for b in blocks for n in b["stages"]})
+
+    def cell(b: dict[str, Any], stats: dict[str, float] | None, budget: float | None) -> str:
+        if stats is None:
+            return "-"
+        text = _fmt(stats)
+        return f"[bold red]{text}[/]" if budget is not None and stats["p50"] > budget else text
+
+    for n in names:
+        table.add_row(n, *[cell(b, b["stages"].get(n), stage_budgets.get(n)) for b in blocks],
+                      f"{stage_budgets[n]:.0f}" if n in stage_budgets else "")
+    table.add_row("[bold]end to end[/]", *[cell(b, b["end_to_end_ms"], e2e_budget) for b in blocks],
+                  f"{e2e_budget:.0f}" if e2e_budget else "", end_section=True)
+    rows = [("fps (1000 / p50)", lambda b: f"{b['fps']:.2f}"),
+            ("peak RSS MiB", lambda b: f"{b['peak_rss_mb']:.0f}"),
+            ("RSS added MiB", lambda b: "-" if b.get("rss_added_mb") is None else f"{b['rss_added_mb']:.0f}"),
+            ("CPU s / util", lambda b: f"{b['cpu_s']:.1f} / {b['cpu_util']:.2f}"),
+            ("registered", lambda b: f"{b['registered']}/{b['samples']}")]
+    if "vs" in report:
+        rows.append(("speedup p50", lambda b: f"{b['speedup_p50']:.2f}x" if "speedup_p50" in b else ""))
+    for title, fn in rows:
+        table.add_row(title, *[fn(b) for b in blocks], "")
+    return table
+
+
+def print_report(report: dict[str, Any], console=None) -> None:
+    """Print the table, the over-budget flags, the pinning and the data source."""
+    from rich.console import Console
+
+    console = console or Console()
+    console.print(render_table(report))
+    for b in report_blocks(report):
+        for f in b["over_budget"]:
+            console.print(f"[bold red]over budget[/] {b['label']} {b['mode']}: {f['stage']} p50 {f['p50']:.0f} ms "
+                          f"> {f['budget']:.0f} ms")
+        if b["failed"]:
+            console.print(f"[yellow]{b['label']} {b['mode']}: {b['failed']} of {b['samples']} registrations failed[/] "
+                          f"(their later stages count as 0 ms): {b['failure_reasons']}")
+    if "vs" in report:
+        a, o = report["label"], report["vs"]["label"]
+        msg = f"speedup_p50 = {o} p50 / {a} p50 = {report['speedup_p50']:.2f} pairwise"
+        if "stream" in report:
+            msg += f", {report['stream']['speedup_p50']:.2f} stream"
+        console.print(msg + f" (> 1: {a} is faster, < 1: {o} is faster)")
+    p = report["pinning"]
+    blas = ", ".join(f"{b['library']} {b['threads']}" for b in p["openblas"]) or "none loaded"
+    console.print(f"pinned: CPUs {p['affinity']['cpus']} ({p['affinity']['note']}); ONNX Runtime intra-op "
+                  f"{p['onnxruntime']['intra_op_threads']}, inter-op 1; OpenBLAS: {blas}")
+    console.print(f"data: {report['data']}; budgets: {report['budgets']['source'] or 'none'}; "
+                  f"peak RSS is per {report['peak_rss_scope']}")
+    load = report.get("load_average") or {}
+    if load.get("before") is not None:
+        console.print(f"system load average (1 min): {load['before']} before, {load['after']} after "
+                      "(other work on the box competes for the same CPUs)")
+
+
+def plot_profile(report: dict[str, Any], path: Path) -> Path:
+    """PNG: stacked horizontal bars of the per-stage p50 (one per bundle and mode) + end-to-end CDFs."""
+    try:
+        import matplotlib
+    except ImportError:
+        raise InputError("--plot needs matplotlib (pip install matplotlib); it is not installed") from None
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    blocks = report_blocks(report)
+    names = _ordered_stages({n for b in blocks for n in b["stages"]})
+    colours = plt.get_cmap("tab10")
+    labels = [f"{b['label']}\n{b['mode']}" for b in blocks]
+    fig, (ax_bar, ax_cdf) = plt.subplots(1, 2, figsize=(15, 2.2 + 1.0 * len(blocks)),
+                                         gridspec_kw={"width_ratios": [1.7, 1]})
+    y = np.arange(len(blocks))[::-1]
+    left = np.zeros(len(blocks))
+    for k, n in enumerate(names):
+        widths = np.array([b["stages"].get(n, {"p50": 0.0})["p50"] for b in blocks])
+        ax_bar.barh(y, widths, left=left, color=colours(k % 10), label=n, edgecolor="white", linewidth=0.5)
+        for yi, x0, w in zip(y, left, widths):
+            if w > 0.07 * max(1.0, max(b["end_to_end_ms"]["p50"] for b in blocks)):
+                ax_bar.text(x0 + w / 2, yi, f"{w:.0f}", ha="center", va="center", fontsize=8, color="white")
+        left += widths
+    for k, b in enumerate(blocks):
+        ax_bar.text(left[k] * 1.01, y[k], f"e2e p50 {b['end_to_end_ms']['p50']:.0f} ms\n"
+                    f"{b['fps']:.2f} fps", va="center", fontsize=8)
+    ax_bar.set_yticks(y, labels)
+    ax_bar.set_xlabel("p50 latency per stage (ms)")
+    ax_bar.set_xlim(0, left.max() * 1.25)
+    ax_bar.legend(loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=min(5, len(names)), fontsize=8, frameon=False)
+    ax_bar.set_title("per-stage p50 breakdown (stacked)")
+    budget = report.get("budgets", {}).get("end_to_end_ms")
+    for k, b in enumerate(blocks):
+        v = np.sort(np.asarray(b["end_to_end_samples_ms"]))
+        # empirical CDF: 0 before the fastest sample, 1 at the slowest
+        ax_cdf.step(np.r_[v[0], v], np.r_[0.0, np.arange(1, len(v) + 1) / len(v)], where="post",
+                    label=labels[k].replace("\n", " "), linewidth=1.8)
+    if budget:
+        ax_cdf.axvline(budget, color="red", linestyle="--", linewidth=1, label=f"budget {budget:.0f} ms")
+    ax_cdf.set_xlabel("end-to-end latency (ms)")
+    ax_cdf.set_ylabel("fraction of samples")
+    ax_cdf.set_ylim(0, 1.05)
+    ax_cdf.grid(alpha=0.3)
+    ax_cdf.legend(fontsize=8, loc="lower right")
+    ax_cdf.set_title(f"end-to-end CDF ({report['pairs']} pairs x {report['repeats']} repeats)")
+    bundles = " vs ".join(dict.fromkeys(b["label"] + ("" if b["label"] == b["preset"] else f" ({b['preset']})")
+                                        for b in blocks))
+    fig.suptitle(f"dinoreg-edge profile: {bundles} - {report['threads']} threads", fontsize=12)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line (wired into cli.py as `dinoreg-edge profile`)
+# ---------------------------------------------------------------------------------------------
+
+
+def profile_command(
+    bundle: Annotated[Path, typer.Option("--bundle", help="Bundle folder to profile.")],
+    pairs: Annotated[Optional[Path], typer.Option("--pairs", help="Pairs file (default: real redkitchen pairs, else synthetic).")] = None,
+    pairs_root: Annotated[Optional[Path], typer.Option("--pairs-root", help="Folder the pairs file's image paths are relative to (default: its folder).")] = None,
+    num_pairs: Annotated[Optional[int], typer.Option("--num-pairs", min=1, help="Number of pairs (default: all of --pairs, else 3).")] = None,
+    threads: Annotated[Optional[int], typer.Option("--threads", min=1, help="CPU budget (default: deploy.yaml runtime.threads, else 2).")] = None,
+    stream: Annotated[bool, typer.Option("--stream", help="Also time streaming (each new frame prepared once, registered to a keyframe).")] = False,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the report as JSON here.")] = None,
+    plot: Annotated[Optional[Path], typer.Option("--plot", help="Write a PNG: per-stage p50 breakdown + end-to-end CDF.")] = None,
+    vs: Annotated[Optional[Path], typer.Option("--vs", help="Second bundle, run alternately with --bundle; reports ratios.")] = None,
+    warmup: Annotated[int, typer.Option("--warmup", min=0, help="Untimed runs per bundle and mode.")] = 2,
+    repeats: Annotated[int, typer.Option("--repeats", min=1, help="Timed passes over all pairs.")] = 5,
+    deploy: Annotated[Optional[Path], typer.Option("--deploy", help="deploy.yaml with the budgets (default: the repo's).")] = None,
+) -> None:
+    """Per-stage latency, fps, peak memory and CPU time on a thread budget, against the deploy budgets."""
+    for var in THREAD_ENV:  # before the heavy imports below (numpy may already be loaded: see pin_process)
+        os.environ.setdefault(var, str(threads or 2))
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    console = Console(stderr=True)
+    with Progress(TextColumn("profiling {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, transient=True) as bar:
+        task = bar.add_task("(loading)", total=None)
+
+        def advance(msg: str, total: int) -> None:
+            bar.update(task, advance=1, total=total, description=msg)
+
+        report = run_profile(bundle, pairs, threads, stream, vs, warmup, repeats, deploy, num_pairs, json_out, plot,
+                             pairs_root=pairs_root, progress=advance)
+    print_report(report, Console(width=None if sys.stdout.isatty() else 120))
+    if json_out is not None:
+        console.print(f"JSON: {json_out}")
+    if plot is not None:
+        console.print(f"plot: {plot}")
