@@ -71,6 +71,19 @@ class TabulatedGeometricStructureEmbedding(GeometricStructureEmbedding):
     def angle_embedding(self, a: torch.Tensor) -> torch.Tensor:
         return self.angle_table(a)
 
+    def combine(self, d_idx: torch.Tensor, a_idx: torch.Tensor) -> torch.Tensor:
+        """Same as the parent, but reduces over the k angle neighbours one at a time, so the graph
+        never holds the (N, N, k, D) tensor (k times less memory for the largest intermediate)."""
+        r = self.distance_embedding(d_idx)
+        k = a_idx.shape[-1]
+        if k == 0:
+            return r
+        acc = self.angle_embedding(a_idx[..., 0])
+        for i in range(1, k):
+            e = self.angle_embedding(a_idx[..., i])
+            acc = torch.maximum(acc, e) if self.reduction == "max" else acc + e
+        return r + (acc if self.reduction == "max" else acc / k)
+
 
 def tabulated_transformer(transformer: VisualGeometricTransformer, max_distance_m: float,
                           distance_step: float = 0.02, angle_step: float = 0.005) -> tuple[VisualGeometricTransformer, dict]:
