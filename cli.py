@@ -215,8 +215,14 @@ def stress_cmd(
 
 def _register_bench_commands() -> None:
     # Commands whose options are declared in their own modules (typer Annotated signatures).
+    from .bench.evaluate import bench_command
+    from .bench.pairs import pairs_command
     from .bench.profile import profile_command
 
+    app.command("pairs", help="Build an RGBD-3DMatch-style pairs file (overlap bins) from a scan folder.")(
+        clean_errors(pairs_command))
+    app.command("bench", help="Registration metrics (PIR/IR/FMR/RR/RRE/RTE) of a bundle, checkpoint or baseline.")(
+        clean_errors(bench_command))
     app.command("profile", help="Per-stage latency (p50/p90/p99), fps, memory and CPU on a pinned thread budget.")(
         clean_errors(profile_command))
 

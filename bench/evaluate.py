@@ -1,0 +1,338 @@
+"""Benchmark runner: a method over a pairs file -> 3DMatch-protocol metrics, JSON + per-pair CSV + table.
+
+Methods: an exported bundle (the torch-free runtime), a PyTorch checkpoint (the reference model;
+torch is imported only for this), or a classical baseline (:mod:`bench.baselines`).
+
+Per pair: the images are read, the method registers src to ref and is timed (wall clock, images in
+memory -> T, on ``threads`` pinned threads; disk reads and metric computation excluded; for the
+baselines their own registration time, see :class:`~bench.baselines.BaselineResult`), then
+:func:`bench.metrics.pair_metrics` scores it against the pair's ground truth. PIR is computed only
+where the method selects superpoint pairs (bundle, checkpoint); baselines report it as null.
+
+Summary keys (``scene_mean`` values, the 3DMatch protocol's mean of per-scene means; see
+:mod:`bench.metrics`): ``n``, ``PIR``, ``IR``, ``FMR``, ``RR`` (fractions 0-1), ``RRE`` (deg) and
+``RTE`` (m) as means over *registered* pairs (GeoTransformer), ``RRE_median_all`` /
+``RTE_median_all`` (medians over all pairs), ``KITTI_RR``, ``ms_per_pair`` (mean), ``failed``,
+plus ``bin``, ``method``, ``scenes``, ``pair_mean`` and ``per_scene`` blocks and the run settings.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Any, Callable, Optional, Sequence
+
+import numpy as np
+import typer
+
+from ..errors import GeometryError, InputError
+from . import metrics as M
+from .pairs import PairSpec, load_pairs
+
+ProgressFn = Callable[[int, int], None]
+_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def pin_threads(threads: int) -> None:
+    """Pin OpenMP / BLAS (Open3D reads OMP_NUM_THREADS when its OpenMP runtime starts) and OpenCV.
+
+    Unlike :func:`bench.common.pin_threads` this never imports torch (baselines and bundles are
+    torch-free); the checkpoint path sets torch's threads itself.
+    """
+    for var in _THREAD_VARS:
+        os.environ[var] = str(threads)
+    import cv2
+
+    cv2.setNumThreads(int(threads))
+
+
+# --------------------------------------------------------------------------------------------------
+# methods: each returns (T, correspondences | None, superpoint PIR | None, status, reason, ms)
+
+MethodFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], dict[str, Any]]
+
+
+def _baseline_method(name: str) -> MethodFn:
+    from .baselines import get_baseline
+
+    fn = get_baseline(name)
+
+    def run(rc, rd, sc, sd, K, T_gt):
+        r = fn(rc, rd, sc, sd, K)
+        return {"T": r.T, "corr": r.correspondences, "PIR": None, "status": r.status, "reason": r.reason, "ms": r.ms}
+
+    return run
+
+
+def _bundle_method(bundle_dir: Path, threads: int) -> MethodFn:
+    from ..runtime.pipeline import Registrar
+
+    registrar = Registrar(bundle_dir, threads=threads)
+
+    def run(rc, rd, sc, sd, K, T_gt):
+        t0 = time.perf_counter()
+        try:
+            ref = registrar.prepare_rgbd(rc, rd, K)
+            src = registrar.prepare_rgbd(sc, sd, K)
+        except GeometryError as exc:
+            return {"T": np.eye(4), "corr": None, "PIR": None, "status": "failed", "reason": str(exc),
+                    "ms": (time.perf_counter() - t0) * 1e3}
+        result = registrar.register(ref, src)
+        ms = (time.perf_counter() - t0) * 1e3
+        pir = M.patch_inlier_ratio_from_geometry(ref.geometry, src.geometry, result.superpoint_pairs, T_gt) \
+            if len(result.superpoint_pairs) else None
+        return {"T": result.T, "corr": (result.ref_points, result.src_points), "PIR": pir, "status": result.status,
+                "reason": result.reason, "ms": ms}
+
+    return run
+
+
+def _checkpoint_method(path: Path, threads: int) -> MethodFn:
+    import torch  # only this method needs PyTorch
+
+    from ..model.checkpoint import load_model
+    from ..model.inputs import frame_from_rgbd
+
+    torch.set_num_threads(int(threads))
+    model, _ = load_model(path)
+
+    def run(rc, rd, sc, sd, K, T_gt):
+        t0 = time.perf_counter()
+        try:
+            ref = frame_from_rgbd(rc, rd, K, model.config)
+            src = frame_from_rgbd(sc, sd, K, model.config)
+        except GeometryError as exc:
+            return {"T": np.eye(4), "corr": None, "PIR": None, "status": "failed", "reason": str(exc),
+                    "ms": (time.perf_counter() - t0) * 1e3}
+        with torch.no_grad():
+            out = model(ref, src)
+        ms = (time.perf_counter() - t0) * 1e3
+        ok = out.registration is not None and bool(out.registration.success)
+        T = out.transform if out.transform is not None else np.eye(4)
+        corr = None if out.correspondences is None else (out.correspondences.ref_points, out.correspondences.src_points)
+        sp = np.stack([np.asarray(out.ref_node_corr), np.asarray(out.src_node_corr)], axis=1)
+        pir = M.patch_inlier_ratio_from_geometry(ref.geometry, src.geometry, sp, T_gt) if len(sp) else None
+        reason = "" if ok else (out.registration.message if out.registration is not None else "no registration")
+        return {"T": np.asarray(T, np.float64), "corr": corr, "PIR": pir, "status": "ok" if ok else "failed",
+                "reason": reason, "ms": ms}
+
+    return run
+
+
+def _make_method(method: tuple[str, Any], threads: int) -> tuple[str, MethodFn]:
+    if not isinstance(method, (tuple, list)) or len(method) != 2:
+        raise InputError(f"method must be ('bundle', dir), ('checkpoint', path) or ('baseline', name), got {method!r}")
+    kind, arg = method
+    if kind == "baseline":
+        return f"baseline:{arg}", _baseline_method(str(arg))
+    if kind == "bundle":
+        if not Path(arg).is_dir():
+            raise InputError(f"bundle folder not found: {arg}")
+        return f"bundle:{arg}", _bundle_method(Path(arg), threads)
+    if kind == "checkpoint":
+        if not Path(arg).is_file():
+            raise InputError(f"checkpoint not found: {arg}")
+        return f"checkpoint:{arg}", _checkpoint_method(Path(arg), threads)
+    raise InputError(f"unknown method kind {kind!r}: use 'bundle', 'checkpoint' or 'baseline'")
+
+
+# --------------------------------------------------------------------------------------------------
+# running
+
+
+def select_pairs(pairs: Sequence[PairSpec], bin: str | None = None, limit: int | None = None,
+                 seed: int = 0) -> list[PairSpec]:
+    """Pairs of ``bin`` (None = all), then a fixed-seed sample of ``limit`` of them kept in file order."""
+    pairs = list(pairs)
+    if bin is not None:
+        names = sorted({p.bin for p in pairs if p.bin is not None})
+        chosen = [p for p in pairs if p.bin == bin]
+        if not chosen:
+            raise InputError(f"no pair in bin {bin!r}; the file's bins are: {', '.join(names) or 'none'}")
+        pairs = chosen
+    if limit is not None:
+        if isinstance(limit, bool) or not isinstance(limit, (int, np.integer)) or limit < 1:
+            raise InputError(f"--limit must be a positive integer, got {limit!r}")
+        if limit < len(pairs):
+            keep = np.sort(np.random.default_rng(seed).choice(len(pairs), size=int(limit), replace=False))
+            pairs = [pairs[i] for i in keep]
+    return pairs
+
+
+def run_benchmark(
+    pairs_path: str | Path,
+    root: str | Path | None = None,
+    method: tuple[str, Any] = ("baseline", "sift"),
+    bin: str | None = None,
+    limit: int | None = None,
+    seed: int = 0,
+    threads: int = 2,
+    progress: Optional[ProgressFn] = None,
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Run ``method`` on the pairs of a pairs file.
+
+    Args:
+        pairs_path: pairs file (:func:`bench.pairs.load_pairs`); root: its image root.
+        method: ``("bundle", dir)``, ``("checkpoint", path)`` or ``("baseline", "fpfh" | "fpfh_icp" | "sift")``.
+        bin: only pairs of this overlap bin (e.g. "3DMatch", "3DLoMatch"); None = all pairs.
+        limit: evaluate a fixed-seed random sample of this many pairs (``seed``).
+        threads: CPU threads the method runs on.
+        progress: ``progress(done, total)`` after each pair.
+
+    Returns:
+        (summary dict, per-pair rows). See the module docstring for the keys.
+    """
+    from ..runtime.geometry.depth import depth_to_points
+    from ..runtime.geometry.voxel import voxel_subsample
+    from ..runtime.image_io import read_color, read_depth
+
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+        raise InputError(f"--threads must be a positive integer, got {threads!r}")
+    pin_threads(int(threads))
+    pf = load_pairs(pairs_path, root)
+    chosen = select_pairs(pf.pairs, bin, limit, seed)
+    label, fn = _make_method(method, int(threads))
+
+    results: list[M.PairMetrics] = []
+    rows: list[dict[str, Any]] = []
+    for i, p in enumerate(chosen):
+        rc, sc = read_color(p.ref_color), read_color(p.src_color)
+        rd, sd = read_depth(p.ref_depth, pf.depth_scale), read_depth(p.src_depth, pf.depth_scale)
+        for c, d, cp in ((rc, rd, p.ref_color), (sc, sd, p.src_color)):
+            if c.shape[:2] != d.shape:
+                raise InputError(f"{cp}: colour is {c.shape[1]}x{c.shape[0]} but its depth is {d.shape[1]}x{d.shape[0]}"
+                                 " (depth must be registered to the colour image)")
+        src_cloud = voxel_subsample(depth_to_points(sd, p.K), M.RMSE_VOXEL)
+        out = fn(rc, rd, sc, sd, p.K, p.T)
+        m = M.pair_metrics(out["T"], p.T, src_cloud, out["corr"], out["PIR"], out["ms"], p.name, p.scene,
+                           p.overlap, p.bin, out["status"], out["reason"])
+        results.append(m)
+        row = m.to_row()
+        row.update(ref_index=p.ref_index, src_index=p.src_index, T_est=json.dumps(np.round(out["T"], 6).tolist()))
+        rows.append(row)
+        if progress is not None:
+            progress(i + 1, len(chosen))
+
+    agg = M.summarize(results, by_scene=True)
+    head = agg["scene_mean"]
+    summary: dict[str, Any] = {
+        "method": label, "bin": bin, "n": len(results),
+        **{k: head[k] for k in ("PIR", "IR", "FMR", "RR", "RRE", "RTE", "RRE_median_all", "RTE_median_all",
+                                "KITTI_RR", "ms_per_pair", "failed")},
+        "scenes": sorted(agg["per_scene"]),
+        "scene_mean": head, "pair_mean": agg["pair_mean"], "per_scene": agg["per_scene"],
+        "settings": {"pairs_file": str(Path(pairs_path)), "root": str(pf.root), "limit": limit, "seed": seed,
+                     "threads": int(threads), "pairs_in_file": len(pf.pairs)},
+        "definitions": {
+            "PIR": "fraction of selected superpoint pairs with GT patch overlap > 0 (0.05 m point radius); null "
+                   "for methods without superpoints",
+            "IR": f"fraction of correspondences with ||T_gt src - ref|| < {M.IR_RADIUS} m",
+            "FMR": f"fraction of pairs with IR >= {M.FMR_THRESHOLD}",
+            "RR": f"fraction of pairs with RMSE < {M.RMSE_THRESHOLD} m (RMS over the src cloud voxelised at "
+                  f"{M.RMSE_VOXEL} m)",
+            "RRE/RTE": "mean over registered pairs (deg / m); *_median_all: median over all pairs",
+            "averaging": "mean of per-scene means (3DMatch protocol); pair_mean: mean over pairs",
+            "ms_per_pair": "mean wall time per pair, images in memory -> T, pinned threads",
+        },
+    }
+    return _json_safe(summary), [_json_safe(r) for r in rows]
+
+
+def _json_safe(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+# --------------------------------------------------------------------------------------------------
+# output
+
+
+CSV_COLUMNS = ("name", "scene", "ref_index", "src_index", "overlap", "bin", "status", "PIR", "IR", "FMR",
+               "num_correspondences", "RMSE", "RR", "RRE", "RTE", "KITTI_RR", "ms", "reason", "T_est")
+
+
+def write_outputs(summary: dict[str, Any], rows: Sequence[dict[str, Any]], json_out: str | Path) -> tuple[Path, Path]:
+    """Write the summary JSON to ``json_out`` and the per-pair rows to ``<json stem>.csv`` beside it."""
+    json_out = Path(json_out)
+    json_out.parent.mkdir(parents=True, exist_ok=True)
+    csv_out = json_out.with_name(json_out.stem + ".csv")
+    doc = dict(summary)
+    doc["per_pair_csv"] = csv_out.name
+    json_out.write_text(json.dumps(doc, indent=2) + "\n")
+    with csv_out.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(CSV_COLUMNS), extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in CSV_COLUMNS})
+    return json_out, csv_out
+
+
+def _pct(v: Any) -> str:
+    return "-" if v is None else f"{100 * v:.1f}"
+
+
+def format_table(summaries: dict[str, Any] | Sequence[dict[str, Any]], title: str = "benchmark"):
+    """A rich Table of one or more summaries (PIR / IR / FMR / RR in %, RRE deg, RTE m, ms)."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    if isinstance(summaries, dict):
+        summaries = [summaries]
+    table = Table(title=title)
+    for col in ("method", "bin", "n", "PIR %", "IR %", "FMR %", "RR %", "RRE (deg)", "RTE (m)",
+                "RRE med all", "RTE med all", "ms/pair"):
+        table.add_column(col, justify="left" if col in ("method", "bin") else "right")
+    for s in summaries:
+        f = lambda v, fmt: "-" if v is None else format(v, fmt)  # noqa: E731
+        table.add_row(escape(str(s["method"])), escape(str(s["bin"] or "all")), str(s["n"]), _pct(s["PIR"]), _pct(s["IR"]),
+                      _pct(s["FMR"]), _pct(s["RR"]), f(s["RRE"], ".2f"), f(s["RTE"], ".3f"),
+                      f(s["RRE_median_all"], ".2f"), f(s["RTE_median_all"], ".3f"), f(s["ms_per_pair"], ".0f"))
+    return table
+
+
+def bench_command(
+    pairs: Annotated[Path, typer.Argument(help="Pairs file (JSON, see `pairs`).")],
+    root: Annotated[Optional[Path], typer.Option("--root", help="Folder the image paths are relative to (default: the pairs file's).")] = None,
+    bundle: Annotated[Optional[Path], typer.Option("--bundle", help="Evaluate an exported bundle folder.")] = None,
+    checkpoint: Annotated[Optional[Path], typer.Option("--checkpoint", help="Evaluate a PyTorch checkpoint (needs torch).")] = None,
+    baseline: Annotated[Optional[str], typer.Option("--baseline", help="Evaluate a classical baseline: fpfh, fpfh_icp or sift.")] = None,
+    bin: Annotated[Optional[str], typer.Option("--bin", help="Only pairs of this overlap bin (3DMatch, 3DLoMatch).")] = None,
+    limit: Annotated[Optional[int], typer.Option("--limit", help="Evaluate a fixed-seed random sample of N pairs.")] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json-out", help="Write the summary JSON here (and <stem>.csv per pair).")] = None,
+    threads: Annotated[int, typer.Option("--threads", help="CPU threads.")] = 2,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the --limit sample.")] = 0,
+) -> None:
+    """Benchmark a bundle, a checkpoint or a classical baseline on a pairs file (3DMatch-protocol metrics)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    chosen = [(k, v) for k, v in (("bundle", bundle), ("checkpoint", checkpoint), ("baseline", baseline))
+              if v is not None]
+    if len(chosen) != 1:
+        raise InputError("bench: give exactly one of --bundle, --checkpoint, --baseline "
+                         f"(got {', '.join('--' + k for k, _ in chosen) or 'none'})")
+    from rich.markup import escape
+
+    with Progress(TextColumn(escape(f"{chosen[0][0]} {chosen[0][1]}")), BarColumn(), MofNCompleteColumn(),
+                  TimeRemainingColumn(), console=Console(stderr=True), transient=True) as bar:
+        task = bar.add_task("pairs", total=None)
+        summary, rows = run_benchmark(pairs, root, chosen[0], bin, limit, seed, threads,
+                                      progress=lambda d, t: bar.update(task, completed=d, total=t))
+    console = Console(width=None if sys.stdout.isatty() else 160)
+    console.print(format_table(summary, title=escape(f"{summary['method']} on {pairs}")))
+    if json_out is not None:
+        j, c = write_outputs(summary, rows, json_out)
+        console.print(f"summary written to {j}, per-pair rows to {c}")
