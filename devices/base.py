@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import abc
 import logging
+import time
 from dataclasses import dataclass, field
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -110,3 +111,39 @@ class FrameSource(abc.ABC):
 
     def stats(self) -> dict[str, int]:
         return {"dropped_frames": self.dropped_frames, "bad_frames": self.bad_frames}
+
+
+def reconnect_with_backoff(
+    connect: Callable[[], None],
+    errors: tuple[type[BaseException], ...],
+    give_up: Callable[[int, BaseException], BaseException],
+    initial_backoff_s: float,
+    max_backoff_s: float,
+    max_attempts: int | None = None,
+    sleep: Callable[[float], None] = time.sleep,
+    name: str = "device",
+) -> int:
+    """Call ``connect`` until it succeeds, sleeping with exponential backoff between tries.
+
+    Args:
+        connect: reopens the device; raises one of ``errors`` while it is still gone.
+        give_up: builds the exception raised after ``max_attempts`` failed tries
+            (``give_up(attempts, last_error)``); None attempts means try forever.
+        initial_backoff_s, max_backoff_s: first delay and the cap (the delay doubles per failure).
+
+    Returns:
+        the number of attempts it took.
+    """
+    delay, attempts = initial_backoff_s, 0
+    while True:
+        sleep(delay)
+        attempts += 1
+        try:
+            connect()
+        except errors as exc:
+            log.info("%s: reconnect attempt %d failed: %s", name, attempts, exc)
+            if max_attempts is not None and attempts >= max_attempts:
+                raise give_up(attempts, exc) from exc
+            delay = min(max(delay * 2, 1e-3), max_backoff_s)
+            continue
+        return attempts

@@ -35,7 +35,7 @@ import numpy as np
 
 from ..calib.camera import Camera
 from ..errors import InputError
-from .base import Frame, FrameSource
+from .base import Frame, FrameSource, reconnect_with_backoff
 
 __all__ = [
     "OakError",
@@ -482,21 +482,11 @@ class OakSource(FrameSource):
         self._drop_session()
         if not self.reconnect:
             raise OakError(f"oak: device lost ({why}) and reconnect is disabled")
-        delay = self.initial_backoff_s
-        attempts = 0
-        while True:
-            self._sleep(delay)
-            attempts += 1
-            try:
-                self._connect()
-            except _disconnect_errors() as exc:
-                log.info("oak: reconnect attempt %d failed: %s", attempts, exc)
-                if self.max_reconnect_attempts is not None and attempts >= self.max_reconnect_attempts:
-                    raise OakError(f"oak: the device did not come back after {attempts} attempts (last error: {exc})") from exc
-                delay = min(max(delay * 2, 1e-3), self.max_backoff_s)
-                continue
-            self.reconnects += 1
-            return
+        reconnect_with_backoff(
+            self._connect, _disconnect_errors(),
+            lambda n, exc: OakError(f"oak: the device did not come back after {n} attempts (last error: {exc})"),
+            self.initial_backoff_s, self.max_backoff_s, self.max_reconnect_attempts, self._sleep, "oak")
+        self.reconnects += 1
 
     # ------------------------------------------------------------------ frames
     def _frames(self) -> Iterator[Frame]:

@@ -29,7 +29,7 @@ import numpy as np
 
 from ..calib.camera import Camera
 from ..errors import InputError
-from .base import Frame, FrameSource
+from .base import Frame, FrameSource, reconnect_with_backoff
 
 __all__ = ["RealSenseError", "RealSenseSource", "camera_from_rs_intrinsics"]
 
@@ -194,19 +194,11 @@ class RealSenseSource(FrameSource):
         self._stop()
         if not self.reconnect:
             raise RealSenseError(f"realsense: camera lost ({why}) and reconnect is disabled")
-        delay, attempts = self.initial_backoff_s, 0
-        while True:
-            self._sleep(delay)
-            attempts += 1
-            try:
-                self._start()
-            except RuntimeError as exc:
-                if self.max_reconnect_attempts is not None and attempts >= self.max_reconnect_attempts:
-                    raise RealSenseError(f"realsense: camera did not come back after {attempts} attempts ({exc})") from exc
-                delay = min(max(delay * 2, 1e-3), self.max_backoff_s)
-                continue
-            self.reconnects += 1
-            return
+        reconnect_with_backoff(
+            self._start, (RuntimeError,),
+            lambda n, exc: RealSenseError(f"realsense: camera did not come back after {n} attempts ({exc})"),
+            self.initial_backoff_s, self.max_backoff_s, self.max_reconnect_attempts, self._sleep, "realsense")
+        self.reconnects += 1
 
     def _frames(self) -> Iterator[Frame]:
         while True:

@@ -33,7 +33,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from ...errors import InputError
-from ..base import Frame, FrameSource
+from ..base import Frame, FrameSource, reconnect_with_backoff
 from .ldrobot import LD06Decoder
 from .packets import LidarPacket, PacketDecoder
 from .unitree import UnitreeL2Decoder
@@ -334,25 +334,13 @@ class SerialLidarSource(FrameSource):
         self.decoder.reset()
         if not self.reconnect:
             raise LidarError(f"{self.port or 'port_factory'}: LiDAR link lost ({why}) and reconnect is disabled")
-        delay = self.initial_backoff_s
-        attempts = 0
-        while True:
-            self._sleep(delay)
-            attempts += 1
-            try:
-                self._open_port()
-            except OSError as exc:
-                log.info("%s: reopen attempt %d failed: %s", self.name, attempts, exc)
-                if self.max_reconnect_attempts is not None and attempts >= self.max_reconnect_attempts:
-                    raise LidarError(
-                        f"{self.port or 'port_factory'}: LiDAR did not come back after {attempts} attempts "
-                        f"(last error: {exc})"
-                    ) from exc
-                delay = min(max(delay * 2, 1e-3), self.max_backoff_s)
-                continue
-            self.reconnects += 1
-            log.info("%s: reconnected after %d attempt(s)", self.name, attempts)
-            return
+        attempts = reconnect_with_backoff(
+            self._open_port, (OSError,),
+            lambda n, exc: LidarError(f"{self.port or 'port_factory'}: LiDAR did not come back after {n} attempts "
+                                      f"(last error: {exc})"),
+            self.initial_backoff_s, self.max_backoff_s, self.max_reconnect_attempts, self._sleep, self.name)
+        self.reconnects += 1
+        log.info("%s: reconnected after %d attempt(s)", self.name, attempts)
 
     def _frames(self) -> Iterator[Frame]:
         while True:
