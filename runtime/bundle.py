@@ -117,11 +117,17 @@ class Bundle:
     Args:
         bundle_dir: the bundle folder.
         threads: intra-op threads per session (the CPU budget; default 2).
+        bounded_memory: allocate without ONNX Runtime's CPU arena. Point and superpoint counts change
+            every frame and the arena keeps every peak it has seen, so a long stream's memory would
+            only grow (measured: +180 MB over 13 pairs with the arena, flat without). The arena is
+            faster (standard fusion graph 1222 vs 1368 ms, but 3.0 vs 0.5 GB RSS), so one-shot and
+            benchmark use keep it; ``run`` streams use bounded memory.
     """
 
-    def __init__(self, bundle_dir: str | Path, threads: int = 2) -> None:
+    def __init__(self, bundle_dir: str | Path, threads: int = 2, bounded_memory: bool = False) -> None:
         self.dir = Path(bundle_dir)
         self.manifest = verify_bundle(self.dir)
+        self.bounded_memory = bool(bounded_memory)
         self.threads = int(threads)
         if self.threads < 1:
             raise InputError(f"threads must be >= 1, got {threads}")
@@ -148,10 +154,7 @@ class Bundle:
             options.inter_op_num_threads = 1
             options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
             options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-            # Point and superpoint counts change every frame: ORT's CPU arena keeps every peak it has
-            # seen, so a long stream's memory would only grow (measured: +180 MB over 13 pairs, flat
-            # without the arena at the same speed). Plain allocations keep a stream's memory bounded.
-            options.enable_cpu_mem_arena = False
+            options.enable_cpu_mem_arena = not self.bounded_memory  # see the class docstring
             # Do not busy-wait between ops: on a 2-core box the spinning threads would steal the
             # cores from the frame reader and numpy stages running beside the sessions.
             options.add_session_config_entry("session.intra_op.allow_spinning", "0")

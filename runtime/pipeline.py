@@ -113,10 +113,13 @@ class Registrar:
         bundle: a :class:`Bundle` or a bundle folder.
         threads: ONNX Runtime intra-op threads (ignored when a Bundle is given).
         max_points: cap on the voxelised cloud per frame (seeded random subset).
+        bounded_memory: no ONNX Runtime arena (long-running streams; see :class:`Bundle`).
     """
 
-    def __init__(self, bundle: Bundle | str | Path, threads: int = 2, max_points: int | None = 30000) -> None:
-        self.bundle = bundle if isinstance(bundle, Bundle) else Bundle(bundle, threads=threads)
+    def __init__(self, bundle: Bundle | str | Path, threads: int = 2, max_points: int | None = 30000,
+                 bounded_memory: bool = False) -> None:
+        self.bundle = bundle if isinstance(bundle, Bundle) else Bundle(bundle, threads=threads,
+                                                                       bounded_memory=bounded_memory)
         self.spec = RuntimeModelSpec.from_config(self.bundle.config)
         self.max_points = max_points
         # the exported embedding tables cover superpoint distances up to this (metres)
@@ -149,11 +152,7 @@ class Registrar:
         timings: dict[str, float] = {}
         clock = _Clock(timings)
         geometry = self._geometry(np.asarray(points_cam, np.float32), np.asarray(K, np.float64), image_hw, None, pixel_noise)
-        image = None
-        if self.spec.has_visual:
-            if color_bgr is None:
-                raise InputError("this bundle has a visual branch: a colour image is needed")
-            image = preprocess_image(color_bgr, self.spec.input_hw, self.spec.patch_size)[None]
+        image = self._model_image(color_bgr)
         clock.lap("geometry")
         return self._finish(geometry, image, timings, clock)
 
@@ -188,13 +187,17 @@ class Registrar:
             keep = np.sort(np.random.default_rng(seed).choice(cloud.shape[0], self.max_points, replace=False))
             cloud = cloud[keep]
         geometry = self._geometry(cloud, np.asarray(K, np.float64), (int(H), int(W)), T_cam_lidar, pixel_noise)
-        image = None
-        if self.spec.has_visual:
-            if color_bgr is None:
-                raise InputError("this bundle has a visual branch: a colour image is needed")
-            image = preprocess_image(color_bgr, self.spec.input_hw, self.spec.patch_size)[None]
+        image = self._model_image(color_bgr)
         clock.lap("geometry")
         return self._finish(geometry, image, timings, clock)
+
+    def _model_image(self, color_bgr: np.ndarray | None) -> np.ndarray | None:
+        """(1, 3, H_in, W_in) network input, or None for geometry-only bundles."""
+        if not self.spec.has_visual:
+            return None
+        if color_bgr is None:
+            raise InputError("this bundle has a visual branch: a colour image is needed")
+        return preprocess_image(color_bgr, self.spec.input_hw, self.spec.patch_size)[None]
 
     def _geometry(self, points, K, image_hw, T_cam_points, pixel_noise) -> FrameGeometry:
         s = self.spec
