@@ -1,12 +1,13 @@
 """Shared helpers for benchmark scripts: thread pinning, peak memory, JSON + table output."""
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import resource
 import statistics
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -28,6 +29,28 @@ def pin_threads(threads: int) -> None:
             torch.set_num_interop_threads(1)
         except RuntimeError:  # only settable before torch starts its pools
             pass
+
+
+def pairs_benchmark_args(doc: str, argv: list[str] | None, extra: Callable[[argparse.ArgumentParser], None] | None = None):
+    """Parse the options shared by the PyTorch-side pair benchmarks (--preset, --threads, --pairs,
+    --repeats, --data, --json), pin the threads (PyTorch included) and return ``(args, scan_dir)``."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--preset", default="standard")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--pairs", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    parser.add_argument("--json", type=Path, default=None)
+    if extra is not None:
+        extra(parser)
+    args = parser.parse_args(argv)
+    import torch  # noqa: F401  (imported first so pin_threads pins it too)
+
+    pin_threads(args.threads)
+    scan = args.data / "redkitchen"
+    if not scan.is_dir():
+        raise SystemExit(f"{parser.prog}: real data not found at {scan}")
+    return args, scan
 
 
 def peak_rss_mb() -> float:

@@ -8,26 +8,13 @@ Random weights (fixed seed): this measures cost, not accuracy. Pairs are redkitc
 """
 from __future__ import annotations
 
-import argparse
 import time
-from pathlib import Path
 
-from .common import DEFAULT_DATA, emit, peak_rss_mb, pin_threads, summarize
+from .common import emit, pairs_benchmark_args, peak_rss_mb, summarize
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="standard")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--pairs", type=int, default=3)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    parser.add_argument("--json", type=Path, default=None)
-    args = parser.parse_args(argv)
-    import torch  # noqa: F401  (imported first so pin_threads pins it too)
-
-    pin_threads(args.threads)
-
+    args, scan = pairs_benchmark_args(__doc__, argv)
     import cv2
     import numpy as np
     import torch
@@ -36,9 +23,6 @@ def main(argv: list[str] | None = None) -> None:
     from ..model.dinoreg import build_model, describe
     from ..model.inputs import frame_from_rgbd
 
-    scan = args.data / "redkitchen"
-    if not scan.is_dir():
-        raise SystemExit(f"forward_pass: real data not found at {scan}")
     K = np.loadtxt(scan / "camera-intrinsics.txt")
 
     def load(i: int):

@@ -10,12 +10,11 @@ medians (ms) with the PyTorch / runtime ratio.
 """
 from __future__ import annotations
 
-import argparse
 import tempfile
 import time
 from pathlib import Path
 
-from .common import DEFAULT_DATA, emit, peak_rss_mb, pin_threads
+from .common import emit, pairs_benchmark_args, peak_rss_mb
 
 # runtime stage -> comparable PyTorch stage
 STAGES = {
@@ -30,19 +29,8 @@ STAGES = {
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="standard")
-    parser.add_argument("--bundle", type=Path, default=None)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--pairs", type=int, default=3)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    parser.add_argument("--json", type=Path, default=None)
-    args = parser.parse_args(argv)
-    import torch  # noqa: F401  (imported first so pin_threads pins it too)
-
-    pin_threads(args.threads)
-
+    args, scan = pairs_benchmark_args(
+        __doc__, argv, lambda p: p.add_argument("--bundle", type=Path, default=None))
     import numpy as np
     import torch
 
@@ -54,9 +42,6 @@ def main(argv: list[str] | None = None) -> None:
     from ..runtime.image_io import read_color, read_depth
     from ..runtime.pipeline import Registrar
 
-    scan = args.data / "redkitchen"
-    if not scan.is_dir():
-        raise SystemExit(f"runtime_vs_torch: real data not found at {scan}")
     tmp = None
     if args.bundle is None:
         tmp = tempfile.TemporaryDirectory()
