@@ -240,6 +240,17 @@ class ReplaySource(FrameSource):
     def _timestamp(self, position: int, entry: Any) -> float:
         """Recorded timestamp (seconds) of an entry, without loading it (for pacing)."""
 
+    def _read_registered_rgbd(self, color_path: Path, depth_path: Path, depth_scale: float,
+                              what: object) -> tuple[np.ndarray, np.ndarray]:
+        """Colour + depth (metres) of one frame, checked against ``self.camera``'s image size."""
+        color = read_color(color_path)
+        depth = read_depth_png(depth_path, depth_scale)
+        hw = self.camera.image_hw
+        if color.shape[:2] != hw or depth.shape != hw:
+            raise FrameDecodeError(f"{what}: colour {color.shape[1]}x{color.shape[0]} / depth "
+                                   f"{depth.shape[1]}x{depth.shape[0]} differ from the camera {hw[1]}x{hw[0]}")
+        return color, depth
+
     # -- FrameSource
     def _open(self) -> None:
         self._entries = list(self._scan())

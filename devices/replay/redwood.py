@@ -30,14 +30,11 @@ from ...calib.camera import Camera
 from ...calib.formats import image_size_of
 from ..base import Frame
 from ._base import (
-    FrameDecodeError,
     ReplayError,
     ReplaySource,
     camera_from_spec,
     find_calibration,
     parse_floats,
-    read_color,
-    read_depth_png,
     read_numeric_lines,
     require_dir,
 )
@@ -200,12 +197,7 @@ class RedwoodSource(ReplaySource):
         return entry.timestamp
 
     def _load(self, position: int, entry: _Entry) -> Frame:
-        color = read_color(entry.color)
-        depth = read_depth_png(entry.depth, self.depth_scale)
-        hw = self.camera.image_hw
-        if color.shape[:2] != hw or depth.shape != hw:
-            raise FrameDecodeError(f"{entry}: colour {color.shape[1]}x{color.shape[0]} / depth "
-                                   f"{depth.shape[1]}x{depth.shape[0]} differ from the camera {hw[1]}x{hw[0]}")
+        color, depth = self._read_registered_rgbd(entry.color, entry.depth, self.depth_scale, entry)
         pose = self.poses.get(position)
         return Frame(index=position, timestamp=entry.timestamp, color=color, depth=depth, camera=self.camera,
                      pose=None if pose is None else pose.copy(), source=str(entry.color),

@@ -37,14 +37,11 @@ from ...calib.camera import Camera
 from ...calib.formats import image_size_of
 from ..base import Frame
 from ._base import (
-    FrameDecodeError,
     ReplayError,
     ReplaySource,
     camera_from_spec,
     find_calibration,
     parse_floats,
-    read_color,
-    read_depth_png,
     read_numeric_lines,
     require_dir,
     require_file,
@@ -218,12 +215,7 @@ class TUMSource(ReplaySource):
         return entry.rgb_t
 
     def _load(self, position: int, entry: _Entry) -> Frame:
-        color = read_color(entry.rgb)
-        depth = read_depth_png(entry.depth, self.depth_factor)
-        hw = self.camera.image_hw
-        if color.shape[:2] != hw or depth.shape != hw:
-            raise FrameDecodeError(f"{entry}: colour {color.shape[1]}x{color.shape[0]} / depth "
-                                   f"{depth.shape[1]}x{depth.shape[0]} differ from the camera {hw[1]}x{hw[0]}")
+        color, depth = self._read_registered_rgbd(entry.rgb, entry.depth, self.depth_factor, entry)
         pose = interpolate_pose(entry.rgb_t, self.gt_times, self.gt_poses, self.max_dt)
         meta = {"rgb_file": str(entry.rgb), "depth_file": str(entry.depth), "depth_timestamp": entry.depth_t}
         return Frame(index=position, timestamp=entry.rgb_t, color=color, depth=depth, camera=self.camera,
