@@ -132,7 +132,7 @@ def register(
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
     """Register one RGB-D pair: the transform mapping source points into the reference frame."""
-    from .runtime.image_io import read_color, read_depth
+    from .image_io import read_color, read_depth
     from .runtime.intrinsics import read_intrinsics
     from .runtime.pipeline import Registrar
 

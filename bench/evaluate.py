@@ -188,7 +188,7 @@ def run_benchmark(
     """
     from ..runtime.geometry.depth import depth_to_points
     from ..runtime.geometry.voxel import voxel_subsample
-    from ..runtime.image_io import read_color, read_depth
+    from ..image_io import read_color, read_depth
 
     if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
         raise InputError(f"--threads must be a positive integer, got {threads!r}")

@@ -206,7 +206,7 @@ def frame_cloud(depth_path: str | Path, K: np.ndarray, voxel: float, depth_scale
     """A depth image back-projected with K and voxelised (barycentres): (N, 3) float32 metres, camera frame."""
     from ..runtime.geometry.depth import depth_to_points
     from ..runtime.geometry.voxel import voxel_subsample
-    from ..runtime.image_io import read_depth
+    from ..image_io import read_depth
 
     depth = read_depth(depth_path, depth_scale)
     return voxel_subsample(depth_to_points(depth, K, min_depth, max_depth), voxel)

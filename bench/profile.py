@@ -355,7 +355,7 @@ class ProfilePair:
 
 
 def _read_rgbd(color: Path, depth: Path, K: np.ndarray, depth_scale: float = 1000.0) -> RGBDFrame:
-    from ..runtime.image_io import read_color, read_depth
+    from ..image_io import read_color, read_depth
 
     c, d = read_color(color), read_depth(depth, depth_scale)
     if c.shape[:2] != d.shape[:2]:

@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> None:
     from ..model.config import build_preset
     from ..model.dinoreg import build_model
     from ..model.inputs import frame_from_rgbd
-    from ..runtime.image_io import read_color, read_depth
+    from ..image_io import read_color, read_depth
     from ..runtime.pipeline import Registrar
 
     tmp = None

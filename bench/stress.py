@@ -87,7 +87,7 @@ def evaluate_task(bundle: str, pair: dict[str, Any], level: dict[str, float], se
     from ..calib.perturb import perturb_focal, perturb_principal_point, perturb_rotation, perturb_translation
     from ..runtime.geometry.depth import depth_to_points
     from ..runtime.geometry.voxel import voxel_subsample
-    from ..runtime.image_io import read_color, read_depth
+    from ..image_io import read_color, read_depth
 
     rng = np.random.default_rng([seed, pair["index"]])
     K_true = np.asarray(pair["K"], np.float64)

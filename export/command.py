@@ -14,7 +14,7 @@ from ..model.dinoreg import DINOReg, build_model
 from ..model.inputs import ModelFrame, frame_from_rgbd
 from ..runtime.bundle import sha256_file
 from ..runtime.errors import InputError
-from ..runtime.image_io import read_color, read_depth
+from ..image_io import read_color, read_depth
 from .exporter import export_bundle
 
 DEFAULT_SCAN = Path(__file__).resolve().parents[2] / "shared" / "data" / "redkitchen"

@@ -19,7 +19,7 @@ from dinoreg_edge.runtime.bundle import Bundle, BundleError
 from dinoreg_edge.runtime.errors import InputError
 from dinoreg_edge.runtime.geometry.depth import depth_to_points
 from dinoreg_edge.runtime.geometry.voxel import voxel_subsample
-from dinoreg_edge.runtime.image_io import read_depth
+from dinoreg_edge.image_io import read_depth
 from dinoreg_edge.runtime.lgr import relative_rotation_error_deg
 from dinoreg_edge.runtime.pipeline import Registrar, StreamRegistrar
 

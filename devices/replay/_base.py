@@ -15,10 +15,10 @@ import time
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
-import cv2
 import numpy as np
 
 from ...errors import InputError
+from ...image_io import INVALID_DEPTH_RAW, read_color, read_depth  # noqa: F401  (re-exported)
 from ..base import Frame, FrameSource
 
 __all__ = [
@@ -26,21 +26,13 @@ __all__ = [
     "ReplayError",
     "ReplaySource",
     "read_color",
-    "read_depth_png",
+    "read_depth",
     "read_matrix_file",
     "read_numeric_lines",
     "require_dir",
     "require_file",
 ]
 
-_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-_PNG_IEND = b"IEND\xaeB`\x82"
-_JPEG_SOI = b"\xff\xd8"
-_JPEG_EOI = b"\xff\xd9"
-# JPEG writers may pad a few bytes after the end-of-image marker; a truncated file has none at all.
-_JPEG_TAIL = 64
-# 7-Scenes / 3DMatch / TUM store invalid depth as 0; some 7-Scenes files also use 65535.
-INVALID_DEPTH_RAW = (0, 65535)
 
 
 class ReplayError(InputError):
@@ -70,64 +62,6 @@ def require_file(path: Path, what: str) -> Path:
     if not path.is_file():
         raise ReplayError(f"{what}: missing required file {path}")
     return path
-
-
-def _read_bytes(path: Path) -> bytes:
-    try:
-        return path.read_bytes()
-    except FileNotFoundError:
-        raise FrameDecodeError(f"{path}: file is missing") from None
-    except OSError as exc:
-        raise FrameDecodeError(f"{path}: cannot read it ({exc.strerror or exc})") from None
-
-
-def _check_complete(path: Path, data: bytes) -> None:
-    """Refuse truncated PNG / JPEG files (OpenCV decodes a truncated JPEG to a half-grey image)."""
-    if not data:
-        raise FrameDecodeError(f"{path}: file is empty")
-    if data.startswith(_PNG_MAGIC):
-        if _PNG_IEND not in data[-64:]:
-            raise FrameDecodeError(f"{path}: truncated PNG (no IEND chunk at the end)")
-    elif data.startswith(_JPEG_SOI):
-        if _JPEG_EOI not in data[-_JPEG_TAIL:]:
-            raise FrameDecodeError(f"{path}: truncated JPEG (no end-of-image marker)")
-
-
-def read_color(path: Path) -> np.ndarray:
-    """Decode a colour image file to (H, W, 3) uint8 BGR (grey images are expanded to 3 channels).
-
-    Raises:
-        FrameDecodeError if the file is missing, truncated or not an image.
-    """
-    data = _read_bytes(path)
-    _check_complete(path, data)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise FrameDecodeError(f"{path}: OpenCV cannot decode it as an image")
-    return img
-
-
-def read_depth_png(path: Path, scale: float) -> np.ndarray:
-    """Decode a 16-bit depth PNG to (H, W) float32 metres: ``raw / scale``; raw 0 and 65535 -> 0.
-
-    Args:
-        path: the PNG file (single channel uint16).
-        scale: raw units per metre (1000 for millimetres, 5000 for TUM).
-
-    Raises:
-        FrameDecodeError if the file is missing, truncated, not a PNG or not single-channel uint16.
-    """
-    data = _read_bytes(path)
-    _check_complete(path, data)
-    raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise FrameDecodeError(f"{path}: OpenCV cannot decode it as an image")
-    if raw.ndim != 2 or raw.dtype != np.uint16:
-        raise FrameDecodeError(f"{path}: expected a single-channel 16-bit depth image, got "
-                               f"shape {raw.shape} dtype {raw.dtype}")
-    depth = raw.astype(np.float32) / np.float32(scale)
-    depth[(raw == 0) | (raw == 65535)] = 0.0
-    return depth
 
 
 def read_numeric_lines(path: Path, what: str, columns: int | Sequence[int] | None = None,
@@ -167,7 +101,10 @@ def read_matrix_file(path: Path, shape: tuple[int, int] = (4, 4)) -> np.ndarray:
     Raises:
         FrameDecodeError if the file is missing, unreadable or does not hold exactly the numbers.
     """
-    data = _read_bytes(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise FrameDecodeError(f"{path}: cannot read it ({exc.strerror or exc})") from None
     try:
         values = np.array([float(t) for t in data.decode("ascii").split()], dtype=np.float64)
     except (UnicodeDecodeError, ValueError):
@@ -244,7 +181,7 @@ class ReplaySource(FrameSource):
                               what: object) -> tuple[np.ndarray, np.ndarray]:
         """Colour + depth (metres) of one frame, checked against ``self.camera``'s image size."""
         color = read_color(color_path)
-        depth = read_depth_png(depth_path, depth_scale)
+        depth = read_depth(depth_path, depth_scale)
         hw = self.camera.image_hw
         if color.shape[:2] != hw or depth.shape != hw:
             raise FrameDecodeError(f"{what}: colour {color.shape[1]}x{color.shape[0]} / depth "

@@ -36,7 +36,7 @@ from ._base import (
     camera_from_spec,
     find_calibration,
     read_color,
-    read_depth_png,
+    read_depth,
     read_matrix_file,
     require_dir,
 )
@@ -199,7 +199,7 @@ class ThreeDMatchSource(ReplaySource):
         if self._has_depth:
             if entry.depth is None:
                 raise FrameDecodeError(f"{self.folder / name}.depth.png is missing")
-            depth = read_depth_png(entry.depth, self.depth_scale)
+            depth = read_depth(entry.depth, self.depth_scale)
         hw = self.camera.image_hw if self.camera is not None else None
         for what, img in (("colour", color), ("depth", depth)):
             if img is not None and hw is not None and img.shape[:2] != hw:
