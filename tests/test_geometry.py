@@ -106,12 +106,14 @@ def test_pyramid_stack_indices_are_global_and_padded(redkitchen):
     padded = np.concatenate([pyr.points[i], np.full((1, 3), np.inf, np.float32)])
     dist = np.linalg.norm(padded[ours] - pyr.points[i + 1][sub_sl][:, None], axis=2)
     assert np.all(np.diff(np.where(np.isinf(dist), 1e9, dist), axis=1) >= -1e-6)
-    # upsampling column 0 is the nearest coarse point of the same cloud
-    up = pyr.upsampling[0][pyr.cloud_slice(0, 0)]
-    coarse = pyr.points[1][pyr.cloud_slice(1, 0)]
-    fine = pyr.points[0][pyr.cloud_slice(0, 0)]
+    # upsampling column 0 is the nearest coarse point of the same cloud (stage 1 -> 2; stage 0 is
+    # never upsampled to, the decoder stops at stage 1)
+    assert pyr.upsampling[0].shape[0] == 0
+    up = pyr.upsampling[1][pyr.cloud_slice(1, 1)]
+    coarse = pyr.points[2][pyr.cloud_slice(2, 1)]
+    fine = pyr.points[1][pyr.cloud_slice(1, 1)]
     nearest = np.argmin(np.linalg.norm(fine[:500, None] - coarse[None], axis=2), axis=1)
-    assert np.array_equal(up[:500, 0], nearest)
+    assert np.array_equal(up[:500, 0] - pyr.cloud_slice(2, 1).start, nearest)  # global -> local index
 
 
 def test_bad_inputs_raise_clear_errors():

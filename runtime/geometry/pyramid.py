@@ -30,6 +30,8 @@ class Pyramid:
             (neighbours of the coarser points among the finer ones), shadow N_i.
         upsampling: per stage i < S-1, (N_i, neighbor_limits[i+1]) int64 indices into ``points[i+1]``
             (radius ``2 * stage_radius(i)``), shadow N_{i+1}; column 0 is the nearest coarse point.
+            ``upsampling[0]`` is empty (0 rows): the KPConv-FPN decoder stops at stage 1, where the
+            fine features live, so stage 0 is never upsampled to (it was a quarter of the pyramid's time).
     """
 
     points: list[np.ndarray]
@@ -127,6 +129,9 @@ def build_pyramid(
             local = [radius_neighbors(c[i + 1], c[i], radius, config.neighbor_limits[i], workers)
                      for c in per_cloud_points]
             subsampling.append(_stack(local, offsets, points[i].shape[0], sizes))
+            if i == 0:
+                upsampling.append(np.zeros((0, config.neighbor_limits[1]), dtype=np.int64))
+                continue
             sub_sizes = lengths[i + 1].tolist()
             sub_offsets = np.concatenate([[0], np.cumsum(sub_sizes)[:-1]]).tolist()
             local = [radius_neighbors(c[i], c[i + 1], 2 * radius, config.neighbor_limits[i + 1], workers)
