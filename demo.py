@@ -51,8 +51,7 @@ def synthetic_pairs(count: int, seed: int = 0) -> list[DemoPair]:
 
 def scan_pairs(scan: Path, count: int, gap: int = 20) -> list[DemoPair]:
     """Pairs (i, i + gap) from a 3DMatch / 7-Scenes scan folder."""
-    import cv2
-
+    from .image_io import read_color, read_depth
     from .runtime.errors import InputError
 
     intr = scan / "camera-intrinsics.txt"
@@ -69,11 +68,8 @@ def scan_pairs(scan: Path, count: int, gap: int = 20) -> list[DemoPair]:
 
         def load(k: int):
             stem = scan / f"frame-{k:06d}"
-            color = cv2.imread(f"{stem}.color.jpg", cv2.IMREAD_COLOR)
-            depth = cv2.imread(f"{stem}.depth.png", cv2.IMREAD_UNCHANGED)
-            if color is None or depth is None:
-                raise InputError(f"{stem}: colour or depth image missing or unreadable")
-            return color, depth.astype(np.float32) / 1000.0, np.loadtxt(f"{stem}.pose.txt")
+            return (read_color(f"{stem}.color.jpg"), read_depth(f"{stem}.depth.png"),
+                    np.loadtxt(f"{stem}.pose.txt"))
 
         (c0, d0, p0), (c1, d1, p1) = load(i), load(j)
         pairs.append(DemoPair(f"{scan.name}:{i}-{j}", c0, d0, c1, d1, K, np.linalg.inv(p0) @ p1, None))
