@@ -2,8 +2,9 @@
 
     python -m dinoreg_edge.bench.calibrate_neighbors [--data ../shared/data]
 
-Indoor: redkitchen depth frames 0-380 (every 20th), 2.5 cm voxels. Outdoor: KITTI velodyne scans,
-30 cm voxels. The results are the limits written in ``runtime/geometry/config.py``.
+Indoor: redkitchen depth frames 0-380 (every 20th), at 2.5 cm voxels (``INDOOR_PYRAMID``) and at the
+tiny preset's 3 cm voxels (``TINY_INDOOR_PYRAMID``). Outdoor: KITTI velodyne scans, 30 cm voxels.
+The results are the limits written in ``runtime/geometry/config.py``.
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..runtime.geometry.config import INDOOR_PYRAMID, OUTDOOR_PYRAMID, PyramidConfig
+from ..runtime.geometry.config import INDOOR_PYRAMID, OUTDOOR_PYRAMID, TINY_INDOOR_PYRAMID, PyramidConfig
 from ..runtime.geometry.depth import depth_to_points
 from ..runtime.geometry.pyramid import calibrate_neighbor_limits
 from ..runtime.geometry.voxel import voxel_subsample
@@ -26,10 +27,12 @@ def main() -> None:
     args = parser.parse_args()
     scan = args.data / "redkitchen"
     K = np.loadtxt(scan / "camera-intrinsics.txt")
-    indoor = []
+    depth_points = []
     for i in range(0, 400, 20):
         depth = cv2.imread(str(scan / f"frame-{i:06d}.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
-        indoor.append(voxel_subsample(depth_to_points(depth, K), INDOOR_PYRAMID.voxel_size))
+        depth_points.append(depth_to_points(depth, K))
+    indoor = [voxel_subsample(p, INDOOR_PYRAMID.voxel_size) for p in depth_points]
+    tiny = [voxel_subsample(p, TINY_INDOOR_PYRAMID.voxel_size) for p in depth_points]
     outdoor = [
         voxel_subsample(np.fromfile(f, dtype=np.float32).reshape(-1, 4)[:, :3], OUTDOOR_PYRAMID.voxel_size)
         for f in sorted((args.data / "kitti-object" / "velodyne").glob("*.bin"))
@@ -37,6 +40,8 @@ def main() -> None:
     wide = 128
     result = {
         "indoor": calibrate_neighbor_limits(indoor, PyramidConfig(4, INDOOR_PYRAMID.voxel_size, INDOOR_PYRAMID.init_radius, (wide,) * 4)),
+        "indoor_tiny": calibrate_neighbor_limits(
+            tiny, PyramidConfig(4, TINY_INDOOR_PYRAMID.voxel_size, TINY_INDOOR_PYRAMID.init_radius, (wide,) * 4)),
         "outdoor": calibrate_neighbor_limits(outdoor, PyramidConfig(5, OUTDOOR_PYRAMID.voxel_size, OUTDOOR_PYRAMID.init_radius, (wide,) * 5)),
         "indoor_frames": len(indoor),
         "outdoor_frames": len(outdoor),
@@ -44,6 +49,7 @@ def main() -> None:
     print(json.dumps(result))
     print(f"{'set':8s} {'frames':>6s}  limits per stage")
     print(f"{'indoor':8s} {len(indoor):6d}  {result['indoor']}")
+    print(f"{'tiny':8s} {len(tiny):6d}  {result['indoor_tiny']}")
     print(f"{'outdoor':8s} {len(outdoor):6d}  {result['outdoor']}")
 
 

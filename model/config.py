@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..runtime.errors import InputError
-from ..runtime.geometry.config import INDOOR_PYRAMID, OUTDOOR_PYRAMID, PyramidConfig
+from ..runtime.geometry.config import INDOOR_PYRAMID, OUTDOOR_PYRAMID, TINY_INDOOR_PYRAMID, PyramidConfig
 from .backbone import BackboneConfig
 from .fusion import FusionConfig
 from .vit import VIT_BASE, VIT_SMALL, VIT_TINY_CPU, ViTConfig
@@ -141,9 +141,10 @@ def _tuples(d: dict[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:
     return {k: (tuple(v) if k in keys and v is not None else v) for k, v in d.items()}
 
 
-def _indoor_backbone(init_dim: int = 64, group_norm: int = 32, output_dim: int = 256) -> BackboneConfig:
+def _indoor_backbone(init_dim: int = 64, group_norm: int = 32, output_dim: int = 256,
+                     pyramid: PyramidConfig = INDOOR_PYRAMID) -> BackboneConfig:
     return BackboneConfig(num_stages=4, input_dim=1, init_dim=init_dim, output_dim=output_dim, kernel_size=15,
-                          init_radius=INDOOR_PYRAMID.init_radius, init_sigma=2.0 * INDOOR_PYRAMID.voxel_size,
+                          init_radius=pyramid.init_radius, init_sigma=2.0 * pyramid.voxel_size,
                           group_norm=group_norm, norm_mode="frame")
 
 
@@ -168,10 +169,12 @@ def build_preset(name: str, **overrides: Any) -> DINORegConfig:
             TransformerConfig(hidden_dim=512, output_dim=512, num_heads=8),
         )
     elif name == "tiny":
-        # Not from the paper: a CPU-trainable model (small ViT trained from scratch, half-width KPConv).
+        # Not from the paper: a CPU-trainable model (3-block ViT trained from scratch, half-width KPConv,
+        # 3 cm voxels instead of 2.5 cm: a training step costs ~2.4 s instead of ~4.5 s on 2 cores; the
+        # 3-block ViT keeps checkpoint + bundle under the 30 MB the repo can carry).
         cfg = DINORegConfig(
-            name, dataclasses.replace(VIT_TINY_CPU, input_size=(168, 224)), INDOOR_PYRAMID,
-            _indoor_backbone(init_dim=32, group_norm=8, output_dim=128),
+            name, dataclasses.replace(VIT_TINY_CPU, input_size=(168, 224), depth=3), TINY_INDOOR_PYRAMID,
+            _indoor_backbone(init_dim=32, group_norm=8, output_dim=128, pyramid=TINY_INDOOR_PYRAMID),
             FusionConfig(window=3, reduced_dim=128, ffn_hidden=256, output_dim=256),
             TransformerConfig(hidden_dim=128, output_dim=128, num_heads=4),
         )

@@ -66,3 +66,7 @@ INDOOR_PYRAMID = PyramidConfig(num_stages=4, voxel_size=0.025, init_radius=2.5 *
                                neighbor_limits=(34, 34, 34, 35))
 OUTDOOR_PYRAMID = PyramidConfig(num_stages=5, voxel_size=0.3, init_radius=4.25 * 0.3,
                                 neighbor_limits=(86, 101, 100, 84, 76))
+# The tiny preset's coarser indoor pyramid (3 cm voxels: ~0.6x the points and ~0.7x the superpoints
+# of 2.5 cm, which makes CPU training and 2-core inference affordable); limits calibrated as above.
+TINY_INDOOR_PYRAMID = PyramidConfig(num_stages=4, voxel_size=0.03, init_radius=2.5 * 0.03,
+                                    neighbor_limits=(34, 34, 34, 35))
