@@ -1,0 +1,144 @@
+"""``dinoreg-edge train``: train a preset on scan pairs and/or synthetic scenes, resumably."""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+from ..runtime.errors import InputError
+
+
+def _validation_subset(pairs: list, count: int) -> list:
+    """``count`` binned pairs spread evenly over the file, half 3DMatch and half 3DLoMatch when possible."""
+    binned = {b: [p for p in pairs if p.overlap is not None and lo <= p.overlap < hi]
+              for b, (lo, hi) in (("3DMatch", (0.3, 0.7)), ("3DLoMatch", (0.1, 0.3)))}
+    out = []
+    for i, (b, group) in enumerate(binned.items()):
+        want = count // 2 + (count % 2 if i == 0 else 0)
+        if group:
+            idx = sorted({int(round(k)) for k in [j * (len(group) - 1) / max(1, want - 1) for j in range(want)]})
+            out.extend(group[k] for k in idx)
+    return out
+
+
+def train_command(
+    out: Annotated[Path, typer.Option("--out", help="Run folder (last.pt, best.pt, history.jsonl, loss.png).")],
+    pairs: Annotated[Optional[Path], typer.Option("--pairs", help="Training pairs file (dinoreg-edge pairs).")] = None,
+    root: Annotated[Optional[Path], typer.Option("--root", help="Folder the pairs files' image paths are relative to.")] = None,
+    synthetic: Annotated[int, typer.Option("--synthetic", help="Number of rendered synthetic training pairs.")] = 0,
+    val_pairs: Annotated[Optional[Path], typer.Option("--val-pairs", help="Validation pairs file.")] = None,
+    val_count: Annotated[int, typer.Option("--val-count", help="Validation pairs used (spread over both bins).")] = 16,
+    preset: Annotated[str, typer.Option("--preset", help="Model preset to train.")] = "tiny",
+    steps: Annotated[int, typer.Option("--steps", help="Total training steps (one pair per step).")] = 3000,
+    lr: Annotated[float, typer.Option("--lr", help="Initial Adam learning rate.")] = 3e-4,
+    lr_decay: Annotated[float, typer.Option("--lr-decay", help="Learning-rate factor per --decay-steps.")] = 0.95,
+    decay_steps: Annotated[int, typer.Option("--decay-steps")] = 200,
+    synthetic_fraction: Annotated[float, typer.Option("--synthetic-fraction", help="Share of steps on synthetic pairs.")] = 0.3,
+    validate_every: Annotated[int, typer.Option("--validate-every")] = 250,
+    checkpoint_every: Annotated[int, typer.Option("--checkpoint-every")] = 50,
+    rotation: Annotated[float, typer.Option("--rotation", help="Max random src rotation (degrees).")] = 20.0,
+    point_noise: Annotated[float, typer.Option("--point-noise", help="Point jitter sigma (metres).")] = 0.005,
+    colour: Annotated[float, typer.Option("--colour", help="Colour jitter strength.")] = 0.2,
+    vit_weights: Annotated[Optional[Path], typer.Option("--vit-weights", help="Pretrained DINOv2 weights (frozen when given).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from OUT/last.pt.")] = False,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    threads: Annotated[int, typer.Option("--threads", help="CPU threads for PyTorch.")] = 2,
+    device: Annotated[str, typer.Option("--device", help="auto (CUDA when present), cpu or cuda.")] = "auto",
+) -> None:
+    """Train DINOReg (the paper's losses, Adam with exponential decay), validating PIR / IR / RR."""
+    import torch
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from .checkpoint import read_checkpoint
+    from .config import PRESET_NAMES, build_preset
+    from .dinoreg import DINOReg, build_model
+    from .train_data import TrainingSet, scan_training_pairs, synthetic_training_pairs
+    from .trainer import Augmentation, TrainConfig, Trainer, evaluate_pairs, model_config_of, plot_history
+    from .vit import load_dinov2_weights
+
+    if pairs is None and synthetic <= 0:
+        raise InputError("nothing to train on: give --pairs and/or --synthetic N")
+    if preset not in PRESET_NAMES:
+        raise InputError(f"unknown preset {preset!r}; expected one of {list(PRESET_NAMES)}")
+    torch.set_num_threads(int(threads))
+    out.mkdir(parents=True, exist_ok=True)
+    logging.basicConfig(filename=out / "train.log", level=logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    last = out / "last.pt"
+    if resume and not last.is_file():
+        raise InputError(f"--resume: {last} does not exist")
+    if not resume and last.is_file():
+        raise InputError(f"{out} already holds a run (last.pt): pass --resume to continue it or choose another --out")
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+
+    config = model_config_of(last) if resume else build_preset(preset)
+    model: DINOReg = build_model(config, seed=seed)
+    if vit_weights is not None:
+        if model.vit is None:
+            raise InputError(f"preset {preset!r} has no visual branch to load --vit-weights into")
+        load_dinov2_weights(model.vit, read_checkpoint(vit_weights)["state_dict"])
+    model.to(device)
+    train_config = TrainConfig(
+        steps=steps, lr=lr, lr_decay=lr_decay, decay_steps=decay_steps, synthetic_fraction=synthetic_fraction,
+        validate_every=validate_every if val_pairs is not None else 0, checkpoint_every=checkpoint_every,
+        seed=seed, augmentation=Augmentation(rotation, point_noise, colour), freeze_vit=vit_weights is not None,
+    )
+    if resume:
+        saved = read_checkpoint(last)["extra"]["train"]["train_config"]
+        train_config = TrainConfig.from_dict({**saved, "steps": steps})
+
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TimeRemainingColumn(), TextColumn("{task.fields[info]}"))
+    with Progress(*columns) as bar:
+        data = TrainingSet()
+        if pairs is not None:
+            task = bar.add_task("preparing scan frames", total=None, info="")
+            scan = scan_training_pairs(pairs, config, root,
+                                       progress=lambda d, n: bar.update(task, completed=d, total=n))
+            data.pairs += scan.pairs
+            data.skipped += scan.skipped
+        if synthetic > 0:
+            task = bar.add_task("rendering synthetic pairs", total=synthetic, info="")
+            syn = synthetic_training_pairs(synthetic, config, seed,
+                                           progress=lambda d, n: bar.update(task, completed=d))
+            data.pairs += syn.pairs
+            data.skipped += syn.skipped
+        validate = None
+        if val_pairs is not None:
+            from ..bench.pairs import load_pairs
+
+            chosen = _validation_subset(load_pairs(val_pairs, root).pairs, val_count)
+            task = bar.add_task("preparing validation frames", total=None, info="")
+            val = scan_training_pairs(val_pairs, config, root, min_overlap=0.1, max_overlap=0.7,
+                                      progress=lambda d, n: bar.update(task, completed=d, total=n))
+            names = {p.name for p in chosen}
+            val_set = [p for p in val.pairs if p.name in names]
+            validate = lambda m: evaluate_pairs(m, val_set)  # noqa: E731
+        logging.info("training data: %s; skipped: %s", json.dumps(data.counts()), data.skipped)
+
+        trainer = Trainer(model, data.pairs, train_config, out, validate)
+        if resume:
+            trainer.load(last)
+        task = bar.add_task("training", total=train_config.steps, completed=trainer.step, info="")
+        state = {"loss": None}
+
+        def show(row: dict[str, Any]) -> None:
+            if "loss" in row:
+                state["loss"] = row["loss"] if state["loss"] is None else 0.98 * state["loss"] + 0.02 * row["loss"]
+            info = f"loss {state['loss']:.3f}" if state["loss"] is not None else ""
+            v = row.get("validation")
+            if v:
+                info += f" | val PIR {100 * (v['PIR'] or 0):.1f} IR {100 * (v['IR'] or 0):.1f} RR {100 * v['RR']:.1f}"
+                bar.console.print(f"step {row['step'] + 1}: validation {json.dumps(v)}")
+            bar.update(task, completed=trainer.step, info=info)
+
+        t0 = time.perf_counter()
+        trainer.run(progress=show)
+    plot = plot_history(trainer.history, trainer.validation, out / "loss.png")
+    typer.echo(f"trained to step {trainer.step} in {time.perf_counter() - t0:.0f} s; "
+               f"checkpoints {last} and {out / 'best.pt'}; curves {plot}")

@@ -1,0 +1,136 @@
+"""Training pairs: real RGB-D pairs from a pairs file and rendered synthetic pairs, prepared once.
+
+Each frame is read, preprocessed and turned into a :class:`~dinoreg_edge.model.inputs.ModelFrame`
+(KPConv pyramid, superpoint mapping, patches) a single time; pairs share their frames. Training
+steps then only augment (:mod:`model.augment`) and run the network. A frame that cannot be prepared
+(unreadable file, too few superpoints) is counted, named in the log and skipped with its pairs.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from ..errors import GeometryError, InputError
+from .config import DINORegConfig
+from .inputs import ModelFrame, frame_from_rgbd
+
+log = logging.getLogger(__name__)
+ProgressFn = Callable[[int, int], None]
+
+# Synthetic training scenes use seeds from here on, far from the demo's (0, 1, 2, ...), so the demo
+# never shows a scene the model was trained on.
+SYNTHETIC_TRAIN_SEED_BASE = 100_000
+
+
+@dataclass
+class TrainingPair:
+    """One pair ready for training: prepared frames and T (4, 4) float64 src -> ref, metres."""
+
+    ref: ModelFrame
+    src: ModelFrame
+    T: np.ndarray
+    name: str
+    source: str                 # 'scan' | 'synthetic'
+    overlap: float | None = None
+
+
+@dataclass
+class TrainingSet:
+    """Pairs of every source plus what was skipped while preparing them."""
+
+    pairs: list[TrainingPair] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)   # "name: reason"
+
+    def by_source(self, source: str) -> list[TrainingPair]:
+        return [p for p in self.pairs if p.source == source]
+
+    def counts(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for p in self.pairs:
+            out[p.source] = out.get(p.source, 0) + 1
+        out["skipped"] = len(self.skipped)
+        return out
+
+
+def scan_training_pairs(
+    pairs_path: str | Path,
+    config: DINORegConfig,
+    root: str | Path | None = None,
+    min_overlap: float = 0.1,
+    max_overlap: float = 0.95,
+    limit: int | None = None,
+    progress: Optional[ProgressFn] = None,
+) -> TrainingSet:
+    """Pairs of a pairs file (:func:`bench.pairs.load_pairs`) whose overlap is in [min, max].
+
+    Pairs without an overlap value are kept. ``limit`` keeps the first pairs in file order.
+    """
+    from ..bench.pairs import load_pairs
+    from ..image_io import read_color, read_depth
+
+    doc = load_pairs(pairs_path, root)
+    chosen = [p for p in doc.pairs if p.overlap is None or min_overlap <= p.overlap <= max_overlap]
+    if limit is not None:
+        chosen = chosen[:limit]
+    if not chosen:
+        raise InputError(f"{pairs_path}: no pair has an overlap in [{min_overlap}, {max_overlap}]")
+    frames: dict[Path, ModelFrame | str] = {}
+    needed = sorted(({p.ref_depth: p.ref_color for p in chosen} | {p.src_depth: p.src_color for p in chosen}).items())
+    for i, (depth_path, color_path) in enumerate(needed):
+        try:
+            color = read_color(color_path) if config.has_visual else None
+            depth = read_depth(depth_path, doc.depth_scale)
+            K = next(p.K for p in chosen if depth_path in (p.ref_depth, p.src_depth))
+            frames[depth_path] = frame_from_rgbd(color, depth, K, config)
+        except (InputError, GeometryError) as exc:
+            frames[depth_path] = str(exc)
+            log.warning("training frame %s skipped: %s", depth_path, exc)
+        if progress is not None:
+            progress(i + 1, len(needed))
+    out = TrainingSet()
+    for p in chosen:
+        ref, src = frames[p.ref_depth], frames[p.src_depth]
+        if isinstance(ref, str) or isinstance(src, str):
+            out.skipped.append(f"{p.name}: {ref if isinstance(ref, str) else src}")
+            continue
+        out.pairs.append(TrainingPair(ref, src, np.asarray(p.T, np.float64), p.name, "scan", p.overlap))
+    return out
+
+
+def synthetic_training_pairs(
+    count: int,
+    config: DINORegConfig,
+    seed: int = 0,
+    overlap_range: tuple[float, float] = (0.15, 0.8),
+    progress: Optional[ProgressFn] = None,
+) -> TrainingSet:
+    """``count`` rendered pairs (:class:`devices.synthetic.SyntheticScene`), overlaps uniform in range.
+
+    Scene seeds start at ``SYNTHETIC_TRAIN_SEED_BASE + 1000 * seed`` (disjoint from the demo's scenes).
+    """
+    from ..devices.synthetic import SyntheticError, SyntheticScene
+
+    out = TrainingSet()
+    rng = np.random.default_rng([seed, 17])
+    base = SYNTHETIC_TRAIN_SEED_BASE + 1000 * int(seed)
+    for i in range(int(count)):
+        name = f"synthetic-train-{base + i}"
+        try:
+            scene = SyntheticScene(seed=base + i)
+            target = float(rng.uniform(*overlap_range))
+            ref, src, T, measured = scene.sample_pair(overlap=target, rng=np.random.default_rng([base + i, 5]))
+            out.pairs.append(TrainingPair(
+                frame_from_rgbd(ref.color if config.has_visual else None, ref.depth, ref.K, config),
+                frame_from_rgbd(src.color if config.has_visual else None, src.depth, src.K, config),
+                np.asarray(T, np.float64), name, "synthetic", float(measured),
+            ))
+        except (SyntheticError, GeometryError, InputError) as exc:
+            out.skipped.append(f"{name}: {exc}")
+            log.warning("synthetic training pair %s skipped: %s", name, exc)
+        if progress is not None:
+            progress(i + 1, int(count))
+    return out
