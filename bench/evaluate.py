@@ -221,7 +221,8 @@ def run_benchmark(
     head = agg["scene_mean"]
     summary: dict[str, Any] = {
         "method": label, "bin": bin, "n": len(results),
-        **{k: head[k] for k in ("PIR", "IR", "FMR", "RR", "RRE", "RTE", "RRE_median_all", "RTE_median_all",
+        **{k: head[k] for k in ("PIR", "IR", "FMR", "RR", "RRE", "RTE", "RRE_median_registered",
+                                "RTE_median_registered", "RRE_median_all", "RTE_median_all",
                                 "KITTI_RR", "ms_per_pair", "failed")},
         "scenes": sorted(agg["per_scene"]),
         "scene_mean": head, "pair_mean": agg["pair_mean"], "per_scene": agg["per_scene"],
@@ -234,7 +235,8 @@ def run_benchmark(
             "FMR": f"fraction of pairs with IR >= {M.FMR_THRESHOLD}",
             "RR": f"fraction of pairs with RMSE < {M.RMSE_THRESHOLD} m (RMS over the src cloud voxelised at "
                   f"{M.RMSE_VOXEL} m)",
-            "RRE/RTE": "mean over registered pairs (deg / m); *_median_all: median over all pairs",
+            "RRE/RTE": "mean over registered pairs (deg / m); *_median_registered / *_median_all: median "
+                       "over registered / all pairs",
             "averaging": "mean of per-scene means (3DMatch protocol); pair_mean: mean over pairs",
             "ms_per_pair": "mean wall time per pair, images in memory -> T, pinned threads",
         },
@@ -293,12 +295,13 @@ def format_table(summaries: dict[str, Any] | Sequence[dict[str, Any]], title: st
         summaries = [summaries]
     table = Table(title=title)
     for col in ("method", "bin", "n", "PIR %", "IR %", "FMR %", "RR %", "RRE (deg)", "RTE (m)",
-                "RRE med all", "RTE med all", "ms/pair"):
+                "RRE med reg", "RTE med reg", "RRE med all", "RTE med all", "ms/pair"):
         table.add_column(col, justify="left" if col in ("method", "bin") else "right")
     for s in summaries:
         f = lambda v, fmt: "-" if v is None else format(v, fmt)  # noqa: E731
         table.add_row(escape(str(s["method"])), escape(str(s["bin"] or "all")), str(s["n"]), _pct(s["PIR"]), _pct(s["IR"]),
                       _pct(s["FMR"]), _pct(s["RR"]), f(s["RRE"], ".2f"), f(s["RTE"], ".3f"),
+                      f(s.get("RRE_median_registered"), ".2f"), f(s.get("RTE_median_registered"), ".3f"),
                       f(s["RRE_median_all"], ".2f"), f(s["RTE_median_all"], ".3f"), f(s["ms_per_pair"], ".0f"))
     return table
 
@@ -306,33 +309,58 @@ def format_table(summaries: dict[str, Any] | Sequence[dict[str, Any]], title: st
 def bench_command(
     pairs: Annotated[Path, typer.Argument(help="Pairs file (JSON, see `pairs`).")],
     root: Annotated[Optional[Path], typer.Option("--root", help="Folder the image paths are relative to (default: the pairs file's).")] = None,
-    bundle: Annotated[Optional[Path], typer.Option("--bundle", help="Evaluate an exported bundle folder.")] = None,
-    checkpoint: Annotated[Optional[Path], typer.Option("--checkpoint", help="Evaluate a PyTorch checkpoint (needs torch).")] = None,
-    baseline: Annotated[Optional[str], typer.Option("--baseline", help="Evaluate a classical baseline: fpfh, fpfh_icp or sift.")] = None,
-    bin: Annotated[Optional[str], typer.Option("--bin", help="Only pairs of this overlap bin (3DMatch, 3DLoMatch).")] = None,
+    bundle: Annotated[Optional[list[Path]], typer.Option("--bundle", help="Evaluate an exported bundle folder (repeatable).")] = None,
+    checkpoint: Annotated[Optional[list[Path]], typer.Option("--checkpoint", help="Evaluate a PyTorch checkpoint (needs torch; repeatable).")] = None,
+    baseline: Annotated[Optional[list[str]], typer.Option("--baseline", help="Evaluate a classical baseline: fpfh, fpfh_icp or sift (repeatable).")] = None,
+    bin: Annotated[Optional[list[str]], typer.Option("--bin", help="Only pairs of this overlap bin (3DMatch, 3DLoMatch); repeat for a row per bin.")] = None,
     limit: Annotated[Optional[int], typer.Option("--limit", help="Evaluate a fixed-seed random sample of N pairs.")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json-out", help="Write the summary JSON here (and <stem>.csv per pair).")] = None,
     threads: Annotated[int, typer.Option("--threads", help="CPU threads.")] = 2,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the --limit sample.")] = 0,
 ) -> None:
-    """Benchmark a bundle, a checkpoint or a classical baseline on a pairs file (3DMatch-protocol metrics)."""
+    """Benchmark bundles, checkpoints and classical baselines on a pairs file (3DMatch-protocol metrics).
+
+    Several methods and bins are compared in one run, on the same pairs, and printed in one table;
+    with more than one (method, bin) the JSON holds ``{"runs": [summary, ...]}`` and each run's
+    per-pair rows go to ``<stem>.<method>.<bin>.csv``.
+    """
     from rich.console import Console
+    from rich.markup import escape
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    chosen = [(k, v) for k, v in (("bundle", bundle), ("checkpoint", checkpoint), ("baseline", baseline))
-              if v is not None]
-    if len(chosen) != 1:
-        raise InputError("bench: give exactly one of --bundle, --checkpoint, --baseline "
-                         f"(got {', '.join('--' + k for k, _ in chosen) or 'none'})")
-    from rich.markup import escape
+    def as_list(v: Any) -> list:  # typer passes lists; Python callers may pass a single value
+        return [] if v is None else (list(v) if isinstance(v, (list, tuple)) else [v])
 
-    with Progress(TextColumn(escape(f"{chosen[0][0]} {chosen[0][1]}")), BarColumn(), MofNCompleteColumn(),
-                  TimeRemainingColumn(), console=Console(stderr=True), transient=True) as bar:
-        task = bar.add_task("pairs", total=None)
-        summary, rows = run_benchmark(pairs, root, chosen[0], bin, limit, seed, threads,
-                                      progress=lambda d, t: bar.update(task, completed=d, total=t))
-    console = Console(width=None if sys.stdout.isatty() else 160)
-    console.print(format_table(summary, title=escape(f"{summary['method']} on {pairs}")))
-    if json_out is not None:
-        j, c = write_outputs(summary, rows, json_out)
+    chosen = ([("bundle", v) for v in as_list(bundle)] + [("checkpoint", v) for v in as_list(checkpoint)]
+              + [("baseline", v) for v in as_list(baseline)])
+    if not chosen:
+        raise InputError("bench: give at least one of --bundle, --checkpoint, --baseline")
+    bins = as_list(bin) or [None]
+    runs: list[tuple[dict[str, Any], list[dict[str, Any]]]] = []
+    for method in chosen:
+        for b in bins:
+            label = escape(f"{method[0]} {method[1]}" + (f" [{b}]" if b else ""))
+            with Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                          console=Console(stderr=True), transient=True) as bar:
+                task = bar.add_task("pairs", total=None)
+                runs.append(run_benchmark(pairs, root, method, b, limit, seed, threads,
+                                          progress=lambda d, t: bar.update(task, completed=d, total=t)))
+    console = Console(width=None if sys.stdout.isatty() else 200)
+    title = runs[0][0]["method"] if len(runs) == 1 else f"{len(chosen)} method(s) x {len(bins)} bin(s)"
+    console.print(format_table([r[0] for r in runs], title=escape(f"{title} on {pairs}")))
+    if json_out is None:
+        return
+    if len(runs) == 1:
+        j, c = write_outputs(runs[0][0], runs[0][1], json_out)
         console.print(f"summary written to {j}, per-pair rows to {c}")
+        return
+    json_out = Path(json_out)
+    docs = []
+    for summary, rows in runs:
+        tag = f"{summary['method']}.{summary['bin'] or 'all'}".replace("/", "_").replace(" ", "_").replace(":", "-")
+        part = json_out.with_name(f"{json_out.stem}.{tag}.json")
+        _, c = write_outputs(summary, rows, part)
+        part.unlink()  # the combined JSON below holds every summary
+        docs.append(dict(summary, per_pair_csv=c.name))
+    json_out.write_text(json.dumps({"runs": docs}, indent=2) + "\n")
+    console.print(f"summaries written to {json_out}, per-pair rows beside it ({len(docs)} csv files)")

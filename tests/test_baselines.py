@@ -120,10 +120,8 @@ def test_run_benchmark_sift_writes_json_and_csv(tiny_pairs, tmp_path):
 
 
 def test_bench_command_inputs(tiny_pairs, tmp_path, capsys):
-    with pytest.raises(InputError, match="exactly one"):
+    with pytest.raises(InputError, match="at least one"):
         E.bench_command(tiny_pairs)
-    with pytest.raises(InputError, match="exactly one"):
-        E.bench_command(tiny_pairs, baseline="sift", bundle=tmp_path)
     with pytest.raises(InputError, match="unknown baseline"):
         E.bench_command(tiny_pairs, baseline="orb")
     with pytest.raises(InputError, match="no pair in bin"):
@@ -135,3 +133,10 @@ def test_bench_command_inputs(tiny_pairs, tmp_path, capsys):
     E.bench_command(tiny_pairs, baseline="sift", limit=1, json_out=tmp_path / "b.json")
     assert json.loads((tmp_path / "b.json").read_text())["n"] == 1 and (tmp_path / "b.csv").is_file()
     assert "baseline:sift" in capsys.readouterr().out
+    # several methods in one run: one table, one combined JSON, a CSV per (method, bin)
+    E.bench_command(tiny_pairs, baseline=["sift", "fpfh"], limit=1, json_out=tmp_path / "both.json")
+    runs = json.loads((tmp_path / "both.json").read_text())["runs"]
+    assert [r["method"] for r in runs] == ["baseline:sift", "baseline:fpfh"]
+    assert all((tmp_path / r["per_pair_csv"]).is_file() for r in runs) and len({r["per_pair_csv"] for r in runs}) == 2
+    out = capsys.readouterr().out
+    assert "baseline:sift" in out and "baseline:fpfh" in out and "RRE med reg" in out
