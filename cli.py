@@ -41,54 +41,83 @@ def _root() -> None:
 @app.command()
 @clean_errors
 def demo(
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object instead of tables."),
-    preset: str = typer.Option("tiny", help="Model preset (standard, super, tiny, kitti, geometric)."),
-    pairs: int = typer.Option(3, min=1, help="Number of pairs."),
-    scan: Optional[Path] = typer.Option(None, help="3DMatch-format scan folder to take real pairs from."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object (progress goes to stderr)."),
+    bundle: Optional[str] = typer.Option(
+        None, help="Bundle folder, or untrained:<preset> (default: the trained bundle in models/default-fp32)."),
+    count: Optional[int] = typer.Option(None, min=1, help="Number of synthetic pairs (default 3)."),
+    pairs: Optional[Path] = typer.Option(None, "--pairs", help="Pairs file (dinoreg-edge pairs) to run on instead."),
+    root: Optional[Path] = typer.Option(None, help="Image root of --pairs (default: the pairs file's folder)."),
+    limit: Optional[int] = typer.Option(None, min=1, help="Only the first N pairs of --pairs."),
+    figure: Path = typer.Option(Path("dinoreg-demo.png"), help="PNG to write (correspondences, clouds before/after)."),
     threads: int = typer.Option(2, min=1, help="CPU threads."),
 ) -> None:
-    """Register a few RGB-D pairs end to end and report errors against ground truth and timings."""
+    """Register RGB-D pairs with the torch-free runtime; report errors against ground truth, timings and a figure.
+
+    Exit code 0 when every pair passes (RRE < 2 deg and RTE < 0.05 m), 1 otherwise, 2 for bad input.
+    """
     from rich.console import Console
-    from rich.progress import Progress
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from .demo import run_demo
+    from .demo import DEFAULT_COUNT, DEMO_RRE_DEG, DEMO_RTE_M, RR_RRE_DEG, RR_RTE_M, run_demo, stage_medians
 
+    if pairs is None and (root is not None or limit is not None):
+        raise InputError("--root and --limit apply to --pairs PAIRS.json (synthetic pairs take --count)")
+    if pairs is not None and count is not None:
+        raise InputError("--count sets the number of synthetic pairs; with --pairs use --limit")
     console = Console(stderr=json_out, width=None if sys.stdout.isatty() else 120)
-    if not json_out:
-        console.print(
-            "[bold yellow]No trained model exists yet[/] (it arrives with the trained default, issue M5): "
-            f"this runs the full pipeline with a fixed-seed [bold]random-weight[/] '{preset}' model, so the "
-            "transforms are not expected to be right."
-        )
-    with Progress(console=console, transient=True) as bar:
-        task = bar.add_task("registering pairs", total=pairs)
-        summary = run_demo(preset, pairs, scan, threads, progress=lambda: bar.advance(task))
+    err = Console(stderr=True, soft_wrap=True)
+    with Progress(TextColumn("registering pairs"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=err, transient=True, disable=not err.is_terminal) as bar:
+        task = bar.add_task("pairs", total=None)
+        summary = run_demo(bundle, count or DEFAULT_COUNT, pairs, root, limit, figure, threads,
+                           say=lambda m: err.print(m, markup=False, highlight=False),
+                           progress=lambda done, total: bar.update(task, completed=done, total=total))
+    rows = summary["pairs"]
+    failed = [r for r in rows if not r["passed"]]
     if json_out:
         sys.stdout.write(json.dumps(summary) + "\n")
-        return
-    from rich.table import Table
+    else:
+        from rich.table import Table
 
-    table = Table(title=f"{summary['model']} on {summary['data']}")
-    for col in ("pair", "overlap", "superpoints", "corr", "inliers", "status", "GT rot (deg)", "GT trans (m)",
-                "RRE (deg)", "RTE (m)", "ms"):
-        table.add_column(col)
-    for r in summary["pairs"]:
-        table.add_row(r["pair"], "-" if r["overlap"] is None else f"{r['overlap']:.2f}",
-                      f"{r['superpoints'][0]}/{r['superpoints'][1]}", str(r["correspondences"]), str(r["inliers"]),
-                      r["status"], f"{r['gt_rotation_deg']:.1f}", f"{r['gt_translation_m']:.3f}",
-                      f"{r['RRE']:.1f}", f"{r['RTE']:.3f}", f"{r['timings_ms']['total']:.0f}")
-    console.print(table)
-    stages = [k for k in summary["pairs"][0]["timings_ms"] if k != "total"] if summary["pairs"] else []
-    t2 = Table(title="median per-stage time (ms)")
-    for k in stages:
-        t2.add_column(k)
-    t2.add_row(*[f"{np.median([r['timings_ms'][k] for r in summary['pairs']]):.0f}" for k in stages])
-    console.print(t2)
-    for r in summary["pairs"]:
-        console.print(f"{r['pair']}: estimated T (src -> ref) =\n{np.array2string(np.array(r['T']), precision=3, suppress_small=True)}")
-    console.print("GT rot / GT trans: the true motion, i.e. the error an identity estimate would have.")
-    console.print(f"registered {summary['RR']:.0%} (RRE < 15 deg, RTE < 0.3 m), median RRE {summary['RRE']:.1f} deg, "
-                  f"median RTE {summary['RTE']:.3f} m, {summary['ms_per_pair']:.0f} ms per pair")
+        if summary["random_weights"]:
+            console.print(f"[bold yellow]random-weight bundle: estimates are not meaningful[/] ({summary['bundle']}: "
+                          f"{summary['model']})", highlight=False)
+        else:
+            console.print(f"bundle {summary['bundle']}: {summary['model']}", highlight=False)
+        table = Table(title=f"{len(rows)} pair(s) from {summary['data']}")
+        for col in ("pair", "overlap", "status", "corr", "inliers", "GT rot (deg)", "GT trans (m)", "RRE (deg)",
+                    "RTE (m)", "pass", "ms"):
+            table.add_column(col)
+        for r in rows:
+            table.add_row(r["name"], "-" if r["overlap"] is None else f"{r['overlap']:.2f}", r["status"],
+                          str(r["num_correspondences"]), str(r["inliers"]), f"{r['gt_rotation_deg']:.1f}",
+                          f"{r['gt_translation_m']:.3f}", f"{r['RRE']:.2f}", f"{r['RTE']:.3f}",
+                          "[green]pass[/]" if r["passed"] else "[red]FAIL[/]", f"{r['timings_ms']['total']:.0f}")
+        console.print(table)
+        stages = Table(title="median per-stage time (ms)")
+        stages.add_column("stage")
+        stages.add_column("ms", justify="right")
+        for k, v in stage_medians(rows).items():
+            stages.add_row(k, f"{v:.1f}")
+        console.print(stages)
+        for r in rows:
+            T = np.array2string(np.array(r["T"]), precision=4, suppress_small=True)
+            console.print(f"{r['name']}: estimated T (src -> ref) =\n{T}", highlight=False)
+        console.print("GT rot / GT trans: the true motion, i.e. the error an identity estimate would have.")
+        console.print(f"registered {summary['RR']:.0%} (RR: RRE < {RR_RRE_DEG:g} deg, RTE < {RR_RTE_M:g} m), "
+                      f"passed {summary['passed']:.0%} (RRE < {DEMO_RRE_DEG:g} deg, RTE < {DEMO_RTE_M:g} m), "
+                      f"median RRE {summary['RRE']:.2f} deg, median RTE {summary['RTE']:.3f} m, "
+                      f"{summary['ms_per_pair']:.0f} ms per pair", highlight=False)
+    if summary["figure"] is not None:
+        (err if json_out else console).print(f"wrote figure: {summary['figure']}", highlight=False)
+    if failed:
+        out = err if json_out else console
+        out.print(f"{len(failed)} of {len(rows)} pair(s) did not pass (RRE < {DEMO_RRE_DEG:g} deg, "
+                  f"RTE < {DEMO_RTE_M:g} m): " + "; ".join(
+                      f"{r['name']} (RRE {r['RRE']:.2f} deg, RTE {r['RTE']:.3f} m, {r['status']}"
+                      + (f": {r['reason']}" if r["reason"] else "") + ")" for r in failed),
+                  highlight=False, markup=False)
+        raise typer.Exit(code=1)
 
 
 @app.command("export")
@@ -218,6 +247,7 @@ def _register_bench_commands() -> None:
     from .bench.evaluate import bench_command
     from .bench.pairs import pairs_command
     from .bench.profile import profile_command
+    from .model.train_command import train_command
 
     app.command("pairs", help="Build an RGBD-3DMatch-style pairs file (overlap bins) from a scan folder.")(
         clean_errors(pairs_command))
@@ -225,6 +255,8 @@ def _register_bench_commands() -> None:
         clean_errors(bench_command))
     app.command("profile", help="Per-stage latency (p50/p90/p99), fps, memory and CPU on a pinned thread budget.")(
         clean_errors(profile_command))
+    app.command("train", help="Train a preset on scan pairs and/or synthetic scenes (resumable, validated).")(
+        clean_errors(train_command))
 
 
 _register_bench_commands()

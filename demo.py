@@ -1,26 +1,33 @@
-"""``dinoreg-edge demo``: the main job on what the project has today.
+"""``dinoreg-edge demo``: register a few RGB-D pairs with the torch-free ONNX runtime on a bundle.
 
-Until the trained default model lands (issue M5) there is no trained model to run, so the demo
-says so plainly and runs the real pipeline with a fixed-seed *random-weight* reference model:
-synthetic RGB-D pairs (or real pairs from a 3DMatch-format scan folder with ``--scan``) go through
-preprocessing, the KPConv pyramid, DINOv2 + KPConv-FPN, patch fusion, the visual-geometric
-transformer, coarse/fine matching and LGR; the result is compared with the ground truth. With random
-weights the transforms are not expected to be right: the demo shows the pipeline runs end to end,
-what each stage costs, and how far the untrained estimate is from the truth.
+The bundle is the trained default in ``models/default-fp32`` (``--bundle`` points anywhere else,
+``untrained:<preset>`` included). The pairs are deterministic synthetic scenes
+(:func:`synthetic_pairs`) or the pairs of a pairs file (``--pairs PAIRS.json``). Each estimate is
+compared with the ground truth: a demo pair *passes* when RRE < :data:`DEMO_RRE_DEG` and RTE <
+:data:`DEMO_RTE_M`; the summary also gives the 3DMatch-style registration recall (RRE < 15 deg,
+RTE < 0.3 m). One PNG (:mod:`demo_figure`) shows the correspondences and the clouds before and
+after alignment.
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from types import SimpleNamespace
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from .errors import InputError
 from .runtime.lgr import relative_rotation_error_deg, relative_translation_error
 
-RR_RRE_DEG = 15.0   # 3DMatch registration-recall style thresholds used for the demo summary
+DEFAULT_BUNDLE = Path(__file__).resolve().parent / "models" / "default-fp32"
+DEFAULT_FIGURE = Path("dinoreg-demo.png")
+DEFAULT_COUNT = 3
+RR_RRE_DEG = 15.0   # 3DMatch registration-recall thresholds (the summary's RR)
 RR_RTE_M = 0.3
+DEMO_RRE_DEG = 2.0  # what a demo pair must reach to pass (and the exit code to be 0)
+DEMO_RTE_M = 0.05
 
 
 @dataclass
@@ -49,86 +56,147 @@ def synthetic_pairs(count: int, seed: int = 0) -> list[DemoPair]:
     return pairs
 
 
-def scan_pairs(scan: Path, count: int, gap: int = 20) -> list[DemoPair]:
-    """Pairs (i, i + gap) from a 3DMatch / 7-Scenes scan folder."""
+def file_pairs(pairs_path: Path, root: Path | None = None, limit: int | None = None) -> tuple[int, Iterator[DemoPair]]:
+    """The first ``limit`` pairs (all by default) of a pairs file: (count, lazy iterator of loaded pairs)."""
+    from .bench.pairs import load_pairs
     from .image_io import read_color, read_depth
-    from .runtime.errors import InputError
 
-    intr = scan / "camera-intrinsics.txt"
-    if not intr.is_file():
-        raise InputError(f"{scan}: not a 3DMatch scan folder (no camera-intrinsics.txt)")
-    K = np.loadtxt(intr)
-    frames = sorted(scan.glob("frame-*.depth.png"))
-    pairs = []
-    for p in range(count):
-        i = p * 2 * gap
-        j = i + gap
-        if j >= len(frames):
-            break
+    doc = load_pairs(pairs_path, root)
+    specs = doc.pairs if limit is None else doc.pairs[:limit]
 
-        def load(k: int):
-            stem = scan / f"frame-{k:06d}"
-            return (read_color(f"{stem}.color.jpg"), read_depth(f"{stem}.depth.png"),
-                    np.loadtxt(f"{stem}.pose.txt"))
+    def load() -> Iterator[DemoPair]:
+        for s in specs:
+            yield DemoPair(s.name, read_color(s.ref_color), read_depth(s.ref_depth, doc.depth_scale),
+                           read_color(s.src_color), read_depth(s.src_depth, doc.depth_scale), s.K, s.T, s.overlap)
 
-        (c0, d0, p0), (c1, d1, p1) = load(i), load(j)
-        pairs.append(DemoPair(f"{scan.name}:{i}-{j}", c0, d0, c1, d1, K, np.linalg.inv(p0) @ p1, None))
-    return pairs
+    return len(specs), load()
 
 
-def run_demo(preset: str = "tiny", num_pairs: int = 3, scan: Path | None = None, threads: int = 2,
-             seed: int = 0, progress: Any = None) -> dict[str, Any]:
-    """Run the pipeline on the demo pairs; returns the JSON-ready summary."""
-    import torch
+def default_bundle() -> Path:
+    """The trained default bundle (``models/default-fp32``); InputError saying how to get it when absent."""
+    if not (DEFAULT_BUNDLE / "manifest.json").is_file():
+        raise InputError(
+            f"the default bundle is missing: {DEFAULT_BUNDLE} has no manifest.json; export the trained model with "
+            f"`dinoreg-edge export CHECKPOINT.pt --out {DEFAULT_BUNDLE}` (models/default-fp32 in the package folder), "
+            "or pass --bundle DIR (--bundle untrained:tiny runs a random-weight stand-in)")
+    return DEFAULT_BUNDLE
 
-    torch.set_num_threads(threads)
-    from .model.config import build_preset
-    from .model.dinoreg import build_model
-    from .model.inputs import frame_from_rgbd
 
-    config = build_preset(preset)
-    model = build_model(config, seed=seed)
-    pairs = scan_pairs(scan, num_pairs) if scan is not None else synthetic_pairs(num_pairs, seed)
-    results = []
+def resolve_demo_bundle(spec: str | Path | None, say: Callable[[str], None]) -> Path:
+    """``None`` -> the default bundle; a folder or ``untrained:<preset>`` via :func:`run.resolve_bundle`."""
+    if spec is None:
+        return default_bundle()
+    from .run import resolve_bundle
+
+    # resolve_bundle reads a deploy config's 'bundle' field; a --bundle path is relative to the cwd
+    return resolve_bundle(SimpleNamespace(bundle=str(spec), resolve=Path), say)
+
+
+def describe_model(manifest) -> tuple[str, bool]:
+    """(one-line description of the bundle's model from its manifest, whether it is random-weight)."""
+    prov = manifest.provenance
+    preset = manifest.model.get("preset", "?")
+    precisions = sorted({s.precision for s in manifest.subgraphs})
+    base = f"'{preset}' preset, {'/'.join(precisions)}"
+    if prov.get("random_init"):
+        return f"{base}, random weights (seed {prov.get('seed')}) - NOT a trained model", True
+    ckpt = prov.get("checkpoint")
+    sha = prov.get("checkpoint_sha256")
+    origin = f"exported from checkpoint {ckpt}" if ckpt else "checkpoint not recorded in the manifest"
+    if sha:
+        origin += f" (sha256 {sha[:12]})"
+    return f"{base}, {origin}", False
+
+
+def _median(values: list[float]) -> float:
+    return float(np.median(values)) if values else float("nan")
+
+
+def run_demo(bundle: str | Path | None = None, count: int = DEFAULT_COUNT, pairs_file: Path | None = None,
+             root: Path | None = None, limit: int | None = None, figure: Path | None = DEFAULT_FIGURE,
+             threads: int = 2, seed: int = 0, say: Callable[[str], None] = lambda m: None,
+             progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Register the demo pairs with the bundle; returns the JSON-ready summary.
+
+    Args:
+        bundle: bundle folder, ``untrained:<preset>``, or None for :data:`DEFAULT_BUNDLE`.
+        count: number of synthetic pairs (ignored with ``pairs_file``).
+        pairs_file, root, limit: real pairs from a pairs file (root: image folder; limit: first N).
+        figure: PNG to write (None: none).
+        say: sink for progress messages (stderr in the CLI).
+        progress: called with (pairs done, pairs in all) before the first pair and after each one.
+    """
+    from .demo_figure import MAX_FIGURE_ROWS, figure_panel, write_figure
+    from .runtime.pipeline import Registrar
+
+    if figure is not None and not Path(figure).parent.is_dir():
+        raise InputError(f"--figure {figure}: folder {Path(figure).parent} does not exist")
+    path = resolve_demo_bundle(bundle, say)
+    registrar = Registrar(path, threads=threads)
+    model, random_weights = describe_model(registrar.bundle.manifest)
+    if pairs_file is not None:
+        total, pairs = file_pairs(pairs_file, root, limit)
+        data = str(pairs_file)
+    else:
+        say(f"rendering {count} synthetic pair(s)...")
+        listed = synthetic_pairs(count, seed)
+        total, pairs = len(listed), iter(listed)
+        data = f"synthetic (devices.synthetic, scene seeds {seed}..{seed + count - 1})"
+    if progress is not None:
+        progress(0, total)
+    rows: list[dict[str, Any]] = []
+    panels = []
     for pair in pairs:
         t0 = time.perf_counter()
-        ref = frame_from_rgbd(pair.ref_color, pair.ref_depth, pair.K, config)
-        src = frame_from_rgbd(pair.src_color, pair.src_depth, pair.K, config)
-        prep_ms = (time.perf_counter() - t0) * 1e3
-        with torch.inference_mode():
-            out = model(ref, src, transform=pair.T)
+        result = registrar.register_rgbd(pair.ref_color, pair.ref_depth, pair.src_color, pair.src_depth, pair.K)
         total_ms = (time.perf_counter() - t0) * 1e3
-        reg = out.registration
-        T_est = reg.T if reg is not None else np.eye(4)
-        rre = float(relative_rotation_error_deg(T_est[:3, :3], pair.T[:3, :3]))
-        rte = float(relative_translation_error(T_est[:3, 3], pair.T[:3, 3]))
-        results.append({
-            "pair": pair.name,
+        rre = float(relative_rotation_error_deg(result.T[:3, :3], pair.T[:3, :3]))
+        rte = float(relative_translation_error(result.T[:3, 3], pair.T[:3, 3]))
+        rows.append({
+            "name": pair.name,
             "overlap": pair.overlap,
-            "points": [int(ref.geometry.pyramid.points[0].shape[0]), int(src.geometry.pyramid.points[0].shape[0])],
-            "superpoints": [ref.geometry.num_superpoints, src.geometry.num_superpoints],
-            "gt_patch_pairs": int(out.gt_node_corr_indices.shape[0]),
-            "correspondences": 0 if out.correspondences is None else len(out.correspondences),
-            "inliers": 0 if reg is None else int(reg.inlier_count),
-            "status": "ok" if reg is not None and reg.success else "failed",
-            "reason": "" if reg is None else reg.message,
-            "T": T_est.tolist(),
+            "status": result.status,
+            "reason": result.reason,
+            "T": result.T.tolist(),
             "T_gt": pair.T.tolist(),
             "gt_rotation_deg": float(relative_rotation_error_deg(np.eye(3), pair.T[:3, :3])),
             "gt_translation_m": float(np.linalg.norm(pair.T[:3, 3])),
             "RRE": rre,
             "RTE": rte,
             "registered": bool(rre < RR_RRE_DEG and rte < RR_RTE_M),
-            "timings_ms": {"preprocess": prep_ms, **out.timings_ms, "total": total_ms},
+            "passed": bool(rre < DEMO_RRE_DEG and rte < DEMO_RTE_M),
+            "inliers": int(result.inliers),
+            "num_correspondences": int(result.num_correspondences),
+            "confidence": float(result.confidence),
+            "timings_ms": {**{k: float(v) for k, v in result.timings_ms.items()}, "total": total_ms},
         })
+        if figure is not None and len(panels) < MAX_FIGURE_ROWS:
+            panels.append(figure_panel(pair, result, rows[-1]))
         if progress is not None:
-            progress()
+            progress(len(rows), total)
+    written = None
+    if figure is not None:
+        written = write_figure(panels, figure, title=f"{model} on {data}", total=len(rows), say=say)
     return {
-        "model": f"{preset} preset, random weights (seed {seed}) - NOT a trained model",
-        "data": str(scan) if scan is not None else "synthetic (devices.synthetic, deterministic)",
-        "pairs": results,
-        "RR": float(np.mean([r["registered"] for r in results])) if results else 0.0,
-        "RRE": float(np.median([r["RRE"] for r in results])) if results else float("nan"),
-        "RTE": float(np.median([r["RTE"] for r in results])) if results else float("nan"),
-        "ms_per_pair": float(np.median([r["timings_ms"]["total"] for r in results])) if results else float("nan"),
+        "bundle": str(path),
+        "model": model,
+        "random_weights": random_weights,
+        "data": data,
+        "pairs": rows,
+        "RR": float(np.mean([r["registered"] for r in rows])) if rows else 0.0,
+        "passed": float(np.mean([r["passed"] for r in rows])) if rows else 0.0,
+        "RRE": _median([r["RRE"] for r in rows]),
+        "RTE": _median([r["RTE"] for r in rows]),
+        "ms_per_pair": _median([r["timings_ms"]["total"] for r in rows]),
+        "thresholds": {"pass": {"RRE_deg": DEMO_RRE_DEG, "RTE_m": DEMO_RTE_M},
+                       "RR": {"RRE_deg": RR_RRE_DEG, "RTE_m": RR_RTE_M}},
+        "figure": None if written is None else str(written),
     }
+
+
+def stage_medians(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Median ms of each stage over the pairs that reached it (stage order of first appearance)."""
+    stages: list[str] = []
+    for r in rows:
+        stages += [k for k in r["timings_ms"] if k not in stages]
+    return {k: _median([r["timings_ms"][k] for r in rows if k in r["timings_ms"]]) for k in stages}
