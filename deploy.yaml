@@ -1,9 +1,9 @@
 # The deployment that `dinoreg-edge run deploy.yaml` runs. Relative paths are relative to this file.
 #
-# bundle: an exported bundle folder. "untrained:tiny" exports a fixed-seed RANDOM-WEIGHT tiny bundle
-# once into ~/.cache/dinoreg-edge (needs the PyTorch extras) - a stand-in until the trained default
-# model is committed; its registrations are not meaningful.
-bundle: "untrained:tiny"
+# bundle: an exported bundle folder; models/default-fp32 is the trained default (models/README.md).
+# "untrained:<preset>" exports a fixed-seed RANDOM-WEIGHT bundle once into ~/.cache/dinoreg-edge
+# (needs the PyTorch extras; for pipeline tests only - its registrations are not meaningful).
+bundle: models/default-fp32
 
 source:
   type: synthetic            # synthetic | 3dmatch | tum | kitti | redwood | oak | realsense | serial_lidar

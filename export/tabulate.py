@@ -86,12 +86,15 @@ class TabulatedGeometricStructureEmbedding(GeometricStructureEmbedding):
 
 
 def tabulated_transformer(transformer: VisualGeometricTransformer, max_distance_m: float,
-                          distance_step: float = 0.02, angle_step: float = 0.005) -> tuple[VisualGeometricTransformer, dict]:
+                          distance_step: float = 0.02, angle_step: float = 0.01) -> tuple[VisualGeometricTransformer, dict]:
     """A copy of ``transformer`` with tabulated embeddings, and the table description for the manifest.
 
     Args:
         max_distance_m: largest superpoint distance the table covers (metres).
         distance_step, angle_step: table steps in index units (distance / sigma_d, degrees / sigma_a).
+            Interpolation error bounds h^2 / 8: 5e-5 (distance) and 1.25e-5 (angle); the angle step
+            was 0.005 (3e-6) until the 128-d tiny model's bundle had to fit 30 MB with its checkpoint
+            (1202 instead of 2402 rows: 0.6 MB less, and still 4x below the distance table's error).
     """
     out = copy.deepcopy(transformer)
     if out.embedding is None:

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Set up dinoreg-edge in ./.venv on a fresh Debian machine with Python 3.11.
 #
-#   bash scripts/setup.sh          # runtime + PyTorch reference model (what `dinoreg-edge demo` needs)
+#   bash scripts/setup.sh          # the torch-free edge runtime (what `dinoreg-edge demo` and `run` need)
+#   bash scripts/setup.sh --model  # plus PyTorch for train / export (the reference model)
 #   bash scripts/setup.sh --dev    # plus the test tools (transformers for parity tests, pytest)
 #
 # Installs the system libraries Open3D needs (libusb-1.0-0, libgomp1) and python3-venv when they
@@ -9,8 +10,15 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-extras="model"
-if [[ "${1:-}" == "--dev" ]]; then extras="dev"; fi
+extras="runtime"
+case "${1:-}" in
+    --model) extras="model" ;;
+    --dev) extras="dev" ;;
+    "") ;;
+    *) echo "setup: unknown option '$1' (expected --model or --dev)" >&2; exit 2 ;;
+esac
+target="."
+[[ "$extras" != "runtime" ]] && target=".[$extras]"
 
 need_apt=()
 for pkg in libusb-1.0-0 libgomp1; do
@@ -32,9 +40,9 @@ fi
 # Only reinstall when the requirements changed (pyproject.toml) or the extras grew.
 stamp=".venv/.dinoreg-edge-$extras-$(sha256sum pyproject.toml | cut -c1-16)"
 if [[ ! -f "$stamp" ]]; then
-    echo "setup: installing dinoreg-edge[$extras] into .venv (PyTorch is large: this takes a few minutes)"
+    echo "setup: installing dinoreg-edge ($extras) into .venv (with PyTorch this takes a few minutes)"
     .venv/bin/python -m pip install -q --upgrade pip
-    .venv/bin/python -m pip install -q -e ".[$extras]"
+    .venv/bin/python -m pip install -q -e "$target"
     touch "$stamp"
 fi
 echo "setup: ready (.venv/bin/dinoreg-edge)"
