@@ -79,12 +79,16 @@ def scan_training_pairs(
     if not chosen:
         raise InputError(f"{pairs_path}: no pair has an overlap in [{min_overlap}, {max_overlap}]")
     frames: dict[Path, ModelFrame | str] = {}
-    needed = sorted(({p.ref_depth: p.ref_color for p in chosen} | {p.src_depth: p.src_color for p in chosen}).items())
-    for i, (depth_path, color_path) in enumerate(needed):
+    sources: dict[Path, tuple[Path, np.ndarray]] = {}
+    for p in chosen:
+        sources.setdefault(p.ref_depth, (p.ref_color, p.K))
+        sources.setdefault(p.src_depth, (p.src_color, p.K))
+    needed = sorted(sources)
+    for i, depth_path in enumerate(needed):
+        color_path, K = sources[depth_path]
         try:
             color = read_color(color_path) if config.has_visual else None
             depth = read_depth(depth_path, doc.depth_scale)
-            K = next(p.K for p in chosen if depth_path in (p.ref_depth, p.src_depth))
             frames[depth_path] = frame_from_rgbd(color, depth, K, config)
         except (InputError, GeometryError) as exc:
             frames[depth_path] = str(exc)

@@ -263,20 +263,16 @@ def plot_history(history: list[dict[str, Any]], validation: list[dict[str, Any]]
 def evaluate_pairs(model: DINOReg, pairs: list[TrainingPair]) -> dict[str, Any]:
     """PIR / IR / FMR / RR (and RRE / RTE medians) of ``model`` on prepared pairs, per bin and overall."""
     from ..bench import metrics as M
+    from ..bench.evaluate import model_outcome
 
     rows = []
     for p in pairs:
         t0 = time.perf_counter()
-        out = model(p.ref, p.src)
+        o = model_outcome(model(p.ref, p.src), p.ref, p.src, p.T)
         ms = (time.perf_counter() - t0) * 1e3
-        ok = out.registration is not None and bool(out.registration.success)
-        T = out.transform if ok else np.eye(4)
-        corr = None if out.correspondences is None else (out.correspondences.ref_points, out.correspondences.src_points)
-        sp = np.stack([np.asarray(out.ref_node_corr), np.asarray(out.src_node_corr)], axis=1)
-        pir = M.patch_inlier_ratio_from_geometry(p.ref.geometry, p.src.geometry, sp, p.T) if len(sp) else None
         bin_name = None if p.overlap is None else ("3DMatch" if p.overlap >= 0.3 else "3DLoMatch")
-        rows.append(M.pair_metrics(np.asarray(T, np.float64), p.T, p.src.geometry.pyramid.points[0], corr, pir, ms,
-                                   p.name, overlap=p.overlap, bin=bin_name, status="ok" if ok else "failed"))
+        rows.append(M.pair_metrics(o["T"], p.T, p.src.geometry.pyramid.points[0], o["corr"], o["PIR"], ms,
+                                   p.name, overlap=p.overlap, bin=bin_name, status=o["status"], reason=o["reason"]))
     summary = M.summarize(rows, by_scene=False)["pair_mean"]
     out: dict[str, Any] = {k: summary[k] for k in ("PIR", "IR", "FMR", "RR", "RRE_median_registered",
                                                    "RTE_median_registered", "n")}
