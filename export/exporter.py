@@ -136,6 +136,7 @@ def export_bundle(
         tolerance: maximum relative error per output; larger raises :class:`ExportError`.
         tabulate: replace the geometric structure embedding's scalar maps by lookup tables
             (:mod:`export.tabulate`; about 2x faster fusion in ONNX Runtime, parity measured).
+            The fine subgraph always uses the exp-domain Sinkhorn (``FineGraph(scaling=True)``).
         max_distance_m: largest superpoint distance the tables cover (default: 16 m for indoor voxel
             sizes, 200 m outdoors); the runtime refuses clouds that span more.
     """
@@ -155,6 +156,9 @@ def export_bundle(
     if tabulate and model.transformer.embedding is not None:
         tab, table_info = tabulated_transformer(model.transformer, max_distance_m)
         graphs["fusion"] = FusionGraph(model, tab)
+    # the bundle's Sinkhorn runs in the stabilised exp domain (~4x faster in ONNX Runtime); parity is
+    # checked against the model's log-domain form below
+    graphs["fine"] = FineGraph(model, scaling=True)
     inputs = [collect_inputs(model, r, s) for r, s in verify_pairs]
     first = inputs[0]
     trace_args = {"visual": first.visual[0] if first.visual else None, "geometric": first.geometric[0],

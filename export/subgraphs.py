@@ -117,14 +117,23 @@ class FusionGraph(nn.Module):
 
 
 class FineGraph(nn.Module):
-    """Point-feature scores of patch pairs -> learnable Sinkhorn log matching probabilities."""
+    """Point-feature scores of patch pairs -> learnable Sinkhorn log matching probabilities.
 
-    def __init__(self, model: DINOReg) -> None:
+    ``scaling=True`` runs the Sinkhorn iterations in the exp domain
+    (:meth:`~dinoreg_edge.model.sinkhorn.LearnableLogOptimalTransport.forward_scaling`): the same
+    iterates, but two batched matrix-vector products per iteration instead of two ``logsumexp``
+    passes. The exporter uses it for the bundle and verifies it against the log-domain model.
+    """
+
+    def __init__(self, model: DINOReg, scaling: bool = False) -> None:
         super().__init__()
         self.optimal_transport = model.optimal_transport
+        self.scaling = bool(scaling)
 
     def forward(self, ref_knn_feats, src_knn_feats, ref_knn_masks, src_knn_masks):
         scores = torch.einsum("pkc,plc->pkl", ref_knn_feats, src_knn_feats) / ref_knn_feats.shape[-1] ** 0.5
+        if self.scaling:
+            return self.optimal_transport.forward_scaling(scores, ref_knn_masks, src_knn_masks)
         return self.optimal_transport(scores, ref_knn_masks, src_knn_masks)
 
     @staticmethod

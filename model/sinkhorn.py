@@ -77,6 +77,78 @@ class LearnableLogOptimalTransport(nn.Module):
                 f"row_masks and col_masks must be bool tensors, got {row_masks.dtype} and {col_masks.dtype}"
             )
 
+    def _augment(self, scores: torch.Tensor, row_masks: torch.Tensor, col_masks: torch.Tensor):
+        """(B, K+1, L+1) dustbin-augmented, masked scores; log marginals (B, K+1), (B, L+1); norm (B, 1)."""
+        neg_inf = torch.full_like(scores[:, :1, :1], -self.inf)  # (B, 1, 1), scores' dtype/device
+        alpha = self.alpha.to(scores.dtype)
+
+        # Padded masks mark *invalid* entries; the dustbin row/column is always valid.
+        dustbin_flag = torch.zeros_like(row_masks[:, :1])  # (B, 1) False
+        invalid_rows = torch.cat([~row_masks, dustbin_flag], dim=1)  # (B, K+1)
+        invalid_cols = torch.cat([~col_masks, dustbin_flag], dim=1)  # (B, L+1)
+        invalid_pairs = invalid_rows.unsqueeze(2) | invalid_cols.unsqueeze(1)  # (B, K+1, L+1)
+
+        # Augment with the dustbin column and row, all scored alpha (dustbin-dustbin included).
+        dustbin_col = torch.zeros_like(scores[:, :, :1]) + alpha  # (B, K, 1)
+        padded = torch.cat([scores, dustbin_col], dim=2)  # (B, K, L+1)
+        dustbin_row = torch.zeros_like(padded[:, :1, :]) + alpha  # (B, 1, L+1)
+        padded = torch.cat([padded, dustbin_row], dim=1)  # (B, K+1, L+1)
+        padded = torch.where(invalid_pairs, neg_inf, padded)
+
+        num_valid_rows = row_masks.to(scores.dtype).sum(dim=1, keepdim=True)  # (B, 1)
+        num_valid_cols = col_masks.to(scores.dtype).sum(dim=1, keepdim=True)  # (B, 1)
+        norm = -torch.log(num_valid_rows + num_valid_cols)  # (B, 1)
+
+        # log_mu: mass norm per valid row, n_c * e^norm on the dustbin row, none on invalid rows.
+        log_mu = torch.cat([norm.expand_as(scores[:, :, 0]), torch.log(num_valid_cols) + norm], dim=1)
+        log_mu = torch.where(invalid_rows, neg_inf[:, :, 0], log_mu)  # (B, K+1)
+        log_nu = torch.cat([norm.expand_as(scores[:, 0, :]), torch.log(num_valid_rows) + norm], dim=1)
+        log_nu = torch.where(invalid_cols, neg_inf[:, :, 0], log_nu)  # (B, L+1)
+
+        return padded, log_mu, log_nu, norm
+
+    def forward_scaling(self, scores: torch.Tensor, row_masks: torch.Tensor, col_masks: torch.Tensor,
+                        absorb_every: int = 20) -> torch.Tensor:
+        """The same iterations as :meth:`forward` in the exp ("scaling") domain, for inference graphs.
+
+        Log-domain Sinkhorn costs two ``logsumexp`` passes over the (B, K+1, L+1) matrix per
+        iteration (an ``exp`` per entry each time). In the scaling form each iteration is two batched
+        matrix-vector products on ``Kmat = exp(Z + u + v - m)``:
+
+            a = mu / (Kmat b),  b = nu / (Kmat^T a),  log P = Z + u + v - m + log a + log b,
+
+        the same iterates as the log domain up to rounding. Every ``absorb_every`` iterations the
+        scalings are absorbed into the log potentials (``u += log a - m``, ``v += log b``) and the kernel
+        is rebuilt, so ``a`` and ``b`` never drift far from 1 (stabilised scaling; large score ranges do
+        not overflow float32). ``m`` is each row's maximum, which gives every valid row an entry of 1;
+        every valid column has one too (its dustbin-row entry), so no valid row or column underflows to
+        all zeros. Invalid rows and columns have zero mass and are guarded against 0 / 0.
+
+        Args/returns: as :meth:`forward` (masks required).
+        """
+        padded, log_mu, log_nu, norm = self._augment(scores, row_masks, col_masks)
+        mu, nu = torch.exp(log_mu).unsqueeze(2), torch.exp(log_nu).unsqueeze(2)  # (B, K+1, 1), (B, L+1, 1)
+        tiny = torch.finfo(scores.dtype).tiny
+        u = torch.zeros_like(mu)                  # (B, K+1, 1) absorbed row log potential
+        v = torch.zeros_like(nu).transpose(1, 2)  # (B, 1, L+1) absorbed column log potential
+        done = 0
+        while done < self.num_iterations:  # fixed count: unrolled identically by the exporter
+            shifted = padded + u + v
+            row_max = shifted.max(dim=2, keepdim=True).values
+            kernel = torch.exp(shifted - row_max)  # masked cells: exp(-1e12 - m) = 0
+            kernel_t = kernel.transpose(1, 2)
+            a, b = torch.ones_like(mu), torch.ones_like(nu)
+            for _ in range(min(absorb_every, self.num_iterations - done)):
+                a = mu / torch.clamp(torch.bmm(kernel, b), min=tiny)
+                b = nu / torch.clamp(torch.bmm(kernel_t, a), min=tiny)
+            done += absorb_every
+            u = u - row_max + torch.log(torch.clamp(a, min=tiny))
+            v = v + torch.log(torch.clamp(b, min=tiny)).transpose(1, 2)
+        out = padded + u + v
+        # invalid rows / columns: the same "about -inf" value the log-domain form gives
+        invalid = padded <= -self.inf / 2
+        return torch.where(invalid, padded, out) - norm.unsqueeze(2)
+
     def forward(
         self,
         scores: torch.Tensor,
@@ -107,32 +179,7 @@ class LearnableLogOptimalTransport(nn.Module):
         if checking:
             self._check_inputs(scores, row_masks, col_masks)
 
-        neg_inf = torch.full_like(scores[:, :1, :1], -self.inf)  # (B, 1, 1), scores' dtype/device
-        alpha = self.alpha.to(scores.dtype)
-
-        # Padded masks mark *invalid* entries; the dustbin row/column is always valid.
-        dustbin_flag = torch.zeros_like(row_masks[:, :1])  # (B, 1) False
-        invalid_rows = torch.cat([~row_masks, dustbin_flag], dim=1)  # (B, K+1)
-        invalid_cols = torch.cat([~col_masks, dustbin_flag], dim=1)  # (B, L+1)
-        invalid_pairs = invalid_rows.unsqueeze(2) | invalid_cols.unsqueeze(1)  # (B, K+1, L+1)
-
-        # Augment with the dustbin column and row, all scored alpha (dustbin-dustbin included).
-        dustbin_col = torch.zeros_like(scores[:, :, :1]) + alpha  # (B, K, 1)
-        padded = torch.cat([scores, dustbin_col], dim=2)  # (B, K, L+1)
-        dustbin_row = torch.zeros_like(padded[:, :1, :]) + alpha  # (B, 1, L+1)
-        padded = torch.cat([padded, dustbin_row], dim=1)  # (B, K+1, L+1)
-        padded = torch.where(invalid_pairs, neg_inf, padded)
-
-        num_valid_rows = row_masks.to(scores.dtype).sum(dim=1, keepdim=True)  # (B, 1)
-        num_valid_cols = col_masks.to(scores.dtype).sum(dim=1, keepdim=True)  # (B, 1)
-        norm = -torch.log(num_valid_rows + num_valid_cols)  # (B, 1)
-
-        # log_mu: mass norm per valid row, n_c * e^norm on the dustbin row, none on invalid rows.
-        log_mu = torch.cat([norm.expand_as(scores[:, :, 0]), torch.log(num_valid_cols) + norm], dim=1)
-        log_mu = torch.where(invalid_rows, neg_inf[:, :, 0], log_mu)  # (B, K+1)
-        log_nu = torch.cat([norm.expand_as(scores[:, 0, :]), torch.log(num_valid_rows) + norm], dim=1)
-        log_nu = torch.where(invalid_cols, neg_inf[:, :, 0], log_nu)  # (B, L+1)
-
+        padded, log_mu, log_nu, norm = self._augment(scores, row_masks, col_masks)
         u = torch.zeros_like(log_mu)
         v = torch.zeros_like(log_nu)
         for _ in range(self.num_iterations):  # fixed count: unrolled identically by the exporter

@@ -160,6 +160,59 @@ def test_sinkhorn_matches_plain_numpy_scaling():
     assert err64 <= 1e-10, err64
 
 
+@pytest.mark.parametrize("scale", [1.5, 15.0, 75.0])
+def test_sinkhorn_scaling_form_matches_log_domain_and_numpy(scale):
+    # the exported bundle runs forward_scaling; it must give the log-domain iterates, also for score
+    # ranges (75: about +-250) where an unstabilised exp-domain Sinkhorn overflows float32
+    scores, row_masks, col_masks = _sinkhorn_case(seed=6, scale=scale)
+    ot = LearnableLogOptimalTransport(num_iterations=100)
+    with torch.no_grad():
+        ot.alpha.fill_(0.9)
+        log_domain = ot(scores, row_masks, col_masks).double().numpy()
+        scaling = ot.forward_scaling(scores, row_masks, col_masks).double().numpy()
+    assert np.isfinite(scaling).all()
+    valid = log_domain > -1e6
+    assert np.array_equal(valid, scaling > -1e6)  # the same cells masked
+    assert (scaling[~valid] < -1e11).all()
+    prob_err = np.abs(np.exp(scaling[valid]) - np.exp(log_domain[valid])).max()
+    assert prob_err <= 1e-4, prob_err
+    if scale <= 15.0:  # the float64 numpy reference itself underflows beyond this
+        _, _, total = _expected_marginals(row_masks, col_masks)
+        reference = _numpy_sinkhorn(scores.numpy(), row_masks, col_masks, 0.9, 100)
+        err = np.abs(np.exp(scaling) / total[:, None, None] - reference).max()
+        assert err <= 1e-4, err
+
+
+def test_sinkhorn_scaling_form_exports_and_matches_in_onnx_runtime(tmp_path):
+    ort = pytest.importorskip("onnxruntime")
+
+    class Scaling(torch.nn.Module):
+        def __init__(self, ot):
+            super().__init__()
+            self.ot = ot
+
+        def forward(self, scores, row_masks, col_masks):
+            return self.ot.forward_scaling(scores, row_masks, col_masks)
+
+    ot = LearnableLogOptimalTransport(num_iterations=100).eval()
+    with torch.no_grad():
+        ot.alpha.fill_(1.3)
+    scores, row_masks, col_masks = _sinkhorn_case(seed=7)
+    path = tmp_path / "scaling.onnx"
+    torch.onnx.export(Scaling(ot), (scores, row_masks, col_masks), str(path), dynamo=False, opset_version=17,
+                      input_names=["scores", "row_masks", "col_masks"], output_names=["log_probs"],
+                      dynamic_axes={"scores": {0: "B", 1: "K", 2: "L"}, "row_masks": {0: "B", 1: "K"},
+                                    "col_masks": {0: "B", 1: "L"}})
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    s2, rm2, cm2 = _sinkhorn_case(seed=8, b=4, k=9, l=20, scale=3.0)
+    got = session.run(None, {"scores": s2.numpy(), "row_masks": rm2.numpy(), "col_masks": cm2.numpy()})[0]
+    with torch.no_grad():
+        want = ot(s2, rm2, cm2).numpy()  # the log-domain form
+    valid = want > -1e6
+    assert got.shape == (4, 10, 21)
+    assert np.abs(got - want)[valid].max() <= 1e-4
+
+
 def test_sinkhorn_finite_with_masks_and_grad_reaches_alpha():
     scores, row_masks, col_masks = _sinkhorn_case(seed=2)
     scores.requires_grad_(True)
