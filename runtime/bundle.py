@@ -111,6 +111,26 @@ def verify_bundle(bundle_dir: str | Path, manifest: Manifest | None = None) -> M
     return manifest
 
 
+def make_session(path: str | Path, threads: int = 2, bounded_memory: bool = False):
+    """An ONNX Runtime CPU session for one ``.onnx`` file with the runtime's settings.
+
+    ``threads`` intra-op threads, one inter-op thread, all graph optimisations, no busy-waiting;
+    ``bounded_memory`` turns the CPU arena off (see :class:`Bundle`).
+    """
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = int(threads)
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.enable_cpu_mem_arena = not bounded_memory  # see the Bundle docstring
+    # Do not busy-wait between ops: on a 2-core box the spinning threads would steal the
+    # cores from the frame reader and numpy stages running beside the sessions.
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
 class Bundle:
     """A verified bundle with lazily created ONNX Runtime sessions.
 
@@ -144,23 +164,11 @@ class Bundle:
     def session(self, name: str):
         """The ONNX Runtime session of subgraph ``name`` (created on first use)."""
         if name not in self._sessions:
-            import onnxruntime as ort
-
             sub = self.manifest.subgraph(name)
             if sub is None:
                 raise BundleError(f"bundle {self.dir} has no '{name}' subgraph")
-            options = ort.SessionOptions()
-            options.intra_op_num_threads = self.threads
-            options.inter_op_num_threads = 1
-            options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-            options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-            options.enable_cpu_mem_arena = not self.bounded_memory  # see the class docstring
-            # Do not busy-wait between ops: on a 2-core box the spinning threads would steal the
-            # cores from the frame reader and numpy stages running beside the sessions.
-            options.add_session_config_entry("session.intra_op.allow_spinning", "0")
             try:
-                self._sessions[name] = ort.InferenceSession(str(self.dir / sub.file), options,
-                                                            providers=["CPUExecutionProvider"])
+                self._sessions[name] = make_session(self.dir / sub.file, self.threads, self.bounded_memory)
             except Exception as exc:  # ORT raises its own exception types for bad graphs
                 raise BundleError(f"bundle {self.dir}: ONNX Runtime cannot load {sub.file}: {exc}") from None
         return self._sessions[name]
