@@ -45,6 +45,9 @@ def train_command(
     colour: Annotated[float, typer.Option("--colour", help="Colour jitter strength.")] = 0.2,
     vit_weights: Annotated[Optional[Path], typer.Option("--vit-weights", help="Pretrained DINOv2 weights (frozen when given).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from OUT/last.pt.")] = False,
+    init: Annotated[Optional[Path], typer.Option(
+        "--init", help="Fine-tune: start from this checkpoint's model (config and weights) with a new optimizer "
+                       "and learning-rate schedule.")] = None,
     seed: Annotated[int, typer.Option("--seed")] = 0,
     threads: Annotated[int, typer.Option("--threads", help="CPU threads for PyTorch.")] = 2,
     device: Annotated[str, typer.Option("--device", help="auto (CUDA when present), cpu or cuda.")] = "auto",
@@ -53,7 +56,7 @@ def train_command(
     import torch
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    from .checkpoint import read_checkpoint
+    from .checkpoint import load_state_dict_checked, read_checkpoint
     from .config import PRESET_NAMES, build_preset
     from .dinoreg import DINOReg, build_model
     from .train_data import TrainingSet, scan_training_pairs, synthetic_training_pairs
@@ -71,13 +74,18 @@ def train_command(
     last = out / "last.pt"
     if resume and not last.is_file():
         raise InputError(f"--resume: {last} does not exist")
+    if resume and init is not None:
+        raise InputError("--resume continues OUT/last.pt and --init starts a new run from a checkpoint: give one")
     if not resume and last.is_file():
         raise InputError(f"{out} already holds a run (last.pt): pass --resume to continue it or choose another --out")
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
 
-    config = model_config_of(last) if resume else build_preset(preset)
+    config = model_config_of(last) if resume else model_config_of(init) if init is not None else build_preset(preset)
     model: DINOReg = build_model(config, seed=seed)
+    if init is not None:
+        load_state_dict_checked(model, read_checkpoint(init)["state_dict"], strict=True)
+        logging.info("fine-tuning from %s", init)
     if vit_weights is not None:
         if model.vit is None:
             raise InputError(f"preset {preset!r} has no visual branch to load --vit-weights into")

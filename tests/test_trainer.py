@@ -183,6 +183,22 @@ def test_train_command_runs_resumes_and_refuses_overwrite(tmp_path):
     r = runner.invoke(app, ["train", "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "nothing to train on" in r.output
 
+    # --init: a new run (step 0, fresh optimizer) from the weights of the first run's last.pt; with a
+    # zero learning rate one step leaves those weights exactly as they were
+    import torch
+
+    tuned = tmp_path / "tuned"
+    init_args = ["train", "--out", str(tuned), "--pairs", str(pairs), "--root", str(REDKITCHEN), "--steps", "1",
+                 "--lr", "0", "--checkpoint-every", "1", "--init", str(out / "last.pt")]
+    r = runner.invoke(app, init_args)
+    assert r.exit_code == 0, r.output
+    start = torch.load(out / "last.pt", weights_only=True)
+    after = torch.load(tuned / "last.pt", weights_only=True)
+    assert after["extra"]["train"]["step"] == 1 and after["config"] == start["config"]
+    assert all(torch.equal(after["state_dict"][k], v) for k, v in start["state_dict"].items())
+    r = runner.invoke(app, init_args[:-2] + ["--resume", "--init", str(out / "last.pt")])
+    assert r.exit_code == 2 and "give one" in r.output
+
 
 def test_release_checkpoint_is_half_size_and_loads_as_float32(tmp_path):
     from dinoreg_edge.model.checkpoint import load_model, read_checkpoint
