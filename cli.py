@@ -248,6 +248,7 @@ def _register_bench_commands() -> None:
     from .bench.pairs import pairs_command
     from .bench.profile import profile_command
     from .model.train_command import train_command
+    from .quantize.command import quantize_command
 
     app.command("pairs", help="Build an RGBD-3DMatch-style pairs file (overlap bins) from a scan folder.")(
         clean_errors(pairs_command))
@@ -257,6 +258,8 @@ def _register_bench_commands() -> None:
         clean_errors(profile_command))
     app.command("train", help="Train a preset on scan pairs and/or synthetic scenes (resumable, validated).")(
         clean_errors(train_command))
+    app.command("quantize", help="Static INT8 quantization of a bundle (QDQ), calibrated on real frames, "
+                                 "with a sensitivity fallback and an FP32-vs-INT8 report.")(clean_errors(quantize_command))
 
 
 _register_bench_commands()

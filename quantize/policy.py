@@ -1,0 +1,81 @@
+"""Per-subgraph quantization policy: what is quantized, to which types, and why the rest stays float.
+
+Only the operators that carry the arithmetic — MatMul, Gemm, Conv — are quantized (QDQ, INT8
+weights per output channel, symmetric). ONNX Runtime fuses ``DequantizeLinear -> MatMul ->
+QuantizeLinear`` into integer kernels (VNNI on x86); quantizing the cheap elementwise, reshape and
+gather ops around them would only add Quantize/Dequantize round trips. LayerNorm, Softmax, GELU,
+the normalisations and the embedding lookups therefore stay float in every subgraph.
+
+The fine subgraph (the score product + 100 Sinkhorn iterations) stays float as a whole: Sinkhorn
+produces the log-probabilities that the correspondence threshold (0.05) reads directly, and its
+iterations are tiny matrix-vector products that integer kernels would not speed up.
+
+A quantizable subgraph that INT8 does not make faster stays float as well (the speed check of
+:mod:`quantize.quantizer`, ``--min-speedup``).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+from ..runtime.errors import InputError
+
+QUANTIZED_OP_TYPES = ("MatMul", "Gemm", "Conv")
+ACTIVATION_TYPES = ("uint8", "int16")
+
+
+@dataclass(frozen=True)
+class SubgraphPolicy:
+    """How one subgraph is quantized.
+
+    Attributes:
+        quantize: False keeps the whole subgraph float.
+        op_types: operator types that get QDQ (weights INT8 per channel, activations ``activations``).
+        activations: 'uint8' (asymmetric, the fast CPU path) or 'int16' (symmetric, for activations
+            with large outliers: more accurate, but ONNX Runtime has no 16-bit integer MatMul on
+            CPU, so it is not faster than float).
+        per_channel: per-output-channel weight scales.
+        const_weight_matmuls_only: quantize only MatMuls with a constant (weight) operand, not
+            activation x activation products (attention scores, KPConv's per-neighbourhood products).
+        reason: why this policy (recorded in the manifest).
+    """
+
+    quantize: bool
+    op_types: tuple[str, ...] = QUANTIZED_OP_TYPES
+    activations: str = "uint8"
+    per_channel: bool = True
+    const_weight_matmuls_only: bool = False
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        if self.activations not in ACTIVATION_TYPES:
+            raise InputError(f"activation type {self.activations!r}: expected one of {list(ACTIVATION_TYPES)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["op_types"] = list(self.op_types)
+        d["weights"] = "int8 symmetric, per channel" if self.per_channel else "int8 symmetric, per tensor"
+        return d
+
+
+DEFAULT_POLICY: dict[str, SubgraphPolicy] = {
+    "visual": SubgraphPolicy(True, reason="ViT linear layers (qkv, proj, MLP) and attention products in INT8; "
+                                          "LayerNorm, Softmax and GELU float"),
+    "geometric": SubgraphPolicy(True, reason="KPConv and unary linear layers in INT8; neighbour gathers, kernel "
+                                             "correlations and instance norms float"),
+    "fusion": SubgraphPolicy(True, reason="fusion MLPs, attention projections and products in INT8; tabulated "
+                                          "embedding lookups, LayerNorm and Softmax float"),
+    "fine": SubgraphPolicy(False, reason="score product + Sinkhorn kept float (the correspondence threshold reads "
+                                         "its log-probabilities directly)"),
+}
+
+
+def make_policy(visual_activations: str = "uint8", float_subgraphs: tuple[str, ...] = ()) -> dict[str, SubgraphPolicy]:
+    """The default policy with the ViT's activation type and any subgraphs forced to float."""
+    policy = dict(DEFAULT_POLICY)
+    policy["visual"] = replace(policy["visual"], activations=visual_activations)
+    for name in float_subgraphs:
+        if name not in policy:
+            raise InputError(f"--float {name!r}: expected one of {list(policy)}")
+        policy[name] = replace(policy[name], quantize=False, reason="kept float on request (--float)")
+    return policy
