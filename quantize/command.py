@@ -40,6 +40,11 @@ def quantize_command(
     from .policy import make_policy
     from .report import build_report, render_report
 
+    try:
+        import onnx  # noqa: F401  (onnxruntime.quantization needs it; the edge runtime alone does not)
+    except ImportError:
+        raise InputError("dinoreg-edge quantize needs the onnx package: pip install 'dinoreg-edge[quantize]' "
+                         "(or bash scripts/setup.sh --model)") from None
     if method not in CALIBRATION_METHODS:
         raise InputError(f"--method {method!r}: expected one of {list(CALIBRATION_METHODS)}")
     if eval_pairs is not None and report is None:

@@ -1,10 +1,12 @@
 """Per-subgraph quantization policy: what is quantized, to which types, and why the rest stays float.
 
-Only the operators that carry the arithmetic — MatMul, Gemm, Conv — are quantized (QDQ, INT8
-weights per output channel, symmetric). ONNX Runtime fuses ``DequantizeLinear -> MatMul ->
-QuantizeLinear`` into integer kernels (VNNI on x86); quantizing the cheap elementwise, reshape and
-gather ops around them would only add Quantize/Dequantize round trips. LayerNorm, Softmax, GELU,
-the normalisations and the embedding lookups therefore stay float in every subgraph.
+Only the operators that carry the arithmetic — MatMul (with a weight operand), Gemm, Conv — are
+quantized (QDQ, INT8 weights per output channel, symmetric; UINT8 activations with static scales),
+and their outputs stay float: ONNX Runtime then runs each one as a single integer GEMM that writes
+float (VNNI on x86), with one QuantizeLinear on its input and no DequantizeLinear after it.
+Quantizing the cheap elementwise, reshape and gather ops around them would only add
+Quantize/Dequantize round trips. LayerNorm, Softmax, GELU, the normalisations, the embedding
+lookups and the activation x activation products therefore stay float in every subgraph.
 
 The fine subgraph (the score product + 100 Sinkhorn iterations) stays float as a whole: Sinkhorn
 produces the log-probabilities that the correspondence threshold (0.05) reads directly, and its
@@ -36,7 +38,14 @@ class SubgraphPolicy:
             CPU, so it is not faster than float).
         per_channel: per-output-channel weight scales.
         const_weight_matmuls_only: quantize only MatMuls with a constant (weight) operand, not
-            activation x activation products (attention scores, KPConv's per-neighbourhood products).
+            activation x activation products (attention scores, KPConv's per-neighbourhood products):
+            those are small batched products that integer kernels do not speed up (tiny preset,
+            2 threads: geometric 0.78x -> 0.87x, fusion 1.00x -> 1.08x of FP32 speed with this on).
+        quantize_outputs: also quantize the outputs of the quantized ops. Off by default: with float
+            outputs ONNX Runtime runs each quantized MatMul / Gemm as one integer GEMM that writes
+            float (MatMulIntegerToFloat, QGemm), and the float consumers (GELU, LayerNorm, residual
+            adds) need no DequantizeLinear; measured on the standard ViT-S/14 at 336x448, 2 threads:
+            260 ms FP32, 258 ms with quantized outputs, 139 ms without.
         reason: why this policy (recorded in the manifest).
     """
 
@@ -44,7 +53,8 @@ class SubgraphPolicy:
     op_types: tuple[str, ...] = QUANTIZED_OP_TYPES
     activations: str = "uint8"
     per_channel: bool = True
-    const_weight_matmuls_only: bool = False
+    const_weight_matmuls_only: bool = True
+    quantize_outputs: bool = False
     reason: str = ""
 
     def __post_init__(self) -> None:
@@ -59,12 +69,12 @@ class SubgraphPolicy:
 
 
 DEFAULT_POLICY: dict[str, SubgraphPolicy] = {
-    "visual": SubgraphPolicy(True, reason="ViT linear layers (qkv, proj, MLP) and attention products in INT8; "
+    "visual": SubgraphPolicy(True, reason="ViT linear layers (qkv, proj, MLP) in INT8; attention products, "
                                           "LayerNorm, Softmax and GELU float"),
     "geometric": SubgraphPolicy(True, reason="KPConv and unary linear layers in INT8; neighbour gathers, kernel "
                                              "correlations and instance norms float"),
-    "fusion": SubgraphPolicy(True, reason="fusion MLPs, attention projections and products in INT8; tabulated "
-                                          "embedding lookups, LayerNorm and Softmax float"),
+    "fusion": SubgraphPolicy(True, reason="fusion MLPs and attention projections in INT8; attention products, "
+                                          "tabulated embedding lookups, LayerNorm and Softmax float"),
     "fine": SubgraphPolicy(False, reason="score product + Sinkhorn kept float (the correspondence threshold reads "
                                          "its log-probabilities directly)"),
 }

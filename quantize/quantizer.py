@@ -87,7 +87,8 @@ def quantize_qdq(model_path: Path, out_path: Path, policy: SubgraphPolicy, calib
         activation_type=QuantType.QInt16 if int16 else QuantType.QUInt8, weight_type=QuantType.QInt8,
         nodes_to_exclude=list(excluded), calibrate_method=_calibration_method(method),
         extra_options={"WeightSymmetric": True, "ActivationSymmetric": int16, "UseQDQContribOps": int16,
-                       "MatMulConstBOnly": policy.const_weight_matmuls_only},
+                       "MatMulConstBOnly": policy.const_weight_matmuls_only,
+                       "OpTypesToExcludeOutputQuantization": [] if policy.quantize_outputs else list(policy.op_types)},
         calibration_cache_path=str(cache),
     )
 

@@ -106,6 +106,22 @@ def test_quantize_subgraph_meets_tolerance_with_qdq(tmp_path):
     assert {"QuantizeLinear", "DequantizeLinear", "MatMul"} <= ops
 
 
+def test_int16_activations_are_more_accurate_than_uint8(tmp_path):
+    # the ViT option for activations with outliers: one input channel 50x larger than the rest
+    feeds = _mlp(tmp_path / "mlp.onnx")
+    for f in feeds:
+        f["x"][:, 3] *= 50.0
+    worst = {}
+    for act in ("uint8", "int16"):
+        work = tmp_path / act
+        work.mkdir()
+        r = quantize_subgraph("mlp", tmp_path / "mlp.onnx", work / "q.onnx", SubgraphPolicy(True, activations=act),
+                              feeds[:8], feeds[8:], ["y"], work, tolerance=0.0, min_speedup=0)
+        worst[act] = r.errors["worst_cosine"]
+        assert "QuantizeLinear" in {n.op_type for n in onnx.load(str(work / "q.onnx")).graph.node}
+    assert 1 - worst["int16"] < (1 - worst["uint8"]) / 10, worst
+
+
 def test_sensitivity_ranks_outlier_weights_first_and_fallback_reaches_tolerance(tmp_path):
     # one entry of W2 is 200x the others: per-tensor INT8 then rounds the rest of W2 to almost nothing
     feeds = _mlp(tmp_path / "mlp.onnx", outlier=200.0)
