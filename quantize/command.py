@@ -24,6 +24,7 @@ def quantize_command(
     method: Annotated[str, typer.Option("--method", help=f"Calibration method: {', '.join(CALIBRATION_METHODS)}.")] = "minmax",
     visual_activations: Annotated[str, typer.Option("--visual-activations", help="ViT activation type: uint8, or int16 (outliers; accurate, not faster).")] = "uint8",
     min_speedup: Annotated[float, typer.Option("--min-speedup", help="Keep a subgraph float unless INT8 is at least this much faster here (0: keep every INT8 subgraph).")] = DEFAULT_MIN_SPEEDUP,
+    quantize_outputs: Annotated[bool, typer.Option("--quantize-outputs", help="Also quantize the outputs of quantized ops (off: integer GEMMs write float, usually faster on CPU).")] = False,
     keep_float: Annotated[Optional[list[str]], typer.Option("--float", help="Keep this subgraph float (repeatable).")] = None,
     report: Annotated[Optional[Path], typer.Option("--report", help="Write the FP32-vs-INT8 accuracy/latency report (JSON) here.")] = None,
     eval_pairs: Annotated[Optional[Path], typer.Option("--eval-pairs", help="Pairs file (with ground truth) for the report's end-to-end metrics and latency.")] = None,
@@ -49,7 +50,7 @@ def quantize_command(
         raise InputError(f"--method {method!r}: expected one of {list(CALIBRATION_METHODS)}")
     if eval_pairs is not None and report is None:
         raise InputError("--eval-pairs is for the report: add --report OUT.json")
-    policy = make_policy(visual_activations, tuple(keep_float or ()))
+    policy = make_policy(visual_activations, tuple(keep_float or ()), quantize_outputs)
     pin_threads(threads)
     err = Console(stderr=True)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),

@@ -44,8 +44,8 @@ class SubgraphPolicy:
         quantize_outputs: also quantize the outputs of the quantized ops. Off by default: with float
             outputs ONNX Runtime runs each quantized MatMul / Gemm as one integer GEMM that writes
             float (MatMulIntegerToFloat, QGemm), and the float consumers (GELU, LayerNorm, residual
-            adds) need no DequantizeLinear; measured on the standard ViT-S/14 at 336x448, 2 threads:
-            260 ms FP32, 258 ms with quantized outputs, 139 ms without.
+            adds) need no DequantizeLinear (``--quantize-outputs`` turns it on; the speed check of
+            ``dinoreg-edge quantize`` shows the difference on a given machine).
         reason: why this policy (recorded in the manifest).
     """
 
@@ -80,9 +80,10 @@ DEFAULT_POLICY: dict[str, SubgraphPolicy] = {
 }
 
 
-def make_policy(visual_activations: str = "uint8", float_subgraphs: tuple[str, ...] = ()) -> dict[str, SubgraphPolicy]:
-    """The default policy with the ViT's activation type and any subgraphs forced to float."""
-    policy = dict(DEFAULT_POLICY)
+def make_policy(visual_activations: str = "uint8", float_subgraphs: tuple[str, ...] = (),
+                quantize_outputs: bool = False) -> dict[str, SubgraphPolicy]:
+    """The default policy with the ViT's activation type, the output setting and any subgraphs forced to float."""
+    policy = {k: replace(v, quantize_outputs=quantize_outputs) for k, v in DEFAULT_POLICY.items()}
     policy["visual"] = replace(policy["visual"], activations=visual_activations)
     for name in float_subgraphs:
         if name not in policy:
