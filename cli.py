@@ -43,7 +43,7 @@ def _root() -> None:
 def demo(
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object (progress goes to stderr)."),
     bundle: Optional[str] = typer.Option(
-        None, help="Bundle folder, or untrained:<preset> (default: the trained bundle in models/default-fp32)."),
+        None, help="Bundle folder, or untrained:<preset> (default: the trained INT8 bundle in models/default-int8)."),
     count: Optional[int] = typer.Option(None, min=1, help="Number of synthetic pairs (default 3)."),
     pairs: Optional[Path] = typer.Option(None, "--pairs", help="Pairs file (dinoreg-edge pairs) to run on instead."),
     root: Optional[Path] = typer.Option(None, help="Image root of --pairs (default: the pairs file's folder)."),

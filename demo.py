@@ -1,7 +1,7 @@
 """``dinoreg-edge demo``: register a few RGB-D pairs with the torch-free ONNX runtime on a bundle.
 
-The bundle is the trained default in ``models/default-fp32`` (``--bundle`` points anywhere else,
-``untrained:<preset>`` included). The pairs are deterministic synthetic scenes
+The bundle is the trained default, INT8-quantized, in ``models/default-int8`` (``--bundle`` points
+anywhere else: ``models/default-fp32``, ``untrained:<preset>``, ...). The pairs are deterministic synthetic scenes
 (:func:`synthetic_pairs`) or the pairs of a pairs file (``--pairs PAIRS.json``). Each estimate is
 compared with the ground truth: a demo pair *passes* when RRE < :data:`DEMO_RRE_DEG` and RTE <
 :data:`DEMO_RTE_M`; the summary also gives the 3DMatch-style registration recall (RRE < 15 deg,
@@ -21,7 +21,7 @@ import numpy as np
 from .errors import InputError
 from .runtime.lgr import relative_rotation_error_deg, relative_translation_error
 
-DEFAULT_BUNDLE = Path(__file__).resolve().parent / "models" / "default-fp32"
+DEFAULT_BUNDLE = Path(__file__).resolve().parent / "models" / "default-int8"
 DEFAULT_FIGURE = Path("dinoreg-demo.png")
 DEFAULT_COUNT = 3
 RR_RRE_DEG = 15.0   # 3DMatch registration-recall thresholds (the summary's RR)
@@ -73,12 +73,13 @@ def file_pairs(pairs_path: Path, root: Path | None = None, limit: int | None = N
 
 
 def default_bundle() -> Path:
-    """The trained default bundle (``models/default-fp32``); InputError saying how to get it when absent."""
+    """The trained default bundle (``models/default-int8``); InputError saying how to get it when absent."""
     if not (DEFAULT_BUNDLE / "manifest.json").is_file():
+        fp32 = DEFAULT_BUNDLE.parent / "default-fp32"
         raise InputError(
-            f"the default bundle is missing: {DEFAULT_BUNDLE} has no manifest.json; export the trained model with "
-            f"`dinoreg-edge export CHECKPOINT.pt --out {DEFAULT_BUNDLE}` (models/default-fp32 in the package folder), "
-            "or pass --bundle DIR (--bundle untrained:tiny runs a random-weight stand-in)")
+            f"the default bundle is missing: {DEFAULT_BUNDLE} has no manifest.json; quantize the FP32 bundle with "
+            f"`dinoreg-edge quantize {fp32} --calib SCAN_DIR --out {DEFAULT_BUNDLE}` (models/README.md has the "
+            "exact command), or pass --bundle DIR (--bundle untrained:tiny runs a random-weight stand-in)")
     return DEFAULT_BUNDLE
 
 

@@ -1,9 +1,10 @@
 # The deployment that `dinoreg-edge run deploy.yaml` runs. Relative paths are relative to this file.
 #
-# bundle: an exported bundle folder; models/default-fp32 is the trained default (models/README.md).
+# bundle: an exported bundle folder; models/default-int8 is the trained default, INT8-quantized
+# (models/README.md); models/default-fp32 is the same model in float.
 # "untrained:<preset>" exports a fixed-seed RANDOM-WEIGHT bundle once into ~/.cache/dinoreg-edge
 # (needs the PyTorch extras; for pipeline tests only - its registrations are not meaningful).
-bundle: models/default-fp32
+bundle: models/default-int8
 
 source:
   type: synthetic            # synthetic | 3dmatch | tum | kitti | redwood | oak | realsense | serial_lidar

@@ -105,13 +105,13 @@ def test_demo_on_a_pairs_file(tiny_bundle, tmp_path):
 
 
 def test_missing_default_bundle_is_one_line_exit_2(monkeypatch, tmp_path):
-    missing = tmp_path / "models" / "default-fp32"
+    missing = tmp_path / "models" / "default-int8"
     monkeypatch.setattr(demo_module, "DEFAULT_BUNDLE", missing)
     result = _invoke(["--count", "1", "--json", "--figure", str(tmp_path / "x.png")])
     assert result.exit_code == 2
     assert result.stdout == ""
     lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and str(missing) in lines[0] and "dinoreg-edge export" in lines[0]
+    assert len(lines) == 1 and str(missing) in lines[0] and "dinoreg-edge quantize" in lines[0]
     assert not (tmp_path / "x.png").exists()
 
 
