@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import tempfile
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
-import onnx
+
+if TYPE_CHECKING:  # onnx is imported where it is used: the edge install (and the CLI's import) has none
+    import onnx
 
 DQ_SUFFIX = "_DequantizeLinear_Output"
 
@@ -66,6 +68,7 @@ def quantized_nodes(qdq_model: onnx.ModelProto, op_types: Sequence[str]) -> dict
 def node_sqnr(float_path: str | Path, qdq_path: str | Path, feeds: Sequence[dict[str, np.ndarray]],
               op_types: Sequence[str]) -> dict[str, float]:
     """Worst input SQNR (dB) of every quantized node on ``feeds`` (lower = more sensitive)."""
+    import onnx
     from onnxruntime.quantization import qdq_loss_debug as dbg
 
     qdq_model = onnx.load(str(qdq_path))
