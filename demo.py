@@ -11,13 +11,13 @@ after alignment.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from .bench.pairs import RGBDPair
 from .errors import InputError
 from .runtime.lgr import relative_rotation_error_deg, relative_translation_error
 
@@ -30,16 +30,8 @@ DEMO_RRE_DEG = 2.0  # what a demo pair must reach to pass (and the exit code to 
 DEMO_RTE_M = 0.05
 
 
-@dataclass
-class DemoPair:
-    name: str
-    ref_color: np.ndarray
-    ref_depth: np.ndarray
-    src_color: np.ndarray
-    src_depth: np.ndarray
-    K: np.ndarray
-    T: np.ndarray
-    overlap: float | None
+# a demo pair is an RGB-D pair with its ground truth (T is always set)
+DemoPair = RGBDPair
 
 
 def synthetic_pairs(count: int, seed: int = 0) -> list[DemoPair]:
@@ -58,16 +50,14 @@ def synthetic_pairs(count: int, seed: int = 0) -> list[DemoPair]:
 
 def file_pairs(pairs_path: Path, root: Path | None = None, limit: int | None = None) -> tuple[int, Iterator[DemoPair]]:
     """The first ``limit`` pairs (all by default) of a pairs file: (count, lazy iterator of loaded pairs)."""
-    from .bench.pairs import load_pairs
-    from .image_io import read_color, read_depth
+    from .bench.pairs import load_pairs, read_pair
 
     doc = load_pairs(pairs_path, root)
     specs = doc.pairs if limit is None else doc.pairs[:limit]
 
     def load() -> Iterator[DemoPair]:
         for s in specs:
-            yield DemoPair(s.name, read_color(s.ref_color), read_depth(s.ref_depth, doc.depth_scale),
-                           read_color(s.src_color), read_depth(s.src_depth, doc.depth_scale), s.K, s.T, s.overlap)
+            yield read_pair(s, doc.depth_scale)
 
     return len(specs), load()
 

@@ -515,6 +515,29 @@ class PairsFile:
     params: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass
+class RGBDPair:
+    """Two loaded RGB-D frames: colour (H, W, 3) uint8 BGR, depth (H, W) float32 metres, K (3, 3);
+    ``T`` (4, 4) src -> ref ground truth and ``overlap`` when known (None otherwise)."""
+
+    name: str
+    ref_color: np.ndarray
+    ref_depth: np.ndarray
+    src_color: np.ndarray
+    src_depth: np.ndarray
+    K: np.ndarray
+    T: np.ndarray | None = None
+    overlap: float | None = None
+
+
+def read_pair(spec: PairSpec, depth_scale: float) -> RGBDPair:
+    """Read the four images of one pairs-file pair."""
+    from ..image_io import read_color, read_depth
+
+    return RGBDPair(spec.name, read_color(spec.ref_color), read_depth(spec.ref_depth, depth_scale),
+                    read_color(spec.src_color), read_depth(spec.src_depth, depth_scale), spec.K, spec.T, spec.overlap)
+
+
 def _matrix(value: Any, shape: tuple[int, int], where: str) -> np.ndarray:
     try:
         m = np.asarray(value, dtype=np.float64)

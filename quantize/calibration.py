@@ -14,6 +14,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from ..bench.pairs import RGBDPair
 from ..runtime.bundle import Bundle
 from ..runtime.errors import GeometryError, InputError
 
@@ -35,18 +36,6 @@ class RecordingBundle(Bundle):
     def run(self, name: str, feeds: dict[str, Any]) -> list[Any]:
         self.recorded.setdefault(name, []).append({k: np.array(v, copy=True) for k, v in feeds.items()})
         return super().run(name, feeds)
-
-
-@dataclass
-class FramePair:
-    """One calibration pair as the runtime sees it (colour BGR uint8, depth metres, K (3, 3))."""
-
-    name: str
-    ref_color: np.ndarray
-    ref_depth: np.ndarray
-    src_color: np.ndarray
-    src_depth: np.ndarray
-    K: np.ndarray
 
 
 @dataclass
@@ -93,10 +82,9 @@ class CalibrationSet:
         return {name: len(v) for name, v in self.feeds.items()}
 
 
-def pairs_from_pairs_file(path: Path, root: Path | None, count: int) -> tuple[list[str], Iterator[FramePair]]:
+def pairs_from_pairs_file(path: Path, root: Path | None, count: int) -> tuple[list[str], Iterator[RGBDPair]]:
     """``count`` pairs spread evenly over a pairs file (all when it has fewer): (names, lazy loader)."""
-    from ..bench.pairs import load_pairs
-    from ..image_io import read_color, read_depth
+    from ..bench.pairs import load_pairs, read_pair
 
     doc = load_pairs(path, root)
     if not doc.pairs:
@@ -104,15 +92,14 @@ def pairs_from_pairs_file(path: Path, root: Path | None, count: int) -> tuple[li
     idx = np.unique(np.linspace(0, len(doc.pairs) - 1, min(count, len(doc.pairs))).round().astype(int))
     specs = [doc.pairs[i] for i in idx]
 
-    def load() -> Iterator[FramePair]:
+    def load() -> Iterator[RGBDPair]:
         for s in specs:
-            yield FramePair(s.name, read_color(s.ref_color), read_depth(s.ref_depth, doc.depth_scale),
-                            read_color(s.src_color), read_depth(s.src_depth, doc.depth_scale), s.K)
+            yield read_pair(s, doc.depth_scale)
 
     return [s.name for s in specs], load()
 
 
-def pairs_from_scan(folder: Path, count: int, gap: int = SCAN_PAIR_GAP) -> tuple[list[str], Iterator[FramePair]]:
+def pairs_from_scan(folder: Path, count: int, gap: int = SCAN_PAIR_GAP) -> tuple[list[str], Iterator[RGBDPair]]:
     """``count`` pairs (frame i, frame i + ``gap``) with i spread evenly over a 3DMatch-layout scan folder."""
     from ..devices.replay.threedmatch import ThreeDMatchSource
 
@@ -122,7 +109,7 @@ def pairs_from_scan(folder: Path, count: int, gap: int = SCAN_PAIR_GAP) -> tuple
         raise InputError(f"{folder}: {total} frame(s); calibration pairs need at least {gap + 1}")
     starts = np.unique(np.linspace(0, total - 1 - gap, min(count, total - gap)).round().astype(int))
 
-    def load() -> Iterator[FramePair]:
+    def load() -> Iterator[RGBDPair]:
         for s in starts:
             # one source per pair: positions s and s + gap (a frame that cannot be decoded is skipped by the
             # source, which leaves fewer than two frames and drops the pair)
@@ -130,12 +117,12 @@ def pairs_from_scan(folder: Path, count: int, gap: int = SCAN_PAIR_GAP) -> tuple
                 frames = [f for f in src if f.color is not None and f.depth is not None and f.camera is not None]
             if len(frames) == 2:
                 a, b = frames
-                yield FramePair(f"{folder.name}/{a.index}-{b.index}", a.color, a.depth, b.color, b.depth, a.camera.K)
+                yield RGBDPair(f"{folder.name}/{a.index}-{b.index}", a.color, a.depth, b.color, b.depth, a.camera.K)
 
     return [f"position {s}-{s + gap}" for s in starts], load()
 
 
-def calibration_pairs(source: Path, count: int, root: Path | None = None) -> tuple[list[str], Iterator[FramePair]]:
+def calibration_pairs(source: Path, count: int, root: Path | None = None) -> tuple[list[str], Iterator[RGBDPair]]:
     """A scan folder or a pairs file (``*.json``) -> ``count`` calibration pairs (names, lazy loader)."""
     source = Path(source)
     if count < 2:
