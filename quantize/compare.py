@@ -15,9 +15,10 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-MASKED_LOG_PROB = -1e6
+from ..runtime.matching import MASKED_LOG_PROB
 
-RunFn = Callable[[dict[str, np.ndarray]], list[np.ndarray]]
+
+RunFn = Callable[[dict[str, np.ndarray]], list[np.ndarray]]  # one feed dict -> the outputs
 
 
 def _channel_axis(arr: np.ndarray) -> int:
@@ -74,10 +75,10 @@ def worst_cosine(errors: dict[str, dict[str, float]]) -> float:
     return min(min(e["cosine"], e["row_cosine"]) for e in errors.values())
 
 
-def subgraph_errors(run_reference: RunFn, run_quantized: RunFn, feeds: Sequence[dict[str, np.ndarray]],
-                    names: Sequence[str]) -> dict[str, Any]:
-    """Run both versions of a subgraph on ``feeds`` and compare every output (see the module docstring)."""
-    ref = [run_reference(f) for f in feeds]
+def subgraph_errors(reference_outputs: Sequence[Sequence[np.ndarray]], run_quantized: RunFn,
+                    feeds: Sequence[dict[str, np.ndarray]], names: Sequence[str]) -> dict[str, Any]:
+    """Run the quantized subgraph on ``feeds`` and compare every output with the FP32 outputs on the
+    same feeds (``reference_outputs[s]``, computed once by the caller; see the module docstring)."""
     got = [run_quantized(f) for f in feeds]
-    errors = output_errors(ref, got, names)
+    errors = output_errors(reference_outputs, got, names)
     return {"outputs": errors, "worst_cosine": worst_cosine(errors), "samples": len(feeds)}

@@ -22,7 +22,7 @@ import numpy as np
 from ..runtime.bundle import make_session
 from .compare import subgraph_errors
 from .policy import SubgraphPolicy
-from .sensitivity import _Reader, node_sqnr, rank_by_sensitivity
+from .sensitivity import FeedReader, node_sqnr, rank_by_sensitivity
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +82,7 @@ def quantize_qdq(model_path: Path, out_path: Path, policy: SubgraphPolicy, calib
 
     int16 = policy.activations == "int16"
     quantize_static(
-        str(model_path), str(out_path), _Reader(calib_feeds), quant_format=QuantFormat.QDQ,
+        str(model_path), str(out_path), FeedReader(calib_feeds), quant_format=QuantFormat.QDQ,
         op_types_to_quantize=list(policy.op_types), per_channel=policy.per_channel, reduce_range=False,
         activation_type=QuantType.QInt16 if int16 else QuantType.QUInt8, weight_type=QuantType.QInt8,
         nodes_to_exclude=list(excluded), calibrate_method=_calibration_method(method),
@@ -147,7 +147,7 @@ def quantize_subgraph(
                          f"({len(calib_feeds)} / {len(held_feeds)} given)")
     pre = preprocess(float_path, workdir / f"{name}.pre.onnx")
     reference = make_session(float_path, threads)
-    run_ref = lambda f: reference.run(None, f)  # noqa: E731
+    reference_outputs = [reference.run(None, f) for f in held_feeds]  # the same in every round
     cache = workdir / f"{name}.calibration.json"
     excluded: list[str] = []
     ranking: list[str] | None = None
@@ -155,7 +155,7 @@ def quantize_subgraph(
         say(f"{name}: quantizing ({len(excluded)} node(s) kept float)")
         quantize_qdq(pre, out_path, policy, calib_feeds, excluded, cache, method)
         quantized = make_session(out_path, threads)
-        errors = subgraph_errors(run_ref, lambda f: quantized.run(None, f), held_feeds, output_names)
+        errors = subgraph_errors(reference_outputs, lambda f: quantized.run(None, f), held_feeds, output_names)
         result.rounds.append({"excluded": len(excluded), "worst_cosine": errors["worst_cosine"],
                               "outputs": errors["outputs"]})
         say(f"{name}: worst cosine {errors['worst_cosine']:.5f} on {len(held_feeds)} held-back sample(s)")

@@ -21,7 +21,7 @@ if TYPE_CHECKING:  # onnx is imported where it is used: the edge install (and th
 DQ_SUFFIX = "_DequantizeLinear_Output"
 
 
-class _Reader:
+class FeedReader:
     """The minimal CalibrationDataReader protocol over a list of feed dicts."""
 
     def __init__(self, feeds: Sequence[dict[str, np.ndarray]]) -> None:
@@ -78,7 +78,7 @@ def node_sqnr(float_path: str | Path, qdq_path: str | Path, feeds: Sequence[dict
         # save the float tensors around every Q/DQ pair: pre-quantization and dequantized values
         dbg.modify_model_output_intermediate_tensors(str(qdq_path), augmented,
                                                      op_types_for_saving=["QuantizeLinear", "DequantizeLinear"])
-        activations = dbg.collect_activations(augmented, _Reader(feeds))
+        activations = dbg.collect_activations(augmented, FeedReader(feeds))
     sqnr = dbg.compute_signal_to_quantization_noice_ratio
     act_err = {name: sqnr(m["pre_qdq"], m["post_qdq"]) for name, m in dbg.create_activation_matching(activations).items()}
     weight_err = dbg.compute_weight_error(dbg.create_weight_matching(str(float_path), str(qdq_path)))
