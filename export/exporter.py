@@ -19,13 +19,11 @@ from ..model.dinoreg import DINOReg
 from ..model.inputs import ModelFrame
 from ..runtime.bundle import BUNDLE_FORMAT, BUNDLE_FORMAT_VERSION, Bundle, sha256_file
 from ..runtime.mapping import gather_windows
-from ..runtime.matching import superpoint_matching
+from ..runtime.matching import MASKED_LOG_PROB, superpoint_matching
 from .subgraphs import FineGraph, FusionGraph, GeometricGraph, TensorSpec, VisualGraph
 from .tabulate import tabulated_transformer
 
 OPSET = 17
-# Entries of the fine log-probabilities below this are Sinkhorn's masked (-1e12) cells: not compared.
-MASKED_LOG_PROB = -1e6
 
 
 class ExportError(RuntimeError):
@@ -156,7 +154,8 @@ def export_bundle(
     if tabulate and model.transformer.embedding is not None:
         tab, table_info = tabulated_transformer(model.transformer, max_distance_m)
         graphs["fusion"] = FusionGraph(model, tab)
-    # the bundle's Sinkhorn runs in the stabilised exp domain (~4x faster in ONNX Runtime); parity is
+    # the bundle's Sinkhorn runs in the stabilised exp domain (default model, 2 threads: fine matching
+    # 682 -> 102 ms in `dinoreg-edge profile`); parity is
     # checked against the model's log-domain form below
     graphs["fine"] = FineGraph(model, scaling=True)
     inputs = [collect_inputs(model, r, s) for r, s in verify_pairs]

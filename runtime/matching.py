@@ -20,6 +20,10 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError
 
+# The fine subgraph gives masked (padding) cells a log-probability of about -1e12; anything below
+# this is such a cell (used wherever fine outputs are compared).
+MASKED_LOG_PROB = -1e6
+
 __all__ = [
     "MatchingError",
     "Correspondences",
