@@ -45,11 +45,14 @@ def demo(
     bundle: Optional[str] = typer.Option(
         None, help="Bundle folder, or untrained:<preset> (default: the trained INT8 bundle in models/default-int8)."),
     count: Optional[int] = typer.Option(None, min=1, help="Number of synthetic pairs (default 3)."),
+    seed: int = typer.Option(0, min=0, help="Scene seed of the first synthetic pair (pair i uses seed + i)."),
     pairs: Optional[Path] = typer.Option(None, "--pairs", help="Pairs file (dinoreg-edge pairs) to run on instead."),
     root: Optional[Path] = typer.Option(None, help="Image root of --pairs (default: the pairs file's folder)."),
     limit: Optional[int] = typer.Option(None, min=1, help="Only the first N pairs of --pairs."),
     figure: Path = typer.Option(Path("dinoreg-demo.png"), help="PNG to write (correspondences, clouds before/after)."),
     threads: int = typer.Option(2, min=1, help="CPU threads."),
+    refine: str = typer.Option("icp", help="After LGR: icp (point-to-plane ICP, kept when the learned "
+                               "correspondences verify it) or none."),
 ) -> None:
     """Register RGB-D pairs with the torch-free runtime; report errors against ground truth, timings and a figure.
 
@@ -62,16 +65,17 @@ def demo(
 
     if pairs is None and (root is not None or limit is not None):
         raise InputError("--root and --limit apply to --pairs PAIRS.json (synthetic pairs take --count)")
-    if pairs is not None and count is not None:
-        raise InputError("--count sets the number of synthetic pairs; with --pairs use --limit")
+    if pairs is not None and (count is not None or seed != 0):
+        raise InputError("--count and --seed choose synthetic pairs; with --pairs use --limit")
     console = Console(stderr=json_out, width=None if sys.stdout.isatty() else 120)
     err = Console(stderr=True, soft_wrap=True)
     with Progress(TextColumn("registering pairs"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=err, transient=True, disable=not err.is_terminal) as bar:
         task = bar.add_task("pairs", total=None)
-        summary = run_demo(bundle, count or DEFAULT_COUNT, pairs, root, limit, figure, threads,
+        summary = run_demo(bundle, count or DEFAULT_COUNT, pairs, root, limit, figure, threads, seed,
                            say=lambda m: err.print(m, markup=False, highlight=False),
-                           progress=lambda done, total: bar.update(task, completed=done, total=total))
+                           progress=lambda done, total: bar.update(task, completed=done, total=total),
+                           refine=refine)
     rows = summary["pairs"]
     failed = [r for r in rows if not r["passed"]]
     if json_out:
@@ -85,13 +89,16 @@ def demo(
         else:
             console.print(f"bundle {summary['bundle']}: {summary['model']}", highlight=False)
         table = Table(title=f"{len(rows)} pair(s) from {summary['data']}")
-        for col in ("pair", "overlap", "status", "corr", "inliers", "GT rot (deg)", "GT trans (m)", "RRE (deg)",
-                    "RTE (m)", "pass", "ms"):
+        for col in ("pair", "overlap", "status", "corr", "inliers", "GT rot (deg)", "GT trans (m)",
+                    "LGR RRE / RTE", "ICP", "RRE (deg)", "RTE (m)", "pass", "ms"):
             table.add_column(col)
         for r in rows:
+            ref = r["refinement"]
+            icp = "off" if ref is None else ("kept" if ref["accepted"] else "rejected")
             table.add_row(r["name"], "-" if r["overlap"] is None else f"{r['overlap']:.2f}", r["status"],
                           str(r["num_correspondences"]), str(r["inliers"]), f"{r['gt_rotation_deg']:.1f}",
-                          f"{r['gt_translation_m']:.3f}", f"{r['RRE']:.2f}", f"{r['RTE']:.3f}",
+                          f"{r['gt_translation_m']:.3f}", f"{r['RRE_lgr']:.2f} / {r['RTE_lgr']:.3f}", icp,
+                          f"{r['RRE']:.2f}", f"{r['RTE']:.3f}",
                           "[green]pass[/]" if r["passed"] else "[red]FAIL[/]", f"{r['timings_ms']['total']:.0f}")
         console.print(table)
         stages = Table(title="median per-stage time (ms)")
@@ -103,7 +110,9 @@ def demo(
         for r in rows:
             T = np.array2string(np.array(r["T"]), precision=4, suppress_small=True)
             console.print(f"{r['name']}: estimated T (src -> ref) =\n{T}", highlight=False)
-        console.print("GT rot / GT trans: the true motion, i.e. the error an identity estimate would have.")
+        console.print("GT rot / GT trans: the true motion, i.e. the error an identity estimate would have. "
+                      "LGR RRE / RTE: the learned estimate's errors before ICP; ICP kept: the learned "
+                      "correspondences verified the ICP pose (runtime/icp.py).")
         console.print(f"registered {summary['RR']:.0%} (RR: RRE < {RR_RRE_DEG:g} deg, RTE < {RR_RTE_M:g} m), "
                       f"passed {summary['passed']:.0%} (RRE < {DEMO_RRE_DEG:g} deg, RTE < {DEMO_RTE_M:g} m), "
                       f"median RRE {summary['RRE']:.2f} deg, median RTE {summary['RTE']:.3f} m, "
@@ -159,6 +168,8 @@ def register(
     depth_scale: float = typer.Option(1000.0, help="Raw depth units per metre (1000 = mm, TUM: 5000)."),
     threads: int = typer.Option(2, min=1, help="CPU threads."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object."),
+    refine: str = typer.Option("icp", help="After LGR: icp (point-to-plane ICP, kept when the learned "
+                               "correspondences verify it) or none."),
 ) -> None:
     """Register one RGB-D pair: the transform mapping source points into the reference frame."""
     from .image_io import read_color, read_depth
@@ -171,13 +182,17 @@ def register(
         if color.shape[:2] != depth.shape[:2]:
             raise InputError(f"{dp} is {depth.shape[1]}x{depth.shape[0]} but {cp} is {color.shape[1]}x{color.shape[0]}: "
                              "depth must be registered to the colour image (same size)")
-    result = Registrar(bundle, threads=threads).register_rgbd(images[0], images[1], images[2], images[3], K)
+    result = Registrar(bundle, threads=threads, refine=refine).register_rgbd(images[0], images[1], images[2], images[3], K)
     if json_out:
         sys.stdout.write(json.dumps(result.to_json()) + "\n")
         return
     typer.echo(f"status: {result.status}" + (f" ({result.reason})" if result.reason else ""))
     typer.echo("T (src -> ref):\n" + np.array2string(result.T, precision=4, suppress_small=True))
     typer.echo(f"inliers {result.inliers} / {result.num_correspondences} correspondences, confidence {result.confidence:.2f}")
+    if result.refinement is not None:
+        r = result.refinement
+        typer.echo(f"ICP refinement {'kept' if r['accepted'] else 'rejected (LGR pose kept)'}: learned correspondences "
+                   f"within the verify radius {r['support_initial']} (LGR) -> {r['support_icp']} (ICP)")
     typer.echo("timings (ms): " + ", ".join(f"{k} {v:.0f}" for k, v in result.timings_ms.items()))
 
 

@@ -106,7 +106,7 @@ def _median(values: list[float]) -> float:
 def run_demo(bundle: str | Path | None = None, count: int = DEFAULT_COUNT, pairs_file: Path | None = None,
              root: Path | None = None, limit: int | None = None, figure: Path | None = DEFAULT_FIGURE,
              threads: int = 2, seed: int = 0, say: Callable[[str], None] = lambda m: None,
-             progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+             progress: Callable[[int, int], None] | None = None, refine: str = "icp") -> dict[str, Any]:
     """Register the demo pairs with the bundle; returns the JSON-ready summary.
 
     Args:
@@ -116,6 +116,8 @@ def run_demo(bundle: str | Path | None = None, count: int = DEFAULT_COUNT, pairs
         figure: PNG to write (None: none).
         say: sink for progress messages (stderr in the CLI).
         progress: called with (pairs done, pairs in all) before the first pair and after each one.
+        refine: 'icp' (verified ICP after LGR, :mod:`runtime.icp`) or 'none' (LGR only). Each row also
+            gives the LGR estimate's own errors (``RRE_lgr``, ``RTE_lgr``).
     """
     from .demo_figure import MAX_FIGURE_ROWS, figure_panel, write_figure
     from .runtime.pipeline import Registrar
@@ -123,7 +125,7 @@ def run_demo(bundle: str | Path | None = None, count: int = DEFAULT_COUNT, pairs
     if figure is not None and not Path(figure).parent.is_dir():
         raise InputError(f"--figure {figure}: folder {Path(figure).parent} does not exist")
     path = resolve_demo_bundle(bundle, say)
-    registrar = Registrar(path, threads=threads)
+    registrar = Registrar(path, threads=threads, refine=refine)
     model, random_weights = describe_model(registrar.bundle.manifest)
     if pairs_file is not None:
         total, pairs = file_pairs(pairs_file, root, limit)
@@ -143,6 +145,7 @@ def run_demo(bundle: str | Path | None = None, count: int = DEFAULT_COUNT, pairs
         total_ms = (time.perf_counter() - t0) * 1e3
         rre = float(relative_rotation_error_deg(result.T[:3, :3], pair.T[:3, :3]))
         rte = float(relative_translation_error(result.T[:3, 3], pair.T[:3, 3]))
+        T_lgr = result.T if result.T_lgr is None else result.T_lgr
         rows.append({
             "name": pair.name,
             "overlap": pair.overlap,
@@ -154,6 +157,9 @@ def run_demo(bundle: str | Path | None = None, count: int = DEFAULT_COUNT, pairs
             "gt_translation_m": float(np.linalg.norm(pair.T[:3, 3])),
             "RRE": rre,
             "RTE": rte,
+            "RRE_lgr": float(relative_rotation_error_deg(T_lgr[:3, :3], pair.T[:3, :3])),
+            "RTE_lgr": float(relative_translation_error(T_lgr[:3, 3], pair.T[:3, 3])),
+            "refinement": result.refinement,
             "registered": bool(rre < RR_RRE_DEG and rte < RR_RTE_M),
             "passed": bool(rre < DEMO_RRE_DEG and rte < DEMO_RTE_M),
             "inliers": int(result.inliers),
@@ -171,6 +177,7 @@ def run_demo(bundle: str | Path | None = None, count: int = DEFAULT_COUNT, pairs
     return {
         "bundle": str(path),
         "model": model,
+        "refine": refine,
         "random_weights": random_weights,
         "data": data,
         "pairs": rows,

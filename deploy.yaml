@@ -22,6 +22,7 @@ runtime:
   latency_budget_ms: 1500    # per frame; frames over it are counted in the summary
   max_points: 30000
   keep_latest_only: auto     # auto: drop stale frames for live / real-time sources
+  refine: icp                # after LGR: icp (kept only when the learned matches verify it) | none
 
 keyframe:
   min_inliers: 30            # below this against the keyframe, the frame becomes the new keyframe

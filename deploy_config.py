@@ -33,6 +33,7 @@ class RuntimeConfig(_Strict):
     stage_budgets_ms: dict[str, float] = Field(default_factory=dict)
     max_points: int | None = Field(30000, ge=100)
     keep_latest_only: Literal["auto", "always", "never"] = "auto"  # auto: for live or real-time sources
+    refine: Literal["icp", "none"] = "icp"        # after LGR: verified ICP (runtime/icp.py) or nothing
 
 
 class KeyframeConfig(_Strict):

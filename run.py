@@ -177,7 +177,8 @@ def run_stream(config: DeployConfig, max_frames: int | None = None, out_dir: Pat
     out.mkdir(parents=True, exist_ok=True)
     bundle = resolve_bundle(config, say)
     registrar = Registrar(bundle, threads=config.runtime.threads, max_points=config.runtime.max_points,
-                          bounded_memory=True)  # a stream must not grow: no ORT arena
+                          bounded_memory=True,  # a stream must not grow: no ORT arena
+                          refine=config.runtime.refine)
     stream = StreamRegistrar(registrar, capacity=3)
     source = make_source(config)
     calibration = None

@@ -30,6 +30,7 @@ import numpy as np
 import typer
 
 from ..errors import GeometryError, InputError
+from ..runtime.icp import check_refine_mode
 from . import metrics as M
 from .pairs import PairSpec, load_pairs
 
@@ -68,10 +69,10 @@ def _baseline_method(name: str) -> MethodFn:
     return run
 
 
-def _bundle_method(bundle_dir: Path, threads: int) -> MethodFn:
+def _bundle_method(bundle_dir: Path, threads: int, refine: str = "icp") -> MethodFn:
     from ..runtime.pipeline import Registrar
 
-    registrar = Registrar(bundle_dir, threads=threads)
+    registrar = Registrar(bundle_dir, threads=threads, refine=refine)
 
     def run(rc, rd, sc, sd, K, T_gt):
         t0 = time.perf_counter()
@@ -131,16 +132,18 @@ def model_outcome(out: Any, ref: Any, src: Any, T_gt: np.ndarray) -> dict[str, A
             "reason": reason}
 
 
-def _make_method(method: tuple[str, Any], threads: int) -> tuple[str, MethodFn]:
-    if not isinstance(method, (tuple, list)) or len(method) != 2:
-        raise InputError(f"method must be ('bundle', dir), ('checkpoint', path) or ('baseline', name), got {method!r}")
-    kind, arg = method
+def _make_method(method: tuple[str, Any] | tuple[str, Any, str], threads: int) -> tuple[str, MethodFn]:
+    if not isinstance(method, (tuple, list)) or not (len(method) == 2 or (len(method) == 3 and method[0] == "bundle")):
+        raise InputError("method must be ('bundle', dir[, refine]), ('checkpoint', path) or ('baseline', name), "
+                         f"got {method!r}")
+    kind, arg = method[0], method[1]
     if kind == "baseline":
         return f"baseline:{arg}", _baseline_method(str(arg))
     if kind == "bundle":
         if not Path(arg).is_dir():
             raise InputError(f"bundle folder not found: {arg}")
-        return f"bundle:{arg}", _bundle_method(Path(arg), threads)
+        refine = check_refine_mode(method[2] if len(method) == 3 else "icp")
+        return f"bundle:{arg} refine={refine}", _bundle_method(Path(arg), threads, refine)
     if kind == "checkpoint":
         if not Path(arg).is_file():
             raise InputError(f"checkpoint not found: {arg}")
@@ -185,7 +188,8 @@ def run_benchmark(
 
     Args:
         pairs_path: pairs file (:func:`bench.pairs.load_pairs`); root: its image root.
-        method: ``("bundle", dir)``, ``("checkpoint", path)`` or ``("baseline", "fpfh" | "fpfh_icp" | "sift")``.
+        method: ``("bundle", dir[, refine])`` (refine 'icp', the default, or 'none': :mod:`runtime.icp`),
+            ``("checkpoint", path)`` or ``("baseline", "fpfh" | "fpfh_icp" | "sift")``.
         bin: only pairs of this overlap bin (e.g. "3DMatch", "3DLoMatch"); None = all pairs.
         limit: evaluate a fixed-seed random sample of this many pairs (``seed``).
         threads: CPU threads the method runs on.
@@ -320,6 +324,7 @@ def bench_command(
     bundle: Annotated[Optional[list[Path]], typer.Option("--bundle", help="Evaluate an exported bundle folder (repeatable).")] = None,
     checkpoint: Annotated[Optional[list[Path]], typer.Option("--checkpoint", help="Evaluate a PyTorch checkpoint (needs torch; repeatable).")] = None,
     baseline: Annotated[Optional[list[str]], typer.Option("--baseline", help="Evaluate a classical baseline: fpfh, fpfh_icp or sift (repeatable).")] = None,
+    refine: Annotated[Optional[list[str]], typer.Option("--refine", help="Bundles only: icp (default; verified ICP after LGR) or none (LGR only); repeat for a row per mode.")] = None,
     bin: Annotated[Optional[list[str]], typer.Option("--bin", help="Only pairs of this overlap bin (3DMatch, 3DLoMatch); repeat for a row per bin.")] = None,
     limit: Annotated[Optional[int], typer.Option("--limit", help="Evaluate a fixed-seed random sample of N pairs.")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json-out", help="Write the summary JSON here (and <stem>.csv per pair).")] = None,
@@ -339,7 +344,8 @@ def bench_command(
     def as_list(v: Any) -> list:  # typer passes lists; Python callers may pass a single value
         return [] if v is None else (list(v) if isinstance(v, (list, tuple)) else [v])
 
-    chosen = ([("bundle", v) for v in as_list(bundle)] + [("checkpoint", v) for v in as_list(checkpoint)]
+    modes = [check_refine_mode(m) for m in as_list(refine)] or ["icp"]
+    chosen = ([("bundle", v, m) for v in as_list(bundle) for m in modes] + [("checkpoint", v) for v in as_list(checkpoint)]
               + [("baseline", v) for v in as_list(baseline)])
     if not chosen:
         raise InputError("bench: give at least one of --bundle, --checkpoint, --baseline")
@@ -347,7 +353,7 @@ def bench_command(
     runs: list[tuple[dict[str, Any], list[dict[str, Any]]]] = []
     for method in chosen:
         for b in bins:
-            label = escape(f"{method[0]} {method[1]}" + (f" [{b}]" if b else ""))
+            label = escape(" ".join(str(x) for x in method) + (f" [{b}]" if b else ""))
             with Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                           console=Console(stderr=True), transient=True) as bar:
                 task = bar.add_task("pairs", total=None)

@@ -308,6 +308,13 @@ def _inlier_masks(R: np.ndarray, t: np.ndarray, src: np.ndarray, ref: np.ndarray
     return out
 
 
+def inlier_mask(T: np.ndarray, ref_points: np.ndarray, src_points: np.ndarray, radius: float) -> np.ndarray:
+    """(C,) bool: ||R src + t - ref|| < ``radius`` (metres) under T (4, 4), for ref / src (C, 3) correspondences."""
+    T = np.asarray(T, dtype=np.float64)
+    return _inlier_masks(T[None, :3, :3], T[None, :3, 3], np.asarray(src_points, dtype=np.float64),
+                         np.asarray(ref_points, dtype=np.float64), float(radius))[0]
+
+
 def _patch_hypotheses(
     ref: np.ndarray, src: np.ndarray, scores: np.ndarray, patch: np.ndarray, min_count: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -22,6 +22,8 @@ class RuntimeModelSpec:
         window: K of the K x K window.
         point_limit, num_correspondences, dual_normalization, topk, confidence_threshold, mutual,
         acceptance_radius, correspondence_threshold, refinement_steps, min_superpoints: matching / LGR.
+        positive_radius: metres within which a fine correspondence counted as correct in training
+            (the loss config's; verifies the ICP refinement, :mod:`runtime.icp`).
     """
 
     name: str
@@ -41,6 +43,7 @@ class RuntimeModelSpec:
     correspondence_threshold: int
     refinement_steps: int
     min_superpoints: int
+    positive_radius: float
 
     @property
     def has_visual(self) -> bool:
@@ -63,6 +66,8 @@ class RuntimeModelSpec:
                 acceptance_radius=float(m["acceptance_radius"]),
                 correspondence_threshold=int(m["correspondence_threshold"]),
                 refinement_steps=int(m["refinement_steps"]), min_superpoints=int(m["min_superpoints"]),
+                # bundles exported before the loss config was recorded: GeoTransformer's 3DMatch ratio
+                positive_radius=float((config.get("loss") or {}).get("positive_radius", 0.5 * float(m["acceptance_radius"]))),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise BundleError(f"bundle manifest: model config is incomplete ({exc!r})") from None

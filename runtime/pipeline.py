@@ -2,7 +2,8 @@
 
 ``Registrar.prepare_*`` does the per-frame work (geometry, visual and geometric subgraphs,
 spatial mapping + window gather); ``Registrar.register`` does the per-pair work (fusion
-subgraph, coarse matching, fine subgraph, correspondences, LGR). With a per-frame-normalised
+subgraph, coarse matching, fine subgraph, correspondences, LGR, verified ICP refinement
+(:mod:`runtime.icp`)). With a per-frame-normalised
 model a stream prepares each frame once (:class:`StreamRegistrar`).
 """
 from __future__ import annotations
@@ -20,7 +21,8 @@ from .frame_geometry import FrameGeometry, prepare_frame_geometry
 from .geometry.depth import check_intrinsics
 from .geometry.pyramid import stack_pyramids
 from .geometry.voxel import voxel_subsample
-from .lgr import local_to_global_registration
+from .icp import IcpSettings, check_refine_mode, load_open3d, refine_with_icp
+from .lgr import inlier_mask, local_to_global_registration
 from .mapping import gather_windows
 from .matching import extract_correspondences, superpoint_matching
 from .model_spec import RuntimeModelSpec
@@ -74,6 +76,9 @@ class RegistrationResult:
         confidence: inlier ratio in [0, 1] (0 when failed).
         superpoint_pairs: (P, 2) selected (ref, src) superpoint indices.
         timings_ms: per-stage wall time, including the per-frame stages of both frames.
+        T_lgr: (4, 4) the LGR estimate before refinement (None when failed before LGR).
+        refinement: what the ICP refinement did (:meth:`runtime.icp.IcpOutcome.to_json`), or None
+            when it did not run (``refine='none'`` or a failed LGR).
     """
 
     status: str
@@ -88,6 +93,8 @@ class RegistrationResult:
     confidence: float
     superpoint_pairs: np.ndarray
     timings_ms: dict[str, float]
+    T_lgr: np.ndarray | None = None
+    refinement: dict[str, Any] | None = None
 
     @property
     def ok(self) -> bool:
@@ -96,7 +103,8 @@ class RegistrationResult:
     def to_json(self) -> dict[str, Any]:
         return {"status": self.status, "reason": self.reason, "T": self.T.tolist(), "inliers": int(self.inliers),
                 "num_correspondences": int(self.num_correspondences), "confidence": float(self.confidence),
-                "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()}}
+                "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()},
+                "T_lgr": None if self.T_lgr is None else self.T_lgr.tolist(), "refinement": self.refinement}
 
     @classmethod
     def failed(cls, reason: str, timings_ms: dict[str, float] | None = None,
@@ -114,13 +122,20 @@ class Registrar:
         threads: ONNX Runtime intra-op threads (ignored when a Bundle is given).
         max_points: cap on the voxelised cloud per frame (seeded random subset).
         bounded_memory: no ONNX Runtime arena (long-running streams; see :class:`Bundle`).
+        refine: 'icp' (default): LGR's estimate is refined by point-to-plane ICP on the fine clouds,
+            kept only when the learned correspondences verify it (:mod:`runtime.icp`); 'none': LGR only.
     """
 
     def __init__(self, bundle: Bundle | str | Path, threads: int = 2, max_points: int | None = 30000,
-                 bounded_memory: bool = False) -> None:
+                 bounded_memory: bool = False, refine: str = "icp") -> None:
+        self.refine = check_refine_mode(refine)
         self.bundle = bundle if isinstance(bundle, Bundle) else Bundle(bundle, threads=threads,
                                                                        bounded_memory=bounded_memory)
+        self.threads = int(threads)
         self.spec = RuntimeModelSpec.from_config(self.bundle.config)
+        self.icp = IcpSettings.for_model(self.spec.acceptance_radius, self.spec.positive_radius)
+        if self.refine == "icp":
+            load_open3d(self.threads)  # its one-time import is start-up cost, not the first pair's
         self.max_points = max_points
         # the exported embedding tables cover superpoint distances up to this (metres)
         self.max_extent_m = float(self.bundle.manifest.model.get("max_superpoint_distance_m") or np.inf)
@@ -281,10 +296,21 @@ class Registrar:
         lgr = local_to_global_registration(corr, s.acceptance_radius, s.correspondence_threshold, s.refinement_steps,
                                            raise_on_failure=False)
         clock.lap("lgr")
-        status = "ok" if lgr.success else "failed"
-        return RegistrationResult(status, "" if lgr.success else lgr.message, lgr.T, corr.ref_points, corr.src_points,
-                                  corr.scores, lgr.inlier_mask, int(lgr.inlier_count), len(corr),
-                                  float(lgr.inlier_ratio) if lgr.success else 0.0, pairs, timings)
+        if not lgr.success:
+            return RegistrationResult("failed", lgr.message, lgr.T, corr.ref_points, corr.src_points, corr.scores,
+                                      lgr.inlier_mask, int(lgr.inlier_count), len(corr), 0.0, pairs, timings, lgr.T)
+        T, mask, refinement = lgr.T, lgr.inlier_mask, None
+        if self.refine == "icp":
+            outcome = refine_with_icp(rg.fine_points, sg.fine_points, lgr.T, corr.ref_points, corr.src_points,
+                                      self.icp, self.threads)
+            refinement = outcome.to_json()
+            if outcome.accepted:
+                T = outcome.T
+                mask = inlier_mask(T, corr.ref_points, corr.src_points, s.acceptance_radius)
+            clock.lap("icp")
+        count = int(mask.sum())
+        return RegistrationResult("ok", "", T, corr.ref_points, corr.src_points, corr.scores, mask, count, len(corr),
+                                  count / len(corr), pairs, timings, lgr.T, refinement)
 
     def register_rgbd(self, ref_color, ref_depth, src_color, src_depth, K) -> RegistrationResult:
         """One RGB-D pair end to end. Too few superpoints etc. give a 'failed' result with the reason."""

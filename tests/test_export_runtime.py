@@ -46,7 +46,7 @@ def test_runtime_matches_pytorch_end_to_end_on_real_pairs(tiny_bundle):
     out, _ = tiny_bundle
     cfg = build_preset("tiny")
     model = build_model(cfg, seed=SEED)
-    registrar = Registrar(out, threads=2)
+    registrar = Registrar(out, threads=2, refine="none")  # the PyTorch model has no ICP stage
     same_pairs, rot_err, trans_err = [], [], []
     for i, j in PAIRS:
         c0, d0, K, _ = load_rgbd(REDKITCHEN, i)
@@ -203,7 +203,8 @@ def test_register_cli_json_and_exit_codes(tiny_bundle, tmp_path):
     proc = subprocess.run([*base, *args, "--json"], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
-    assert set(result) == {"status", "reason", "T", "inliers", "num_correspondences", "confidence", "timings_ms"}
+    assert set(result) == {"status", "reason", "T", "inliers", "num_correspondences", "confidence", "timings_ms",
+                           "T_lgr", "refinement"}
     assert np.array(result["T"]).shape == (4, 4)
     small = tmp_path / "small.png"
     cv2.imwrite(str(small), np.zeros((240, 320), np.uint16))

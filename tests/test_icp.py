@@ -1,0 +1,127 @@
+"""Verified ICP refinement (runtime/icp.py): closed-form recovery on a real depth frame, the verification that
+keeps the learned pose when ICP disagrees with the correspondences, settings errors, and the pipeline switch."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from realdata import REDKITCHEN, load_rgbd, require
+from scipy.spatial.transform import Rotation
+
+from dinoreg_edge.errors import InputError
+from dinoreg_edge.runtime.geometry.depth import depth_to_points
+from dinoreg_edge.runtime.geometry.voxel import voxel_subsample
+from dinoreg_edge.runtime.icp import IcpSettings, check_refine_mode, refine_with_icp
+from dinoreg_edge.runtime.lgr import inlier_mask, relative_rotation_error_deg, relative_translation_error
+
+SETTINGS = IcpSettings.for_model(acceptance_radius=0.1, positive_radius=0.05)
+
+
+def _transform(rotvec_deg, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(np.deg2rad(rotvec_deg)).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+@pytest.fixture(scope="module")
+def kitchen_cloud() -> np.ndarray:
+    """(N, 3) metres: one real 7-Scenes depth frame, voxelised at 5 cm (the tiny preset's fine level)."""
+    _, depth, K, _ = load_rgbd(require(REDKITCHEN), 0)
+    return voxel_subsample(depth_to_points(depth, K), 0.05).astype(np.float64)
+
+
+def _errors(T, T_true) -> tuple[float, float]:
+    return (float(relative_rotation_error_deg(T[:3, :3], T_true[:3, :3])),
+            float(relative_translation_error(T[:3, 3], T_true[:3, 3])))
+
+
+def test_icp_recovers_a_known_motion_and_the_correspondences_verify_it(kitchen_cloud):
+    ref = kitchen_cloud
+    T_true = _transform([3.0, -20.0, 2.0], [0.15, -0.05, 0.1])   # src -> ref
+    src = _apply(np.linalg.inv(T_true), ref)                       # the same surface seen from the moved camera
+    T_init = _transform([4.0, 3.0, -2.0], [0.04, 0.03, -0.02]) @ T_true   # ~5 deg, 5 cm off, like a weak LGR
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(ref), 300, replace=False)
+    out = refine_with_icp(ref, src, T_init, ref[pick], src[pick], SETTINGS)
+    assert _errors(T_init, T_true)[0] > 4.0
+    rre, rte = _errors(out.T, T_true)
+    assert rre < 0.05 and rte < 0.002, (rre, rte)
+    assert out.accepted and out.support_icp == 300 > out.support_initial
+    assert out.fitness > 0.99 and out.inlier_rmse < 1e-3 and out.ms > 0
+    assert set(out.to_json()) == {"method", "accepted", "support_initial", "support_icp", "fitness",
+                                  "inlier_rmse_m", "ms"}
+
+
+def test_icp_pose_the_correspondences_contradict_is_rejected(kitchen_cloud):
+    """The clouds say T_true, the learned matches say T_init (4 deg away): the matches win."""
+    ref = kitchen_cloud
+    T_true = _transform([0.0, 10.0, 0.0], [0.1, 0.0, 0.0])
+    src = _apply(np.linalg.inv(T_true), ref)
+    T_init = _transform([0.0, 0.0, 4.0], [0.03, 0.0, 0.0]) @ T_true
+    pick = np.random.default_rng(1).choice(len(ref), 300, replace=False)
+    corr_src = _apply(np.linalg.inv(T_init), ref[pick])           # exact under T_init
+    out = refine_with_icp(ref, src, T_init, ref[pick], corr_src, SETTINGS)
+    assert _errors(out.T_icp, T_true)[0] < 0.1                      # ICP itself converged to the clouds' pose
+    assert not out.accepted and out.support_icp < out.support_initial == 300
+    np.testing.assert_array_equal(out.T, T_init)
+
+
+def test_inlier_mask_matches_a_direct_residual(kitchen_cloud):
+    T = _transform([5.0, 1.0, -3.0], [0.2, 0.1, 0.0])
+    src = kitchen_cloud[:500]
+    ref = _apply(T, src) + np.random.default_rng(2).normal(0, 0.05, src.shape)
+    expected = np.linalg.norm(_apply(T, src) - ref, axis=1) < 0.08
+    np.testing.assert_array_equal(inlier_mask(T, ref, src, 0.08), expected)
+
+
+@pytest.mark.parametrize("kwargs, needle", [
+    ({"distances_m": (), "verify_radius_m": 0.05}, "ICP distances"),
+    ({"distances_m": (0.1, -1.0), "verify_radius_m": 0.05}, "ICP distances"),
+    ({"distances_m": (0.1,), "verify_radius_m": float("nan")}, "ICP verify radius"),
+    ({"distances_m": (0.1,), "verify_radius_m": 0.05, "iterations": 0}, "ICP iterations"),
+])
+def test_bad_settings_are_clear_errors(kwargs, needle):
+    with pytest.raises(InputError, match=needle):
+        IcpSettings(**kwargs)
+
+
+def test_bad_clouds_and_modes_are_clear_errors():
+    with pytest.raises(InputError, match="refine: expected one of icp, none, got 'fast'"):
+        check_refine_mode("fast")
+    with pytest.raises(InputError, match=r"ICP src_cloud: expected an \(N >= 3, 3\) array"):
+        refine_with_icp(np.zeros((10, 3)), np.zeros((2, 3)), np.eye(4), np.zeros((3, 3)), np.zeros((3, 3)), SETTINGS)
+
+
+def test_registrar_refine_modes_on_a_real_pair(tiny_bundle):
+    """'none' returns the LGR pose untouched; 'icp' keeps either pose, consistently with its record."""
+    from dinoreg_edge.runtime.pipeline import Registrar
+
+    bundle, _ = tiny_bundle
+    scan = require(REDKITCHEN)
+    rc, rd, K, pose_r = load_rgbd(scan, 0)
+    sc, sd, _, _ = load_rgbd(scan, 10)
+    results = {}
+    for mode in ("none", "icp"):
+        reg = Registrar(bundle, threads=2, refine=mode)
+        results[mode] = reg.register_rgbd(rc, rd, sc, sd, K)
+        assert reg.spec.positive_radius == pytest.approx(0.05)
+    none, icp = results["none"], results["icp"]
+    if not none.ok:
+        pytest.skip(f"the random-weight tiny bundle did not register this pair ({none.reason})")
+    assert none.refinement is None and "icp" not in none.timings_ms
+    np.testing.assert_array_equal(none.T, none.T_lgr)
+    np.testing.assert_allclose(icp.T_lgr, none.T_lgr, atol=1e-9)   # same LGR either way
+    rec = icp.refinement
+    assert rec is not None and rec["method"] == "icp" and icp.timings_ms["icp"] > 0
+    if rec["accepted"]:
+        assert rec["support_icp"] >= rec["support_initial"]
+    else:
+        np.testing.assert_array_equal(icp.T, icp.T_lgr)
+    assert icp.inliers == int(inlier_mask(icp.T, icp.ref_points, icp.src_points, 0.1).sum())
+    assert icp.to_json()["refinement"] == rec
+    with pytest.raises(InputError, match="refine: expected one of icp, none"):
+        Registrar(bundle, refine="ransac")
