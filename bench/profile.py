@@ -59,8 +59,9 @@ stage name -> ms; the runtime's raw names ``geometry`` and ``fusion`` are accept
 ``runtime.latency_budget_ms`` (end to end). The budgets are per frame as deployed; the pairwise
 mode, which pays two frames' per-frame stages, is checked against them too (the stricter view).
 ``over_budget`` lists ``{stage, p50, budget}`` where the p50 exceeds the budget (``end_to_end`` for
-the latency budget). The deploy file also gives ``runtime.max_points`` and, when ``--threads`` is
-not given, ``runtime.threads``.
+the latency budget). The deploy file also gives ``runtime.max_points``, ``runtime.refine`` (the ICP
+refinement is timed as the ``icp`` stage when it is on) and, when ``--threads`` is not given,
+``runtime.threads``.
 
 **Data.** ``--pairs``: a pairs file (``shared/DESIGN.md``, read by :func:`dinoreg_edge.bench.pairs.load_pairs`
 with its ``depth_scale``; ``--pairs-root`` as there). Otherwise real redkitchen pairs (frames
@@ -112,6 +113,7 @@ STAGES: dict[str, tuple[str, ...]] = {
     "fine_matching": ("fine_matching",),
     "correspondences": ("correspondences",),
     "lgr": ("lgr",),
+    "icp": ("icp",),
 }
 _RUNTIME_TO_STAGE = {key: stage for stage, keys in STAGES.items() for key in keys}
 END_TO_END = "end_to_end"
@@ -417,14 +419,14 @@ def load_profile_pairs(pairs: Path | None, num_pairs: int | None = None, scan: P
 class _Side:
     """One bundle under test: its registrar, stream registrar, keyframe cache and samples."""
 
-    def __init__(self, bundle: Path, threads: int, max_points: int | None, label: str) -> None:
+    def __init__(self, bundle: Path, threads: int, max_points: int | None, label: str, refine: str = "icp") -> None:
         from ..runtime.pipeline import Registrar, StreamRegistrar
 
         self.rss_added_mb: float | None = 0.0
         rss0 = current_rss_mb()
         self.bundle = Path(bundle)
         self.label = label
-        self.registrar: Registrar = Registrar(self.bundle, threads=threads, max_points=max_points)
+        self.registrar: Registrar = Registrar(self.bundle, threads=threads, max_points=max_points, refine=refine)
         self.stream = StreamRegistrar(self.registrar)
         self.preset = str(self.registrar.bundle.manifest.model.get("preset", "?"))
         self.keyframes: dict[int, PreparedFrame] = {}
@@ -550,6 +552,7 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
     if threads is None:
         threads = int(config.runtime.threads) if config is not None else 2
     max_points = config.runtime.max_points if config is not None else DEFAULT_MAX_POINTS
+    refine = config.runtime.refine if config is not None else "icp"
     modes = ["pairwise", "stream"] if stream else ["pairwise"]
 
     load_before = _load_average()
@@ -559,7 +562,7 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
         say = (lambda msg: progress(msg, total)) if progress is not None else (lambda _msg: None)
         sides: list[_Side] = []
         for path in [bundle] + ([vs] if vs is not None else []):
-            side = _Side(Path(path), threads, max_points, _label(Path(path), {s.label for s in sides}))
+            side = _Side(Path(path), threads, max_points, _label(Path(path), {s.label for s in sides}), refine)
             for mode in modes:  # warm-up: session creation, first-run allocations, caches
                 for w in range(warmup):
                     if mode == "pairwise":

@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> None:
             model = build_model(build_preset(manifest["model"]["preset"]), seed=manifest["provenance"]["seed"])
         else:
             model, _ = load_model(ckpt)
-    registrar = Registrar(bundle, threads=args.threads)
+    registrar = Registrar(bundle, threads=args.threads, refine="none")  # the same stages as the PyTorch model (no ICP)
     cfg = model.config
     K = np.loadtxt(scan / "camera-intrinsics.txt")
 

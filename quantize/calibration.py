@@ -141,7 +141,7 @@ def record_calibration(bundle_dir: str | Path, source: Path, count: int, root: P
 
     names, frames = calibration_pairs(source, count, root)
     bundle = RecordingBundle(bundle_dir, threads=threads)
-    registrar = Registrar(bundle)
+    registrar = Registrar(bundle, refine="none")  # only the subgraph inputs are recorded
     owner: dict[str, list[int]] = {}
     used: list[str] = []
     skipped: list[str] = []

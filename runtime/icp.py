@@ -4,35 +4,37 @@ LGR picks the best of its per-patch hypotheses by inlier count at the acceptance
 indoors). When the correspondences cluster on a shape that leaves the pose ambiguous (one sphere,
 one wall) that count can favour a hypothesis several degrees off although more correspondences
 agree, at the fine matcher's own precision, with a pose nearby. Point-to-plane ICP on the two fine
-clouds (Open3D; coarse-to-fine max distances acceptance radius -> fine positive radius) finds that
-nearby pose from the geometry alone.
+clouds (coarse-to-fine max distances acceptance radius -> fine positive radius) finds that nearby
+pose from the geometry alone.
 
-ICP, though, also slides to whatever the raw depth fits best, and on sensor depth whose geometry
-disagrees with the poses (7-Scenes: ICP started *at* the ground truth moves 1-4 deg away) that would
-trade the learned answer for a worse one. So the ICP pose is kept only when it is *verified by the
+ICP, though, also slides to whatever the raw depth fits best. On 7-Scenes frames, ICP started *at*
+the ground truth drifts a median 1.2 deg at 30-70 % overlap and 3.5 deg at 10-30 %
+(``bench/icp_from_ground_truth.py``). Accepted blindly, ICP would trade the learned answer for a
+worse one. So the ICP pose is kept only when it is *verified by the
 learned correspondences*: at least as many of them lie within the fine positive radius (the
 0.05 m a correct correspondence was trained to reach) under the ICP pose as under the LGR pose.
 Otherwise the LGR pose stands. Either way :class:`IcpOutcome` records what happened.
 
-Open3D runs ICP in OpenMP threads; its pool size is read from ``OMP_NUM_THREADS`` when Open3D is
-first imported, so :func:`load_open3d` sets that variable to the registrar's thread budget when
-it is unset and Open3D is not loaded yet.
+The ICP is Open3D's ``registration_icp`` algorithm (point-to-plane Gauss-Newton on nearest
+neighbours within the max distance, stopped when fitness and inlier RMSE change by < 1e-6), on
+scipy's ``cKDTree``, which the runtime already uses: importing Open3D would load all of it into the
+edge process, in memory, for a ~20 ms step. The tests check it against Open3D.
 """
 from __future__ import annotations
 
-import os
-import sys
 import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .lgr import inlier_mask
 
 REFINE_MODES = ("icp", "none")
-ICP_ITERATIONS = 30       # per distance; Open3D stops earlier once the fit changes < 1e-6
+ICP_ITERATIONS = 30       # per distance; stops earlier once the fit changes < CONVERGENCE
 NORMAL_NEIGHBOURS = 30    # max neighbours of the normal estimate (radius = the first ICP distance)
+CONVERGENCE = 1e-6        # on fitness and on inlier RMSE (m), as Open3D's ICPConvergenceCriteria
 
 
 @dataclass(frozen=True)
@@ -72,7 +74,7 @@ class IcpOutcome:
         T_icp: (4, 4) the ICP pose, kept or not.
         accepted: whether the ICP pose was verified and kept.
         support_initial, support_icp: learned correspondences within the verify radius under each pose.
-        fitness: Open3D fitness of the last round (fraction of src points with a partner).
+        fitness: fraction of src points with a partner in the last round.
         inlier_rmse: RMSE of those partners, metres.
         ms: wall time, milliseconds.
     """
@@ -99,13 +101,94 @@ def check_refine_mode(mode: str) -> str:
     return mode
 
 
-def load_open3d(threads: int):
-    """Import Open3D (once, ~0.5 s), with ``OMP_NUM_THREADS`` = ``threads`` unless set or already imported."""
-    if "open3d" not in sys.modules:
-        os.environ.setdefault("OMP_NUM_THREADS", str(int(threads)))
-    import open3d as o3d
+def estimate_normals(points: np.ndarray, radius: float, max_nn: int = NORMAL_NEIGHBOURS,
+                     tree: cKDTree | None = None, workers: int = 2) -> np.ndarray:
+    """(N, 3) metres -> (N, 3) unit normals (sign arbitrary): smallest principal axis of each point's
+    ``max_nn`` nearest neighbours within ``radius`` (itself included); zero where fewer than 3."""
+    tree = cKDTree(points) if tree is None else tree
+    k = min(int(max_nn), len(points))
+    dist, idx = tree.query(points, k=k, distance_upper_bound=radius, workers=workers)
+    dist, idx = dist.reshape(len(points), k), idx.reshape(len(points), k)
+    valid = np.isfinite(dist)
+    count = valid.sum(axis=1)
+    padded = np.concatenate([points, np.zeros((1, 3))])[np.where(valid, idx, len(points))]  # (N, k, 3)
+    mean = padded.sum(axis=1) / np.maximum(count, 1)[:, None]
+    centred = (padded - mean[:, None]) * valid[..., None]
+    cov = np.einsum("nki,nkj->nij", centred, centred)
+    _, vectors = np.linalg.eigh(cov)            # ascending eigenvalues
+    normals = vectors[:, :, 0]
+    normals[count < 3] = 0.0
+    return normals
 
-    return o3d
+
+def _rotation_from_vector(w: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector, radians -> (3, 3) rotation (Rodrigues)."""
+    angle = float(np.linalg.norm(w))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = w / angle
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
+
+
+@dataclass(frozen=True)
+class _Fit:
+    src_index: np.ndarray   # (P,) source rows with a partner within the max distance
+    ref_index: np.ndarray   # (P,) their nearest ref rows
+    fitness: float          # P / N_src
+    rmse: float             # RMSE of the partner distances, metres (0 when P = 0)
+
+
+def _match(tree: cKDTree, moved: np.ndarray, max_distance: float, workers: int) -> _Fit:
+    dist, idx = tree.query(moved, k=1, distance_upper_bound=max_distance, workers=workers)
+    ok = np.isfinite(dist)
+    n = int(ok.sum())
+    return _Fit(np.flatnonzero(ok), idx[ok], n / len(moved), float(np.sqrt(np.mean(dist[ok] ** 2))) if n else 0.0)
+
+
+def point_to_plane_icp(ref: np.ndarray, src: np.ndarray, T_init: np.ndarray, max_distance: float,
+                       iterations: int = ICP_ITERATIONS, ref_normals: np.ndarray | None = None,
+                       tree: cKDTree | None = None, workers: int = 2) -> tuple[np.ndarray, float, float]:
+    """Point-to-plane ICP of src onto ref from ``T_init`` (the algorithm of Open3D's ``registration_icp``).
+
+    Each iteration pairs every moved src point with its nearest ref point within ``max_distance``,
+    then takes one Gauss-Newton step on sum ((R s + t - q) . n_q)^2 over the pairs; it stops after
+    ``iterations`` steps or once fitness and inlier RMSE change by less than :data:`CONVERGENCE`.
+
+    Args:
+        ref, src: (N_r, 3), (N_s, 3) float64 points, metres. ref_normals: (N_r, 3) (estimated when None).
+        T_init: (4, 4) initial src -> ref pose.
+        max_distance: pairing distance, metres.
+
+    Returns:
+        (T (4, 4), fitness = paired fraction of src, inlier RMSE in metres), both measured at T.
+    """
+    tree = cKDTree(ref) if tree is None else tree
+    normals = estimate_normals(ref, max_distance, tree=tree, workers=workers) if ref_normals is None else ref_normals
+    T = np.asarray(T_init, dtype=np.float64).copy()
+    moved = src @ T[:3, :3].T + T[:3, 3]
+    fit = _match(tree, moved, max_distance, workers)
+    for _ in range(int(iterations)):
+        p, q, n = moved[fit.src_index], ref[fit.ref_index], normals[fit.ref_index]
+        keep = np.any(n != 0.0, axis=1)
+        if np.count_nonzero(keep) < 6:
+            break  # 6 unknowns: too few pairs with a normal to take a step
+        p, q, n = p[keep], q[keep], n[keep]
+        J = np.concatenate([np.cross(p, n), n], axis=1)          # (P, 6): d residual / d (w, t)
+        r = np.einsum("ij,ij->i", p - q, n)                      # (P,) point-to-plane residuals
+        try:
+            step = np.linalg.solve(J.T @ J, -J.T @ r)
+        except np.linalg.LinAlgError:
+            break  # degenerate geometry (e.g. one plane): keep the current pose
+        update = np.eye(4)
+        update[:3, :3] = _rotation_from_vector(step[:3])
+        update[:3, 3] = step[3:]
+        T = update @ T
+        moved = moved @ update[:3, :3].T + update[:3, 3]
+        previous, fit = fit, _match(tree, moved, max_distance, workers)
+        if abs(previous.fitness - fit.fitness) < CONVERGENCE and abs(previous.rmse - fit.rmse) < CONVERGENCE:
+            break
+    return T, fit.fitness, fit.rmse
 
 
 def refine_with_icp(ref_cloud: np.ndarray, src_cloud: np.ndarray, T_init: np.ndarray, ref_points: np.ndarray,
@@ -117,7 +200,7 @@ def refine_with_icp(ref_cloud: np.ndarray, src_cloud: np.ndarray, T_init: np.nda
         T_init: (4, 4) initial src -> ref pose (the LGR estimate).
         ref_points, src_points: (C, 3) learned correspondences that vote between the two poses.
         settings: :class:`IcpSettings`.
-        threads: OpenMP threads, applied only if Open3D is not imported yet (module docstring).
+        threads: KD-tree query threads.
 
     Returns:
         :class:`IcpOutcome`.
@@ -126,21 +209,18 @@ def refine_with_icp(ref_cloud: np.ndarray, src_cloud: np.ndarray, T_init: np.nda
     for name, cloud in (("ref_cloud", ref_cloud), ("src_cloud", src_cloud)):
         if cloud.ndim != 2 or cloud.shape[1] != 3 or len(cloud) < 3:
             raise InputError(f"ICP {name}: expected an (N >= 3, 3) array of points, got shape {cloud.shape}")
-    o3d = load_open3d(threads)
-    reg = o3d.pipelines.registration
-    ref = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(ref_cloud, dtype=np.float64)))
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(src_cloud, dtype=np.float64)))
-    # point-to-plane needs target normals only; their sign does not matter to it
-    ref.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=settings.distances_m[0], max_nn=NORMAL_NEIGHBOURS))
+    ref = np.asarray(ref_cloud, dtype=np.float64)
+    src = np.asarray(src_cloud, dtype=np.float64)
+    tree = cKDTree(ref)
+    # point-to-plane needs the target's normals only; their sign does not matter to it
+    normals = estimate_normals(ref, settings.distances_m[0], tree=tree, workers=threads)
     T = np.asarray(T_init, dtype=np.float64)
-    result = None
+    fitness, rmse = 0.0, 0.0
     for dist in settings.distances_m:
-        result = reg.registration_icp(src, ref, float(dist), T, reg.TransformationEstimationPointToPlane(),
-                                      reg.ICPConvergenceCriteria(max_iteration=int(settings.iterations)))
-        T = np.asarray(result.transformation, dtype=np.float64).copy()
+        T, fitness, rmse = point_to_plane_icp(ref, src, T, float(dist), settings.iterations, normals, tree, threads)
     before = int(inlier_mask(T_init, ref_points, src_points, settings.verify_radius_m).sum())
     after = int(inlier_mask(T, ref_points, src_points, settings.verify_radius_m).sum())
     accepted = bool(np.isfinite(T).all() and after >= before)
     return IcpOutcome(T=T if accepted else np.asarray(T_init, dtype=np.float64).copy(), T_icp=T, accepted=accepted,
-                      support_initial=before, support_icp=after, fitness=float(result.fitness),
-                      inlier_rmse=float(result.inlier_rmse), ms=(time.perf_counter() - t0) * 1e3)
+                      support_initial=before, support_icp=after, fitness=float(fitness),
+                      inlier_rmse=float(rmse), ms=(time.perf_counter() - t0) * 1e3)

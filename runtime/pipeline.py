@@ -21,7 +21,7 @@ from .frame_geometry import FrameGeometry, prepare_frame_geometry
 from .geometry.depth import check_intrinsics
 from .geometry.pyramid import stack_pyramids
 from .geometry.voxel import voxel_subsample
-from .icp import IcpSettings, check_refine_mode, load_open3d, refine_with_icp
+from .icp import IcpSettings, check_refine_mode, refine_with_icp
 from .lgr import inlier_mask, local_to_global_registration
 from .mapping import gather_windows
 from .matching import extract_correspondences, superpoint_matching
@@ -134,8 +134,6 @@ class Registrar:
         self.threads = int(threads)
         self.spec = RuntimeModelSpec.from_config(self.bundle.config)
         self.icp = IcpSettings.for_model(self.spec.acceptance_radius, self.spec.positive_radius)
-        if self.refine == "icp":
-            load_open3d(self.threads)  # its one-time import is start-up cost, not the first pair's
         self.max_points = max_points
         # the exported embedding tables cover superpoint distances up to this (metres)
         self.max_extent_m = float(self.bundle.manifest.model.get("max_superpoint_distance_m") or np.inf)

@@ -125,3 +125,61 @@ def test_registrar_refine_modes_on_a_real_pair(tiny_bundle):
     assert icp.to_json()["refinement"] == rec
     with pytest.raises(InputError, match="refine: expected one of icp, none"):
         Registrar(bundle, refine="ransac")
+
+
+def test_point_to_plane_icp_agrees_with_open3d_on_real_frames():
+    """Two real depth frames 20 apart, from 5 deg / 5 cm off the ground truth: same pose as Open3D's ICP."""
+    o3d = pytest.importorskip("open3d")
+    from dinoreg_edge.runtime.icp import estimate_normals, point_to_plane_icp
+
+    scan = require(REDKITCHEN)
+    clouds, poses = [], []
+    for i in (0, 20):
+        _, depth, K, pose = load_rgbd(scan, i)
+        clouds.append(voxel_subsample(depth_to_points(depth, K), 0.05).astype(np.float64))
+        poses.append(pose)
+    ref, src = clouds
+    T_gt = np.linalg.inv(poses[0]) @ poses[1]
+    # the pose files' rotations are orthonormal to ~6e-6 only, which alone reads as ~0.2 deg of RRE near 0
+    T_gt[:3, :3] = Rotation.from_matrix(T_gt[:3, :3]).as_matrix()
+    T0 = _transform([3.0, -3.0, 2.0], [0.03, -0.03, 0.02]) @ T_gt
+    reg = o3d.pipelines.registration
+    pr = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ref))
+    ps = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
+    pr.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.1, max_nn=30))
+    ours_normals = estimate_normals(ref, 0.1)
+    theirs_normals = np.asarray(pr.normals)
+    has = np.any(ours_normals != 0, axis=1)
+    assert has.mean() > 0.95
+    assert np.median(np.abs(np.einsum("ij,ij->i", ours_normals[has], theirs_normals[has]))) > 0.999
+    for dist in (0.1, 0.05):
+        theirs = reg.registration_icp(ps, pr, dist, T0, reg.TransformationEstimationPointToPlane(),
+                                      reg.ICPConvergenceCriteria(max_iteration=30))
+        ours, fitness, rmse = point_to_plane_icp(ref, src, T0, dist, 30, ours_normals)
+        rre, rte = _errors(ours, np.asarray(theirs.transformation))
+        assert rre < 0.01 and rte < 0.001, (dist, rre, rte)
+        assert fitness == pytest.approx(theirs.fitness, abs=0.01)
+        assert rmse == pytest.approx(theirs.inlier_rmse, rel=0.05)
+        assert _errors(ours, T0)[0] > 1.0   # it did move
+
+
+def test_icp_from_ground_truth_bench_stays_put_on_identical_frames(tmp_path, capsys):
+    """A frame against itself (T = I): ICP started at the truth must not move; the JSON and table say so."""
+    import json
+
+    from dinoreg_edge.bench import icp_from_ground_truth
+
+    scan = require(REDKITCHEN)
+    side = {"color": "frame-000000.color.jpg", "depth": "frame-000000.depth.png"}
+    doc = {"K": np.loadtxt(scan / "camera-intrinsics.txt").tolist(), "depth_scale": 1000.0,
+           "pairs": [{"ref": side, "src": side, "T": np.eye(4).tolist(), "overlap": 1.0, "scene": "redkitchen",
+                      "ref_index": 0, "src_index": 0}]}
+    pairs = tmp_path / "pairs.json"
+    pairs.write_text(json.dumps(doc))
+    icp_from_ground_truth.main([str(pairs), "--root", str(scan), "--threads", "1", "--json", str(tmp_path / "o.json")])
+    out = capsys.readouterr().out.splitlines()
+    result = json.loads(out[0])
+    assert result == json.loads((tmp_path / "o.json").read_text())
+    (pair,) = result["pairs"]
+    assert pair["RRE_deg"] < 1e-3 and pair["RTE_m"] < 1e-5 and pair["fitness"] == 1.0
+    assert result["bins"]["unbinned"]["n"] == 1 and "ICP-vs-GT RRE median (deg)" in out[1]
