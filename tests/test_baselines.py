@@ -140,3 +140,15 @@ def test_bench_command_inputs(tiny_pairs, tmp_path, capsys):
     assert all((tmp_path / r["per_pair_csv"]).is_file() for r in runs) and len({r["per_pair_csv"] for r in runs}) == 2
     out = capsys.readouterr().out
     assert "baseline:sift" in out and "baseline:fpfh" in out and "RRE med reg" in out
+
+
+def test_bench_refine_modes_give_a_row_each(tiny_pairs, tiny_bundle, tmp_path):
+    bundle, _ = tiny_bundle
+    with pytest.raises(InputError, match="refine: expected one of icp, none, got 'fast'"):
+        E.bench_command(tiny_pairs, bundle=bundle, refine="fast")
+    E.bench_command(tiny_pairs, bundle=bundle, refine=["icp", "none"], limit=1, json_out=tmp_path / "r.json")
+    runs = json.loads((tmp_path / "r.json").read_text())["runs"]
+    assert [r["method"] for r in runs] == [f"bundle:{bundle} refine=icp", f"bundle:{bundle} refine=none"]
+    assert len({r["per_pair_csv"] for r in runs}) == 2
+    with pytest.raises(InputError, match=r"\('bundle', dir\[, refine\]\)"):
+        E.run_benchmark(tiny_pairs, method=("baseline", "sift", "icp"))

@@ -35,12 +35,14 @@ def _write(tmp_path: Path, bundle: Path, **overrides) -> Path:
 def test_repo_deploy_yaml_is_valid():
     config = load_deploy_config(ROOT / "deploy.yaml")
     assert config.source.type == "synthetic" and config.runtime.threads == 2
+    assert config.runtime.refine == "icp"
 
 
 @pytest.mark.parametrize("patch, field", [
     ({"source": {"type": "webcam"}}, "source.type"),
     ({"runtime": {"threads": 0}}, "runtime.threads"),
     ({"runtime": {"thread": 2}}, "runtime.thread"),
+    ({"runtime": {"refine": "ransac"}}, "runtime.refine"),
     ({"keyframe": {"min_confidence": 2}}, "keyframe.min_confidence"),
 ])
 def test_deploy_errors_name_the_field(tmp_path, patch, field):
