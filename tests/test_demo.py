@@ -65,6 +65,17 @@ def test_demo_json_on_synthetic_pair_writes_figure(tiny_bundle, tmp_path):
     assert f"wrote figure: {fig}" in result.stderr
 
 
+def test_demo_seed_picks_other_scenes(tiny_bundle, tmp_path):
+    bundle, _ = tiny_bundle
+    result = _invoke(["--bundle", str(bundle), "--count", "1", "--seed", "5", "--json", "--refine", "none",
+                      "--figure", str(tmp_path / "d.png")])
+    summary = _summary(result)
+    assert summary["data"].endswith("scene seeds 5..5)") and summary["refine"] == "none"
+    T_gt = demo_module.synthetic_pairs(1, seed=5)[0].T
+    np.testing.assert_allclose(summary["pairs"][0]["T_gt"], T_gt, atol=1e-12)
+    assert not np.allclose(T_gt, demo_module.synthetic_pairs(1, seed=0)[0].T, atol=1e-3)
+
+
 def test_demo_tables_say_the_bundle_is_random(tiny_bundle, tmp_path):
     bundle, _ = tiny_bundle
     fig = tmp_path / "demo.png"
@@ -126,6 +137,7 @@ def test_default_bundle_is_used_when_present(monkeypatch, tiny_bundle):
     (["--bundle", "{tmp}/no-such-bundle"], "{tmp}/no-such-bundle"),
     (["--bundle", "{tmp}", "--pairs", "{tmp}/no-pairs.json"], "{tmp}"),
     (["--pairs", "{tmp}/p.json", "--count", "2"], "--limit"),
+    (["--pairs", "{tmp}/p.json", "--seed", "4"], "--seed"),
     (["--limit", "2"], "--pairs"),
     (["--figure", "{tmp}/no-dir/f.png"], "{tmp}/no-dir"),
 ])
