@@ -76,8 +76,10 @@ def figure_panel(pair, result, row: dict[str, Any], seed: int = 0) -> FigurePane
     idx = np.concatenate([pick_out, pick_in]).astype(np.int64)  # inliers drawn on top
     verdict = "pass" if row["passed"] else "FAIL"
     reason = f" ({row['reason']})" if row["reason"] else ""
+    refined = row.get("refinement")
+    icp = "" if not refined else (f" (LGR {row['RRE_lgr']:.2f} deg, ICP {'kept' if refined['accepted'] else 'rejected'})")
     title = (f"{row['name']}: {row['status']}{reason}, {row['inliers']}/{row['num_correspondences']} inliers, "
-             f"RRE {row['RRE']:.2f} deg, RTE {row['RTE']:.3f} m -> {verdict}")
+             f"RRE {row['RRE']:.2f} deg{icp}, RTE {row['RTE']:.3f} m -> {verdict}")
     return FigurePanel(title, pair.ref_color[..., ::-1].copy(), pair.src_color[..., ::-1].copy(), ref_uv[idx],
                        src_uv[idx], inl[idx], _cloud(pair.ref_depth, K, rng), _cloud(pair.src_depth, K, rng),
                        np.asarray(result.T, np.float64))

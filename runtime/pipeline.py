@@ -119,7 +119,8 @@ class Registrar:
 
     Args:
         bundle: a :class:`Bundle` or a bundle folder.
-        threads: ONNX Runtime intra-op threads (ignored when a Bundle is given).
+        threads: ONNX Runtime intra-op threads (not applied to a given Bundle's sessions) and the
+            ICP's KD-tree query threads.
         max_points: cap on the voxelised cloud per frame (seeded random subset).
         bounded_memory: no ONNX Runtime arena (long-running streams; see :class:`Bundle`).
         refine: 'icp' (default): LGR's estimate is refined by point-to-plane ICP on the fine clouds,
