@@ -18,7 +18,7 @@ Otherwise the LGR pose stands. Either way :class:`IcpOutcome` records what happe
 The ICP is Open3D's ``registration_icp`` algorithm (point-to-plane Gauss-Newton on nearest
 neighbours within the max distance, stopped when fitness and inlier RMSE change by < 1e-6), on
 scipy's ``cKDTree``, which the runtime already uses: importing Open3D would load all of it into the
-edge process, in memory, for a ~20 ms step. The tests check it against Open3D.
+edge process, in memory, for one small step. The tests check it against Open3D.
 """
 from __future__ import annotations
 
