@@ -191,12 +191,35 @@ def point_to_plane_icp(ref: np.ndarray, src: np.ndarray, T_init: np.ndarray, max
     return T, fit.fitness, fit.rmse
 
 
-def refine_with_icp(ref_cloud: np.ndarray, src_cloud: np.ndarray, T_init: np.ndarray, ref_points: np.ndarray,
-                    src_points: np.ndarray, settings: IcpSettings, threads: int = 2) -> IcpOutcome:
+@dataclass(frozen=True)
+class IcpTarget:
+    """A cloud prepared as an ICP target: float64 points (N, 3) m, their KD-tree and normals (N, 3).
+
+    It depends on the frame alone, so a stream builds it once per keyframe (``PreparedFrame.icp_target``).
+    """
+
+    points: np.ndarray
+    tree: cKDTree
+    normals: np.ndarray
+
+    @classmethod
+    def build(cls, cloud: np.ndarray, normal_radius: float, workers: int = 2) -> "IcpTarget":
+        if cloud.ndim != 2 or cloud.shape[1] != 3 or len(cloud) < 3:
+            raise InputError(f"ICP ref_cloud: expected an (N >= 3, 3) array of points, got shape {cloud.shape}")
+        points = np.asarray(cloud, dtype=np.float64)
+        tree = cKDTree(points)
+        # point-to-plane needs the target's normals only; their sign does not matter to it
+        return cls(points, tree, estimate_normals(points, normal_radius, tree=tree, workers=workers))
+
+
+def refine_with_icp(ref_cloud: np.ndarray | IcpTarget, src_cloud: np.ndarray, T_init: np.ndarray,
+                    ref_points: np.ndarray, src_points: np.ndarray, settings: IcpSettings,
+                    threads: int = 2) -> IcpOutcome:
     """Point-to-plane ICP of ``src_cloud`` onto ``ref_cloud`` from ``T_init``, verified by the correspondences.
 
     Args:
-        ref_cloud, src_cloud: (N_r, 3), (N_s, 3) clouds, metres, each in its own camera frame.
+        ref_cloud, src_cloud: (N_r, 3), (N_s, 3) clouds, metres, each in its own camera frame; the ref
+            cloud may come as an :class:`IcpTarget` built with ``settings.distances_m[0]``.
         T_init: (4, 4) initial src -> ref pose (the LGR estimate).
         ref_points, src_points: (C, 3) learned correspondences that vote between the two poses.
         settings: :class:`IcpSettings`.
@@ -206,18 +229,15 @@ def refine_with_icp(ref_cloud: np.ndarray, src_cloud: np.ndarray, T_init: np.nda
         :class:`IcpOutcome`.
     """
     t0 = time.perf_counter()
-    for name, cloud in (("ref_cloud", ref_cloud), ("src_cloud", src_cloud)):
-        if cloud.ndim != 2 or cloud.shape[1] != 3 or len(cloud) < 3:
-            raise InputError(f"ICP {name}: expected an (N >= 3, 3) array of points, got shape {cloud.shape}")
-    ref = np.asarray(ref_cloud, dtype=np.float64)
+    if src_cloud.ndim != 2 or src_cloud.shape[1] != 3 or len(src_cloud) < 3:
+        raise InputError(f"ICP src_cloud: expected an (N >= 3, 3) array of points, got shape {src_cloud.shape}")
+    target = ref_cloud if isinstance(ref_cloud, IcpTarget) else IcpTarget.build(ref_cloud, settings.distances_m[0], threads)
     src = np.asarray(src_cloud, dtype=np.float64)
-    tree = cKDTree(ref)
-    # point-to-plane needs the target's normals only; their sign does not matter to it
-    normals = estimate_normals(ref, settings.distances_m[0], tree=tree, workers=threads)
     T = np.asarray(T_init, dtype=np.float64)
     fitness, rmse = 0.0, 0.0
     for dist in settings.distances_m:
-        T, fitness, rmse = point_to_plane_icp(ref, src, T, float(dist), settings.iterations, normals, tree, threads)
+        T, fitness, rmse = point_to_plane_icp(target.points, src, T, float(dist), settings.iterations, target.normals,
+                                              target.tree, threads)
     before = int(inlier_mask(T_init, ref_points, src_points, settings.verify_radius_m).sum())
     after = int(inlier_mask(T, ref_points, src_points, settings.verify_radius_m).sum())
     accepted = bool(np.isfinite(T).all() and after >= before)

@@ -21,7 +21,7 @@ from .frame_geometry import FrameGeometry, prepare_frame_geometry
 from .geometry.depth import check_intrinsics
 from .geometry.pyramid import stack_pyramids
 from .geometry.voxel import voxel_subsample
-from .icp import IcpSettings, check_refine_mode, refine_with_icp
+from .icp import IcpSettings, IcpTarget, check_refine_mode, refine_with_icp
 from .lgr import inlier_mask, local_to_global_registration
 from .mapping import gather_windows
 from .matching import extract_correspondences, superpoint_matching
@@ -53,6 +53,8 @@ class PreparedFrame:
         fine: (N_1, C_f) fine point features (None for 'pair' models).
         windows: (M, K*K*C_v) gathered visual windows or None.
         timings_ms: cost of each per-frame stage.
+        icp_target: the fine cloud as an ICP target (KD-tree + normals), built the first time the
+            frame is a reference of the ICP refinement and reused after (a stream's keyframe).
     """
 
     geometry: FrameGeometry
@@ -61,6 +63,7 @@ class PreparedFrame:
     fine: np.ndarray | None = None
     windows: np.ndarray | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
+    icp_target: IcpTarget | None = None
 
 
 @dataclass
@@ -300,7 +303,9 @@ class Registrar:
                                       lgr.inlier_mask, int(lgr.inlier_count), len(corr), 0.0, pairs, timings, lgr.T)
         T, mask, refinement = lgr.T, lgr.inlier_mask, None
         if self.refine == "icp":
-            outcome = refine_with_icp(rg.fine_points, sg.fine_points, lgr.T, corr.ref_points, corr.src_points,
+            if ref.icp_target is None:
+                ref.icp_target = IcpTarget.build(rg.fine_points, self.icp.distances_m[0], self.threads)
+            outcome = refine_with_icp(ref.icp_target, sg.fine_points, lgr.T, corr.ref_points, corr.src_points,
                                       self.icp, self.threads)
             refinement = outcome.to_json()
             if outcome.accepted:

@@ -123,6 +123,15 @@ def test_registrar_refine_modes_on_a_real_pair(tiny_bundle):
         np.testing.assert_array_equal(icp.T, icp.T_lgr)
     assert icp.inliers == int(inlier_mask(icp.T, icp.ref_points, icp.src_points, 0.1).sum())
     assert icp.to_json()["refinement"] == rec
+    # a reference frame (a stream's keyframe) builds its ICP target once and reuses it
+    reg = Registrar(bundle, threads=2, refine="icp")
+    ref, src = reg.prepare_rgbd(rc, rd, K), reg.prepare_rgbd(sc, sd, K)
+    first = reg.register(ref, src)
+    target = ref.icp_target
+    assert target is not None and src.icp_target is None
+    again = reg.register(ref, src)
+    assert ref.icp_target is target
+    np.testing.assert_array_equal(again.T, first.T)
     with pytest.raises(InputError, match="refine: expected one of icp, none"):
         Registrar(bundle, refine="ransac")
 
