@@ -60,7 +60,7 @@ def file_pairs(pairs_path: Path, root: Path | None = None, limit: int | None = N
 
     def load() -> Iterator[DemoPair]:
         for s in specs:
-            yield read_pair(s, doc.depth_scale)
+            yield read_pair(s)
 
     return len(specs), load()
 

@@ -177,7 +177,7 @@ def run_benchmark(
     rows: list[dict[str, Any]] = []
     for i, p in enumerate(chosen):
         rc, sc = read_color(p.ref_color), read_color(p.src_color)
-        rd, sd = read_depth(p.ref_depth, pf.depth_scale), read_depth(p.src_depth, pf.depth_scale)
+        rd, sd = read_depth(p.ref_depth, p.depth_scale), read_depth(p.src_depth, p.depth_scale)
         for c, d, cp in ((rc, rd, p.ref_color), (sc, sd, p.src_color)):
             if c.shape[:2] != d.shape:
                 raise InputError(f"{cp}: colour is {c.shape[1]}x{c.shape[0]} but its depth is {d.shape[1]}x{d.shape[0]}"

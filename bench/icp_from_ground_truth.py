@@ -43,8 +43,8 @@ def main(argv: list[str] | None = None) -> None:
     per_bin: dict[str, list[tuple[float, float, float]]] = {}
     pairs = []
     for p in doc.pairs:
-        ref = voxel_subsample(depth_to_points(read_depth(p.ref_depth, doc.depth_scale), p.K), VOXEL_M).astype(np.float64)
-        src = voxel_subsample(depth_to_points(read_depth(p.src_depth, doc.depth_scale), p.K), VOXEL_M).astype(np.float64)
+        ref = voxel_subsample(depth_to_points(read_depth(p.ref_depth, p.depth_scale), p.K), VOXEL_M).astype(np.float64)
+        src = voxel_subsample(depth_to_points(read_depth(p.src_depth, p.depth_scale), p.K), VOXEL_M).astype(np.float64)
         T_gt = np.array(p.T, dtype=np.float64)
         # pose files hold rotations orthonormal to ~1e-5 only, which alone reads as ~0.2 deg near zero
         T_gt[:3, :3] = Rotation.from_matrix(T_gt[:3, :3]).as_matrix()

@@ -248,7 +248,7 @@ def load_profile_pairs(pairs: Path | None, num_pairs: int | None = None, scan: P
     if pairs is not None:
         doc = load_pairs(pairs, pairs_root)
         specs = doc.pairs[:num_pairs] if num_pairs else doc.pairs
-        loaded = [read_pair(p, doc.depth_scale) for p in specs]
+        loaded = [read_pair(p) for p in specs]
         return loaded, f"{pairs} (first {len(loaded)} of {len(doc.pairs)} pairs)"
     n = num_pairs or DEFAULT_NUM_PAIRS
     if is_scan(scan):
@@ -564,12 +564,12 @@ def print_report(report: dict[str, Any], console=None) -> None:
 
 def plot_profile(report: dict[str, Any], path: Path) -> Path:
     """PNG: stacked horizontal bars of the per-stage p50 (one per bundle and mode) + end-to-end CDFs."""
+    from dinoreg_edge.core.plotting import headless_pyplot
+
     try:
-        import matplotlib
+        plt = headless_pyplot()
     except ImportError:
         raise InputError("--plot needs matplotlib (pip install matplotlib); it is not installed") from None
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
 
     blocks = report_blocks(report)
     names = _ordered_stages({n for b in blocks for n in b["stages"]})

@@ -142,7 +142,7 @@ def _tasks(pairs_path, root, bin, limit, seed) -> list[dict[str, Any]]:
     chosen = select_pairs(pf.pairs, bin, limit, seed)
     return [{"index": i, "name": p.name, "scene": p.scene, "overlap": p.overlap, "bin": p.bin, "K": p.K.tolist(),
              "T": p.T.tolist(), "ref_color": str(p.ref_color), "ref_depth": str(p.ref_depth),
-             "src_color": str(p.src_color), "src_depth": str(p.src_depth), "depth_scale": pf.depth_scale}
+             "src_color": str(p.src_color), "src_depth": str(p.src_depth), "depth_scale": p.depth_scale}
             for i, p in enumerate(chosen)]
 
 
@@ -226,11 +226,10 @@ def format_table(result: dict[str, Any]):
 
 def plot_stress(result: dict[str, Any], path: str | Path) -> Path:
     """One panel per varied error source: PIR / FMR / IR / RR (%) against the error level."""
-    try:
-        import matplotlib
+    from dinoreg_edge.core.plotting import headless_pyplot
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+    try:
+        plt = headless_pyplot()
     except ImportError:
         raise InputError("--plot needs matplotlib (pip install matplotlib)") from None
     clean = result["levels"][0]

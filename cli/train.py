@@ -30,11 +30,13 @@ def _validation_subset(pairs: list, count: int) -> list:
 
 def command(
     out: Annotated[Path, typer.Option("--out", help="Run folder (last.pt, best.pt, history.jsonl, loss.png).")],
-    pairs: Annotated[Optional[Path], typer.Option("--pairs", help="Training pairs file (dinoreg-edge pairs).")] = None,
+    pairs: Annotated[Optional[list[Path]], typer.Option(
+        "--pairs", help="Training pairs file (dinoreg-edge pairs), or a scene folder / folder of scenes (3DMatch "
+                        "scan, recorder folder, TUM sequence) built with the training construction; repeatable.")] = None,
     root: PairsRoot = None,
     synthetic: Annotated[int, typer.Option("--synthetic", help="Number of rendered synthetic training pairs.")] = 0,
-    val_pairs: Annotated[Optional[Path], typer.Option("--val-pairs", help="Validation pairs file.")] = None,
-    val_count: Annotated[int, typer.Option("--val-count", help="Validation pairs used (spread over both bins).")] = 16,
+    val_pairs: Annotated[Optional[list[Path]], typer.Option("--val-pairs", help="Validation pairs file; repeatable.")] = None,
+    val_count: Annotated[int, typer.Option("--val-count", help="Validation pairs used per --val-pairs file (spread over both bins).")] = 16,
     preset: Annotated[str, typer.Option("--preset", help="Model preset to train.")] = "tiny",
     steps: Annotated[int, typer.Option("--steps", help="Total training steps (one pair per step).")] = 3000,
     lr: Annotated[float, typer.Option("--lr", help="Initial Adam learning rate.")] = 3e-4,
@@ -46,6 +48,10 @@ def command(
     rotation: Annotated[float, typer.Option("--rotation", help="Max random src rotation (degrees).")] = 20.0,
     point_noise: Annotated[float, typer.Option("--point-noise", help="Point jitter sigma (metres).")] = 0.005,
     colour: Annotated[float, typer.Option("--colour", help="Colour jitter strength.")] = 0.2,
+    views: Annotated[int, typer.Option("--views", help="Prepared views per real frame: 1 as recorded + sensor-augmented "
+                                                       "ones (crop / intrinsics, depth noise and holes, exposure).")] = 1,
+    balance_scenes: Annotated[bool, typer.Option("--balance-scenes/--no-balance-scenes",
+                                                 help="Draw a scene uniformly, then one of its pairs.")] = False,
     vit_weights: Annotated[Optional[Path], typer.Option("--vit-weights", help="Pretrained DINOv2 weights (frozen when given).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from OUT/last.pt.")] = False,
     init: Annotated[Optional[Path], typer.Option(
@@ -60,7 +66,9 @@ def command(
 
     from dinoreg_edge.model.trainer import Augmentation, TrainConfig, Trainer, plot_history
 
-    if pairs is None and synthetic <= 0:
+    from dinoreg_edge.model.sensor_augment import SensorAugmentation
+
+    if not pairs and synthetic <= 0:
         raise InputError("nothing to train on: give --pairs and/or --synthetic N")
     torch.set_num_threads(int(threads))
     last = _check_run_folder(out, resume, init)
@@ -71,8 +79,9 @@ def command(
     model = _build_model(preset, seed, last if resume else None, init, vit_weights).to(device)
     train_config = TrainConfig(
         steps=steps, lr=lr, lr_decay=lr_decay, decay_steps=decay_steps, synthetic_fraction=synthetic_fraction,
-        validate_every=validate_every if val_pairs is not None else 0, checkpoint_every=checkpoint_every,
+        validate_every=validate_every if val_pairs else 0, checkpoint_every=checkpoint_every,
         seed=seed, augmentation=Augmentation(rotation, point_noise, colour), freeze_vit=vit_weights is not None,
+        balance_scenes=balance_scenes, sensor=SensorAugmentation(views=views),
     )
     if resume:
         from dinoreg_edge.model.checkpoint import read_checkpoint
@@ -85,8 +94,9 @@ def command(
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                TimeRemainingColumn(), TextColumn("{task.fields[info]}"))
     with Progress(*columns) as bar:
-        data = _training_data(model.config, pairs, root, synthetic, seed, bar)
-        validate = None if val_pairs is None else _validation(model.config, val_pairs, root, val_count, bar)
+        files = _pairs_files(pairs or [], out)
+        data = _training_data(model.config, files, root, synthetic, seed, train_config.sensor, bar)
+        validate = None if not val_pairs else _validation(model.config, val_pairs, root, val_count, bar)
         trainer = Trainer(model, data.pairs, train_config, out, validate)
         if resume:
             trainer.load(last)
@@ -133,14 +143,39 @@ def _build_model(preset: str, seed: int, resume_from: Path | None, init: Path | 
     return model
 
 
-def _training_data(config: Any, pairs: Path | None, root: Path | None, synthetic: int, seed: int, bar: Any):
-    """Scan pairs of the pairs file and rendered synthetic pairs, each frame prepared once."""
+# The training construction for a scene folder given to --pairs: every 2nd frame, groups of 100, all
+# pairs with at least 10 % overlap (the default model's redkitchen recipe used every 4th of 400).
+TRAIN_CONSTRUCTION = {"sample_every": 2, "group_size": 100, "max_samples_per_scene": None, "min_overlap": 0.1}
+
+
+def _pairs_files(sources: list[Path], out: Path) -> list[Path]:
+    """Pairs files for ``--pairs``: files as given, folders built into ``OUT/pairs-<name>.json``."""
+    from dinoreg_edge.data.pair_builder import build_pairs
+    from dinoreg_edge.data.pairs import write_pairs
+
+    files = []
+    for source in sources:
+        if source.is_dir():
+            target = out / f"pairs-{source.resolve().name}.json"
+            if not target.is_file():  # a resumed run reuses the file it was built with
+                write_pairs(build_pairs(source, **TRAIN_CONSTRUCTION), target)
+            logging.info("--pairs %s: scene folder built into %s (%s)", source, target, TRAIN_CONSTRUCTION)
+            files.append(target)
+        else:
+            files.append(source)
+    return files
+
+
+def _training_data(config: Any, pairs: list[Path], root: Path | None, synthetic: int, seed: int, sensor: Any,
+                   bar: Any):
+    """Scan pairs of the pairs files and rendered synthetic pairs, each frame prepared once per view."""
     from dinoreg_edge.model.train_data import TrainingSet, scan_training_pairs, synthetic_training_pairs
 
     data = TrainingSet()
-    if pairs is not None:
+    if pairs:
         task = bar.add_task("preparing scan frames", total=None, info="")
-        scan = scan_training_pairs(pairs, config, root, progress=lambda d, n: bar.update(task, completed=d, total=n))
+        scan = scan_training_pairs(pairs, config, root, progress=lambda d, n: bar.update(task, completed=d, total=n),
+                                   sensor=sensor, seed=seed)
         data.pairs += scan.pairs
         data.skipped += scan.skipped
     if synthetic > 0:
@@ -152,13 +187,13 @@ def _training_data(config: Any, pairs: Path | None, root: Path | None, synthetic
     return data
 
 
-def _validation(config: Any, val_pairs: Path, root: Path | None, val_count: int, bar: Any):
-    """``validate(model) -> metrics`` on ``val_count`` pairs of the validation file spread over both bins."""
+def _validation(config: Any, val_pairs: list[Path], root: Path | None, val_count: int, bar: Any):
+    """``validate(model) -> metrics`` on ``val_count`` pairs of each validation file spread over both bins."""
     from dinoreg_edge.data.pairs import load_pairs
     from dinoreg_edge.model.train_data import scan_training_pairs
     from dinoreg_edge.model.trainer import evaluate_pairs
 
-    chosen = _validation_subset(load_pairs(val_pairs, root).pairs, val_count)
+    chosen = [p for f in val_pairs for p in _validation_subset(load_pairs(f, root).pairs, val_count)]
     task = bar.add_task("preparing validation frames", total=None, info="")
     val = scan_training_pairs(val_pairs, config, root, min_overlap=0.1, max_overlap=0.7,
                               progress=lambda d, n: bar.update(task, completed=d, total=n))

@@ -24,7 +24,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator, Mapping, Optional
+from typing import Any, Callable, Iterator, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -33,12 +33,8 @@ from dinoreg_edge.core.image_io import read_depth
 from dinoreg_edge.core.overlap import OVERLAP_MODE_TEXT, OVERLAP_MODES, pair_overlap
 from dinoreg_edge.core.voxel import voxel_subsample
 from dinoreg_edge.data.pairs import DEFAULT_BINS, assign_bin, check_bins, positive_float
-from dinoreg_edge.data.scans import (
-    ScanFrame,
-    find_scenes,
-    list_frames,
-    read_scene_intrinsics,
-)
+from dinoreg_edge.data.scans import ScanFrame
+from dinoreg_edge.data.scenes import Scene, find_scenes
 from dinoreg_edge.errors import GeometryError, InputError
 
 ProgressFn = Callable[[int, int], None]
@@ -72,7 +68,7 @@ def _positive_int(value: Any, name: str) -> int:
 
 
 def build_pairs(
-    scan_dir: str | Path,
+    scan_dir: str | Path | Sequence[str | Path],
     sample_every: int = 50,
     group_size: int = 60,
     max_samples_per_scene: int | None = 100,
@@ -83,14 +79,16 @@ def build_pairs(
     frame_range: tuple[int, int] | None = None,
     progress: Optional[ProgressFn] = None,
     overlap_mode: str = "src",
-    depth_scale: float = 1000.0,
     min_depth: float = 0.1,
     max_depth: float = 6.0,
+    scenes: Sequence[str] | None = None,
+    exclude_scenes: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Build RGBD-3DMatch-style pairs from a scan folder (see the module docstring for the steps).
 
     Args:
-        scan_dir: one 3DMatch / 7-Scenes scan, or a folder of scans (one scene each).
+        scan_dir: one scene folder (a 3DMatch / 7-Scenes scan, a recorder folder, a TUM RGB-D
+            sequence) or a folder of them, or a list of such paths (:func:`data.scenes.find_scenes`).
         sample_every: frame step between samples (3DMatch: 50).
         group_size: samples per group; all pairs inside a group are traversed (paper: 60).
         max_samples_per_scene: cap on samples per scene, first in frame order (paper: 100; None = no cap).
@@ -101,16 +99,17 @@ def build_pairs(
         frame_range: (A, B) keep frames A <= index < B before sampling.
         progress: ``progress(done, total)`` after each traversed pair.
         overlap_mode: direction of the overlap (:func:`pair_overlap`).
-        depth_scale, min_depth, max_depth: depth PNG units per metre and the valid range (metres).
+        min_depth, max_depth: the valid depth range, metres (each scene has its own depth units).
+        scenes, exclude_scenes: keep only / drop the scenes with these names.
 
     Returns:
-        The pairs document with absolute paths (write it with :func:`write_pairs`). Deterministic:
-        the same inputs give the same document.
+        The pairs document with absolute paths (write it with :func:`write_pairs`); a pair carries
+        its own ``K`` / ``depth_scale`` where its scene's differ from the first scene's.
+        Deterministic: the same inputs give the same document.
     """
     settings = _BuildSettings.checked(sample_every, group_size, max_samples_per_scene, min_overlap, bins, voxel,
-                                      overlap_radius, frame_range, overlap_mode, depth_scale, min_depth, max_depth)
-    scenes = find_scenes(scan_dir)
-    plan = [_plan_scene(name, folder, settings) for name, folder in scenes]
+                                      overlap_radius, frame_range, overlap_mode, min_depth, max_depth)
+    plan = [_plan_scene(scene, settings) for scene in find_scenes(scan_dir, scenes, exclude_scenes)]
     total = sum(scene.num_traversed for scene in plan)
     if total == 0:
         fr = settings.frame_range
@@ -119,7 +118,7 @@ def build_pairs(
             + (f" --frames {fr[0]}:{fr[1]}" if fr else "")
             + f" ({sum(scene.num_samples for scene in plan)} samples); use a smaller step or a wider frame range"
         )
-    top_K = plan[0].K
+    top_K, top_scale = plan[0].scene.K, plan[0].scene.depth_scale
     pairs: list[dict[str, Any]] = []
     no_depth: dict[str, list[int]] = {}
     done = 0
@@ -130,13 +129,15 @@ def build_pairs(
                 progress(done, total)
             if entry is None:
                 continue
-            if not np.array_equal(scene.K, top_K):
-                entry["K"] = scene.K.tolist()
+            if not np.array_equal(scene.scene.K, top_K):
+                entry["K"] = scene.scene.K.tolist()
+            if scene.scene.depth_scale != top_scale:
+                entry["depth_scale"] = scene.scene.depth_scale
             pairs.append(entry)
     counts = {"total": len(pairs), **{b: sum(p["bin"] == b for p in pairs) for b in settings.bins},
               "none": sum(p["bin"] is None for p in pairs), "traversed": total}
     params = settings.describe(scan_dir, plan, no_depth)
-    return {"K": top_K.tolist(), "depth_scale": settings.depth_scale, "pairs": pairs, "params": params, "counts": counts}
+    return {"K": top_K.tolist(), "depth_scale": top_scale, "pairs": pairs, "params": params, "counts": counts}
 
 
 @dataclass(frozen=True)
@@ -152,13 +153,12 @@ class _BuildSettings:
     overlap_radius: float
     frame_range: tuple[int, int] | None
     overlap_mode: str
-    depth_scale: float
     min_depth: float
     max_depth: float
 
     @classmethod
     def checked(cls, sample_every: Any, group_size: Any, max_samples: Any, min_overlap: Any, bins: Any, voxel: Any,
-                overlap_radius: Any, frame_range: Any, overlap_mode: str, depth_scale: Any, min_depth: float,
+                overlap_radius: Any, frame_range: Any, overlap_mode: str, min_depth: float,
                 max_depth: float) -> _BuildSettings:
         sample_every = _positive_int(sample_every, "sample_every (--every)")
         group_size = _positive_int(group_size, "group_size (--group-size)")
@@ -174,7 +174,6 @@ class _BuildSettings:
             raise InputError(f"min_overlap must be in [0, 1], got {min_overlap}")
         voxel = positive_float(voxel, "voxel")
         overlap_radius = positive_float(overlap_radius, "overlap_radius")
-        depth_scale = positive_float(depth_scale, "depth_scale")
         if overlap_mode not in OVERLAP_MODES:
             raise InputError(f"overlap mode must be one of {', '.join(OVERLAP_MODES)}, got {overlap_mode!r}")
         bins = check_bins(DEFAULT_BINS if bins is None else bins)
@@ -184,20 +183,25 @@ class _BuildSettings:
                 raise InputError(f"frame_range must be (A, B) with 0 <= A < B, got {tuple(frame_range)}")
             frame_range = (lo, hi)
         return cls(sample_every, group_size, max_samples, min_overlap, bins, voxel, overlap_radius, frame_range,
-                   overlap_mode, depth_scale, min_depth, max_depth)
+                   overlap_mode, min_depth, max_depth)
 
     def describe(self, scan_dir: str | Path, plan: list[_ScenePlan], no_depth: dict[str, list[int]]) -> dict[str, Any]:
         """The pairs document's ``params``: every construction parameter and what was skipped."""
         return {
-            "scan": str(Path(scan_dir).resolve()), "scenes": [scene.name for scene in plan],
+            "scan": _describe_paths(scan_dir), "scenes": [p.scene.name for p in plan],
+            "scene_info": {p.scene.name: {"layout": p.scene.layout, "folder": str(p.scene.folder.resolve()),
+                                          "K": p.scene.K.tolist(), "intrinsics": p.scene.intrinsics_source,
+                                          "depth_scale": p.scene.depth_scale,
+                                          "distortion_not_applied": p.scene.distortion.tolist()
+                                          if np.any(p.scene.distortion) else None} for p in plan},
             "sample_every": self.sample_every, "group_size": self.group_size,
             "max_samples_per_scene": self.max_samples_per_scene,
             "min_overlap": self.min_overlap, "bins": {k: list(v) for k, v in self.bins.items()}, "bin_ranges": "[lo, hi)",
             "voxel": self.voxel, "overlap_radius": self.overlap_radius, "overlap_mode": self.overlap_mode,
             "frame_range": None if self.frame_range is None else list(self.frame_range),
-            "samples_per_scene": {scene.name: scene.num_samples for scene in plan},
-            "depth_scale": self.depth_scale, "min_depth": self.min_depth, "max_depth": self.max_depth,
-            "skipped_frames_invalid_pose": {scene.name: scene.skipped for scene in plan if scene.skipped},
+            "samples_per_scene": {p.scene.name: p.num_samples for p in plan},
+            "min_depth": self.min_depth, "max_depth": self.max_depth,
+            "skipped_frames_invalid_pose": {p.scene.name: p.scene.skipped for p in plan if p.scene.skipped},
             "frames_without_valid_depth": no_depth,
             "definition": "single frames, every N-th frame, groups of group_size samples, all pairs within a group "
                           "(ref = earlier frame); overlap (Predator's cal_overlap, as in the DINOReg appendix) = "
@@ -207,23 +211,26 @@ class _BuildSettings:
 
 @dataclass(frozen=True)
 class _ScenePlan:
-    """One scene's samples cut into groups (each of at least two frames), its K and skipped frames."""
+    """One scene's samples cut into groups (each of at least two frames)."""
 
-    name: str
-    K: np.ndarray
+    scene: Scene
     groups: list[list[ScanFrame]]
     num_samples: int
-    skipped: list[int]
 
     @property
     def num_traversed(self) -> int:
         return sum(len(g) * (len(g) - 1) // 2 for g in self.groups)
 
 
-def _plan_scene(name: str, folder: Path, settings: _BuildSettings) -> _ScenePlan:
+def _describe_paths(paths: str | Path | Sequence[str | Path]) -> str | list[str]:
+    if isinstance(paths, (str, Path)):
+        return str(Path(paths).resolve())
+    return [str(Path(p).resolve()) for p in paths]
+
+
+def _plan_scene(scene: Scene, settings: _BuildSettings) -> _ScenePlan:
     """Steps 2-4 of the construction for one scene: frame range, every N-th frame, cap, groups."""
-    K = read_scene_intrinsics(folder)
-    frames, skipped = list_frames(folder)
+    frames = scene.frames
     if settings.frame_range is not None:
         lo, hi = settings.frame_range
         frames = [f for f in frames if lo <= f.index < hi]
@@ -232,7 +239,7 @@ def _plan_scene(name: str, folder: Path, settings: _BuildSettings) -> _ScenePlan
         samples = samples[:settings.max_samples_per_scene]
     size = settings.group_size
     groups = [samples[g:g + size] for g in range(0, len(samples), size)]
-    return _ScenePlan(name, K, [g for g in groups if len(g) >= 2], len(samples), skipped)
+    return _ScenePlan(scene, [g for g in groups if len(g) >= 2], len(samples))
 
 
 def _scene_pairs(scene: _ScenePlan, settings: _BuildSettings,
@@ -250,11 +257,11 @@ def _scene_pairs(scene: _ScenePlan, settings: _BuildSettings,
     def cloud(frame: ScanFrame) -> np.ndarray | None:
         if frame.index not in clouds:
             try:
-                clouds[frame.index] = frame_cloud(frame.depth, scene.K, settings.voxel, settings.depth_scale,
-                                                  settings.min_depth, settings.max_depth)
+                clouds[frame.index] = frame_cloud(frame.depth, scene.scene.K, settings.voxel,
+                                                  scene.scene.depth_scale, settings.min_depth, settings.max_depth)
             except GeometryError:
                 clouds[frame.index] = None
-                no_depth.setdefault(scene.name, []).append(frame.index)
+                no_depth.setdefault(scene.scene.name, []).append(frame.index)
         return clouds[frame.index]
 
     def tree(frame: ScanFrame):
@@ -281,7 +288,7 @@ def _scene_pairs(scene: _ScenePlan, settings: _BuildSettings,
                     "T": T.tolist(),
                     "overlap": ov,
                     "bin": assign_bin(ov, settings.bins),
-                    "scene": scene.name,
+                    "scene": scene.scene.name,
                     "ref_index": ref.index,
                     "src_index": src.index,
                 }

@@ -9,7 +9,8 @@
      "params": {every construction parameter}, "counts": {"total": n, "<bin>": n, "none": n}}
 
 Paths are relative to the pairs file's folder (or to a root given when writing and reading). A pair
-may carry its own ``"K"`` when its scene's intrinsics differ from the top-level one. Overlap bins
+may carry its own ``"K"`` and ``"depth_scale"`` when its scene's intrinsics or depth units differ
+from the top-level ones (a file over several scenes and sensors). Overlap bins
 are half-open ranges ``[lo, hi)``: RGBD-3DMatch [0.3, 0.7), RGBD-3DLoMatch [0.1, 0.3).
 """
 from __future__ import annotations
@@ -108,7 +109,8 @@ def write_pairs(doc: Mapping[str, Any], path: str | Path, root: str | Path | Non
 
 @dataclass
 class PairSpec:
-    """One pair of a pairs file: resolved image paths, ``T`` (4, 4) float64 src -> ref, ``K`` (3, 3)."""
+    """One pair of a pairs file: resolved image paths, ``T`` (4, 4) float64 src -> ref, ``K`` (3, 3),
+    ``depth_scale`` raw depth units per metre of both frames."""
 
     ref_color: Path
     ref_depth: Path
@@ -121,6 +123,7 @@ class PairSpec:
     scene: str = "scene"
     ref_index: int | None = None
     src_index: int | None = None
+    depth_scale: float = 1000.0
 
     @property
     def name(self) -> str:
@@ -169,9 +172,10 @@ def read_rgbd(color_path: str | Path, depth_path: str | Path, depth_scale: float
     return color, depth
 
 
-def read_pair(spec: PairSpec, depth_scale: float) -> RGBDPair:
-    """Read the four images of one pairs-file pair."""
-    (rc, rd), (sc, sd) = read_rgbd(spec.ref_color, spec.ref_depth, depth_scale), read_rgbd(spec.src_color, spec.src_depth, depth_scale)
+def read_pair(spec: PairSpec) -> RGBDPair:
+    """Read the four images of one pairs-file pair (depth in the pair's own units)."""
+    (rc, rd) = read_rgbd(spec.ref_color, spec.ref_depth, spec.depth_scale)
+    (sc, sd) = read_rgbd(spec.src_color, spec.src_depth, spec.depth_scale)
     return RGBDPair(spec.name, rc, rd, sc, sd, spec.K, spec.T, spec.overlap)
 
 
@@ -259,6 +263,7 @@ def load_pairs(path: str | Path, root: str | Path | None = None, check_files: bo
         T = _matrix(p["T"], (4, 4), f"{where}.T")
         _check_rigid(T, f"{where}.T")
         Kp = K if "K" not in p else check_intrinsics(_matrix(p["K"], (3, 3), f"{where}.K"), f"{where}.K")
+        scale = depth_scale if "depth_scale" not in p else positive_float(p["depth_scale"], f"{where}.depth_scale")
         overlap = p.get("overlap")
         if overlap is not None:
             if isinstance(overlap, bool) or not isinstance(overlap, (int, float)) or not 0.0 <= overlap <= 1.0:
@@ -274,7 +279,7 @@ def load_pairs(path: str | Path, root: str | Path | None = None, check_files: bo
             idx[key] = v
         specs.append(PairSpec(files["ref_color"], files["ref_depth"], files["src_color"], files["src_depth"], T, Kp,
                               None if overlap is None else float(overlap), b, str(p.get("scene", "scene")),
-                              idx["ref_index"], idx["src_index"]))
+                              idx["ref_index"], idx["src_index"], scale))
     if missing:
         shown = "; ".join(missing[:5]) + (f"; ... and {len(missing) - 5} more" if len(missing) > 5 else "")
         raise InputError(f"{path}: {len(missing)} image file(s) not found (paths are relative to {base}; "

@@ -23,6 +23,7 @@ FRAME_PREFIX = "frame-"       # + the frame number: frame-000012 (six digits as 
 COLOR_EXTENSIONS = ("jpg", "png")
 DEPTH_SUFFIX = ".depth.png"
 POSE_SUFFIX = ".pose.txt"
+TIMESTAMPS_FILE = "timestamps.txt"  # the recorder's commit log: one "index timestamp" line per complete frame
 DEPTH_FRAME_RE = re.compile(rf"^{FRAME_PREFIX}(\d+){re.escape(DEPTH_SUFFIX)}$")
 # Any frame file: frame-000012.color.jpg -> (12, "color", "jpg")
 FRAME_FILE_RE = re.compile(rf"^{FRAME_PREFIX}(\d+)\.(color|depth|pose)\.(jpg|jpeg|png|txt)$")
@@ -38,6 +39,36 @@ def color_suffix(extension: str) -> str:
     return f".color.{extension}"
 
 
+def read_timestamps_file(path: Path) -> list[tuple[int, float]]:
+    """Committed ``(index, timestamp)`` pairs of a recorder ``timestamps.txt``, in file order.
+
+    Blank lines and ``#`` comments are skipped. A final line without its newline is an
+    interrupted commit (the recorder writes each line with its newline in one call) and is
+    ignored; so are unparseable lines and repeated indices (first wins). Timestamps: seconds.
+    """
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"3dmatch {path}: cannot read it ({exc.strerror or exc})") from None
+    end = data.rfind(b"\n")
+    text = data[: end + 1].decode("utf-8", errors="replace")
+    out: list[tuple[int, float]] = []
+    seen: set[int] = set()
+    for line in text.splitlines():
+        tokens = line.split()
+        if not tokens or tokens[0].startswith("#") or len(tokens) < 2:
+            continue
+        try:
+            index, ts = int(tokens[0]), float(tokens[1])
+        except ValueError:
+            continue
+        if index < 0 or index in seen:
+            continue
+        seen.add(index)
+        out.append((index, ts))
+    return out
+
+
 @dataclass(frozen=True)
 class ScanFrame:
     """One frame of a 3DMatch / 7-Scenes scan: ``pose`` (4, 4) float64 camera -> world."""
@@ -51,26 +82,6 @@ class ScanFrame:
 def is_scan(folder: Path) -> bool:
     """Whether ``folder`` is a 3DMatch / 7-Scenes scan (it holds ``camera-intrinsics.txt``)."""
     return (folder / INTRINSICS_FILE).is_file()
-
-
-def find_scenes(scan_dir: str | Path) -> list[tuple[str, Path]]:
-    """``[(scene name, folder)]``: the folder itself when it is a scan, else its scan sub-folders (sorted).
-
-    Raises:
-        InputError: the folder does not exist or holds no scan (no ``camera-intrinsics.txt``).
-    """
-    scan_dir = Path(scan_dir)
-    if not scan_dir.is_dir():
-        raise InputError(f"scan folder not found: {scan_dir}")
-    if is_scan(scan_dir):
-        return [(scan_dir.resolve().name, scan_dir)]
-    scenes = [(p.name, p) for p in sorted(scan_dir.iterdir()) if p.is_dir() and is_scan(p)]
-    if not scenes:
-        raise InputError(
-            f"{scan_dir}: not a 3DMatch / 7-Scenes scan folder (no camera-intrinsics.txt in it or in any "
-            "sub-folder); expected frame-XXXXXX.{color.jpg,depth.png,pose.txt} next to camera-intrinsics.txt"
-        )
-    return scenes
 
 
 def read_scene_intrinsics(scene_dir: Path) -> np.ndarray:
@@ -94,13 +105,16 @@ def _read_pose(path: Path) -> np.ndarray:
 
 
 def list_frames(scene_dir: str | Path) -> tuple[list[ScanFrame], list[int]]:
-    """Frames of one scan in index order, and the indices skipped for an invalid (non-finite) pose.
+    """Frames of one scan that have a ground-truth pose, in index order, and the indices skipped.
 
-    7-Scenes / 3DMatch mark frames whose tracking failed with ``inf`` / ``nan`` poses; those have no
-    ground truth and are skipped (and reported) rather than failing the build.
+    A frame is skipped (and its index reported) when it has no pose file (a recording of a live
+    camera stores a pose only when the source gave one) or a non-finite pose (7-Scenes / 3DMatch
+    mark frames whose tracking failed with ``inf`` / ``nan``): neither has a ground truth. In a
+    recorder's folder (it holds :data:`TIMESTAMPS_FILE`) only the committed frames count; files of
+    an interrupted frame are ignored.
 
     Raises:
-        InputError: no ``frame-*.depth.png``, or a frame without its colour image / pose file.
+        InputError: no ``frame-*.depth.png``, or a frame without its colour image.
     """
     scene_dir = Path(scene_dir)
     found = []
@@ -110,9 +124,18 @@ def list_frames(scene_dir: str | Path) -> tuple[list[ScanFrame], list[int]]:
             found.append((int(m.group(1)), m.group(1)))
     if not found:
         raise InputError(f"{scene_dir}: no frame-XXXXXX.depth.png files")
+    log_path = scene_dir / TIMESTAMPS_FILE
+    if log_path.is_file():
+        committed = {index for index, _ in read_timestamps_file(log_path)}
+        found = [(index, digits) for index, digits in found if index in committed]
     frames, skipped = [], []
     for index, digits in sorted(found):
-        frame = _frame_files(scene_dir, index, scene_dir / f"{FRAME_PREFIX}{digits}")
+        stem = scene_dir / f"{FRAME_PREFIX}{digits}"
+        if not Path(f"{stem}{POSE_SUFFIX}").is_file():
+            _colour_file(scene_dir, stem)  # a frame must still be whole
+            skipped.append(index)
+            continue
+        frame = _frame_files(scene_dir, index, stem)
         if not np.isfinite(frame.pose).all():
             skipped.append(index)
             continue
@@ -133,13 +156,18 @@ def scan_frame(scene_dir: str | Path, index: int) -> ScanFrame:
     return _frame_files(scene_dir, index, stem)
 
 
-def _frame_files(scene_dir: Path, index: int, stem: Path) -> ScanFrame:
+def _colour_file(scene_dir: Path, stem: Path) -> Path:
     color = Path(f"{stem}{color_suffix('jpg')}")
-    if not color.is_file():
-        alt = Path(f"{stem}{color_suffix('png')}")
-        if not alt.is_file():
-            raise InputError(f"{scene_dir}: {stem.name} has a depth image but no colour image ({color.name})")
-        color = alt
+    if color.is_file():
+        return color
+    alt = Path(f"{stem}{color_suffix('png')}")
+    if not alt.is_file():
+        raise InputError(f"{scene_dir}: {stem.name} has a depth image but no colour image ({color.name})")
+    return alt
+
+
+def _frame_files(scene_dir: Path, index: int, stem: Path) -> ScanFrame:
+    color = _colour_file(scene_dir, stem)
     pose_path = Path(f"{stem}{POSE_SUFFIX}")
     if not pose_path.is_file():
         raise InputError(f"{scene_dir}: {stem.name} has no pose file ({pose_path.name})")

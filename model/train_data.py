@@ -10,13 +10,14 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
 from dinoreg_edge.errors import GeometryError, InputError
 from dinoreg_edge.model.config import DINORegConfig
 from dinoreg_edge.model.inputs import ModelFrame, frame_from_rgbd
+from dinoreg_edge.model.sensor_augment import SensorAugmentation, augment_rgbd
 
 log = logging.getLogger(__name__)
 ProgressFn = Callable[[int, int], None]
@@ -28,7 +29,11 @@ SYNTHETIC_TRAIN_SEED_BASE = 100_000
 
 @dataclass
 class TrainingPair:
-    """One pair ready for training: prepared frames and T (4, 4) float64 src -> ref, metres."""
+    """One pair ready for training: prepared frames and T (4, 4) float64 src -> ref, metres.
+
+    ``ref_views`` / ``src_views``: every prepared view of each frame (:mod:`model.sensor_augment`),
+    the first being ``ref`` / ``src`` as recorded; empty means that one only.
+    """
 
     ref: ModelFrame
     src: ModelFrame
@@ -36,6 +41,9 @@ class TrainingPair:
     name: str
     source: str                 # 'scan' | 'synthetic'
     overlap: float | None = None
+    scene: str = "synthetic"
+    ref_views: list[ModelFrame] = field(default_factory=list)
+    src_views: list[ModelFrame] = field(default_factory=list)
 
 
 @dataclass
@@ -57,39 +65,55 @@ class TrainingSet:
 
 
 def scan_training_pairs(
-    pairs_path: str | Path,
+    pairs_path: str | Path | Sequence[str | Path],
     config: DINORegConfig,
     root: str | Path | None = None,
     min_overlap: float = 0.1,
     max_overlap: float = 0.95,
     limit: int | None = None,
     progress: Optional[ProgressFn] = None,
+    sensor: SensorAugmentation = SensorAugmentation(),
+    seed: int = 0,
 ) -> TrainingSet:
-    """Pairs of a pairs file (:func:`dinoreg_edge.data.pairs.load_pairs`) whose overlap is in [min, max].
+    """Pairs of one or several pairs files (:func:`dinoreg_edge.data.pairs.load_pairs`) whose overlap
+    is in [min, max], each frame prepared ``sensor.views`` times (view 0 as recorded).
 
-    Pairs without an overlap value are kept. ``limit`` keeps the first pairs in file order.
+    Pairs without an overlap value are kept. ``limit`` keeps the first pairs in file order (per
+    file). View ``v`` of frame ``i`` is augmented with a generator seeded by (seed, i, v), so the
+    same inputs give the same views.
     """
     from dinoreg_edge.core.image_io import read_color, read_depth
     from dinoreg_edge.data.pairs import load_pairs
 
-    doc = load_pairs(pairs_path, root)
-    chosen = [p for p in doc.pairs if p.overlap is None or min_overlap <= p.overlap <= max_overlap]
-    if limit is not None:
-        chosen = chosen[:limit]
-    if not chosen:
-        raise InputError(f"{pairs_path}: no pair has an overlap in [{min_overlap}, {max_overlap}]")
-    frames: dict[Path, ModelFrame | str] = {}
-    sources: dict[Path, tuple[Path, np.ndarray]] = {}
+    paths = [pairs_path] if isinstance(pairs_path, (str, Path)) else list(pairs_path)
+    chosen = []
+    for path in paths:
+        doc = load_pairs(path, root)
+        picked = [p for p in doc.pairs if p.overlap is None or min_overlap <= p.overlap <= max_overlap]
+        if limit is not None:
+            picked = picked[:limit]
+        if not picked:
+            raise InputError(f"{path}: no pair has an overlap in [{min_overlap}, {max_overlap}]")
+        chosen += picked
+    frames: dict[Path, list[ModelFrame] | str] = {}
+    sources: dict[Path, tuple[Path, np.ndarray, float]] = {}
     for p in chosen:
-        sources.setdefault(p.ref_depth, (p.ref_color, p.K))
-        sources.setdefault(p.src_depth, (p.src_color, p.K))
+        sources.setdefault(p.ref_depth, (p.ref_color, p.K, p.depth_scale))
+        sources.setdefault(p.src_depth, (p.src_color, p.K, p.depth_scale))
     needed = sorted(sources)
     for i, depth_path in enumerate(needed):
-        color_path, K = sources[depth_path]
+        color_path, K, scale = sources[depth_path]
         try:
             color = read_color(color_path) if config.has_visual else None
-            depth = read_depth(depth_path, doc.depth_scale)
-            frames[depth_path] = frame_from_rgbd(color, depth, K, config)
+            depth = read_depth(depth_path, scale)
+            views = [frame_from_rgbd(color, depth, K, config)]
+            for v in range(1, sensor.views):
+                try:
+                    views.append(frame_from_rgbd(
+                        *augment_rgbd(color, depth, K, np.random.default_rng([seed, i, v]), sensor), config))
+                except GeometryError as exc:  # e.g. a small crop of a sparse frame: that view only
+                    log.info("training frame %s: augmented view %d dropped: %s", depth_path, v, exc)
+            frames[depth_path] = views
         except (InputError, GeometryError) as exc:
             frames[depth_path] = str(exc)
             log.warning("training frame %s skipped: %s", depth_path, exc)
@@ -101,7 +125,8 @@ def scan_training_pairs(
         if isinstance(ref, str) or isinstance(src, str):
             out.skipped.append(f"{p.name}: {ref if isinstance(ref, str) else src}")
             continue
-        out.pairs.append(TrainingPair(ref, src, np.asarray(p.T, np.float64), p.name, "scan", p.overlap))
+        out.pairs.append(TrainingPair(ref[0], src[0], np.asarray(p.T, np.float64), p.name, "scan", p.overlap,
+                                      p.scene, ref if len(ref) > 1 else [], src if len(src) > 1 else []))
     return out
 
 

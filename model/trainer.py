@@ -35,6 +35,8 @@ from dinoreg_edge.model.checkpoint import (
 )
 from dinoreg_edge.model.config import DINORegConfig
 from dinoreg_edge.model.dinoreg import DINOReg
+from dinoreg_edge.model.sensor_augment import SensorAugmentation
+from dinoreg_edge.model.inputs import ModelFrame
 from dinoreg_edge.model.train_data import TrainingPair
 
 log = logging.getLogger(__name__)
@@ -57,6 +59,10 @@ class TrainConfig:
     seed: int = 0
     augmentation: Augmentation = field(default_factory=Augmentation)
     freeze_vit: bool = False          # True when pretrained DINOv2 weights were loaded
+    # Draw a scene uniformly first, then one of its pairs, so a scene with many pairs does not
+    # crowd out the others (False: one pair uniformly of all, the single-scene recipe).
+    balance_scenes: bool = False
+    sensor: SensorAugmentation = field(default_factory=SensorAugmentation)  # views prepared per frame
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -65,6 +71,11 @@ class TrainConfig:
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
         d = dict(d)
         d["augmentation"] = Augmentation(**d.get("augmentation", {}))
+        sensor = dict(d.get("sensor", {}))
+        for key in ("noise_scale", "gamma"):
+            if key in sensor:
+                sensor[key] = tuple(sensor[key])
+        d["sensor"] = SensorAugmentation(**sensor)
         return cls(**d)
 
     def lr_at(self, step: int) -> float:
@@ -87,6 +98,9 @@ class Trainer:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.validate_fn = validate
         self.scan_pairs = [p for p in train_pairs if p.source != "synthetic"]
+        self.scenes: dict[str, list[TrainingPair]] = {}
+        for p in self.scan_pairs:
+            self.scenes.setdefault(p.scene, []).append(p)
         self.synthetic_pairs = [p for p in train_pairs if p.source == "synthetic"]
         if config.freeze_vit and model.vit is not None:
             for p in model.vit.parameters():
@@ -99,10 +113,20 @@ class Trainer:
         self.best: tuple[float, float] | None = None
 
     # ------------------------------------------------------------------ one step
-    def _draw(self, rng: np.random.Generator) -> TrainingPair:
+    def _draw(self, rng: np.random.Generator) -> tuple[TrainingPair, ModelFrame, ModelFrame]:
+        """The step's pair and the view of each side (draws depend on the step's generator only)."""
         use_synthetic = self.synthetic_pairs and (not self.scan_pairs or rng.random() < self.config.synthetic_fraction)
-        pool = self.synthetic_pairs if use_synthetic else self.scan_pairs
-        return pool[int(rng.integers(len(pool)))]
+        if use_synthetic:
+            pool = self.synthetic_pairs
+        elif self.config.balance_scenes:
+            names = sorted(self.scenes)
+            pool = self.scenes[names[int(rng.integers(len(names)))]]
+        else:
+            pool = self.scan_pairs
+        pair = pool[int(rng.integers(len(pool)))]
+        ref = pair.ref_views[int(rng.integers(len(pair.ref_views)))] if pair.ref_views else pair.ref
+        src = pair.src_views[int(rng.integers(len(pair.src_views)))] if pair.src_views else pair.src
+        return pair, ref, src
 
     def train_step(self) -> dict[str, Any]:
         """Run step ``self.step`` (draw, augment, forward, loss, backward, update); returns its log row."""
@@ -111,8 +135,8 @@ class Trainer:
         rng = np.random.default_rng([cfg.seed, self.step])
         generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.step)
         torch.manual_seed(cfg.seed * 1_000_003 + self.step)  # anything drawing from the global RNG, too
-        pair = self._draw(rng)
-        ref, src, T = augment_pair(pair.ref, pair.src, pair.T, rng, cfg.augmentation)
+        pair, ref_view, src_view = self._draw(rng)
+        ref, src, T = augment_pair(ref_view, src_view, pair.T, rng, cfg.augmentation)
         lr = cfg.lr_at(self.step)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
@@ -227,10 +251,10 @@ def smoothed(values: list[float], window: int = 50) -> np.ndarray:
 
 def plot_history(history: list[dict[str, Any]], validation: list[dict[str, Any]], path: str | Path) -> Path:
     """Loss curves (raw + moving average) and validation PIR / IR / RR against the step, as a PNG."""
+    from dinoreg_edge.core.plotting import headless_pyplot
+
     try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        plt = headless_pyplot()
     except ImportError:
         raise InputError("the training plot needs matplotlib (pip install matplotlib)") from None
     rows = [r for r in history if "loss" in r]

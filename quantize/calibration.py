@@ -101,7 +101,7 @@ def pairs_from_pairs_file(path: Path, root: Path | None, count: int) -> tuple[li
 
     def load() -> Iterator[RGBDPair]:
         for s in specs:
-            yield read_pair(s, doc.depth_scale)
+            yield read_pair(s)
 
     return [s.name for s in specs], load()
 

@@ -183,9 +183,9 @@ def test_bad_build_arguments(redkitchen, tmp_path):
         B.build_pairs(redkitchen, group_size=1)
     with pytest.raises(InputError, match="no pair to traverse"):
         B.build_pairs(redkitchen, sample_every=400, frame_range=(0, 300))
-    with pytest.raises(InputError, match="not a 3DMatch"):
+    with pytest.raises(InputError, match="no scene in it.*TUM.*3DMatch"):
         B.build_pairs(tmp_path)
-    with pytest.raises(InputError, match="scan folder not found"):
+    with pytest.raises(InputError, match="scene folder not found"):
         B.build_pairs(tmp_path / "absent")
     assert B.parse_frame_range("0:200") == (0, 200)
     assert B.parse_frame_range("50:") == (50, 2**62)

@@ -333,9 +333,9 @@ def _write_tum_fixture(folder: Path, with_gt_gap: bool = True) -> dict:
 
 
 def test_tum_fixture_association_poses_and_depth_scale(tmp_path):
-    folder = tmp_path / "rgbd_dataset_freiburg1_fixture"
+    folder = tmp_path / "rgbd_dataset_fixture"
     info = _write_tum_fixture(folder)
-    with pytest.raises(InputError, match="K="):  # freiburg intrinsics are never guessed
+    with pytest.raises(InputError, match="K="):  # a name that names no benchmark sensor: no guess
         TUMSource(folder).open()
     K = np.array([[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]])
     src = TUMSource(folder, K=K)

@@ -17,6 +17,8 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from dinoreg_edge.calib.formats.discovery import CALIBRATION_NAMES, find_calibration  # noqa: F401  (re-exported)
+from dinoreg_edge.core import text_rows
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.core.image_io import INVALID_DEPTH_RAW, read_color, read_depth  # noqa: F401  (re-exported)
 from dinoreg_edge.devices.base import Frame, FrameSource
@@ -66,33 +68,13 @@ def require_file(path: Path, what: str) -> Path:
 
 def read_numeric_lines(path: Path, what: str, columns: int | Sequence[int] | None = None,
                        ) -> list[tuple[int, list[str]]]:
-    """Whitespace-split lines of a text file, skipping blank lines and ``#`` comments.
-
-    Returns (line number, tokens) pairs. ``columns``: accepted token counts (ReplayError otherwise).
-    """
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ReplayError(f"{what} {path}: cannot read it ({exc.strerror or exc})") from None
-    allowed = None if columns is None else ({columns} if isinstance(columns, int) else set(columns))
-    out = []
-    for no, line in enumerate(text.splitlines(), 1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
-        tokens = s.replace(",", " ").split()
-        if allowed is not None and len(tokens) not in allowed:
-            raise ReplayError(f"{what} {path}, line {no}: expected {sorted(allowed)} columns, "
-                              f"got {len(tokens)}: {s!r}")
-        out.append((no, tokens))
-    return out
+    """:func:`core.text_rows.read_numeric_lines`, raising :class:`ReplayError`."""
+    return text_rows.read_numeric_lines(path, what, columns, ReplayError)
 
 
 def parse_floats(tokens: Sequence[str], path: Path, no: int, what: str) -> np.ndarray:
-    try:
-        return np.array([float(t) for t in tokens], dtype=np.float64)
-    except ValueError:
-        raise ReplayError(f"{what} {path}, line {no}: expected numbers, got {' '.join(tokens)!r}") from None
+    """:func:`core.text_rows.parse_floats`, raising :class:`ReplayError`."""
+    return text_rows.parse_floats(tokens, path, no, what, ReplayError)
 
 
 def read_matrix_file(path: Path, shape: tuple[int, int] = (4, 4)) -> np.ndarray:
@@ -232,20 +214,6 @@ class ReplaySource(FrameSource):
 # ---------------------------------------------------------------------------------------------
 # Cameras
 # ---------------------------------------------------------------------------------------------
-
-# Calibration files a recording folder may carry, most informative first: a YAML keeps image size
-# and distortion (what the recorder writes next to camera-intrinsics.txt), the 3DMatch text only K.
-CALIBRATION_NAMES = ("calibration.yaml", "calibration.yml", "camera.yaml", "camera_info.yaml",
-                     "camera-intrinsics.txt")
-
-
-def find_calibration(folder: Path) -> Path | None:
-    """The first of :data:`CALIBRATION_NAMES` present in ``folder``, or None."""
-    for name in CALIBRATION_NAMES:
-        if (folder / name).is_file():
-            return folder / name
-    return None
-
 
 def camera_from_spec(spec: Any, image_size: tuple[int, int] | None, what: str) -> "Camera":
     """A :class:`Camera` from a Camera, a calibration file path, or a (3, 3) K (needs ``image_size``).

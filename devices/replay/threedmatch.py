@@ -27,7 +27,8 @@ import numpy as np
 
 from dinoreg_edge.calib.camera import Camera
 from dinoreg_edge.calib.formats import image_size_of
-from dinoreg_edge.data.scans import DEPTH_SUFFIX, FRAME_FILE_RE, INTRINSICS_FILE, frame_stem
+from dinoreg_edge.data.scans import (DEPTH_SUFFIX, FRAME_FILE_RE, INTRINSICS_FILE, TIMESTAMPS_FILE, frame_stem,
+                                     read_timestamps_file)
 from dinoreg_edge.devices.base import Frame
 from dinoreg_edge.devices.replay._base import (
     FrameDecodeError,
@@ -43,38 +44,7 @@ from dinoreg_edge.devices.replay._base import (
 
 __all__ = ["ThreeDMatchSource", "read_timestamps_file", "TIMESTAMPS_FILE", "FRAME_FILE"]
 
-TIMESTAMPS_FILE = "timestamps.txt"
 FRAME_FILE = FRAME_FILE_RE  # frame-000012.color.jpg -> (12, "color", "jpg"); the names live in data.scans
-
-
-def read_timestamps_file(path: Path) -> list[tuple[int, float]]:
-    """Committed ``(index, timestamp)`` pairs of a recorder ``timestamps.txt``, in file order.
-
-    Blank lines and ``#`` comments are skipped. A final line without its newline is an
-    interrupted commit (the recorder writes each line with its newline in one call) and is
-    ignored; so are unparseable lines and repeated indices (first wins). Timestamps: seconds.
-    """
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise ReplayError(f"3dmatch {path}: cannot read it ({exc.strerror or exc})") from None
-    end = data.rfind(b"\n")
-    text = data[: end + 1].decode("utf-8", errors="replace")
-    out: list[tuple[int, float]] = []
-    seen: set[int] = set()
-    for line in text.splitlines():
-        tokens = line.split()
-        if not tokens or tokens[0].startswith("#") or len(tokens) < 2:
-            continue
-        try:
-            index, ts = int(tokens[0]), float(tokens[1])
-        except ValueError:
-            continue
-        if index < 0 or index in seen:
-            continue
-        seen.add(index)
-        out.append((index, ts))
-    return out
 
 
 @dataclass
