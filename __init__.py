@@ -17,8 +17,13 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from dinoreg_edge.errors import InputError
-from dinoreg_edge.version import __version__
+from dinoreg_edge.telemetry import disable_onnxruntime_telemetry
+
+# First, before any sub-package can load ONNX Runtime: it records usage events at load time.
+disable_onnxruntime_telemetry()
+
+from dinoreg_edge.errors import InputError  # noqa: E402
+from dinoreg_edge.version import __version__  # noqa: E402
 
 # public name -> module that defines it
 _EXPORTS = {

@@ -105,11 +105,10 @@ def _scatter(ax, ref: np.ndarray, src: np.ndarray, title: str) -> None:
 def write_figure(panels: list[FigurePanel], path: str | Path, title: str = "", total: int | None = None,
                  say: Callable[[str], None] = lambda m: None) -> Path | None:
     """Write the PNG; returns its path, or None (said through ``say``) when matplotlib is not installed."""
-    try:
-        import matplotlib
+    from dinoreg_edge.core.plotting import headless_pyplot
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+    try:
+        plt = headless_pyplot()
     except ImportError:
         say("figure skipped: it needs matplotlib (pip install matplotlib)")
         return None

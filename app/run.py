@@ -87,15 +87,24 @@ def make_source(config: DeployConfig):
 
     ``source.options`` are checked against the source's constructor first (an unknown key is an
     :class:`InputError` naming ``source.options.<key>`` and listing the accepted ones); a value the
-    constructor refuses is an InputError naming the source.
+    constructor refuses is an InputError naming the source. ``calibration`` is handed to a replay
+    reader through its camera keyword (:attr:`SourceType.camera_option`), so it overrides the
+    recording's own intrinsics for every source type (live ones get it per frame).
     """
     s = config.source
     source_type = get_source_type(s.type)
     if source_type.needs_path and s.path is None:
         raise InputError(f"source.path is required for source type '{s.type}'")
     source_type.check_options(s.options)
+    options = dict(s.options)
+    if config.calibration is not None and source_type.camera_option is not None:
+        if source_type.camera_option in options:
+            raise InputError(f"calibration and source.options.{source_type.camera_option} both give the camera; "
+                             "keep one")
+        # the override reaches the reader itself: a recording without intrinsics opens with these
+        options[source_type.camera_option] = str(config.resolve(config.calibration))
     try:
-        return source_type.create(config.resolve(s.path) if s.path is not None else None, **s.options)
+        return source_type.create(config.resolve(s.path) if s.path is not None else None, **options)
     except (TypeError, ValueError) as exc:  # InputError is a ValueError: a source's own message, made one line
         message = str(exc)
         key = next((k for k in s.options if message.startswith((f"{k}:", f"{k} "))), None)

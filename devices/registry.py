@@ -39,6 +39,9 @@ class SourceType:
     aliases: Mapping[str, str] = field(default_factory=dict)  # extra replay prefix -> one of its formats
     color: bool = True      # frames carry a colour image (a bundle with a visual branch needs one)
     camera: bool = True     # frames carry their camera calibration (otherwise deploy.yaml must give one)
+    # the factory keyword that takes a calibration (a file or a Camera): deploy.yaml's `calibration:`
+    # is passed through it, so a recording without its own intrinsics opens with the given ones
+    camera_option: str | None = None
 
     def load(self) -> Callable[..., Any]:
         """The factory (imports its module now)."""
@@ -97,15 +100,15 @@ SOURCES: Mapping[str, SourceType] = MappingProxyType({s.name: s for s in (
                "ray-cast textured rooms with exact depth and ground-truth poses"),
     SourceType("3dmatch", f"{_REPLAY}.threedmatch:ThreeDMatchSource",
                "replay of a 3DMatch / 7-Scenes scan folder (also the recorder's output)",
-               needs_path=True, aliases={"7scenes": "3dmatch"}),
+               needs_path=True, aliases={"7scenes": "3dmatch"}, camera_option="camera"),
     SourceType("tum", f"{_REPLAY}.tum:TUMSource", "replay of a TUM RGB-D sequence (rgb.txt + depth.txt)",
-               needs_path=True),
+               needs_path=True, camera_option="K"),
     SourceType("kitti", f"{_REPLAY}.kitti:KittiSource",
                "replay of KITTI camera + Velodyne (object split, or odometry with split=odometry)", needs_path=True,
                formats={"kitti-object": {"split": "object"}, "kitti-odometry": {"split": "odometry"}},
                aliases={"kitti": "kitti-object"}),
     SourceType("redwood", f"{_REPLAY}.redwood:RedwoodSource", "replay of a Redwood / Open3D RGB-D folder",
-               needs_path=True),
+               needs_path=True, camera_option="camera"),
     SourceType("oak", "dinoreg_edge.devices.oak:OakSource", "live Luxonis OAK stereo RGB-D camera (depthai v3)",
                live=True),
     SourceType("realsense", "dinoreg_edge.devices.realsense:RealSenseSource", "live Intel RealSense RGB-D camera",

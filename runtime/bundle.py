@@ -27,6 +27,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from dinoreg_edge.telemetry import disable_onnxruntime_telemetry
 from dinoreg_edge.core.files import FileProblem, read_regular_file
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.runtime.subgraphs import SUBGRAPH_NAMES, SUBGRAPHS, Layout, subgraphs_for
@@ -370,6 +371,7 @@ def make_session(path: str | Path | bytes, threads: int = 2, bounded_memory: boo
     ``threads`` intra-op threads, one inter-op thread, all graph optimisations, no busy-waiting;
     ``bounded_memory`` turns the CPU arena off (see :class:`Bundle`).
     """
+    disable_onnxruntime_telemetry()  # a no-op after ``import dinoreg_edge``; here for embedders of this module
     import onnxruntime as ort
 
     options = ort.SessionOptions()

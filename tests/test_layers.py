@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]  # the repository root is the dinoreg
 
 # Lowest first. A module may import its own package and any package of a lower layer, nothing else.
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("base", ("errors", "version")),
+    ("base", ("errors", "version", "telemetry")),
     ("core", ("core",)),
     ("calib", ("calib",)),
     ("data", ("data",)),

@@ -6,6 +6,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SKIP = {"tests", ".venv", "build", "scripts", ".ci", "models"}
+DATA_PACKAGES = {"dinoreg_edge.models"}  # folders of package data, listed so setuptools installs them quietly
 
 
 def test_all_subpackages_are_listed():
@@ -16,4 +17,5 @@ def test_all_subpackages_are_listed():
         if rel.parts and (rel.parts[0] in SKIP or rel.parts[0].startswith(".")):
             continue
         found.add(".".join(("dinoreg_edge", *rel.parts)))
+    found |= DATA_PACKAGES
     assert found == listed, f"not listed: {sorted(found - listed)}; listed but absent: {sorted(listed - found)}"
