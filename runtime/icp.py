@@ -1,19 +1,26 @@
 """Verified ICP refinement of a learned estimate (DESIGN.md step 9, after LGR).
 
 LGR picks the best of its per-patch hypotheses by inlier count at the acceptance radius (0.1 m
-indoors). When the correspondences cluster on a shape that leaves the pose ambiguous (one sphere,
-one wall) that count can favour a hypothesis several degrees off although more correspondences
-agree, at the fine matcher's own precision, with a pose nearby. Point-to-plane ICP on the two fine
-clouds (coarse-to-fine max distances acceptance radius -> fine positive radius) finds that nearby
-pose from the geometry alone.
+indoors), from correspondences between *fine points* (6 cm apart with the default model): its
+pose is as sharp as that grid and the matcher allow. Point-to-plane ICP on *dense* clouds
+(:attr:`IcpSettings.cloud_voxel_m`, 1.5 cm: half the model's input voxel), coarse to fine
+(acceptance radius -> positive radius -> half of it -> the cloud's voxel), then fits the surfaces
+themselves.
 
-ICP, though, also slides to whatever the raw depth fits best. On 7-Scenes frames, ICP started *at*
-the ground truth drifts a median 1.2 deg at 30-70 % overlap and 3.5 deg at 10-30 %
-(``bench/icp_from_ground_truth.py``). Accepted blindly, ICP would trade the learned answer for a
-worse one. So the ICP pose is kept only when it is *verified by the
-learned correspondences*: at least as many of them lie within the fine positive radius (the
-0.05 m a correct correspondence was trained to reach) under the ICP pose as under the LGR pose.
-Otherwise the LGR pose stands. Either way :class:`IcpOutcome` records what happened.
+Why not verify ICP by the learned correspondences alone (the first rule: keep ICP only when at
+least as many learned correspondences lie within the positive radius under it as under LGR)?
+LGR's pose is, by construction, the one that maximises exactly that count over the same
+correspondences, so the rule kept LGR on 82 of 90 real pairs (redkitchen, TUM fr1/xyz and
+APC-shelf validation pairs), including the pairs where dense ICP was 3-10x closer to the ground
+truth (measured in M10, models/README.md). The learned correspondences are now a *veto*: ICP is
+kept unless it loses more than half of their support (it slid to another surface), or moves
+further from the LGR pose than a registration error LGR can make (30 deg, 3 x the acceptance
+radius), or is not finite. Either way :class:`IcpOutcome` records what happened and why.
+
+Where ICP is not the better answer: on 7-Scenes frames ICP started *at* the ground truth drifts a
+median 1.2 deg at 30-70 % overlap and 3.5 deg at 10-30 % (``bench/icp_from_ground_truth.py``):
+the raw Kinect depth and the 7-Scenes poses disagree by about that much, and any ICP (Open3D's in
+the FPFH + ICP baseline too) follows the depth.
 
 The ICP is Open3D's ``registration_icp`` algorithm (point-to-plane Gauss-Newton on nearest
 neighbours within the max distance, stopped when fitness and inlier RMSE change by < 1e-6), on
@@ -40,17 +47,28 @@ CONVERGENCE = 1e-6        # on fitness and on inlier RMSE (m), as Open3D's ICPCo
 
 @dataclass(frozen=True)
 class IcpSettings:
-    """ICP schedule and its verification.
+    """ICP schedule, clouds and the veto rule.
 
     Attributes:
         distances_m: max correspondence distance of each ICP round, metres, coarse to fine.
         verify_radius_m: a learned correspondence supports a pose when its residual is below this.
         iterations: max ICP iterations per round.
+        cloud_voxel_m: voxel of the dense clouds ICP runs on (None: the model's fine points).
+        min_support_ratio: ICP is vetoed when its learned support is below this share of LGR's.
+        max_rotation_deg, max_translation_m: ICP is vetoed when it moves further from the LGR pose.
+        max_target_points, max_source_points: caps on the dense clouds (seeded random subsets),
+            which bound the cost on large frames.
     """
 
     distances_m: tuple[float, ...]
     verify_radius_m: float
     iterations: int = ICP_ITERATIONS
+    cloud_voxel_m: float | None = None
+    min_support_ratio: float = 1.0
+    max_rotation_deg: float = float("inf")
+    max_translation_m: float = float("inf")
+    max_target_points: int = 20000
+    max_source_points: int = 8000
 
     def __post_init__(self) -> None:
         if not self.distances_m or not all(np.isfinite(d) and d > 0 for d in self.distances_m):
@@ -59,11 +77,27 @@ class IcpSettings:
             raise InputError(f"ICP verify radius: expected a positive distance in metres, got {self.verify_radius_m!r}")
         if isinstance(self.iterations, bool) or not isinstance(self.iterations, (int, np.integer)) or self.iterations < 1:
             raise InputError(f"ICP iterations: expected an integer >= 1, got {self.iterations!r}")
+        if self.cloud_voxel_m is not None and not (np.isfinite(self.cloud_voxel_m) and self.cloud_voxel_m > 0):
+            raise InputError(f"ICP cloud voxel: expected a positive size in metres or None, got {self.cloud_voxel_m!r}")
+        if not 0.0 <= self.min_support_ratio <= 1.0:
+            raise InputError(f"ICP min support ratio: expected a share in [0, 1], got {self.min_support_ratio!r}")
 
     @classmethod
-    def for_model(cls, acceptance_radius: float, positive_radius: float) -> "IcpSettings":
-        """Schedule from the model's own radii: (acceptance, positive) distances, verified at positive."""
-        return cls(distances_m=(float(acceptance_radius), float(positive_radius)), verify_radius_m=float(positive_radius))
+    def for_model(cls, acceptance_radius: float, positive_radius: float, voxel_size: float | None = None
+                  ) -> "IcpSettings":
+        """The runtime's schedule from the model's radii and input voxel (metres).
+
+        With ``voxel_size``: dense clouds at half of it, rounds (acceptance, positive, positive / 2,
+        dense voxel), the veto rule of the module docstring. Without: the fine points, rounds
+        (acceptance, positive) and ICP kept only with at least LGR's support (the first rule).
+        """
+        if voxel_size is None:
+            return cls(distances_m=(float(acceptance_radius), float(positive_radius)),
+                       verify_radius_m=float(positive_radius))
+        dense = 0.5 * float(voxel_size)
+        return cls(distances_m=(float(acceptance_radius), float(positive_radius), 0.5 * float(positive_radius), dense),
+                   verify_radius_m=float(positive_radius), cloud_voxel_m=dense, min_support_ratio=0.5,
+                   max_rotation_deg=30.0, max_translation_m=3.0 * float(acceptance_radius))
 
 
 @dataclass(frozen=True)
@@ -74,6 +108,7 @@ class IcpOutcome:
         T: (4, 4) the pose kept (the ICP pose when ``accepted``, else the initial one).
         T_icp: (4, 4) the ICP pose, kept or not.
         accepted: whether the ICP pose was verified and kept.
+        reason: why it was not kept ('' when accepted).
         support_initial, support_icp: learned correspondences within the verify radius under each pose.
         fitness: fraction of src points with a partner in the last round.
         inlier_rmse: RMSE of those partners, metres.
@@ -83,6 +118,7 @@ class IcpOutcome:
     T: np.ndarray
     T_icp: np.ndarray
     accepted: bool
+    reason: str
     support_initial: int
     support_icp: int
     fitness: float
@@ -90,7 +126,8 @@ class IcpOutcome:
     ms: float
 
     def to_json(self) -> dict[str, object]:
-        return {"method": "icp", "accepted": bool(self.accepted), "support_initial": int(self.support_initial),
+        return {"method": "icp", "accepted": bool(self.accepted), "reason": self.reason,
+                "support_initial": int(self.support_initial),
                 "support_icp": int(self.support_icp), "fitness": round(float(self.fitness), 4),
                 "inlier_rmse_m": round(float(self.inlier_rmse), 5), "ms": round(float(self.ms), 3)}
 
@@ -213,14 +250,22 @@ class IcpTarget:
         return cls(points, tree, estimate_normals(points, normal_radius, tree=tree, workers=workers))
 
 
+def cap_points(points: np.ndarray, limit: int, seed: int = 0) -> np.ndarray:
+    """At most ``limit`` rows of ``points`` (N, 3): a seeded random subset in the original order."""
+    if len(points) <= limit:
+        return points
+    return points[np.sort(np.random.default_rng(seed).choice(len(points), int(limit), replace=False))]
+
+
 def refine_with_icp(ref_cloud: np.ndarray | IcpTarget, src_cloud: np.ndarray, T_init: np.ndarray,
                     ref_points: np.ndarray, src_points: np.ndarray, settings: IcpSettings,
                     threads: int = 2) -> IcpOutcome:
-    """Point-to-plane ICP of ``src_cloud`` onto ``ref_cloud`` from ``T_init``, verified by the correspondences.
+    """Point-to-plane ICP of ``src_cloud`` onto ``ref_cloud`` from ``T_init``, vetoed by the correspondences.
 
     Args:
         ref_cloud, src_cloud: (N_r, 3), (N_s, 3) clouds, metres, each in its own camera frame; the ref
-            cloud may come as an :class:`IcpTarget` built with ``settings.distances_m[0]``.
+            cloud may come as an :class:`IcpTarget` built with ``settings.distances_m[0]``. The src
+            cloud is capped at ``settings.max_source_points``.
         T_init: (4, 4) initial src -> ref pose (the LGR estimate).
         ref_points, src_points: (C, 3) learned correspondences that vote between the two poses.
         settings: :class:`IcpSettings`.
@@ -232,16 +277,34 @@ def refine_with_icp(ref_cloud: np.ndarray | IcpTarget, src_cloud: np.ndarray, T_
     t0 = time.perf_counter()
     if src_cloud.ndim != 2 or src_cloud.shape[1] != 3 or len(src_cloud) < 3:
         raise InputError(f"ICP src_cloud: expected an (N >= 3, 3) array of points, got shape {src_cloud.shape}")
-    target = ref_cloud if isinstance(ref_cloud, IcpTarget) else IcpTarget.build(ref_cloud, settings.distances_m[0], threads)
-    src = np.asarray(src_cloud, dtype=np.float64)
-    T = np.asarray(T_init, dtype=np.float64)
+    target = ref_cloud if isinstance(ref_cloud, IcpTarget) else IcpTarget.build(
+        cap_points(np.asarray(ref_cloud), settings.max_target_points), settings.distances_m[0], threads)
+    src = cap_points(np.asarray(src_cloud, dtype=np.float64), settings.max_source_points)
+    T_init = np.asarray(T_init, dtype=np.float64)
+    T = T_init
     fitness, rmse = 0.0, 0.0
     for dist in settings.distances_m:
         T, fitness, rmse = point_to_plane_icp(target.points, src, T, float(dist), settings.iterations, target.normals,
                                               target.tree, threads)
     before = int(inlier_mask(T_init, ref_points, src_points, settings.verify_radius_m).sum())
     after = int(inlier_mask(T, ref_points, src_points, settings.verify_radius_m).sum())
-    accepted = bool(np.isfinite(T).all() and after >= before)
-    return IcpOutcome(T=T if accepted else np.asarray(T_init, dtype=np.float64).copy(), T_icp=T, accepted=accepted,
+    reason = _veto(T_init, T, before, after, settings)
+    accepted = reason == ""
+    return IcpOutcome(T=T if accepted else T_init.copy(), T_icp=T, accepted=accepted, reason=reason,
                       support_initial=before, support_icp=after, fitness=float(fitness),
                       inlier_rmse=float(rmse), ms=(time.perf_counter() - t0) * 1e3)
+
+
+def _veto(T_init: np.ndarray, T: np.ndarray, before: int, after: int, settings: IcpSettings) -> str:
+    """Why the ICP pose is not kept, or '' (see the module docstring)."""
+    if not np.isfinite(T).all():
+        return "ICP diverged (non-finite pose)"
+    if after < settings.min_support_ratio * before or (settings.min_support_ratio >= 1.0 and after < before):
+        return f"learned support fell from {before} to {after} correspondences"
+    delta = np.linalg.solve(T_init, T)
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
+    shift = float(np.linalg.norm(T[:3, 3] - T_init[:3, 3]))
+    if angle > settings.max_rotation_deg or shift > settings.max_translation_m:
+        return f"ICP moved {angle:.1f} deg / {shift:.3f} m from the LGR pose (limits {settings.max_rotation_deg:g} deg / " \
+               f"{settings.max_translation_m:g} m)"
+    return ""

@@ -23,7 +23,7 @@ from dinoreg_edge.core.depth import check_intrinsics
 from dinoreg_edge.core.voxel import voxel_subsample
 from dinoreg_edge.runtime.feeds import (fine_feeds, frame_windows, fusion_feeds, geometric_feeds, patch_points,
                                         split_geometric, visual_feeds)
-from dinoreg_edge.runtime.icp import IcpSettings, IcpTarget, check_refine_mode, refine_with_icp
+from dinoreg_edge.runtime.icp import IcpSettings, IcpTarget, cap_points, check_refine_mode, refine_with_icp
 from dinoreg_edge.runtime.lgr import inlier_mask, local_to_global_registration
 from dinoreg_edge.runtime.matching import extract_correspondences, superpoint_matching
 from dinoreg_edge.runtime.model_spec import RuntimeModelSpec
@@ -54,8 +54,10 @@ class PreparedFrame:
         fine: (N_1, C_f) fine point features (None for 'pair' models).
         windows: (M, K*K*C_v) gathered visual windows or None.
         timings_ms: cost of each per-frame stage.
-        icp_target: the fine cloud as an ICP target (KD-tree + normals), built the first time the
-            frame is a reference of the ICP refinement and reused after (a stream's keyframe).
+        icp_cloud: (M, 3) float32 dense cloud the ICP refinement runs on (``IcpSettings.cloud_voxel_m``),
+            None when the refinement is off (it then uses the fine points).
+        icp_target: the ICP cloud as a target (KD-tree + normals), built the first time the frame is
+            a reference of the ICP refinement and reused after (a stream's keyframe).
     """
 
     geometry: FrameGeometry
@@ -64,6 +66,7 @@ class PreparedFrame:
     fine: np.ndarray | None = None
     windows: np.ndarray | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
+    icp_cloud: np.ndarray | None = None
     icp_target: IcpTarget | None = None
 
 
@@ -145,7 +148,8 @@ class Registrar:
                                                                        bounded_memory=bounded_memory)
         self.threads = int(threads)
         self.spec = RuntimeModelSpec.from_config(self.bundle.config)
-        self.icp = IcpSettings.for_model(self.spec.acceptance_radius, self.spec.positive_radius)
+        self.icp = IcpSettings.for_model(self.spec.acceptance_radius, self.spec.positive_radius,
+                                         self.spec.pyramid.voxel_size)
         self.max_points = max_points
         # the exported embedding tables cover superpoint distances up to this (metres)
         self.max_extent_m = float(self.bundle.manifest.model.get("max_superpoint_distance_m") or np.inf)
@@ -166,20 +170,23 @@ class Registrar:
         if self.spec.has_visual and color_bgr is None:
             raise InputError("this bundle has a visual branch: a colour image is needed")
         rgbd = prepare_rgbd_frame(color_bgr if self.spec.has_visual else None, depth_m, K, self.spec.pyramid.voxel_size,
-                                  self.spec.input_hw, min_depth, max_depth, self.max_points, seed)
+                                  self.spec.input_hw, min_depth, max_depth, self.max_points, seed,
+                                  dense_voxel=self._icp_voxel)
         geometry = self._geometry(rgbd.points, rgbd.K, rgbd.image_hw, T_color_depth, pixel_noise)
         clock.lap("geometry")
-        return self._finish(geometry, None if rgbd.image is None else rgbd.image[None], timings, clock)
+        return self._finish(geometry, None if rgbd.image is None else rgbd.image[None], timings, clock,
+                            self._icp_cloud(rgbd.dense_points, seed))
 
     def prepare_cloud(self, points_cam: np.ndarray, color_bgr: np.ndarray | None, K: np.ndarray,
                       image_hw: tuple[int, int], pixel_noise: np.ndarray | None = None) -> PreparedFrame:
         """A ready-made camera-frame cloud (N, 3) metres (used as stage 0 as given) + its colour image."""
         timings: dict[str, float] = {}
         clock = _Clock(timings)
-        geometry = self._geometry(np.asarray(points_cam, np.float32), np.asarray(K, np.float64), image_hw, None, pixel_noise)
+        points = np.asarray(points_cam, np.float32)
+        geometry = self._geometry(points, np.asarray(K, np.float64), image_hw, None, pixel_noise)
         image = self._model_image(color_bgr)
         clock.lap("geometry")
-        return self._finish(geometry, image, timings, clock)
+        return self._finish(geometry, image, timings, clock, self._icp_cloud(self._dense(points)))
 
     def prepare_lidar(self, color_bgr: np.ndarray | None, points_lidar: np.ndarray, K: np.ndarray,
                       T_cam_lidar: np.ndarray, image_hw: tuple[int, int] | None = None,
@@ -214,7 +221,7 @@ class Registrar:
         geometry = self._geometry(cloud, np.asarray(K, np.float64), (int(H), int(W)), T_cam_lidar, pixel_noise)
         image = self._model_image(color_bgr)
         clock.lap("geometry")
-        return self._finish(geometry, image, timings, clock)
+        return self._finish(geometry, image, timings, clock, self._icp_cloud(self._dense(pts[fov]), seed))
 
     def _model_image(self, color_bgr: np.ndarray | None) -> np.ndarray | None:
         """(1, 3, H_in, W_in) network input, or None for geometry-only bundles."""
@@ -233,8 +240,23 @@ class Registrar:
             workers=self.bundle.threads,
         )
 
-    def _finish(self, geometry: FrameGeometry, image, timings, clock) -> PreparedFrame:
-        frame = PreparedFrame(geometry, image, timings_ms=timings)
+    @property
+    def _icp_voxel(self) -> float | None:
+        """The dense ICP cloud's voxel when the refinement needs one, else None."""
+        return self.icp.cloud_voxel_m if self.refine == "icp" else None
+
+    def _dense(self, points: np.ndarray) -> np.ndarray | None:
+        """``points`` (N, 3) voxelised at the ICP voxel, or None when no dense cloud is needed."""
+        voxel = self._icp_voxel
+        return None if voxel is None or len(points) == 0 else voxel_subsample(points, voxel)
+
+    def _icp_cloud(self, dense: np.ndarray | None, seed: int = 0) -> np.ndarray | None:
+        """The dense cloud capped at the ICP target size (a frame may be a reference later)."""
+        return None if dense is None else cap_points(dense, self.icp.max_target_points, seed)
+
+    def _finish(self, geometry: FrameGeometry, image, timings, clock, icp_cloud: np.ndarray | None = None
+                ) -> PreparedFrame:
+        frame = PreparedFrame(geometry, image, timings_ms=timings, icp_cloud=icp_cloud)
         if image is not None:
             fmap = self.bundle.run("visual", visual_feeds(image))[0]
             clock.lap("visual")
@@ -298,9 +320,10 @@ class Registrar:
         T, mask, refinement = lgr.T, lgr.inlier_mask, None
         if self.refine == "icp":
             if ref.icp_target is None:
-                ref.icp_target = IcpTarget.build(rg.fine_points, self.icp.distances_m[0], self.threads)
-            outcome = refine_with_icp(ref.icp_target, sg.fine_points, lgr.T, corr.ref_points, corr.src_points,
-                                      self.icp, self.threads)
+                cloud = rg.fine_points if ref.icp_cloud is None else ref.icp_cloud
+                ref.icp_target = IcpTarget.build(cloud, self.icp.distances_m[0], self.threads)
+            outcome = refine_with_icp(ref.icp_target, sg.fine_points if src.icp_cloud is None else src.icp_cloud,
+                                      lgr.T, corr.ref_points, corr.src_points, self.icp, self.threads)
             refinement = outcome.to_json()
             if outcome.accepted:
                 T = outcome.T

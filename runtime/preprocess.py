@@ -56,6 +56,8 @@ class PreprocessedFrame:
         K: (3, 3) float64 intrinsics of the original image.
         image_hw: (H, W) of the original image (the pixel frame ``K`` refers to).
         T_cam_points: (4, 4) points-frame -> camera transform, None when points are camera-frame.
+        dense_points: (M, 3) float32 camera-frame points voxelised at the finer ``dense_voxel``
+            (the ICP refinement's cloud), or None when not asked for.
     """
 
     points: np.ndarray
@@ -63,6 +65,7 @@ class PreprocessedFrame:
     K: np.ndarray
     image_hw: tuple[int, int]
     T_cam_points: np.ndarray | None = None
+    dense_points: np.ndarray | None = None
 
 
 def prepare_rgbd_frame(
@@ -75,6 +78,7 @@ def prepare_rgbd_frame(
     max_depth: float = 6.0,
     max_points: int | None = 30000,
     seed: int = 0,
+    dense_voxel: float | None = None,
 ) -> PreprocessedFrame:
     """Depth + colour -> voxelised cloud and model-ready image.
 
@@ -85,6 +89,7 @@ def prepare_rgbd_frame(
         voxel_size: metres.
         input_hw: model input size or None (no visual branch).
         max_points: cap on the voxelised cloud (random subset, seeded; GeoTransformer caps at 30k).
+        dense_voxel: also keep the cloud voxelised at this finer size, metres (``dense_points``).
     """
     K = check_intrinsics(K)
     depth_m = np.asarray(depth_m)
@@ -93,11 +98,14 @@ def prepare_rgbd_frame(
             f"depth is {depth_m.shape[1] if depth_m.ndim > 1 else '?'}x{depth_m.shape[0]} but the colour image is "
             f"{color_bgr.shape[1]}x{color_bgr.shape[0]}: they must share one pixel grid"
         )
-    points = voxel_subsample(depth_to_points(depth_m, K, min_depth, max_depth), voxel_size)
+    raw = depth_to_points(depth_m, K, min_depth, max_depth)
+    points = voxel_subsample(raw, voxel_size)
+    dense = None if dense_voxel is None else voxel_subsample(raw, dense_voxel)
     if max_points is not None and points.shape[0] > max_points:
         keep = np.sort(np.random.default_rng(seed).choice(points.shape[0], max_points, replace=False))
         points = points[keep]
     image = None
     if color_bgr is not None and input_hw is not None:
         image = preprocess_image(color_bgr, input_hw)
-    return PreprocessedFrame(points=points, image=image, K=K, image_hw=(int(depth_m.shape[0]), int(depth_m.shape[1])))
+    return PreprocessedFrame(points=points, image=image, K=K, image_hw=(int(depth_m.shape[0]), int(depth_m.shape[1])),
+                             dense_points=dense)

@@ -2,6 +2,8 @@
 keeps the learned pose when ICP disagrees with the correspondences, settings errors, and the pipeline switch."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from realdata import REDKITCHEN, load_rgbd, require
@@ -53,7 +55,7 @@ def test_icp_recovers_a_known_motion_and_the_correspondences_verify_it(kitchen_c
     assert rre < 0.05 and rte < 0.002, (rre, rte)
     assert out.accepted and out.support_icp == 300 > out.support_initial
     assert out.fitness > 0.99 and out.inlier_rmse < 1e-3 and out.ms > 0
-    assert set(out.to_json()) == {"method", "accepted", "support_initial", "support_icp", "fitness",
+    assert set(out.to_json()) == {"method", "accepted", "reason", "support_initial", "support_icp", "fitness",
                                   "inlier_rmse_m", "ms"}
 
 
@@ -69,6 +71,35 @@ def test_icp_pose_the_correspondences_contradict_is_rejected(kitchen_cloud):
     assert _errors(out.T_icp, T_true)[0] < 0.1                      # ICP itself converged to the clouds' pose
     assert not out.accepted and out.support_icp < out.support_initial == 300
     np.testing.assert_array_equal(out.T, T_init)
+
+
+def test_dense_rule_keeps_a_sharper_icp_pose_and_vetoes_a_slide(kitchen_cloud):
+    """The runtime's rule (IcpSettings.for_model with a voxel): ICP may lose some learned support to
+    fit the surfaces, not more than half of it, and may not move further than LGR errs."""
+    settings = IcpSettings.for_model(0.1, 0.05, 0.03)
+    assert settings.cloud_voxel_m == pytest.approx(0.015) and settings.distances_m[-1] == pytest.approx(0.015)
+    ref = kitchen_cloud
+    T_true = _transform([0.0, 10.0, 0.0], [0.1, 0.0, 0.0])
+    src = _apply(np.linalg.inv(T_true), ref)
+    T_init = _transform([0.0, 0.0, 1.5], [0.02, 0.0, 0.0]) @ T_true  # LGR 1.5 deg / 2 cm off
+    pick = np.random.default_rng(1).choice(len(ref), 300, replace=False)
+    noisy = _apply(np.linalg.inv(T_init), ref[pick])  # matches that agree with LGR ...
+    half = _apply(np.linalg.inv(T_true), ref[pick[:200]])  # ... and matches that agree with the truth
+    corr_ref = np.concatenate([ref[pick[200:]], ref[pick[:200]]])
+    corr_src = np.concatenate([noisy[200:], half])
+    kept = refine_with_icp(ref, src, T_init, corr_ref, corr_src, settings)
+    assert kept.accepted and kept.reason == "" and _errors(kept.T, T_true)[0] < 0.1
+    # LGR 8 deg away and every learned match agrees with it: ICP's pose keeps few of them -> vetoed
+    T_far = _transform([0.0, 0.0, 8.0], [0.05, 0.0, 0.0]) @ T_true
+    far = _apply(np.linalg.inv(T_far), ref[pick])
+    slid = refine_with_icp(ref, src, T_far, ref[pick], far, settings)
+    assert _errors(slid.T_icp, T_true)[0] < 0.1
+    assert not slid.accepted and "learned support fell" in slid.reason and slid.support_icp < 150
+    np.testing.assert_array_equal(slid.T, T_far)
+    # a bound on the move: a limit of 1 deg vetoes the 1.5 deg correction
+    tight = dataclasses.replace(settings, max_rotation_deg=1.0)
+    moved = refine_with_icp(ref, src, T_init, corr_ref, corr_src, tight)
+    assert not moved.accepted and "moved" in moved.reason
 
 
 def test_inlier_mask_matches_a_direct_residual(kitchen_cloud):
@@ -118,9 +149,10 @@ def test_registrar_refine_modes_on_a_real_pair(tiny_bundle):
     np.testing.assert_allclose(icp.T_lgr, none.T_lgr, atol=1e-9)   # same LGR either way
     rec = icp.refinement
     assert rec is not None and rec["method"] == "icp" and icp.timings_ms["icp"] > 0
-    if rec["accepted"]:
-        assert rec["support_icp"] >= rec["support_initial"]
+    if rec["accepted"]:  # the runtime's rule: at least half of LGR's learned support, a bounded move
+        assert rec["support_icp"] >= 0.5 * rec["support_initial"] and rec["reason"] == ""
     else:
+        assert rec["reason"]
         np.testing.assert_array_equal(icp.T, icp.T_lgr)
     assert icp.inliers == int(inlier_mask(icp.T, icp.ref_points, icp.src_points, 0.1).sum())
     assert icp.to_json()["refinement"] == rec
