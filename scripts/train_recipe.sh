@@ -48,6 +48,7 @@ case $FOLD in
     no-apc) TRAIN=(redkitchen tum) ;;
     *) echo "unknown fold '$FOLD' (release, no-redkitchen, no-tum, no-apc)" >&2; exit 2 ;;
 esac
+echo "${TRAIN[*]}" > "$OUT/fold.txt"  # the scenes this run trains on (bench/scene_table.py reads it)
 ARGS=()
 for scene in "${TRAIN[@]}"; do ARGS+=(--pairs "$PAIRS/$scene-train.json"); done
 for scene in redkitchen tum apc; do ARGS+=(--val-pairs "$PAIRS/$scene-val.json"); done

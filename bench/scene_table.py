@@ -1,0 +1,115 @@
+"""The per-scene table of a training recipe's runs beside the classical pipeline (models/README.md).
+
+    python -m dinoreg_edge.bench.scene_table --run RUN [--run RUN2 ...] --baselines BASE [--json-out F]
+
+Reads each run's ``RUN/eval/<scene>.json`` and the baselines' ``BASE/<scene>.json`` (both written
+by ``dinoreg-edge bench`` through ``scripts/evaluate_recipe.sh``) and prints, per scene and
+overlap bin, RR (RMSE < 0.2 m) and fine RR (RRE < 2 deg and RTE < 5 cm: ``core.metrics.passes``)
+of the run's bundle with and without the ICP refinement, next to Open3D FPFH + RANSAC + ICP on the
+same pairs. A run's ``fold.txt`` names the scenes it trained on, so each row says whether the scene was
+seen or unseen. All rates are over every pair of the bin (failures count as
+not registered).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from dinoreg_edge.errors import InputError
+
+SCENES = ("redkitchen", "tum", "apc")
+BINS = ("3DMatch", "3DLoMatch")
+
+
+def _runs(path: Path) -> dict[tuple[str, str], dict[str, Any]]:
+    """(method, bin) -> the bench run's pair-averaged metrics."""
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path}: not a readable bench result ({exc})") from None
+    runs = doc.get("runs", [doc])
+    return {(r["method"], r["bin"]): {**r.get("pair_mean", r), "n": r["n"]} for r in runs}
+
+
+def _pick(runs: dict[tuple[str, str], dict[str, Any]], needle: str, bin_: str) -> dict[str, Any] | None:
+    for (method, b), row in runs.items():
+        if b == bin_ and needle in method:
+            return row
+    return None
+
+
+def _used_scenes(run: Path) -> set[str]:
+    """Scenes the run trained on: ``RUN/fold.txt`` (written by ``scripts/train_recipe.sh``)."""
+    path = run / "fold.txt"
+    if not path.is_file():
+        raise InputError(f"{path} not found: the run's training scenes are unknown (a scripts/train_recipe.sh run "
+                         "writes it)")
+    return set(path.read_text().split())
+
+
+def scene_rows(run: Path, baselines: Path) -> list[dict[str, Any]]:
+    """One row per (scene, bin) of a run, with the baseline's numbers on the same pairs."""
+    seen = _used_scenes(run)
+    rows = []
+    for scene in SCENES:
+        ours_path, base_path = run / "eval" / f"{scene}.json", baselines / f"{scene}.json"
+        if not ours_path.is_file():
+            continue
+        ours = _runs(ours_path)
+        base = _runs(base_path) if base_path.is_file() else {}
+        for bin_ in BINS:
+            icp, none, fpfh = _pick(ours, "refine=icp", bin_), _pick(ours, "refine=none", bin_), _pick(base, "fpfh_icp", bin_)
+            if icp is None:
+                continue
+            rows.append({
+                "run": run.name, "scene": scene, "seen": scene in seen, "bin": bin_, "n": icp["n"],
+                "RR_icp": icp["RR"], "fine_icp": icp.get("pass"), "RR_lgr": None if none is None else none["RR"],
+                "fine_lgr": None if none is None else none.get("pass"),
+                "RR_fpfh_icp": None if fpfh is None else fpfh["RR"], "fine_fpfh_icp": None if fpfh is None else fpfh.get("pass"),
+                "RRE_icp": icp.get("RRE_median_registered"), "RTE_icp": icp.get("RTE_median_registered"),
+                "RRE_fpfh_icp": None if fpfh is None else fpfh.get("RRE_median_registered"),
+                "RTE_fpfh_icp": None if fpfh is None else fpfh.get("RTE_median_registered"),
+            })
+    return rows
+
+
+def _pct(v: float | None) -> str:
+    return "–" if v is None else f"{100 * v:.1f}"
+
+
+def _num(v: float | None, digits: int) -> str:
+    return "–" if v is None else f"{v:.{digits}f}"
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    head = ("| run | scene | seen in training | bin | pairs | RR % | fine RR % | RR % (LGR only) | fine RR % (LGR only) "
+            "| FPFH+ICP RR % | FPFH+ICP fine RR % | RRE / RTE med (deg / m) | FPFH+ICP RRE / RTE med |")
+    lines = [head, "|" + "---|" * 13]
+    for r in rows:
+        lines.append(
+            f"| {r['run']} | {r['scene']} | {'yes' if r['seen'] else '**no**'} | {r['bin']} | {r['n']} | {_pct(r['RR_icp'])} "
+            f"| {_pct(r['fine_icp'])} | {_pct(r['RR_lgr'])} | {_pct(r['fine_lgr'])} | {_pct(r['RR_fpfh_icp'])} "
+            f"| {_pct(r['fine_fpfh_icp'])} | {_num(r['RRE_icp'], 2)} / {_num(r['RTE_icp'], 3)} "
+            f"| {_num(r['RRE_fpfh_icp'], 2)} / {_num(r['RTE_fpfh_icp'], 3)} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", type=Path, action="append", required=True, help="a run folder (repeatable)")
+    parser.add_argument("--baselines", type=Path, required=True, help="the folder of the baseline bench results")
+    parser.add_argument("--json-out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    rows = [row for run in args.run for row in scene_rows(run, args.baselines)]
+    if not rows:
+        raise SystemExit("no evaluated scene found (RUN/eval/<scene>.json): run scripts/evaluate_recipe.sh first")
+    print(json.dumps({"rows": rows}))
+    print(markdown(rows))
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps({"rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
