@@ -1,0 +1,53 @@
+"""The recipe's per-scene table and the ICP-rule comparison: what they read and how they count."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from dinoreg_edge.bench import icp_rules, scene_table
+from dinoreg_edge.errors import InputError
+
+
+def _bench(path, rows):
+    path.write_text(json.dumps({"runs": [{"method": m, "bin": b, "n": n, "pair_mean": {"RR": rr, "pass": p,
+                                          "RRE_median_registered": 1.0, "RTE_median_registered": 0.02}}
+                                         for m, b, n, rr, p in rows]}))
+
+
+def test_scene_table_marks_unseen_scenes_and_pairs_each_row_with_the_baseline(tmp_path):
+    run, base = tmp_path / "no-tum", tmp_path / "baselines"
+    (run / "eval").mkdir(parents=True)
+    base.mkdir()
+    (run / "fold.txt").write_text("redkitchen apc\n")
+    _bench(run / "eval" / "tum.json", [("bundle:x refine=icp", "3DMatch", 10, 0.9, 0.6),
+                                      ("bundle:x refine=none", "3DMatch", 10, 0.8, 0.4)])
+    _bench(run / "eval" / "redkitchen.json", [("bundle:x refine=icp", "3DLoMatch", 4, 1.0, 0.25)])
+    _bench(base / "tum.json", [("baseline:fpfh_icp", "3DMatch", 10, 0.7, 0.5)])
+    rows = scene_table.scene_rows(run, base)
+    by = {(r["scene"], r["bin"]): r for r in rows}
+    assert set(by) == {("tum", "3DMatch"), ("redkitchen", "3DLoMatch")}
+    tum = by[("tum", "3DMatch")]
+    assert not tum["seen"] and tum["RR_icp"] == 0.9 and tum["fine_lgr"] == 0.4 and tum["RR_fpfh_icp"] == 0.7
+    assert by[("redkitchen", "3DLoMatch")]["seen"] and by[("redkitchen", "3DLoMatch")]["RR_fpfh_icp"] is None
+    text = scene_table.markdown(rows)
+    assert "| no-tum | tum | **no** | 3DMatch | 10 | 90.0 | 60.0 | 80.0 | 40.0 | 70.0 | 50.0 |" in text
+    (run / "fold.txt").unlink()
+    with pytest.raises(InputError, match="fold.txt"):
+        scene_table.scene_rows(run, base)
+
+
+def test_icp_rule_summary_counts_failures_as_not_registered():
+    good = {"RRE": 1.0, "RTE": 0.01, "RMSE": 0.02}
+    coarse = {"RRE": 3.0, "RTE": 0.01, "RMSE": 0.05}
+    rows = [
+        {"scene": "s", "bin": "3DMatch", "ok": True, "lgr": coarse, "first_rule": coarse, "runtime_rule": good,
+         "kept": {"first_rule": False, "runtime_rule": True}},
+        {"scene": "s", "bin": "3DMatch", "ok": False},
+    ]
+    (entry,) = icp_rules.summarise(rows)
+    assert entry["n"] == 2
+    assert entry["lgr"]["RR"] == 0.5 and entry["lgr"]["fine_RR"] == 0.0
+    assert entry["runtime_rule"]["fine_RR"] == 0.5 and entry["runtime_rule"]["RRE_median"] == 1.0
+    assert entry["first_rule_kept"] == 0 and entry["runtime_rule_kept"] == 1
+    assert "| s | 3DMatch | 2 | 50 / 0 (3.00 deg, 0.010 m)" in icp_rules.table([entry])
