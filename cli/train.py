@@ -50,8 +50,8 @@ def command(
     colour: Annotated[float, typer.Option("--colour", help="Colour jitter strength.")] = 0.2,
     views: Annotated[int, typer.Option("--views", help="Prepared views per real frame: 1 as recorded + sensor-augmented "
                                                        "ones (crop / intrinsics, depth noise and holes, exposure).")] = 1,
-    balance_scenes: Annotated[bool, typer.Option("--balance-scenes/--no-balance-scenes",
-                                                 help="Draw a scene uniformly, then one of its pairs.")] = False,
+    balance_files: Annotated[bool, typer.Option("--balance-files/--no-balance-files",
+                                                help="Draw a --pairs file uniformly, then one of its pairs.")] = False,
     vit_weights: Annotated[Optional[Path], typer.Option("--vit-weights", help="Pretrained DINOv2 weights (frozen when given).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from OUT/last.pt.")] = False,
     init: Annotated[Optional[Path], typer.Option(
@@ -81,7 +81,7 @@ def command(
         steps=steps, lr=lr, lr_decay=lr_decay, decay_steps=decay_steps, synthetic_fraction=synthetic_fraction,
         validate_every=validate_every if val_pairs else 0, checkpoint_every=checkpoint_every,
         seed=seed, augmentation=Augmentation(rotation, point_noise, colour), freeze_vit=vit_weights is not None,
-        balance_scenes=balance_scenes, sensor=SensorAugmentation(views=views),
+        balance_files=balance_files, sensor=SensorAugmentation(views=views),
     )
     if resume:
         from dinoreg_edge.model.checkpoint import read_checkpoint

@@ -31,7 +31,7 @@ SYNTHETIC_TRAIN_SEED_BASE = 100_000
 class TrainingPair:
     """One pair ready for training: prepared frames and T (4, 4) float64 src -> ref, metres.
 
-    ``ref_views`` / ``src_views``: every prepared view of each frame (:mod:`model.sensor_augment`),
+    ``group``: the stem of the pairs file the pair came from. ``ref_views`` / ``src_views``: every prepared view of each frame (:mod:`model.sensor_augment`),
     the first being ``ref`` / ``src`` as recorded; empty means that one only.
     """
 
@@ -42,6 +42,7 @@ class TrainingPair:
     source: str                 # 'scan' | 'synthetic'
     overlap: float | None = None
     scene: str = "synthetic"
+    group: str = "synthetic"    # the pairs file it came from (the trainer can draw files equally often)
     ref_views: list[ModelFrame] = field(default_factory=list)
     src_views: list[ModelFrame] = field(default_factory=list)
 
@@ -87,6 +88,7 @@ def scan_training_pairs(
 
     paths = [pairs_path] if isinstance(pairs_path, (str, Path)) else list(pairs_path)
     chosen = []
+    groups: dict[int, str] = {}
     for path in paths:
         doc = load_pairs(path, root)
         picked = [p for p in doc.pairs if p.overlap is None or min_overlap <= p.overlap <= max_overlap]
@@ -94,6 +96,7 @@ def scan_training_pairs(
             picked = picked[:limit]
         if not picked:
             raise InputError(f"{path}: no pair has an overlap in [{min_overlap}, {max_overlap}]")
+        groups.update({id(p): Path(path).stem for p in picked})
         chosen += picked
     frames: dict[Path, list[ModelFrame] | str] = {}
     sources: dict[Path, tuple[Path, np.ndarray, float]] = {}
@@ -126,7 +129,7 @@ def scan_training_pairs(
             out.skipped.append(f"{p.name}: {ref if isinstance(ref, str) else src}")
             continue
         out.pairs.append(TrainingPair(ref[0], src[0], np.asarray(p.T, np.float64), p.name, "scan", p.overlap,
-                                      p.scene, ref if len(ref) > 1 else [], src if len(src) > 1 else []))
+                                      p.scene, groups[id(p)], ref if len(ref) > 1 else [], src if len(src) > 1 else []))
     return out
 
 

@@ -59,9 +59,9 @@ class TrainConfig:
     seed: int = 0
     augmentation: Augmentation = field(default_factory=Augmentation)
     freeze_vit: bool = False          # True when pretrained DINOv2 weights were loaded
-    # Draw a scene uniformly first, then one of its pairs, so a scene with many pairs does not
-    # crowd out the others (False: one pair uniformly of all, the single-scene recipe).
-    balance_scenes: bool = False
+    # Draw a pairs file uniformly first, then one of its pairs, so a scene (a file) with many pairs
+    # does not crowd out the others (False: one pair uniformly of all, the single-scene recipe).
+    balance_files: bool = False
     sensor: SensorAugmentation = field(default_factory=SensorAugmentation)  # views prepared per frame
 
     def to_dict(self) -> dict[str, Any]:
@@ -98,9 +98,9 @@ class Trainer:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.validate_fn = validate
         self.scan_pairs = [p for p in train_pairs if p.source != "synthetic"]
-        self.scenes: dict[str, list[TrainingPair]] = {}
+        self.groups: dict[str, list[TrainingPair]] = {}
         for p in self.scan_pairs:
-            self.scenes.setdefault(p.scene, []).append(p)
+            self.groups.setdefault(p.group, []).append(p)
         self.synthetic_pairs = [p for p in train_pairs if p.source == "synthetic"]
         if config.freeze_vit and model.vit is not None:
             for p in model.vit.parameters():
@@ -118,9 +118,9 @@ class Trainer:
         use_synthetic = self.synthetic_pairs and (not self.scan_pairs or rng.random() < self.config.synthetic_fraction)
         if use_synthetic:
             pool = self.synthetic_pairs
-        elif self.config.balance_scenes:
-            names = sorted(self.scenes)
-            pool = self.scenes[names[int(rng.integers(len(names)))]]
+        elif self.config.balance_files:
+            names = sorted(self.groups)
+            pool = self.groups[names[int(rng.integers(len(names)))]]
         else:
             pool = self.scan_pairs
         pair = pool[int(rng.integers(len(pool)))]

@@ -53,8 +53,11 @@ ARGS=()
 for scene in "${TRAIN[@]}"; do ARGS+=(--pairs "$PAIRS/$scene-train.json"); done
 for scene in redkitchen tum apc; do ARGS+=(--val-pairs "$PAIRS/$scene-val.json"); done
 
+# OpenMP threads that sleep instead of spinning while they wait: a step no longer takes 10x as long
+# when anything else (a benchmark, the tests) runs beside the training on a 2-core box.
+export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
 exec "$EDGE" train --out "$OUT" --preset tiny "${ARGS[@]}" --root "$DATA" \
-    --synthetic 100 --synthetic-fraction 0.2 --balance-scenes --views 3 \
+    --synthetic 100 --synthetic-fraction 0.2 --balance-files --views 3 \
     --rotation 60 --point-noise 0.005 --colour 0.3 \
     --val-count 6 --validate-every 300 --checkpoint-every 50 \
     --steps 3000 --lr 3e-4 --lr-decay 0.95 --decay-steps 200 --seed 0 --threads 2 "$@"

@@ -181,8 +181,8 @@ def test_sensor_views_keep_the_camera_frame():
 
 
 def test_trainer_balances_scenes_and_draws_views():
-    """balance_scenes: each scene drawn about equally often whatever its pair count; views: every
-    prepared view is used."""
+    """balance_files: each pairs file drawn about equally often whatever its pair count (a file of
+    eleven sequences is one group); views: every prepared view is used."""
     from dinoreg_edge.model.train_data import TrainingPair
     from dinoreg_edge.model.trainer import TrainConfig, Trainer
 
@@ -195,8 +195,8 @@ def test_trainer_balances_scenes_and_draws_views():
         for i in range(n):
             rv = [_Frame(f"{scene}{i}r{v}") for v in range(views)]
             sv = [_Frame(f"{scene}{i}s{v}") for v in range(views)]
-            out.append(TrainingPair(rv[0], sv[0], np.eye(4), f"{scene}:{i}", "scan", 0.5, scene,
-                                    rv if views > 1 else [], sv if views > 1 else []))
+            out.append(TrainingPair(rv[0], sv[0], np.eye(4), f"{scene}:{i}", "scan", 0.5, f"{scene}-seq{i % 11}",
+                                    scene, rv if views > 1 else [], sv if views > 1 else []))
         return out
 
     import torch
@@ -204,11 +204,11 @@ def test_trainer_balances_scenes_and_draws_views():
     model = torch.nn.Linear(1, 1)
     data = pairs("big", 90, views=3) + pairs("small", 3)
     for balance, expected_small in ((True, 0.5), (False, 3 / 93)):
-        trainer = Trainer(model, data, TrainConfig(balance_scenes=balance, synthetic_fraction=0.0), "/tmp/_unused_run")
+        trainer = Trainer(model, data, TrainConfig(balance_files=balance, synthetic_fraction=0.0), "/tmp/_unused_run")
         draws = [trainer._draw(np.random.default_rng([0, s])) for s in range(2000)]
-        small = np.mean([p.scene == "small" for p, _, _ in draws])
+        small = np.mean([p.group == "small" for p, _, _ in draws])
         assert abs(small - expected_small) < 0.05, (balance, small)
-    views = {ref.tag[-1] for p, ref, _ in draws if p.scene == "big"}
+    views = {ref.tag[-1] for p, ref, _ in draws if p.group == "big"}
     assert views == {"0", "1", "2"}
 
 
@@ -216,10 +216,10 @@ def test_train_config_of_an_older_run_reads_without_the_new_fields():
     from dinoreg_edge.model.trainer import TrainConfig
 
     old = json.loads(json.dumps(TrainConfig().to_dict()))
-    del old["balance_scenes"], old["sensor"]
+    del old["balance_files"], old["sensor"]
     cfg = TrainConfig.from_dict(old)
-    assert cfg.balance_scenes is False and cfg.sensor.views == 1
-    assert TrainConfig.from_dict(TrainConfig(balance_scenes=True).to_dict()).balance_scenes is True
+    assert cfg.balance_files is False and cfg.sensor.views == 1
+    assert TrainConfig.from_dict(TrainConfig(balance_files=True).to_dict()).balance_files is True
 
 
 def test_pairs_cli_takes_several_scene_folders(tmp_path):
