@@ -63,30 +63,12 @@ class Candidate:
         return self.kind == "true"
 
 
-def _scan_frames(scan: Path, prefix: str) -> list[FrameRef]:
-    from dinoreg_edge.data.scans import list_frames, read_scene_intrinsics
+def _scene_frames(folder: Path, prefix: str) -> list[FrameRef]:
+    """The posed frames of one scene of any layout (:mod:`data.scenes`), with its own K and depth units."""
+    from dinoreg_edge.data.scenes import find_scenes
 
-    K = read_scene_intrinsics(scan)
-    return [FrameRef(f"{prefix}:{f.index}", f.color, f.depth, 1000.0, K, f.pose) for f in list_frames(scan)[0]]
-
-
-# TUM fr1 colour camera (shared/data/README.md; the images are not undistorted, as in the benchmark's use)
-TUM_FR1_K = np.array([[517.3, 0.0, 318.6], [0.0, 516.5, 255.3], [0.0, 0.0, 1.0]])
-
-
-def _tum_frames(folder: Path) -> list[FrameRef]:
-    """The TUM sequence's associated frames with a ground-truth pose (each image paired within 20 ms)."""
-    from dinoreg_edge.devices.replay.tum import associate, interpolate_pose, read_tum_list, read_tum_trajectory
-
-    rgb_t, rgb = read_tum_list(folder / "rgb.txt")
-    depth_t, depth = read_tum_list(folder / "depth.txt")
-    gt_t, gt = read_tum_trajectory(folder / "groundtruth.txt")
-    out = []
-    for n, (i, j) in enumerate(associate(rgb_t, depth_t, 0.02)):
-        pose = interpolate_pose(float(rgb_t[i]), gt_t, gt, 0.02)
-        if pose is not None:
-            out.append(FrameRef(f"tum:{n}", folder / rgb[i], folder / depth[j], 5000.0, TUM_FR1_K, pose))
-    return out
+    (scene,) = find_scenes(folder)
+    return [FrameRef(f"{prefix}:{f.index}", f.color, f.depth, scene.depth_scale, scene.K, f.pose) for f in scene.frames]
 
 
 _CLOUDS: dict[str, np.ndarray | None] = {}
@@ -130,9 +112,9 @@ def _pairs_of(frames: list[FrameRef], rng: np.random.Generator, want: int, lo: f
 def build_candidates(data: Path, per_split: int, seed: int = 0) -> list[Candidate]:
     """The true and unrelated pairs of both splits (see the module docstring); deterministic for a seed."""
     rng = np.random.default_rng(seed)
-    kitchen = _scan_frames(data / "redkitchen", "kitchen")
-    shelves = {p.name: _scan_frames(p, p.name) for p in sorted((data / "apc-shelf").iterdir()) if p.is_dir()}
-    desk = _tum_frames(data / "tum-fr1-xyz")
+    kitchen = _scene_frames(data / "redkitchen", "kitchen")
+    shelves = {p.name: _scene_frames(p, p.name) for p in sorted((data / "apc-shelf").iterdir()) if p.is_dir()}
+    desk = _scene_frames(data / "tum-fr1-xyz", "tum")
     names = sorted(shelves)
     splits = {
         "calibration": {"kitchen": [f for f in kitchen if int(f.key.split(":")[1]) < 400],
