@@ -144,8 +144,15 @@ def test_tum_replay_knows_the_benchmark_sensors_by_folder_name(tmp_path, caplog)
 def test_setup_builds_the_package_without_setuptools_warnings(tmp_path):
     """`pip install` of the project prints no setuptools warnings about package data (they hid the
     lines that matter on a fresh machine)."""
+    import shutil
+
+    # a copy (without the virtualenv, the history and the large model files), so that the build
+    # leaves nothing (build/, *.egg-info) in the checkout under test
+    tree = tmp_path / "src"
+    shutil.copytree(ROOT, tree, ignore=shutil.ignore_patterns(".venv", ".git", "build", "*.egg-info", "__pycache__",
+                                                               "*.onnx", "*.pt", "*.png", "tests"))
     run = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w",
-                          str(tmp_path), str(ROOT)], capture_output=True, text=True, timeout=600)
+                          str(tmp_path / "wheel"), str(tree)], capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
     noise = [line for line in (run.stdout + run.stderr).splitlines()
              if "SetuptoolsDeprecationWarning" in line or "Package would be ignored" in line
