@@ -66,17 +66,8 @@ def _open_scan(name: str, folder: Path) -> Scene:
 
 
 def _open_tum(name: str, folder: Path) -> Scene:
-    from dinoreg_edge.calib.formats import image_size_of
-
     seq, frames, skipped = list_tum_frames(folder)
-    size = None
-    for entry in seq.entries:
-        try:
-            size = image_size_of(entry.rgb)
-            break
-        except ValueError:
-            continue
-    found = tum_camera(folder, size)
+    found = tum_camera(folder, seq.image_size())
     if found is None:
         raise InputError(no_intrinsics_message(folder))
     camera, source = found

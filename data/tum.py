@@ -175,6 +175,17 @@ class TUMSequence:
     unmatched: tuple[int, int]     # (rgb, depth) images left without a partner
     max_dt: float
 
+    def image_size(self) -> tuple[int, int] | None:
+        """(width, height) of the first readable colour image, or None when none can be read."""
+        from dinoreg_edge.calib.formats import image_size_of
+
+        for entry in self.entries:
+            try:
+                return image_size_of(entry.rgb)
+            except ValueError:  # an unreadable image: the frame is skipped when loaded, try the next
+                continue
+        return None
+
     def pose(self, position: int) -> np.ndarray | None:
         """Ground-truth pose (4, 4) camera-to-world at entry ``position``'s rgb time, or None."""
         return interpolate_pose(self.entries[position].rgb_t, self.gt_times, self.gt_poses, self.max_dt)

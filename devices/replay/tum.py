@@ -17,7 +17,6 @@ from typing import Any
 import numpy as np
 
 from dinoreg_edge.calib.camera import Camera
-from dinoreg_edge.calib.formats import image_size_of
 from dinoreg_edge.data.tum import (
     TUM_DEPTH_FACTOR,
     TUM_MAX_DT,
@@ -82,13 +81,7 @@ class TUMSource(ReplaySource):
         except InputError as exc:  # the layout reader's errors, as this source's kind
             raise ReplayError(str(exc)) from None
         self.gt_times, self.gt_poses, self.unmatched = seq.gt_times, seq.gt_poses, seq.unmatched
-        size = None
-        for e in seq.entries:
-            try:
-                size = image_size_of(e.rgb)
-                break
-            except ValueError:
-                continue
+        size = seq.image_size()
         if self._camera_spec is not None:
             self.camera = camera_from_spec(self._camera_spec, size, "tum K")
         else:
