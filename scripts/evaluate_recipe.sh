@@ -21,6 +21,7 @@ HERE=$(cd "$(dirname "$0")/.." && pwd)
 DATA=${DINOREG_DATA:-$HERE/../shared/data}
 PY=${DINOREG_PYTHON:-$HERE/.venv/bin/python}
 EDGE=${DINOREG_EDGE:-$HERE/.venv/bin/dinoreg-edge}
+THREADS=${DINOREG_THREADS:-2}
 mkdir -p "$RUN/eval" "$BASE"
 
 [[ -f $RUN/release.pt ]] || "$PY" -m dinoreg_edge.model.release "$RUN/last.pt" "$RUN/release.pt"
@@ -28,8 +29,8 @@ mkdir -p "$RUN/eval" "$BASE"
 for scene in redkitchen tum apc; do
     pairs=$RUN/pairs/$scene-val.json
     [[ -f $BASE/$scene.json ]] || "$EDGE" bench "$pairs" --root "$DATA" --baseline fpfh_icp \
-        --bin 3DMatch --bin 3DLoMatch --threads 2 --json-out "$BASE/$scene.json" >/dev/null
+        --bin 3DMatch --bin 3DLoMatch --threads "$THREADS" --json-out "$BASE/$scene.json" >/dev/null
     "$EDGE" bench "$pairs" --root "$DATA" --bundle "$RUN/bundle" --refine icp --refine none \
-        --bin 3DMatch --bin 3DLoMatch --threads 2 --json-out "$RUN/eval/$scene.json" >/dev/null
+        --bin 3DMatch --bin 3DLoMatch --threads "$THREADS" --json-out "$RUN/eval/$scene.json" >/dev/null
 done
 "$PY" -m dinoreg_edge.bench.scene_table --run "$RUN" --baselines "$BASE"
