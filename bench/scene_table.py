@@ -96,6 +96,29 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def release_bar(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The release bar's cells 1-3 (models/README.md, *Multi-scene recipe*) for each run's rows.
+
+    1: RR (30-70 %) >= min(100 %, FPFH + RANSAC + ICP + 5 points); 2: RR (10-30 %) >= min(100 %,
+    2 x FPFH + RANSAC + ICP); 3: fine RR >= FPFH + RANSAC + ICP's, both bins. Rates are compared
+    in pairs (not rounded percentages).
+    """
+    cells = []
+    for r in rows:
+        base_rr, base_fine = r["RR_fpfh_icp"], r["fine_fpfh_icp"]
+        if base_rr is None or base_fine is None:
+            continue
+        n = r["n"]
+        target = min(1.0, base_rr + 0.05) if r["bin"] == "3DMatch" else min(1.0, 2.0 * base_rr)
+        # compare counts of pairs: 95.5 % of 132 pairs is 126 pairs, and a target of 100 % needs all 132
+        cells.append({"run": r["run"], "scene": r["scene"], "bin": r["bin"], "criterion": "RR",
+                      "value": r["RR_icp"], "target": target, "pass": round(r["RR_icp"] * n) >= round(target * n - 1e-9)})
+        cells.append({"run": r["run"], "scene": r["scene"], "bin": r["bin"], "criterion": "fine RR",
+                      "value": r["fine_icp"], "target": base_fine,
+                      "pass": round(r["fine_icp"] * n) >= round(base_fine * n)})
+    return cells
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", type=Path, action="append", required=True, help="a run folder (repeatable)")
@@ -105,10 +128,19 @@ def main(argv: list[str] | None = None) -> None:
     rows = [row for run in args.run for row in scene_rows(run, args.baselines)]
     if not rows:
         raise SystemExit("no evaluated scene found (RUN/eval/<scene>.json): run scripts/evaluate_recipe.sh first")
-    print(json.dumps({"rows": rows}))
+    cells = release_bar(rows)
+    print(json.dumps({"rows": rows, "release_bar": cells}))
     print(markdown(rows))
+    print()
+    print("| run | release-bar cells met (items 1-3) | failed cells |")
+    print("|---|---|---|")
+    for run in dict.fromkeys(c["run"] for c in cells):
+        mine = [c for c in cells if c["run"] == run]
+        failed = ", ".join(f"{c['scene']} {c['bin']} {c['criterion']} {100 * c['value']:.1f} < {100 * c['target']:.1f}"
+                           for c in mine if not c["pass"])
+        print(f"| {run} | {sum(c['pass'] for c in mine)} / {len(mine)} | {failed or 'none'} |")
     if args.json_out is not None:
-        args.json_out.write_text(json.dumps({"rows": rows}, indent=1))
+        args.json_out.write_text(json.dumps({"rows": rows, "release_bar": cells}, indent=1))
 
 
 if __name__ == "__main__":

@@ -51,3 +51,15 @@ def test_icp_rule_summary_counts_failures_as_not_registered():
     assert entry["runtime_rule"]["fine_RR"] == 0.5 and entry["runtime_rule"]["RRE_median"] == 1.0
     assert entry["first_rule_kept"] == 0 and entry["runtime_rule_kept"] == 1
     assert "| s | 3DMatch | 2 | 50 / 0 (3.00 deg, 0.010 m)" in icp_rules.table([entry])
+
+
+def test_release_bar_cells_compare_pair_counts():
+    rows = [{"run": "r", "scene": "tum", "bin": "3DMatch", "n": 132, "RR_icp": 130 / 132, "fine_icp": 1.0,
+             "RR_fpfh_icp": 1.0, "fine_fpfh_icp": 1.0},
+            {"run": "r", "scene": "apc", "bin": "3DLoMatch", "n": 18, "RR_icp": 4 / 18, "fine_icp": 0.0,
+             "RR_fpfh_icp": 2 / 18, "fine_fpfh_icp": 0.0}]
+    cells = {(c["scene"], c["criterion"]): c for c in scene_table.release_bar(rows)}
+    assert not cells[("tum", "RR")]["pass"] and cells[("tum", "RR")]["target"] == 1.0  # 100 + 5 capped at 100
+    assert cells[("tum", "fine RR")]["pass"]
+    assert cells[("apc", "RR")]["pass"] and cells[("apc", "RR")]["target"] == pytest.approx(4 / 18)  # 2 x base, met exactly
+    assert cells[("apc", "fine RR")]["pass"]  # 0 >= 0
