@@ -237,3 +237,26 @@ def test_pairs_cli_takes_several_scene_folders(tmp_path):
     assert {p["scene"] for p in doc["pairs"]} == {"redkitchen", "tum-fr1-xyz"}
     res = CliRunner().invoke(app, ["pairs", str(APC), "--out", str(tmp_path / "q.json"), "--scenes", "seq-Q"])
     assert res.exit_code == 2 and "no scene named seq-Q" in res.output
+
+
+def test_train_pairs_option_builds_a_scene_folder_into_the_run(tmp_path):
+    """`train --pairs FOLDER`: the folder is built with the training construction into the run
+    folder (once: a resumed run reuses the file), a pairs file is used as given."""
+    from dinoreg_edge.cli.train import TRAIN_CONSTRUCTION, _pairs_files
+    from dinoreg_edge.devices.recorder import Recorder
+    from dinoreg_edge.devices.synthetic import SyntheticSource
+
+    scene = tmp_path / "my-room"
+    with Recorder(scene) as rec:
+        for f in SyntheticSource(num_frames=5, seed=2):
+            rec.write(f)
+    run = tmp_path / "run"
+    run.mkdir()
+    given = tmp_path / "given.json"
+    P.write_pairs(B.build_pairs(scene, sample_every=1, group_size=3, min_overlap=0.0), given)
+    files = _pairs_files([scene, given], run)
+    assert files == [run / "pairs-my-room.json", given]
+    doc = json.loads(files[0].read_text())
+    assert doc["params"]["sample_every"] == TRAIN_CONSTRUCTION["sample_every"] and doc["counts"]["total"] > 0
+    stamp = files[0].stat().st_mtime_ns
+    assert _pairs_files([scene], run) == [files[0]] and files[0].stat().st_mtime_ns == stamp
