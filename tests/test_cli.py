@@ -79,7 +79,7 @@ def test_shared_options_mean_the_same_everywhere() -> None:
     (["bench", "{tmp}/missing.json", "--baseline", "sift"], "pairs file not found"),
     (["profile", "--bundle", "{tmp}/nowhere"], "nowhere"),
     (["run", "{tmp}/missing.yaml"], "deploy config not found"),
-    (["pairs", "{tmp}/noscan", "--out", "{tmp}/p.json"], "scan folder not found"),
+    (["pairs", "{tmp}/noscan", "--out", "{tmp}/p.json"], "scene folder not found"),
     (["stress", "{tmp}/missing.json", "--bundle", "{tmp}/nowhere"], "nowhere"),
     (["train", "--out", "{tmp}/run"], "nothing to train on"),
     (["quantize", "{tmp}/nowhere", "--calib", "{tmp}", "--out", "{tmp}/q"], "nowhere"),
