@@ -67,8 +67,8 @@ class IcpSettings:
     min_support_ratio: float = 1.0
     max_rotation_deg: float = float("inf")
     max_translation_m: float = float("inf")
-    max_target_points: int = 20000
-    max_source_points: int = 8000
+    max_target_points: int = 8000
+    max_source_points: int = 3000
 
     def __post_init__(self) -> None:
         if not self.distances_m or not all(np.isfinite(d) and d > 0 for d in self.distances_m):
