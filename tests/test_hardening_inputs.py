@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 import pytest
 from realdata import REDKITCHEN, require
+from test_serial_lidar import ld06_packet
 from typer.testing import CliRunner
 
 from dinoreg_edge.calib.camera import CalibrationError, Camera, intrinsic_matrix
@@ -307,21 +308,9 @@ def test_item11_every_format_gets_the_bounds(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- item 17
-def _crc8(data: bytes) -> int:
-    crc = 0
-    for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x4D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-    return crc
-
-
 def _ld06(start: int, end: int, dists, speed: int = 3600, stamp: int = 100) -> bytes:
     """An LD06 packet with a VALID CRC-8 (as a corrupted packet that the CRC lets through has)."""
-    body = bytes([0x54, 0x2C]) + struct.pack("<HH", speed, start)
-    body += b"".join(struct.pack("<HB", int(d), 200) for d in dists)
-    body += struct.pack("<HH", end, stamp)
-    return body + bytes([_crc8(body)])
+    return ld06_packet(start, end, dists, [200] * len(dists), speed, stamp)
 
 
 def _l2(seq: int, calib=(0.0075, 0.012, 2.0769, 0.0396, 0.015708, 0.00545, 3.0, 0.001),
