@@ -87,8 +87,7 @@ def scan_training_pairs(
     from dinoreg_edge.data.pairs import load_pairs
 
     paths = [pairs_path] if isinstance(pairs_path, (str, Path)) else list(pairs_path)
-    chosen = []
-    groups: dict[int, str] = {}
+    chosen = []  # (group: the pairs file's stem, pair)
     for path in paths:
         doc = load_pairs(path, root)
         picked = [p for p in doc.pairs if p.overlap is None or min_overlap <= p.overlap <= max_overlap]
@@ -96,11 +95,10 @@ def scan_training_pairs(
             picked = picked[:limit]
         if not picked:
             raise InputError(f"{path}: no pair has an overlap in [{min_overlap}, {max_overlap}]")
-        groups.update({id(p): Path(path).stem for p in picked})
-        chosen += picked
+        chosen += [(Path(path).stem, p) for p in picked]
     frames: dict[Path, list[ModelFrame] | str] = {}
     sources: dict[Path, tuple[Path, np.ndarray, float]] = {}
-    for p in chosen:
+    for _, p in chosen:
         sources.setdefault(p.ref_depth, (p.ref_color, p.K, p.depth_scale))
         sources.setdefault(p.src_depth, (p.src_color, p.K, p.depth_scale))
     needed = sorted(sources)
@@ -123,13 +121,13 @@ def scan_training_pairs(
         if progress is not None:
             progress(i + 1, len(needed))
     out = TrainingSet()
-    for p in chosen:
+    for group, p in chosen:
         ref, src = frames[p.ref_depth], frames[p.src_depth]
         if isinstance(ref, str) or isinstance(src, str):
             out.skipped.append(f"{p.name}: {ref if isinstance(ref, str) else src}")
             continue
         out.pairs.append(TrainingPair(ref[0], src[0], np.asarray(p.T, np.float64), p.name, "scan", p.overlap,
-                                      p.scene, groups[id(p)], ref if len(ref) > 1 else [], src if len(src) > 1 else []))
+                                      p.scene, group, ref if len(ref) > 1 else [], src if len(src) > 1 else []))
     return out
 
 

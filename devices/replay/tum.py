@@ -76,8 +76,6 @@ class TUMSource(ReplaySource):
         folder = require_dir(self.folder, "TUM sequence folder")
         try:
             seq = read_tum_sequence(folder, self.max_dt)
-        except ReplayError:
-            raise
         except InputError as exc:  # the layout reader's errors, as this source's kind
             raise ReplayError(str(exc)) from None
         self.gt_times, self.gt_poses, self.unmatched = seq.gt_times, seq.gt_poses, seq.unmatched
