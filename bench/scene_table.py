@@ -8,7 +8,8 @@ overlap bin, RR (RMSE < 0.2 m) and fine RR (RRE < 2 deg and RTE < 5 cm: ``core.m
 of the run's bundle with and without the ICP refinement, next to Open3D FPFH + RANSAC + ICP on the
 same pairs. A run's ``fold.txt`` names the scenes it trained on, so each row says whether the scene was
 seen or unseen. All rates are over every pair of the bin (failures count as
-not registered).
+not registered). Below the table: the release bar's cells 1-3 per run, and item 4 (unseen RR >=
+FPFH + RANSAC + ICP's) for each leave-one-scene-out fold (a run trained on all scenes but one).
 """
 from __future__ import annotations
 
@@ -65,6 +66,8 @@ def scene_rows(run: Path, baselines: Path) -> list[dict[str, Any]]:
                 continue
             rows.append({
                 "run": run.name, "scene": scene, "seen": scene in seen, "bin": bin_, "n": icp["n"],
+                # a leave-one-scene-out fold trains on all scenes but one: its unseen rows are bar item 4
+                "fold_unseen": scene not in seen and len(seen & set(SCENES)) == len(SCENES) - 1,
                 "RR_icp": icp["RR"], "fine_icp": icp.get("pass"), "RR_lgr": None if none is None else none["RR"],
                 "fine_lgr": None if none is None else none.get("pass"),
                 "RR_fpfh_icp": None if fpfh is None else fpfh["RR"], "fine_fpfh_icp": None if fpfh is None else fpfh.get("pass"),
@@ -119,6 +122,20 @@ def release_bar(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return cells
 
 
+def leave_one_out(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The release bar's item 4: on each leave-one-scene-out fold, RR on the unseen scene >= FPFH +
+    RANSAC + ICP's on the same pairs, per bin (compared in pairs, like ``release_bar``)."""
+    cells = []
+    for r in rows:
+        if not r.get("fold_unseen") or r["RR_fpfh_icp"] is None:
+            continue
+        n = r["n"]
+        cells.append({"run": r["run"], "scene": r["scene"], "bin": r["bin"], "criterion": "unseen RR",
+                      "value": r["RR_icp"], "target": r["RR_fpfh_icp"],
+                      "pass": round(r["RR_icp"] * n) >= round(r["RR_fpfh_icp"] * n)})
+    return cells
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", type=Path, action="append", required=True, help="a run folder (repeatable)")
@@ -128,8 +145,8 @@ def main(argv: list[str] | None = None) -> None:
     rows = [row for run in args.run for row in scene_rows(run, args.baselines)]
     if not rows:
         raise SystemExit("no evaluated scene found (RUN/eval/<scene>.json): run scripts/evaluate_recipe.sh first")
-    cells = release_bar(rows)
-    print(json.dumps({"rows": rows, "release_bar": cells}))
+    cells, unseen = release_bar(rows), leave_one_out(rows)
+    print(json.dumps({"rows": rows, "release_bar": cells, "leave_one_out": unseen}))
     print(markdown(rows))
     print()
     print("| run | release-bar cells met (items 1-3) | failed cells |")
@@ -139,8 +156,15 @@ def main(argv: list[str] | None = None) -> None:
         failed = ", ".join(f"{c['scene']} {c['bin']} {c['criterion']} {100 * c['value']:.1f} < {100 * c['target']:.1f}"
                            for c in mine if not c["pass"])
         print(f"| {run} | {sum(c['pass'] for c in mine)} / {len(mine)} | {failed or 'none'} |")
+    if unseen:
+        print()
+        print("| fold | unseen scene | bin | RR % | FPFH+ICP RR % | item 4 |")
+        print("|---|---|---|---|---|---|")
+        for c in unseen:
+            print(f"| {c['run']} | {c['scene']} | {c['bin']} | {100 * c['value']:.1f} | {100 * c['target']:.1f} "
+                  f"| {'met' if c['pass'] else '**not met**'} |")
     if args.json_out is not None:
-        args.json_out.write_text(json.dumps({"rows": rows, "release_bar": cells}, indent=1))
+        args.json_out.write_text(json.dumps({"rows": rows, "release_bar": cells, "leave_one_out": unseen}, indent=1))
 
 
 if __name__ == "__main__":

@@ -63,3 +63,20 @@ def test_release_bar_cells_compare_pair_counts():
     assert cells[("tum", "fine RR")]["pass"]
     assert cells[("apc", "RR")]["pass"] and cells[("apc", "RR")]["target"] == pytest.approx(4 / 18)  # 2 x base, met exactly
     assert cells[("apc", "fine RR")]["pass"]  # 0 >= 0
+
+
+def test_leave_one_out_cells_only_for_folds_that_leave_one_scene_out(tmp_path):
+    base = tmp_path / "baselines"
+    base.mkdir()
+    _bench(base / "apc.json", [("baseline:fpfh_icp", "3DMatch", 10, 0.6, 0.2)])
+    runs = {}
+    for name, fold in (("no-apc", "redkitchen tum"), ("one-scene", "redkitchen"), ("all", "redkitchen tum apc")):
+        run = tmp_path / name
+        (run / "eval").mkdir(parents=True)
+        (run / "fold.txt").write_text(fold + "\n")
+        _bench(run / "eval" / "apc.json", [("bundle:x refine=icp", "3DMatch", 10, 0.5, 0.1)])
+        runs[name] = scene_table.scene_rows(run, base)
+    (cell,) = scene_table.leave_one_out(runs["no-apc"])
+    assert cell["scene"] == "apc" and cell["target"] == 0.6 and not cell["pass"]  # 5 of 10 pairs < 6 of 10
+    assert scene_table.leave_one_out(runs["one-scene"]) == []  # unseen, but not a leave-one-out fold
+    assert scene_table.leave_one_out(runs["all"]) == []
