@@ -6,8 +6,9 @@
 **Pairs.** Two splits of disjoint frames (``calibration`` picks the rule, ``test`` measures it):
 
 * *true pairs*: overlapping pairs (ground-truth overlap >= 0.1) of redkitchen (calibration: frames
-  0-399, test: 400-499), apc-shelf (calibration: sequences A-F, test: G-L and tote) and
-  tum-fr1-xyz (calibration: the first half of the sequence, test: the second);
+  0-399, test: 400-499), apc-shelf (calibration: sequences A-K, test: L and tote) and
+  tum-fr1-xyz (calibration: associated frames 0-209, test: 210 on): the test split is the training
+  recipe's validation split of each scene (``scripts/train_recipe.sh``);
 * *unrelated pairs* (two frames of different places): frames of two different scenes
   (kitchen / shelf / desk), two different shelf bins, frames of one scene with no overlap
   (ground-truth overlap < 0.02), and a frame against its mirror image (no rigid motion maps one
@@ -35,6 +36,14 @@ from dinoreg_edge.core import metrics as M
 from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.locations import MODELS_DIR, SHARED_DATA
 from dinoreg_edge.runtime.acceptance import AcceptanceRule
+
+
+# The test split is the training recipe's validation split of each scene (scripts/train_recipe.sh;
+# tests/test_acceptance.py checks that they agree), so "held out" means frames the multi-scene
+# default never trained on; the calibration split is drawn from the training frames.
+KITCHEN_TEST_FROM = 400                          # redkitchen frames 400-499
+DESK_TEST_FROM = 210                             # tum-fr1-xyz associated frames 210-
+SHELF_TEST_SEQUENCES = ("seq-L", "seq-tote")     # apc-shelf
 
 
 @dataclass(frozen=True)
@@ -116,11 +125,17 @@ def build_candidates(data: Path, per_split: int, seed: int = 0) -> list[Candidat
     shelves = {p.name: _scene_frames(p, p.name) for p in sorted((data / "apc-shelf").iterdir()) if p.is_dir()}
     desk = _scene_frames(data / "tum-fr1-xyz", "tum")
     names = sorted(shelves)
+
+    def index(f: FrameRef) -> int:
+        return int(f.key.split(":")[1])
+
     splits = {
-        "calibration": {"kitchen": [f for f in kitchen if int(f.key.split(":")[1]) < 400],
-                        "shelf": [shelves[n] for n in names[:6]], "desk": desk[: len(desk) // 2]},
-        "test": {"kitchen": [f for f in kitchen if int(f.key.split(":")[1]) >= 400],
-                 "shelf": [shelves[n] for n in names[6:]], "desk": desk[len(desk) // 2:]},
+        "calibration": {"kitchen": [f for f in kitchen if index(f) < KITCHEN_TEST_FROM],
+                        "shelf": [shelves[n] for n in names if n not in SHELF_TEST_SEQUENCES],
+                        "desk": [f for f in desk if index(f) < DESK_TEST_FROM]},
+        "test": {"kitchen": [f for f in kitchen if index(f) >= KITCHEN_TEST_FROM],
+                 "shelf": [shelves[n] for n in names if n in SHELF_TEST_SEQUENCES],
+                 "desk": [f for f in desk if index(f) >= DESK_TEST_FROM]},
     }
     out: list[Candidate] = []
     share = max(1, per_split // 3)

@@ -120,3 +120,18 @@ def test_calibration_picks_the_rule_with_no_false_accepts() -> None:
     r = rates(rows, rule)
     assert r["false_accepts"] == 0 and r["false_rejects"] == 1      # the 0.21 pair with 30 % free space is lost
     assert rule.min_inlier_ratio > 0.3 and 0.12 < rule.min_verified_ratio <= 0.25 and 0.02 <= rule.max_free_space < 0.2
+
+
+def test_held_out_split_is_the_recipes_validation_split() -> None:
+    """The acceptance bench's test frames are the frames the recipe never trains on."""
+    from pathlib import Path
+
+    from dinoreg_edge.bench import acceptance
+
+    recipe = (Path(__file__).resolve().parents[1] / "scripts" / "train_recipe.sh").read_text()
+    assert f'redkitchen" --frames {acceptance.KITCHEN_TEST_FROM}:500' in recipe
+    assert f'build redkitchen-train "$DATA/redkitchen" --frames 0:{acceptance.KITCHEN_TEST_FROM} ' in recipe
+    assert f'tum-fr1-xyz" --frames {acceptance.DESK_TEST_FROM}: ' in recipe
+    assert f'tum-fr1-xyz" --frames 0:{acceptance.DESK_TEST_FROM} ' in recipe
+    shelves = ",".join(acceptance.SHELF_TEST_SEQUENCES)
+    assert f"--exclude-scenes {shelves} " in recipe and f"--scenes {shelves} " in recipe
