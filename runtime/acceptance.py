@@ -14,7 +14,7 @@ accepted only when
 real pairs that do not (different scenes, different shelf bins, frames of one scene with no overlap,
 mirrored frames) and measures their false-accept and false-reject rates on held-out frames. The
 rule is not applied by default yet: on the current default model the calibrated rule also rejects a
-quarter of the benchmark's correctly registered low-overlap pairs (README, "Acceptance").
+quarter to a third of the correctly registered pairs (README, "Acceptance").
 """
 from __future__ import annotations
 
