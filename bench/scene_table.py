@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -99,6 +100,12 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _at_least(value: float, target: float, n: int) -> bool:
+    """Whether a rate over ``n`` pairs meets a target, compared in pairs (95.5 % of 132 pairs is 126
+    pairs, and a target of 100 % needs all 132), not in rounded percentages."""
+    return round(value * n) >= round(target * n - 1e-9)
+
+
 def release_bar(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """The release bar's cells 1-3 (models/README.md, *Multi-scene recipe*) for each run's rows.
 
@@ -113,12 +120,10 @@ def release_bar(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             continue
         n = r["n"]
         target = min(1.0, base_rr + 0.05) if r["bin"] == "3DMatch" else min(1.0, 2.0 * base_rr)
-        # compare counts of pairs: 95.5 % of 132 pairs is 126 pairs, and a target of 100 % needs all 132
         cells.append({"run": r["run"], "scene": r["scene"], "bin": r["bin"], "criterion": "RR",
-                      "value": r["RR_icp"], "target": target, "pass": round(r["RR_icp"] * n) >= round(target * n - 1e-9)})
+                      "value": r["RR_icp"], "target": target, "pass": _at_least(r["RR_icp"], target, n)})
         cells.append({"run": r["run"], "scene": r["scene"], "bin": r["bin"], "criterion": "fine RR",
-                      "value": r["fine_icp"], "target": base_fine,
-                      "pass": round(r["fine_icp"] * n) >= round(base_fine * n)})
+                      "value": r["fine_icp"], "target": base_fine, "pass": _at_least(r["fine_icp"], base_fine, n)})
     return cells
 
 
@@ -129,10 +134,9 @@ def leave_one_out(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for r in rows:
         if not r.get("fold_unseen") or r["RR_fpfh_icp"] is None:
             continue
-        n = r["n"]
         cells.append({"run": r["run"], "scene": r["scene"], "bin": r["bin"], "criterion": "unseen RR",
                       "value": r["RR_icp"], "target": r["RR_fpfh_icp"],
-                      "pass": round(r["RR_icp"] * n) >= round(r["RR_fpfh_icp"] * n)})
+                      "pass": _at_least(r["RR_icp"], r["RR_fpfh_icp"], r["n"])})
     return cells
 
 
@@ -142,11 +146,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--baselines", type=Path, required=True, help="the folder of the baseline bench results")
     parser.add_argument("--json-out", type=Path, default=None)
     args = parser.parse_args(argv)
-    rows = [row for run in args.run for row in scene_rows(run, args.baselines)]
+    try:
+        rows = [row for run in args.run for row in scene_rows(run, args.baselines)]
+    except InputError as exc:  # a run or baseline folder that is not what evaluate_recipe.sh writes
+        print(f"scene_table: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
     if not rows:
         raise SystemExit("no evaluated scene found (RUN/eval/<scene>.json): run scripts/evaluate_recipe.sh first")
     cells, unseen = release_bar(rows), leave_one_out(rows)
-    print(json.dumps({"rows": rows, "release_bar": cells, "leave_one_out": unseen}))
+    doc = {"rows": rows, "release_bar": cells, "leave_one_out": unseen}
+    print(json.dumps(doc))
     print(markdown(rows))
     print()
     print("| run | release-bar cells met (items 1-3) | failed cells |")
@@ -164,7 +173,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"| {c['run']} | {c['scene']} | {c['bin']} | {100 * c['value']:.1f} | {100 * c['target']:.1f} "
                   f"| {'met' if c['pass'] else '**not met**'} |")
     if args.json_out is not None:
-        args.json_out.write_text(json.dumps({"rows": rows, "release_bar": cells, "leave_one_out": unseen}, indent=1))
+        args.json_out.write_text(json.dumps(doc, indent=1))
 
 
 if __name__ == "__main__":

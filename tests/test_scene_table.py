@@ -80,3 +80,11 @@ def test_leave_one_out_cells_only_for_folds_that_leave_one_scene_out(tmp_path):
     assert cell["scene"] == "apc" and cell["target"] == 0.6 and not cell["pass"]  # 5 of 10 pairs < 6 of 10
     assert scene_table.leave_one_out(runs["one-scene"]) == []  # unseen, but not a leave-one-out fold
     assert scene_table.leave_one_out(runs["all"]) == []
+
+
+def test_scene_table_command_reports_a_run_without_fold_txt_in_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        scene_table.main(["--run", str(tmp_path / "nowhere"), "--baselines", str(tmp_path)])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("scene_table: ") and "fold.txt not found" in err and "Traceback" not in err
