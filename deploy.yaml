@@ -23,6 +23,8 @@ runtime:
   max_points: 30000
   keep_latest_only: auto     # auto: drop stale frames for live / real-time sources
   refine: icp                # after LGR: icp (kept only when the learned matches verify it) | none
+  acceptance: bundle         # bundle: frames the bundle's calibrated rule does not trust come back
+                             # failed and do not move the trajectory (README "Acceptance") | off
 
 keyframe:
   min_inliers: 30            # below this against the keyframe, the frame becomes the new keyframe

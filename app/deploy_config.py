@@ -43,6 +43,7 @@ class RuntimeConfig(_Strict):
     max_points: int | None = Field(30000, ge=100)
     keep_latest_only: Literal["auto", "always", "never"] = "auto"  # auto: for live or real-time sources
     refine: Literal["icp", "none"] = "icp"        # after LGR: verified ICP (runtime/icp.py) or nothing
+    acceptance: Literal["bundle", "off"] = "bundle"   # the bundle's calibrated acceptance rule, or none
 
 
 class KeyframeConfig(_Strict):

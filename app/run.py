@@ -195,6 +195,7 @@ def run_stream(config: DeployConfig, max_frames: int | None = None, out_dir: Pat
         InputError for bad input, before any output is touched. Once the stream has started,
         failures (source lost, disk full, no frame processed) end in the summary (``ok: false``).
     """
+    from dinoreg_edge.runtime.acceptance import acceptance_for
     from dinoreg_edge.runtime.pipeline import Registrar, StreamRegistrar
 
     out = out_dir if out_dir is not None else config.resolve(config.outputs.dir)
@@ -206,7 +207,7 @@ def run_stream(config: DeployConfig, max_frames: int | None = None, out_dir: Pat
         bundle = resolve_bundle(config, say)
         registrar = Registrar(bundle, threads=config.runtime.threads, max_points=config.runtime.max_points,
                               bounded_memory=True,  # a stream must not grow: no ORT arena
-                              refine=config.runtime.refine)
+                              refine=config.runtime.refine, acceptance=acceptance_for(config.runtime.acceptance))
         _check_source_fits_bundle(config, source_type, registrar, bundle)
         calibration, stats = _load_calibration(config), RunStats()
         source.open()

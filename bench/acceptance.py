@@ -1,7 +1,7 @@
 """Calibrate and measure the runtime's acceptance rule on real pairs that overlap and pairs that do not.
 
     python -m dinoreg_edge.bench.acceptance [--bundle models/default-int8] [--data ../shared/data]
-        [--per-split 60] [--threads 2] [--json-out OUT.json]
+        [--per-split 60] [--threads 2] [--json-out OUT.json] [--write-bundle]
 
 **Pairs.** Two splits of disjoint frames (``calibration`` picks the rule, ``test`` measures it):
 
@@ -15,11 +15,14 @@
   onto the other).
 
 Every pair is registered with the bundle's runtime with the acceptance rule switched off, and the
-features the rule may read are recorded (inliers, inlier ratio, the verified-ICP support and
-fitness). A true pair *should be accepted* when the registration is right (RR: RMSE < 0.2 m), an
-unrelated pair never. The chosen rule is the one with the fewest false accepts on the calibration
-split, then the fewest false rejects; its false-accept and false-reject rates are reported on both
-splits. Prints JSON and a table.
+features the rule may read are recorded (inliers, inlier ratio, the sparse free-space violation,
+the dense view agreement of :mod:`runtime.view_check`; also the verified-ICP support and fitness).
+A true pair *should be accepted* when the registration is right (RR: RMSE < 0.2 m), an unrelated
+pair never. The chosen rule (sparse and view parts, :func:`choose_rule`) is the one with the fewest
+false accepts on the calibration split, then the fewest false rejects; its false-accept and
+false-reject rates are reported on both splits (false rejects also among the *fine* registrations,
+RRE < 2 deg and RTE < 5 cm). Prints JSON and a table; ``--write-bundle`` stores the rule in the
+bundle's manifest, where the runtime applies it by default.
 """
 from __future__ import annotations
 
@@ -35,7 +38,8 @@ from dinoreg_edge.bench.common import emit
 from dinoreg_edge.core import metrics as M
 from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.locations import MODELS_DIR, SHARED_DATA
-from dinoreg_edge.runtime.acceptance import AcceptanceRule
+from dinoreg_edge.runtime.acceptance import AcceptanceRule, ViewRule
+from dinoreg_edge.runtime.view_check import ViewAgreement
 
 
 # The test split is the training recipe's validation split of each scene (scripts/train_recipe.sh;
@@ -190,6 +194,7 @@ def measure(candidates: list[Candidate], bundle: Path, threads: int, progress=pr
     from dinoreg_edge.errors import InputError
     from dinoreg_edge.runtime.acceptance import free_space_violation
     from dinoreg_edge.runtime.pipeline import Registrar
+    from dinoreg_edge.runtime.view_check import view_agreement
 
     registrar = Registrar(bundle, threads=threads, acceptance=None)
     cache: dict[tuple[str, bool], Any] = {}
@@ -221,13 +226,18 @@ def measure(candidates: list[Candidate], bundle: Path, threads: int, progress=pr
             continue
         row.update(_features(result))
         if result.ok:
-            row["free_space"] = free_space_violation(prepared(c.ref, False).geometry.fine_points,
-                                                     prepared(c.src, c.mirror).geometry.fine_points, result.T)
+            ref_frame, src_frame = prepared(c.ref, False), prepared(c.src, c.mirror)
+            row["free_space"] = free_space_violation(ref_frame.geometry.fine_points, src_frame.geometry.fine_points,
+                                                     result.T)
+            if ref_frame.view is not None and src_frame.view is not None:
+                row["view"] = view_agreement(ref_frame.view, src_frame.view, result.T).to_json()
         correct = False
         if c.related and result.ok:
             T_gt = np.linalg.solve(c.ref.pose, c.src.pose)
             depth = read_rgbd(c.src.color, c.src.depth, c.src.depth_scale)[1]
             correct = M.is_registered(M.registration_rmse(M.rmse_source_cloud(depth, c.src.K), result.T, T_gt))
+            rre, rte = M.rotation_translation_error(result.T, T_gt)
+            row["fine"] = bool(correct and M.passes(rre, rte))   # RRE < 2 deg and RTE < 5 cm as well
         row["correct"] = correct
         rows.append(row)
         if n % 20 == 0 or n == len(candidates):
@@ -236,29 +246,38 @@ def measure(candidates: list[Candidate], bundle: Path, threads: int, progress=pr
     return rows
 
 
+def _view(row: dict[str, Any]) -> ViewAgreement | None:
+    return ViewAgreement(**row["view"]) if row.get("view") else None
+
+
 def rates(rows: list[dict[str, Any]], rule: AcceptanceRule) -> dict[str, Any]:
     """False-accept rate (unrelated pairs accepted) and false-reject rate (correctly registered true pairs
     rejected) of ``rule`` on measured rows, plus wrong accepts (true pairs registered wrongly but accepted)."""
     def accepted(r):
         return r["status"] == "ok" and rule.rejection(r["inliers"], r["correspondences"],
-                                                      lambda: r.get("free_space", 1.0)) is None
+                                                      lambda: r.get("free_space", 1.0), lambda: _view(r)) is None
 
     unrelated = [r for r in rows if r["kind"] != "true"]
     good = [r for r in rows if r["kind"] == "true" and r["correct"]]
     wrong = [r for r in rows if r["kind"] == "true" and not r["correct"]]
     fa = sum(accepted(r) for r in unrelated)
     fr = sum(not accepted(r) for r in good)
+    fine = [r for r in good if r.get("fine")]
+    fr_fine = sum(not accepted(r) for r in fine)
     wa = sum(accepted(r) for r in wrong)
     by_kind = {k: [sum(accepted(r) for r in unrelated if r["kind"] == k), sum(r["kind"] == k for r in unrelated)]
                for k in sorted({r["kind"] for r in unrelated})}
     return {"unrelated": len(unrelated), "false_accepts": fa, "false_accept_rate": fa / max(1, len(unrelated)),
             "true_registered": len(good), "false_rejects": fr, "false_reject_rate": fr / max(1, len(good)),
+            "true_fine": len(fine), "false_rejects_fine": fr_fine, "false_reject_rate_fine": fr_fine / max(1, len(fine)),
             "true_misregistered": len(wrong), "wrong_accepts": wa, "false_accepts_by_kind": by_kind}
 
 
-def choose_rule(rows: list[dict[str, Any]], must_accept: list[dict[str, Any]] = ()) -> AcceptanceRule:
-    """The rule with the fewest false accepts plus wrong accepts on ``rows``, then the fewest false
-    rejects, then the loosest thresholds, among those that accept every row of ``must_accept``."""
+def choose_sparse_rule(rows: list[dict[str, Any]], must_accept: list[dict[str, Any]] = ()) -> AcceptanceRule:
+    """The sparse rule (inlier ratio and free space on the fine points, for frames without a depth
+    image) with the fewest false accepts plus wrong accepts on ``rows``, then the fewest false rejects,
+    then the loosest thresholds, among those that accept every row of ``must_accept``."""
+    rows = [{k: v for k, v in r.items() if k != "view"} for r in rows]
     grid = [AcceptanceRule(3, float(round(hi, 2)), float(round(lo, 2)), float(round(f, 2)))
             for hi in np.arange(0.2, 0.505, 0.01) for lo in np.arange(0.05, hi + 1e-9, 0.01)
             for f in np.arange(0.0, 0.205, 0.01)]
@@ -273,6 +292,66 @@ def choose_rule(rows: list[dict[str, Any]], must_accept: list[dict[str, Any]] = 
     return min(grid, key=cost)
 
 
+# the view rule's grid: inlier ratio, free space, consistent, correlation, detail correlation
+# (a correlation threshold of -1 switches that test off)
+VIEW_GRID = (np.round(np.arange(0.0, 0.405, 0.01), 2), np.round(np.arange(0.02, 0.305, 0.01), 2),
+             np.round(np.arange(0.0, 0.405, 0.02), 2), np.r_[-1.0, np.round(np.arange(0.0, 0.905, 0.05), 2)],
+             np.r_[-1.0, np.round(np.arange(0.0, 0.805, 0.05), 2)])
+
+
+def choose_view_rule(rows: list[dict[str, Any]]) -> ViewRule | None:
+    """The view rule (:class:`ViewRule`) with the fewest false accepts plus wrong accepts on the rows
+    that have a view, then the fewest false rejects; among the grid points that tie, the one nearest
+    the centre of their set (in grid steps), so that no threshold sits on the edge of what the
+    calibration pairs allowed. None when no row has a view."""
+    have = [r for r in rows if r["status"] == "ok" and r.get("view")]
+    if not have:
+        return None
+    feats = np.array([[r["inlier_ratio"], -r["view"]["free_space"], r["view"]["consistent"],
+                       r["view"]["correlation"], r["view"]["detail_correlation"]] for r in have])
+    bad = np.array([r["kind"] != "true" or not r["correct"] for r in have])
+    # every threshold as "feature >= value" (free space negated): a boolean (grid size, rows) per axis
+    axes = [feats[None, :, k] >= (-g if k == 1 else g)[:, None] for k, g in enumerate(VIEW_GRID)]
+    bad_rows, good_rows = np.flatnonzero(bad), np.flatnonzero(~bad)
+    cost_bad = np.zeros([len(g) for g in VIEW_GRID], np.int32)
+    cost_good = np.zeros_like(cost_bad)
+    rest = axes[1][:, None, None, None, :] & axes[2][None, :, None, None, :] & axes[3][None, None, :, None, :] \
+        & axes[4][None, None, None, :, :]
+    for i in range(len(VIEW_GRID[0])):
+        accepted = axes[0][i][None, None, None, None, :] & rest
+        cost_bad[i] = accepted[..., bad_rows].sum(axis=-1)
+        cost_good[i] = len(good_rows) - accepted[..., good_rows].sum(axis=-1)
+    best = cost_bad == cost_bad.min()
+    best &= cost_good == cost_good[best].min()
+    at = np.argwhere(best)
+    centre = np.median(at, axis=0)
+    pick = at[np.argmin(np.abs(at - centre).sum(axis=1))]
+    ratio, free, cons, corr, detail = (float(g[i]) for g, i in zip(VIEW_GRID, pick))
+    return ViewRule(ratio, free, cons, corr, detail)
+
+
+def choose_rule(rows: list[dict[str, Any]], must_accept: list[dict[str, Any]] = ()) -> AcceptanceRule:
+    """The sparse rule (:func:`choose_sparse_rule`) plus, when rows have views, the view rule for RGB-D pairs."""
+    sparse = choose_sparse_rule(rows, must_accept)
+    return AcceptanceRule(sparse.min_inliers, sparse.min_inlier_ratio, sparse.min_verified_ratio,
+                          sparse.max_free_space, view=choose_view_rule(rows))
+
+
+def write_rule(bundle: Path, rule: AcceptanceRule, result: dict[str, Any], argv: list[str] | None) -> None:
+    """Store ``rule`` in ``bundle``'s manifest (field ``acceptance``), with the rates it was chosen and
+    tested with; the subgraph files and their hashes are untouched."""
+    import json
+    import sys
+
+    path = bundle / "manifest.json"
+    manifest = json.loads(path.read_text())
+    args = sys.argv[1:] if argv is None else argv
+    manifest["acceptance"] = dict(rule.to_json(), calibration={
+        "command": "python -m dinoreg_edge.bench.acceptance " + " ".join(args),
+        "calibration": result["calibration"], "test": result["test"]})
+    path.write_text(json.dumps(manifest, indent=2) + "\n")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--bundle", type=Path, default=MODELS_DIR / "default-int8")
@@ -284,6 +363,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rows-in", type=Path, default=None, help="choose the rule on features measured before "
                         "(a --rows-out file) instead of registering the pairs again")
     parser.add_argument("--json-out", type=Path, default=None)
+    parser.add_argument("--write-bundle", action="store_true",
+                        help="store the chosen rule (and its measured rates) in the bundle's manifest, where "
+                             "Registrar(acceptance='bundle'), i.e. register, run and demo, apply it")
     args = parser.parse_args(argv)
     pin_threads(args.threads)
     import json
@@ -303,11 +385,16 @@ def main(argv: list[str] | None = None) -> None:
               "calibration": rates(calibration, rule), "test": rates([r for r in rows if r["split"] == "test"], rule)}
     table = [(split, str(result[split]["unrelated"]), f"{100 * result[split]['false_accept_rate']:.1f}",
               str(result[split]["true_registered"]), f"{100 * result[split]['false_reject_rate']:.1f}",
-              f"{result[split]['wrong_accepts']}/{result[split]['true_misregistered']}")
+              f"{result[split]['wrong_accepts']}/{result[split]['true_misregistered']}",
+              f"{100 * result[split]['false_reject_rate_fine']:.1f} of {result[split]['true_fine']}")
              for split in ("calibration", "test")]
     print(f"rule: {rule}")
+    if args.write_bundle:
+        write_rule(args.bundle, rule, result, argv)
+        print(f"wrote the rule into {args.bundle / 'manifest.json'} (field 'acceptance')")
     emit(result, table, ("split", "unrelated pairs", "false accept %", "registered true pairs", "false reject %",
-                         "wrong accepted / misregistered"), args.json_out)
+                         "wrong accepted / misregistered", "false reject % of fine (RRE < 2 deg, RTE < 5 cm)"),
+         args.json_out)
 
 if __name__ == "__main__":
     main()

@@ -54,7 +54,9 @@ def _baseline_method(name: str) -> MethodFn:
 def _bundle_method(bundle_dir: Path, threads: int, refine: str = "icp") -> MethodFn:
     from dinoreg_edge.runtime.pipeline import Registrar
 
-    registrar = Registrar(bundle_dir, threads=threads, refine=refine)
+    # the registration itself, every estimate kept: RR counts how often the pose is right; the
+    # acceptance rule's own false-accept / false-reject rates are bench/acceptance.py's job
+    registrar = Registrar(bundle_dir, threads=threads, refine=refine, acceptance=None)
 
     def run(rc, rd, sc, sd, K, T_gt):
         t0 = time.perf_counter()

@@ -28,7 +28,8 @@ of the two frames of a pair (``ref_*`` / ``src_*``) are summed because a pair ne
 ``visual`` (DINOv2 subgraph), ``mapping`` (superpoint -> pixel mapping + window gather),
 ``geometric`` (KPConv-FPN subgraph), ``fusion+transformer`` (fusion subgraph: window aggregation,
 fusion and the visual-geometric transformer), ``coarse_matching``, ``fine_matching`` (fine subgraph,
-Sinkhorn), ``correspondences``, ``lgr``. A stage a sample did not reach (a registration that failed
+Sinkhorn), ``correspondences``, ``lgr``, ``icp`` (the verified ICP refinement), ``acceptance``
+(each frame's sub-sampled depth view and the pair's acceptance rule, :mod:`runtime.view_check`). A stage a sample did not reach (a registration that failed
 early) counts as 0 ms in that sample; ``failed`` says how many samples that concerns.
 
 **Modes.** ``pairwise``: one sample = prepare ref + prepare src + register (``Registrar``), the cost
@@ -111,6 +112,7 @@ STAGES: dict[str, tuple[str, ...]] = {
     "correspondences": ("correspondences",),
     "lgr": ("lgr",),
     "icp": ("icp",),
+    "acceptance": ("view", "acceptance"),   # each frame's sub-sampled view, then the pair's rule
 }
 _RUNTIME_TO_STAGE = {key: stage for stage, keys in STAGES.items() for key in keys}
 END_TO_END = "end_to_end"

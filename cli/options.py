@@ -5,6 +5,7 @@
 * ``--json-out PATH``: write the command's results as JSON to a file.
 * ``--root DIR``: the folder a pairs file's image paths are relative to (default: the pairs file's folder).
 * ``--refine icp|none``: what runs after LGR.
+* ``--acceptance bundle|off``: the acceptance rule stored in the bundle (README "Acceptance"), or none.
 """
 from __future__ import annotations
 
@@ -24,3 +25,6 @@ ThreadsFromDeploy = Annotated[Optional[int], typer.Option(
     "--threads", min=1, help="CPU thread budget (default: deploy.yaml runtime.threads, else 2).")]
 RefineModes = Annotated[Optional[list[str]], typer.Option(
     "--refine", help=REFINE_HELP + " Repeatable: one row per mode (bundles only; default icp).")]
+ACCEPTANCE_HELP = ("bundle: return 'failed' for estimates the bundle's calibrated acceptance rule does not trust "
+                   "(frames of different places; none when the bundle has no rule); off: accept every estimate.")
+Acceptance = Annotated[str, typer.Option("--acceptance", help=ACCEPTANCE_HELP)]

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from dinoreg_edge.cli.errors import EXIT_FAILED
-from dinoreg_edge.cli.options import JsonStdout, Refine, Threads
+from dinoreg_edge.cli.options import Acceptance, JsonStdout, Refine, Threads
 
 
 def command(
@@ -22,12 +22,15 @@ def command(
     threads: Threads = 2,
     json_out: JsonStdout = False,
     refine: Refine = "icp",
+    acceptance: Acceptance = "bundle",
 ) -> None:
     """Register one RGB-D pair: the transform mapping source points into the reference frame.
 
     The calibration is matched to the images' size (a resized calibration is scaled, another size
     refused; a 3DMatch txt is taken to be for the images' size) and lens distortion is removed from
-    both frames first (colour bilinear, depth nearest-neighbour). Exit 1 when the result is 'failed'.
+    both frames first (colour bilinear, depth nearest-neighbour). An estimate the bundle's acceptance
+    rule does not trust (e.g. two frames of different places) is 'failed', with the reason. Exit 1
+    when the result is 'failed'.
     """
     import numpy as np
 
@@ -35,8 +38,10 @@ def command(
     from dinoreg_edge.data.pairs import read_rgbd
     from dinoreg_edge.errors import InputError
     from dinoreg_edge.runtime.intrinsics import camera_for_images
+    from dinoreg_edge.runtime.acceptance import acceptance_for
     from dinoreg_edge.runtime.pipeline import Registrar
 
+    rule = acceptance_for(acceptance)
     if not intrinsics.is_file():
         raise InputError(f"intrinsics file not found: {intrinsics}")
     (rc, rd), (sc, sd) = read_rgbd(ref_color, ref_depth, depth_scale), read_rgbd(src_color, src_depth, depth_scale)
@@ -46,7 +51,7 @@ def command(
     camera = camera_for_images(intrinsics, (rd.shape[1], rd.shape[0]))
     rc, rd, undistorted = undistort_rgbd(camera, rc, rd)
     sc, sd, _ = undistort_rgbd(camera, sc, sd)
-    result = Registrar(bundle, threads=threads, refine=refine).register_rgbd(rc, rd, sc, sd, undistorted.K)
+    result = Registrar(bundle, threads=threads, refine=refine, acceptance=rule).register_rgbd(rc, rd, sc, sd, undistorted.K)
     if json_out:
         sys.stdout.write(json.dumps(result.to_json()) + "\n")
         if not result.ok:

@@ -87,6 +87,9 @@ def quantize_bundle(
                 held_set.feeds.get(sub.name, []), [o.name for o in sub.outputs], Path(tmp), tolerance, method,
                 threads, min_speedup=min_speedup, say=say)
     doc = json.loads((src / "manifest.json").read_text())
+    # an acceptance rule is calibrated on one bundle's outputs: the INT8 bundle needs its own
+    # (python -m dinoreg_edge.bench.acceptance --bundle OUT --write-bundle)
+    doc.pop("acceptance", None)
     for entry in doc["subgraphs"]:
         r = results[entry["name"]]
         entry["precision"] = r.precision

@@ -2,60 +2,156 @@
 
 Two frames of different places must come back ``failed``, never ``ok`` with a made-up pose. LGR
 always finds *some* rigid motion that a few learned correspondences agree with, so an estimate is
-accepted only when
+accepted only when at least ``min_inliers`` correspondences lie within the acceptance radius under
+the final pose, and then
 
-* at least ``min_inliers`` correspondences lie within the acceptance radius under the final pose, and
-* their share of all correspondences (the inlier ratio) is at least ``min_inlier_ratio``, or at least
-  ``min_verified_ratio`` with the free-space check passed: under the pose, at most
-  ``max_free_space`` of either cloud's points land in space the other sensor saw as empty
-  (:func:`free_space_violation`).
+* for two RGB-D frames (both have a depth image), by the **view rule** (:class:`ViewRule`): the
+  inlier ratio, and the dense view check of :mod:`runtime.view_check` - under the pose, few pixels
+  land in space the other camera saw empty, enough land on its surface, and the two images agree
+  there (intensity correlation);
+* otherwise (LiDAR, ready-made clouds), by the **sparse rule**: an inlier ratio of at least
+  ``min_inlier_ratio``, or at least ``min_verified_ratio`` with at most ``max_free_space`` of
+  either cloud's fine points in the other's free space (:func:`free_space_violation`).
 
-``python -m dinoreg_edge.bench.acceptance`` calibrates the thresholds on real pairs that overlap and
-real pairs that do not (different scenes, different shelf bins, frames of one scene with no overlap,
-mirrored frames) and measures their false-accept and false-reject rates on held-out frames. The
-rule is not applied by default yet: on the current default model the calibrated rule also rejects a
-quarter to a third of the correctly registered pairs (README, "Acceptance").
+``python -m dinoreg_edge.bench.acceptance`` calibrates both on real pairs that overlap and real
+pairs that do not (different scenes, different shelf bins, frames of one scene with no overlap,
+mirrored frames), measures their false-accept and false-reject rates on held-out frames, and with
+``--write-bundle`` stores the rule in the bundle's manifest (``acceptance``), where
+``Registrar(acceptance="bundle")`` - the default of ``register``, ``run`` and ``demo`` - reads it
+(README, "Acceptance").
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Callable
 
 import numpy as np
 
 from dinoreg_edge.errors import ConfigError
+from dinoreg_edge.runtime.view_check import ViewAgreement
+
+
+@dataclass(frozen=True)
+class ViewRule:
+    """Thresholds on the dense view check (:mod:`runtime.view_check`) for a pair of RGB-D frames.
+
+    An estimate is accepted when its inlier ratio is at least ``min_inlier_ratio``, at most
+    ``max_free_space`` of the pixels land in space the other camera saw empty, at least
+    ``min_consistent`` of each view's pixels land on the other's surface, and the intensities of
+    those pixels correlate by at least ``min_correlation`` (smooth) and ``min_detail_correlation``
+    (band-pass detail). Fractions in [0, 1], correlations in [-1, 1].
+    """
+
+    min_inlier_ratio: float
+    max_free_space: float
+    min_consistent: float
+    min_correlation: float
+    min_detail_correlation: float
+
+    def __post_init__(self) -> None:
+        for name in ("min_inlier_ratio", "max_free_space", "min_consistent"):
+            _check_range(self, name, 0.0, 1.0)
+        for name in ("min_correlation", "min_detail_correlation"):
+            _check_range(self, name, -1.0, 1.0)
+
+    def rejection(self, inliers: int, correspondences: int, agreement: ViewAgreement) -> str | None:
+        """Why the estimate is not accepted, or None when it is."""
+        ratio = inliers / correspondences if correspondences else 0.0
+        a = agreement
+        checks = [
+            (ratio >= self.min_inlier_ratio, f"inlier ratio {ratio:.3f} ({inliers} of {correspondences}) below "
+                                             f"{self.min_inlier_ratio:g}"),
+            (a.free_space <= self.max_free_space, f"under the pose {a.free_space:.1%} of the pixels land in space the "
+                                                  f"other camera saw empty (at most {self.max_free_space:.0%})"),
+            (a.consistent >= self.min_consistent, f"only {a.consistent:.1%} of the pixels land on the other view's "
+                                                  f"surface (at least {self.min_consistent:.0%})"),
+            (a.correlation >= self.min_correlation, f"the images disagree where the surfaces meet (intensity "
+                                                    f"correlation {a.correlation:.2f}, at least {self.min_correlation:g})"),
+            (a.detail_correlation >= self.min_detail_correlation,
+             f"the image detail disagrees where the surfaces meet (detail correlation {a.detail_correlation:.2f}, "
+             f"at least {self.min_detail_correlation:g})"),
+        ]
+        failed = [why for passed, why in checks if not passed]
+        if not failed:
+            return None
+        return "not accepted: " + "; ".join(failed) + " (the frames may not show the same place)"
+
+
+def _check_range(rule: object, name: str, lo: float, hi: float) -> None:
+    value = getattr(rule, name)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not lo <= float(value) <= hi:
+        raise ConfigError(f"acceptance {name} must be a number in [{lo:g}, {hi:g}], got {value!r}")
 
 
 @dataclass(frozen=True)
 class AcceptanceRule:
-    """The thresholds (see the module docstring); ratios are fractions in [0, 1]."""
+    """The thresholds (see the module docstring); ratios are fractions in [0, 1].
+
+    ``view``: the rule for pairs whose frames both have a depth image (RGB-D); when it is set, such
+    pairs are decided by it (after ``min_inliers``) and the sparse thresholds decide the others.
+    """
 
     min_inliers: int
     min_inlier_ratio: float
     min_verified_ratio: float | None = None
     max_free_space: float = 0.0
+    view: ViewRule | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.min_inliers, bool) or not isinstance(self.min_inliers, int) or self.min_inliers < 3:
             raise ConfigError(f"acceptance min_inliers must be an integer >= 3, got {self.min_inliers!r}")
         for name in ("min_inlier_ratio", "max_free_space"):
-            if not 0.0 <= float(getattr(self, name)) <= 1.0:
-                raise ConfigError(f"acceptance {name} must be in [0, 1], got {getattr(self, name)!r}")
+            _check_range(self, name, 0.0, 1.0)
         if self.min_verified_ratio is not None and not 0.0 <= self.min_verified_ratio <= self.min_inlier_ratio:
             raise ConfigError(f"acceptance min_verified_ratio must be in [0, min_inlier_ratio], got "
                               f"{self.min_verified_ratio!r}")
 
+    @classmethod
+    def from_json(cls, data: Any, where: str = "acceptance") -> "AcceptanceRule":
+        """The rule from its :meth:`to_json` form (a bundle manifest's ``acceptance``); ConfigError
+        naming ``where`` and the field for anything else."""
+        if not isinstance(data, dict):
+            raise ConfigError(f"{where}: expected a mapping of thresholds, got {type(data).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known - {"calibration"})
+        if unknown:
+            raise ConfigError(f"{where}: unknown field(s) {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+        values = {k: v for k, v in data.items() if k in known}
+        view = values.pop("view", None)
+        try:
+            if view is not None:
+                if not isinstance(view, dict):
+                    raise ConfigError(f"field 'view': expected a mapping of thresholds, got {type(view).__name__}")
+                view_known = {f.name for f in fields(ViewRule)}
+                if set(view) != view_known:
+                    raise ConfigError(f"field 'view': expected exactly the fields {', '.join(sorted(view_known))}, "
+                                      f"got {', '.join(sorted(view)) or 'none'}")
+                view = ViewRule(**view)
+            return cls(**values, view=view)
+        except TypeError as exc:   # a missing required field
+            raise ConfigError(f"{where}: {exc}") from None
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
     def rejection(self, inliers: int, correspondences: int,
-                  free_space: Callable[[], float] | None = None) -> str | None:
+                  free_space: Callable[[], float] | None = None,
+                  view: Callable[[], ViewAgreement | None] | None = None) -> str | None:
         """Why an estimate with ``inliers`` of ``correspondences`` is not accepted, or None when it is.
 
-        ``free_space()`` gives the estimate's free-space violation; it is called only when the
-        inlier ratio alone does not decide.
+        ``view()`` gives the dense view agreement of the pair (None when a frame has no depth
+        image); with a ``view`` rule it decides. Otherwise ``free_space()`` gives the estimate's
+        sparse free-space violation; it is called only when the inlier ratio alone does not decide.
         """
         ratio = inliers / correspondences if correspondences else 0.0
         if inliers < self.min_inliers:
             return (f"not accepted: {inliers} inliers of {correspondences} correspondences, fewer than the "
                     f"{self.min_inliers} a trusted registration has (the frames may not overlap)")
+        agreement = view() if self.view is not None and view is not None else None
+        if agreement is not None:
+            return self.view.rejection(inliers, correspondences, agreement)
         if ratio >= self.min_inlier_ratio:
             return None
         if self.min_verified_ratio is None or ratio < self.min_verified_ratio or free_space is None:
@@ -67,6 +163,16 @@ class AcceptanceRule:
                     f"{violation:.1%} of the points land in space the other view saw empty (more than "
                     f"{self.max_free_space:.0%}; the frames may not overlap)")
         return None
+
+
+ACCEPTANCE_MODES = ("bundle", "off")
+
+
+def acceptance_for(mode: str) -> str | None:
+    """``Registrar(acceptance=...)`` for a command-line / deploy.yaml mode: 'bundle' or 'off' (None)."""
+    if mode not in ACCEPTANCE_MODES:
+        raise ConfigError(f"acceptance must be one of {', '.join(ACCEPTANCE_MODES)}, got {mode!r}")
+    return None if mode == "off" else "bundle"
 
 
 # ---------------------------------------------------------------------------------------------

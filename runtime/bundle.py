@@ -29,7 +29,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from dinoreg_edge.telemetry import disable_onnxruntime_telemetry
 from dinoreg_edge.core.files import FileProblem, read_regular_file
-from dinoreg_edge.errors import InputError
+from dinoreg_edge.errors import ConfigError, InputError
+from dinoreg_edge.runtime.acceptance import AcceptanceRule
 from dinoreg_edge.runtime.subgraphs import SUBGRAPH_NAMES, SUBGRAPHS, Layout, subgraphs_for
 
 BUNDLE_FORMAT = "dinoreg-edge-bundle"
@@ -102,6 +103,7 @@ class Manifest(BaseModel):
     subgraphs: list[SubgraphInfo]
     provenance: dict[str, Any] = Field(default_factory=dict)
     quantization: dict[str, Any] | None = None
+    acceptance: dict[str, Any] | None = None   # the calibrated acceptance rule (runtime.acceptance)
 
     def subgraph(self, name: str) -> SubgraphInfo | None:
         return next((s for s in self.subgraphs if s.name == name), None)
@@ -411,6 +413,7 @@ class Bundle:
         if self.threads < 1:
             raise InputError(f"threads must be >= 1, got {threads}")
         self.manifest = read_manifest(self.dir)
+        self.acceptance = self._acceptance_rule()
         self._sessions: dict[str, Any] = {}
         for sub in self.manifest.subgraphs:
             self._sessions[sub.name] = self._load(sub)
@@ -424,6 +427,15 @@ class Bundle:
             raise BundleError(f"bundle {self.dir}: ONNX Runtime cannot load {sub.file}: {message}") from None
         check_signature(session, sub, f"bundle {self.dir}: {sub.file}")
         return session
+
+    def _acceptance_rule(self) -> AcceptanceRule | None:
+        """The manifest's calibrated acceptance rule, or None when it has none."""
+        if self.manifest.acceptance is None:
+            return None
+        try:
+            return AcceptanceRule.from_json(self.manifest.acceptance, f"{self.dir / 'manifest.json'}: field 'acceptance'")
+        except ConfigError as exc:
+            raise BundleError(str(exc)) from None
 
     @property
     def config(self) -> dict[str, Any]:

@@ -16,8 +16,9 @@ from typing import Any
 import numpy as np
 
 from dinoreg_edge.runtime.acceptance import AcceptanceRule, free_space_violation
+from dinoreg_edge.runtime.view_check import DepthView, view_agreement
 from dinoreg_edge.runtime.bundle import Bundle
-from dinoreg_edge.errors import GeometryError, InputError
+from dinoreg_edge.errors import ConfigError, GeometryError, InputError
 from dinoreg_edge.runtime.frame_geometry import FrameGeometry, prepare_frame_geometry
 from dinoreg_edge.core.depth import check_intrinsics
 from dinoreg_edge.core.voxel import voxel_subsample
@@ -58,6 +59,8 @@ class PreparedFrame:
             None when the refinement is off (it then uses the fine points).
         icp_target: the ICP cloud as a target (KD-tree + normals), built the first time the frame is
             a reference of the ICP refinement and reused after (a stream's keyframe).
+        view: the frame's depth (and intensity) image, sub-sampled, for the acceptance rule's dense
+            view check (:mod:`runtime.view_check`); None for frames without a depth image (LiDAR).
     """
 
     geometry: FrameGeometry
@@ -68,6 +71,7 @@ class PreparedFrame:
     timings_ms: dict[str, float] = field(default_factory=dict)
     icp_cloud: np.ndarray | None = None
     icp_target: IcpTarget | None = None
+    view: DepthView | None = None
 
 
 @dataclass
@@ -135,17 +139,21 @@ class Registrar:
         bounded_memory: no ONNX Runtime arena (long-running streams; see :class:`Bundle`).
         refine: 'icp' (default): LGR's estimate is refined by point-to-plane ICP on the fine clouds,
             kept only when the learned correspondences verify it (:mod:`runtime.icp`); 'none': LGR only.
-        acceptance: a rule that turns an untrusted estimate into ``failed`` (:mod:`runtime.acceptance`);
-            None (the default until the rule is adopted, README "Acceptance") accepts every estimate LGR finds.
+        acceptance: the rule that turns an untrusted estimate into ``failed`` (:mod:`runtime.acceptance`).
+            'bundle' (the default): the rule calibrated for this bundle and stored in its manifest
+            (``python -m dinoreg_edge.bench.acceptance --write-bundle``), or none when the manifest has
+            none; None: accept every estimate LGR finds (benchmarks that measure the raw registration).
     """
 
     def __init__(self, bundle: Bundle | str | Path, threads: int = 2, max_points: int | None = 30000,
                  bounded_memory: bool = False, refine: str = "icp",
-                 acceptance: AcceptanceRule | None = None) -> None:
+                 acceptance: AcceptanceRule | None | str = "bundle") -> None:
         self.refine = check_refine_mode(refine)
-        self.acceptance = acceptance
         self.bundle = bundle if isinstance(bundle, Bundle) else Bundle(bundle, threads=threads,
                                                                        bounded_memory=bounded_memory)
+        self.acceptance = self.bundle.acceptance if acceptance == "bundle" else acceptance
+        if self.acceptance is not None and not isinstance(self.acceptance, AcceptanceRule):
+            raise ConfigError(f"acceptance must be 'bundle', None or an AcceptanceRule, got {acceptance!r}")
         self.threads = int(threads)
         self.spec = RuntimeModelSpec.from_config(self.bundle.config)
         self.icp = IcpSettings.for_model(self.spec.acceptance_radius, self.spec.positive_radius,
@@ -174,8 +182,12 @@ class Registrar:
                                   dense_voxel=self._icp_voxel)
         geometry = self._geometry(rgbd.points, rgbd.K, rgbd.image_hw, T_color_depth, pixel_noise)
         clock.lap("geometry")
-        return self._finish(geometry, None if rgbd.image is None else rgbd.image[None], timings, clock,
-                            self._icp_cloud(rgbd.dense_points, seed))
+        frame = self._finish(geometry, None if rgbd.image is None else rgbd.image[None], timings, clock,
+                             self._icp_cloud(rgbd.dense_points, seed))
+        if T_color_depth is None:  # the view check needs depth on the colour image's pixel grid
+            frame.view = DepthView.from_rgbd(color_bgr, depth_m, rgbd.K, min_depth, max_depth)
+            clock.lap("view")
+        return frame
 
     def prepare_cloud(self, points_cam: np.ndarray, color_bgr: np.ndarray | None, K: np.ndarray,
                       image_hw: tuple[int, int], pixel_noise: np.ndarray | None = None) -> PreparedFrame:
@@ -331,7 +343,9 @@ class Registrar:
             clock.lap("icp")
         count = int(mask.sum())
         rejected = None if self.acceptance is None else self.acceptance.rejection(
-            count, len(corr), lambda: free_space_violation(rg.fine_points, sg.fine_points, T))
+            count, len(corr), lambda: free_space_violation(rg.fine_points, sg.fine_points, T),
+            lambda: None if ref.view is None or src.view is None else view_agreement(ref.view, src.view, T))
+        clock.lap("acceptance")
         if rejected is not None:  # the estimate is kept in T_lgr / refinement for diagnosis, not returned as T
             return RegistrationResult("failed", rejected, np.eye(4), corr.ref_points, corr.src_points, corr.scores,
                                       mask, count, len(corr), count / len(corr), pairs, timings, lgr.T, refinement,

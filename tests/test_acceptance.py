@@ -12,7 +12,8 @@ from realdata import DATA, REDKITCHEN, load_rgbd, require
 
 from dinoreg_edge.data.locations import MODELS_DIR
 from dinoreg_edge.errors import ConfigError
-from dinoreg_edge.runtime.acceptance import AcceptanceRule, free_space_violation
+from dinoreg_edge.runtime.acceptance import AcceptanceRule, ViewRule, acceptance_for, free_space_violation
+from dinoreg_edge.runtime.view_check import ViewAgreement
 
 RULE = AcceptanceRule(min_inliers=3, min_inlier_ratio=0.39, min_verified_ratio=0.19, max_free_space=0.09)
 
@@ -54,11 +55,58 @@ def test_rule_decisions_and_reasons() -> None:
         AcceptanceRule(min_inliers=3, min_inlier_ratio=0.3, min_verified_ratio=0.5)
 
 
+def test_view_rule_decisions_and_reasons() -> None:
+    view = ViewRule(min_inlier_ratio=0.15, max_free_space=0.07, min_consistent=0.16, min_correlation=0.6,
+                    min_detail_correlation=-1.0)
+    rule = AcceptanceRule(3, 0.37, 0.15, 0.05, view=view)
+    right = ViewAgreement(free_space=0.02, consistent=0.4, correlation=0.9, detail_correlation=0.5)
+    assert rule.rejection(200, 1000, view=lambda: right) is None                        # 0.2 >= 0.15, views agree
+    # a high inlier ratio no longer accepts on its own when the views say otherwise
+    mirror = ViewAgreement(free_space=0.01, consistent=0.5, correlation=0.2, detail_correlation=0.1)
+    reason = rule.rejection(500, 1000, view=lambda: mirror)
+    assert reason.startswith("not accepted: the images disagree where the surfaces meet (intensity correlation 0.20")
+    elsewhere = ViewAgreement(free_space=0.6, consistent=0.01, correlation=0.1, detail_correlation=0.0)
+    reason = rule.rejection(100, 1000, view=lambda: elsewhere)
+    for part in ("inlier ratio 0.100", "60.0% of the pixels land in space the other camera saw empty",
+                 "only 1.0% of the pixels land on the other view's surface", "intensity correlation 0.10"):
+        assert part in reason
+    # without a view (a LiDAR frame) the sparse thresholds decide
+    assert rule.rejection(400, 1000, lambda: 1.0, lambda: None) is None
+    assert "below 0.37" in rule.rejection(100, 1000, lambda: 0.0, lambda: None)
+    assert AcceptanceRule.from_json(rule.to_json()) == rule
+    assert acceptance_for("off") is None and acceptance_for("bundle") == "bundle"
+    with pytest.raises(ConfigError, match="acceptance must be one of bundle, off, got 'on'"):
+        acceptance_for("on")
+
+
+def test_calibration_of_the_view_rule() -> None:
+    """On rows whose views separate them, the chosen view rule accepts every right pair and no other."""
+    from dinoreg_edge.bench.acceptance import choose_rule, rates
+
+    def row(kind, ratio, free, consistent, corr, correct=True):
+        return {"kind": kind, "status": "ok", "inliers": int(ratio * 1000), "correspondences": 1000,
+                "inlier_ratio": ratio, "free_space": 0.0, "correct": correct,
+                "view": {"free_space": free, "consistent": consistent, "correlation": corr, "detail_correlation": 0.0}}
+
+    rows = [row("true", 0.5, 0.01, 0.5, 0.95), row("true", 0.2, 0.05, 0.3, 0.8), row("true", 0.18, 0.03, 0.25, 0.7),
+            row("mirror", 0.4, 0.01, 0.5, 0.3), row("different_scenes", 0.1, 0.5, 0.01, 0.1),
+            row("different_shelf_bins", 0.2, 0.2, 0.2, 0.6), row("true", 0.3, 0.4, 0.1, 0.2, correct=False)]
+    rule = choose_rule(rows)
+    r = rates(rows, rule)
+    assert r["false_accepts"] == 0 and r["wrong_accepts"] == 0 and r["false_rejects"] == 0
+    v = rule.view
+    assert 0.3 < v.min_correlation <= 0.7 and 0.05 <= v.max_free_space < 0.2 and v.min_inlier_ratio <= 0.18
+
+
 @pytest.fixture(scope="module")
 def registrar():
+    """The default bundle with its own calibrated rule (the default of Registrar, register and run)."""
     from dinoreg_edge.runtime.pipeline import Registrar
 
-    return Registrar(MODELS_DIR / "default-int8", threads=2, acceptance=RULE)
+    registrar = Registrar(MODELS_DIR / "default-int8", threads=2)
+    assert registrar.acceptance is not None and registrar.acceptance.view is not None, \
+        "models/default-int8/manifest.json has no calibrated acceptance rule"
+    return registrar
 
 
 def _mirror(color: np.ndarray, depth: np.ndarray, K: np.ndarray):

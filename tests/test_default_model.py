@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -41,11 +42,15 @@ def test_refine_none_reports_the_lgr_estimate(default_bundle, tmp_path):
     assert summary["refine"] == "none" and len(summary["pairs"]) == 2
     for r in summary["pairs"]:
         assert r["refinement"] is None and "icp" not in r["timings_ms"]
-        assert (r["RRE"], r["RTE"]) == (r["RRE_lgr"], r["RTE_lgr"])
         assert r["registered"] == (r["RMSE"] < 0.2)   # RR, core.metrics.is_registered
-    # LGR alone: pair 1 registers; pair 0's pose is pulled off by one ambiguous shape (14.6 deg, RMSE 0.37 m
-    # measured), which is what the verified ICP corrects (test_default_bundle_passes_every_demo_pair)
-    assert [r["registered"] for r in summary["pairs"]] == [False, True]
+    # LGR alone: pair 1 registers; pair 0's pose is pulled off by one ambiguous shape (12.8 deg
+    # measured), which is what the verified ICP corrects (test_default_bundle_passes_every_demo_pair).
+    # The bundle's acceptance rule refuses that wrong estimate: 'failed', and it is kept as T_lgr only.
+    first, second = summary["pairs"]
+    assert second["status"] == "ok" and second["registered"]
+    assert (second["RRE"], second["RTE"]) == (second["RRE_lgr"], second["RTE_lgr"])
+    assert first["status"] == "failed" and first["reason"].startswith("not accepted") and not first["registered"]
+    assert first["RRE_lgr"] > 5.0 and first["T"] == np.eye(4).tolist()
 
 
 def test_bad_refine_mode_is_one_line_exit_2(tmp_path):

@@ -259,3 +259,26 @@ def test_item18b_format_version_and_duplicate_subgraphs_are_refused(bundle):
         _refused(_edit(bundle, edit), message, load=read_manifest)
     (bundle / "manifest.json").write_text(original)
     assert read_manifest(bundle).format_version == 1
+
+
+def test_item4_a_manifests_acceptance_rule_is_checked_at_load(bundle):
+    """The calibrated acceptance rule a manifest carries is read at load; a broken one is one line naming it."""
+    view = {"min_inlier_ratio": 0.15, "max_free_space": 0.07, "min_consistent": 0.16, "min_correlation": 0.6,
+            "min_detail_correlation": -1.0}
+    rule = {"min_inliers": 3, "min_inlier_ratio": 0.37, "min_verified_ratio": 0.15, "max_free_space": 0.05,
+            "view": view, "calibration": {"command": "python -m dinoreg_edge.bench.acceptance"}}
+    original = (bundle / "manifest.json").read_text()
+    loaded = Bundle(_edit(bundle, lambda doc: doc.update(acceptance=rule)))
+    assert loaded.acceptance is not None and loaded.acceptance.view.min_correlation == 0.6
+    cases = (
+        (dict(rule, min_inliers=1), r"field 'acceptance': acceptance min_inliers must be an integer >= 3"),
+        (dict(rule, max_free_space=2.0), r"field 'acceptance': acceptance max_free_space must be a number in \[0, 1\]"),
+        (dict(rule, strict=True), r"field 'acceptance': unknown field\(s\) strict"),
+        (dict(rule, view=dict(view, min_correlation="high")), r"min_correlation must be a number in \[-1, 1\], got 'high'"),
+        (dict(rule, view={"min_inlier_ratio": 0.1}), r"field 'view': expected exactly the fields"),
+        ({"min_inlier_ratio": 0.3}, r"field 'acceptance': .*missing 1 required positional argument: 'min_inliers'"),
+        ([0.3], r"field 'acceptance': Input should be a valid dictionary"),
+    )
+    for value, match in cases:
+        (bundle / "manifest.json").write_text(original)
+        _refused(_edit(bundle, lambda doc: doc.update(acceptance=value)), match)

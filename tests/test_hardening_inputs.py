@@ -55,8 +55,8 @@ class _FakeRegistrar:
     seen: dict = {}
     status = "ok"
 
-    def __init__(self, bundle, threads=2, refine="icp") -> None:
-        pass
+    def __init__(self, bundle, threads=2, refine="icp", acceptance="bundle") -> None:
+        _FakeRegistrar.acceptance = acceptance
 
     def register_rgbd(self, rc, rd, sc, sd, K):
         from dinoreg_edge.runtime.pipeline import RegistrationResult
@@ -166,6 +166,11 @@ def test_item7a_register_exits_1_when_the_result_failed(monkeypatch, tmp_path):
     result = _register(monkeypatch, *_frame_args(0, 20), "--intrinsics", intr, status="failed")
     assert result.exit_code == 1 and "status: failed (fake: nothing to register)" in result.stdout
     assert _register(monkeypatch, *_frame_args(0, 20), "--intrinsics", intr).exit_code == 0
+    assert _FakeRegistrar.acceptance == "bundle"     # the bundle's calibrated acceptance rule, by default
+    assert _register(monkeypatch, *_frame_args(0, 20), "--intrinsics", intr, "--acceptance", "off").exit_code == 0
+    assert _FakeRegistrar.acceptance is None
+    refused = _register(monkeypatch, *_frame_args(0, 20), "--intrinsics", intr, "--acceptance", "on")
+    assert refused.exit_code == 2 and "acceptance must be one of bundle, off, got 'on'" in refused.output
 
     # The real runtime: an empty source depth image gives a 'failed' result, exit 1.
     if not (DEFAULT_BUNDLE / "manifest.json").is_file():

@@ -35,7 +35,7 @@ def _write(tmp_path: Path, bundle: Path, **overrides) -> Path:
 def test_repo_deploy_yaml_is_valid():
     config = load_deploy_config(ROOT / "deploy.yaml")
     assert config.source.type == "synthetic" and config.runtime.threads == 2
-    assert config.runtime.refine == "icp"
+    assert config.runtime.refine == "icp" and config.runtime.acceptance == "bundle"
 
 
 @pytest.mark.parametrize("patch, field", [
@@ -43,6 +43,7 @@ def test_repo_deploy_yaml_is_valid():
     ({"runtime": {"threads": 0}}, "runtime.threads"),
     ({"runtime": {"thread": 2}}, "runtime.thread"),
     ({"runtime": {"refine": "ransac"}}, "runtime.refine"),
+    ({"runtime": {"acceptance": "on"}}, "runtime.acceptance"),
     ({"keyframe": {"min_confidence": 2}}, "keyframe.min_confidence"),
 ])
 def test_deploy_errors_name_the_field(tmp_path, patch, field):
