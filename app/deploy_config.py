@@ -45,6 +45,12 @@ class RuntimeConfig(_Strict):
     refine: Literal["icp", "none"] = "icp"        # after LGR: verified ICP (runtime/icp.py) or nothing
     acceptance: Literal["bundle", "off"] = "bundle"   # the bundle's calibrated acceptance rule, or none
 
+    @field_validator("acceptance", mode="before")
+    @classmethod
+    def _yaml_off(cls, v: Any) -> Any:
+        # YAML 1.1 (PyYAML's safe_load) reads an unquoted `off` as false: mean what was written
+        return "off" if v is False else v
+
 
 class KeyframeConfig(_Strict):
     min_inliers: int = Field(30, ge=3)            # fewer inliers against the keyframe -> new keyframe

@@ -32,6 +32,12 @@ def _write(tmp_path: Path, bundle: Path, **overrides) -> Path:
     return path
 
 
+def test_unquoted_off_turns_the_acceptance_rule_off(tmp_path):
+    """YAML reads `acceptance: off` as false; it means "off", not an error."""
+    config = load_deploy_config(_write(tmp_path, tmp_path, runtime={"acceptance": False}))
+    assert config.runtime.acceptance == "off"
+
+
 def test_repo_deploy_yaml_is_valid():
     config = load_deploy_config(ROOT / "deploy.yaml")
     assert config.source.type == "synthetic" and config.runtime.threads == 2
