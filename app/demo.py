@@ -109,7 +109,8 @@ def _median(values: list[float]) -> float:
 def run_demo(bundle: str | Path | None = None, count: int = DEFAULT_COUNT, pairs_file: Path | None = None,
              root: Path | None = None, limit: int | None = None, figure: Path | None = DEFAULT_FIGURE,
              threads: int = 2, seed: int = 0, say: Callable[[str], None] = lambda m: None,
-             progress: Callable[[int, int], None] | None = None, refine: str = "icp") -> dict[str, Any]:
+             progress: Callable[[int, int], None] | None = None, refine: str = "icp",
+             acceptance: str = "bundle") -> dict[str, Any]:
     """Register the demo pairs with the bundle; returns the JSON-ready summary.
 
     Args:
@@ -121,14 +122,16 @@ def run_demo(bundle: str | Path | None = None, count: int = DEFAULT_COUNT, pairs
         progress: called with (pairs done, pairs in all) before the first pair and after each one.
         refine: 'icp' (verified ICP after LGR, :mod:`runtime.icp`) or 'none' (LGR only). Each row also
             gives the LGR estimate's own errors (``RRE_lgr``, ``RTE_lgr``).
+        acceptance: 'bundle' (the bundle's calibrated acceptance rule, :mod:`runtime.acceptance`) or 'off'.
     """
+    from dinoreg_edge.runtime.acceptance import acceptance_for
     from dinoreg_edge.app.demo_figure import MAX_FIGURE_ROWS, figure_panel, write_figure
     from dinoreg_edge.runtime.pipeline import Registrar
 
     if figure is not None:  # checked before any pair is computed
         figure = check_output_file(figure, "--figure", ".png", create_folder=False)
     path = resolve_demo_bundle(bundle, say)
-    registrar = Registrar(path, threads=threads, refine=refine)
+    registrar = Registrar(path, threads=threads, refine=refine, acceptance=acceptance_for(acceptance))
     model, random_weights = describe_model(registrar.bundle.manifest)
     total, pairs, data = _demo_pairs(count, pairs_file, root, limit, seed, say)
     if progress is not None:
@@ -150,6 +153,7 @@ def run_demo(bundle: str | Path | None = None, count: int = DEFAULT_COUNT, pairs
         "bundle": str(path),
         "model": model,
         "refine": refine,
+        "acceptance": acceptance if registrar.acceptance is not None else "off",
         "random_weights": random_weights,
         "data": data,
         "pairs": rows,

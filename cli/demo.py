@@ -10,7 +10,7 @@ import typer
 
 from dinoreg_edge.cli.errors import EXIT_FAILED
 from dinoreg_edge.cli.progress import progress
-from dinoreg_edge.cli.options import JsonStdout, PairsRoot, Refine, Threads
+from dinoreg_edge.cli.options import Acceptance, JsonStdout, PairsRoot, Refine, Threads
 from dinoreg_edge.errors import InputError
 
 
@@ -26,6 +26,7 @@ def command(
     figure: Annotated[Path, typer.Option(help="PNG to write (correspondences, clouds before/after).")] = Path("dinoreg-demo.png"),
     threads: Threads = 2,
     refine: Refine = "icp",
+    acceptance: Acceptance = "bundle",
 ) -> None:
     """Register RGB-D pairs with the torch-free runtime; report errors against ground truth, timings and a figure.
 
@@ -43,7 +44,8 @@ def command(
     err = Console(stderr=True, soft_wrap=True)
     with progress("registering pairs", "pairs", console=err) as report:
         summary = run_demo(bundle, count or DEFAULT_COUNT, pairs, root, limit, figure, threads, seed,
-                           say=lambda m: err.print(m, markup=False, highlight=False), progress=report, refine=refine)
+                           say=lambda m: err.print(m, markup=False, highlight=False), progress=report, refine=refine,
+                           acceptance=acceptance)
     if json_out:
         sys.stdout.write(json.dumps(summary) + "\n")
     else:

@@ -51,6 +51,11 @@ def test_refine_none_reports_the_lgr_estimate(default_bundle, tmp_path):
     assert (second["RRE"], second["RTE"]) == (second["RRE_lgr"], second["RTE_lgr"])
     assert first["status"] == "failed" and first["reason"].startswith("not accepted") and not first["registered"]
     assert first["RRE_lgr"] > 5.0 and first["T"] == np.eye(4).tolist()
+    assert summary["acceptance"] == "bundle"
+    # with the rule off, the same wrong estimate is returned as 'ok'
+    _, unchecked = _demo(tmp_path, "--refine", "none", "--count", "1", "--acceptance", "off")
+    (row,) = unchecked["pairs"]
+    assert unchecked["acceptance"] == "off" and row["status"] == "ok" and row["RRE"] == first["RRE_lgr"]
 
 
 def test_bad_refine_mode_is_one_line_exit_2(tmp_path):
