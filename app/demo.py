@@ -194,8 +194,8 @@ def _pair_row(pair: DemoPair, result: Any, total_ms: float) -> dict[str, Any]:
         "RTE_lgr": float(relative_translation_error(T_lgr[:3, 3], pair.T[:3, 3])),
         "refinement": result.refinement,
         "RMSE": rmse,
-        "registered": M.is_registered(rmse),
-        "passed": M.passes(rre, rte),
+        "registered": result.ok and M.is_registered(rmse),   # a refused pair is not an answer
+        "passed": result.ok and M.passes(rre, rte),
         "inliers": int(result.inliers),
         "num_correspondences": int(result.num_correspondences),
         "confidence": float(result.confidence),

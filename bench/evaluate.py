@@ -51,12 +51,14 @@ def _baseline_method(name: str) -> MethodFn:
     return run
 
 
-def _bundle_method(bundle_dir: Path, threads: int, refine: str = "icp") -> MethodFn:
+def _bundle_method(bundle_dir: Path, threads: int, refine: str = "icp", acceptance: str = "off") -> MethodFn:
+    from dinoreg_edge.runtime.acceptance import acceptance_for
     from dinoreg_edge.runtime.pipeline import Registrar
 
-    # the registration itself, every estimate kept: RR counts how often the pose is right; the
-    # acceptance rule's own false-accept / false-reject rates are bench/acceptance.py's job
-    registrar = Registrar(bundle_dir, threads=threads, refine=refine, acceptance=None)
+    # by default the registration itself, every estimate kept: RR counts how often the pose is
+    # right (the acceptance rule's own false-accept / false-reject rates are bench/acceptance.py's
+    # job); acceptance 'bundle' measures what register / run return, a refused pair counting as missed
+    registrar = Registrar(bundle_dir, threads=threads, refine=refine, acceptance=acceptance_for(acceptance))
 
     def run(rc, rd, sc, sd, K, T_gt):
         t0 = time.perf_counter()
@@ -101,17 +103,19 @@ def _checkpoint_method(path: Path, threads: int) -> MethodFn:
 
 
 def _make_method(method: tuple[str, Any] | tuple[str, Any, str], threads: int) -> tuple[str, MethodFn]:
-    if not isinstance(method, (tuple, list)) or not (len(method) == 2 or (len(method) == 3 and method[0] == "bundle")):
-        raise InputError("method must be ('bundle', dir[, refine]), ('checkpoint', path) or ('baseline', name), "
-                         f"got {method!r}")
+    if not isinstance(method, (tuple, list)) or not (len(method) == 2 or (len(method) in (3, 4) and method[0] == "bundle")):
+        raise InputError("method must be ('bundle', dir[, refine[, acceptance]]), ('checkpoint', path) or "
+                         f"('baseline', name), got {method!r}")
     kind, arg = method[0], method[1]
     if kind == "baseline":
         return f"baseline:{arg}", _baseline_method(str(arg))
     if kind == "bundle":
         if not Path(arg).is_dir():
             raise InputError(f"bundle folder not found: {arg}")
-        refine = check_refine_mode(method[2] if len(method) == 3 else "icp")
-        return f"bundle:{arg} refine={refine}", _bundle_method(Path(arg), threads, refine)
+        refine = check_refine_mode(method[2] if len(method) >= 3 else "icp")
+        acceptance = method[3] if len(method) == 4 else "off"
+        label = f"bundle:{arg} refine={refine}" + ("" if acceptance == "off" else f" acceptance={acceptance}")
+        return label, _bundle_method(Path(arg), threads, refine, acceptance)
     if kind == "checkpoint":
         if not Path(arg).is_file():
             raise InputError(f"checkpoint not found: {arg}")
@@ -156,7 +160,9 @@ def run_benchmark(
 
     Args:
         pairs_path: pairs file (:func:`dinoreg_edge.data.pairs.load_pairs`); root: its image root.
-        method: ``("bundle", dir[, refine])`` (refine 'icp', the default, or 'none': :mod:`runtime.icp`),
+        method: ``("bundle", dir[, refine[, acceptance]])`` (refine 'icp', the default, or 'none':
+            :mod:`runtime.icp`; acceptance 'off', the default, or 'bundle': the bundle's acceptance
+            rule, a refused pair then counts as not registered),
             ``("checkpoint", path)`` or ``("baseline", "fpfh" | "fpfh_icp" | "sift")``.
         bin: only pairs of this overlap bin (e.g. "3DMatch", "3DLoMatch"); None = all pairs.
         limit: evaluate a fixed-seed random sample of this many pairs (``seed``).

@@ -21,6 +21,9 @@ def command(
     checkpoint: Annotated[Optional[list[Path]], typer.Option("--checkpoint", help="Evaluate a PyTorch checkpoint (needs torch; repeatable).")] = None,
     baseline: Annotated[Optional[list[str]], typer.Option("--baseline", help="Evaluate a classical baseline: fpfh, fpfh_icp or sift (repeatable).")] = None,
     refine: RefineModes = None,
+    acceptance: Annotated[str, typer.Option("--acceptance", help="off (default): every estimate counts, the "
+                          "registration itself; bundle: apply each bundle's acceptance rule as register / run do, "
+                          "a refused pair counting as not registered.")] = "off",
     bin: Annotated[Optional[list[str]], typer.Option("--bin", help="Only pairs of this overlap bin (3DMatch, 3DLoMatch); repeat for a row per bin.")] = None,
     limit: Annotated[Optional[int], typer.Option("--limit", help="Evaluate a fixed-seed random sample of N pairs.")] = None,
     json_out: JsonOut = None,
@@ -37,6 +40,7 @@ def command(
     from rich.markup import escape
 
     from dinoreg_edge.bench.evaluate import format_table, run_benchmark, write_outputs
+    from dinoreg_edge.runtime.acceptance import acceptance_for
     from dinoreg_edge.runtime.icp import check_refine_mode
 
     def as_list(v: Any) -> list:  # typer passes lists; Python callers may pass a single value
@@ -45,7 +49,8 @@ def command(
     if json_out is not None:
         check_output_file(json_out, "--json-out", ".json")  # before the pairs are registered
     modes = [check_refine_mode(m) for m in as_list(refine)] or ["icp"]
-    chosen = ([("bundle", v, m) for v in as_list(bundle) for m in modes] + [("checkpoint", v) for v in as_list(checkpoint)]
+    acceptance_for(acceptance)   # 'bundle' or 'off', checked before any pair is registered
+    chosen = ([("bundle", v, m, acceptance) for v in as_list(bundle) for m in modes] + [("checkpoint", v) for v in as_list(checkpoint)]
               + [("baseline", v) for v in as_list(baseline)])
     if not chosen:
         raise InputError("bench: give at least one of --bundle, --checkpoint, --baseline")

@@ -287,6 +287,7 @@ def pair_metrics(
         src_cloud: (N, 3) source cloud in its camera frame, metres, voxelised at 2.5 cm (RMSE).
         correspondences: (ref (C, 3), src (C, 3)) or None.
         pir: PIR from :func:`patch_inlier_ratio` or None.
+        status: 'ok' or 'failed'; a failed pair counts as neither registered nor passed.
     """
     rmse = registration_rmse(src_cloud, T_est, T_gt)
     rre, rte = rotation_translation_error(T_est, T_gt)
@@ -295,9 +296,12 @@ def pair_metrics(
         ir = inlier_ratio(correspondences[0], correspondences[1], T_gt)
         fmr = ir >= FMR_THRESHOLD
         ncorr = int(np.asarray(correspondences[0]).shape[0])
-    return PairMetrics(name, scene, overlap, bin, status, pir, ir, fmr, ncorr, rmse, is_registered(rmse),
-                       rre, rte, bool(rre < KITTI_RRE_DEG and rte < KITTI_RTE_M), float(ms), reason,
-                       passes(rre, rte))
+    # a 'failed' result is never a registration, even when its fallback pose (identity) happens to
+    # lie near the truth (a small motion): RR, KITTI RR and pass count answers, not fallbacks
+    answered = status == "ok"
+    return PairMetrics(name, scene, overlap, bin, status, pir, ir, fmr, ncorr, rmse, answered and is_registered(rmse),
+                       rre, rte, answered and bool(rre < KITTI_RRE_DEG and rte < KITTI_RTE_M), float(ms), reason,
+                       answered and passes(rre, rte))
 
 
 def _mean(values: Iterable[Any]) -> float | None:

@@ -151,5 +151,13 @@ def test_bench_refine_modes_give_a_row_each(tiny_pairs, tiny_bundle, tmp_path):
     runs = json.loads((tmp_path / "r.json").read_text())["runs"]
     assert [r["method"] for r in runs] == [f"bundle:{bundle} refine=icp", f"bundle:{bundle} refine=none"]
     assert len({r["per_pair_csv"] for r in runs}) == 2
-    with pytest.raises(InputError, match=r"\('bundle', dir\[, refine\]\)"):
+    with pytest.raises(InputError, match=r"\('bundle', dir\[, refine\[, acceptance\]\]\)"):
         E.run_benchmark(tiny_pairs, method=("baseline", "sift", "icp"))
+
+
+def test_bench_can_apply_the_bundles_acceptance_rule(tiny_pairs, tiny_bundle, tmp_path):
+    bundle, _ = tiny_bundle
+    with pytest.raises(InputError, match="acceptance must be one of bundle, off, got 'on'"):
+        bench_command(tiny_pairs, bundle=bundle, acceptance="on")
+    bench_command(tiny_pairs, bundle=bundle, acceptance="bundle", limit=1, json_out=tmp_path / "a.json")
+    assert json.loads((tmp_path / "a.json").read_text())["method"] == f"bundle:{bundle} refine=icp acceptance=bundle"

@@ -229,3 +229,16 @@ def test_rr_and_pass_are_the_one_pair_of_recall_definitions():
     summary = M.summarize(rows, by_scene=False)["pair_mean"]
     assert summary["RR"] == 1.0 and summary["pass"] == 0.5
     assert "RMSE < 0.2 m" in M.RR_DEFINITION and "RRE < 2 deg" in M.PASS_DEFINITION
+
+
+def test_a_failed_pair_is_never_registered_even_when_its_fallback_is_near_the_truth():
+    """A refused estimate comes back as identity; for a small true motion identity is within the RR
+    threshold, but a 'failed' answer is not a registration."""
+    rng = np.random.default_rng(0)
+    src = rng.uniform(-1, 1, (500, 3))
+    T_small = np.eye(4)
+    T_small[0, 3] = 0.01
+    ok = M.pair_metrics(np.eye(4), T_small, src)
+    refused = M.pair_metrics(np.eye(4), T_small, src, status="failed", reason="not accepted")
+    assert ok.RR and ok.passed and ok.KITTI_RR
+    assert not refused.RR and not refused.passed and not refused.KITTI_RR and refused.RMSE == ok.RMSE
