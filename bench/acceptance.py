@@ -39,7 +39,7 @@ from dinoreg_edge.core import metrics as M
 from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.locations import MODELS_DIR, SHARED_DATA
 from dinoreg_edge.runtime.acceptance import AcceptanceRule, ViewRule
-from dinoreg_edge.runtime.view_check import ViewAgreement
+from dinoreg_edge.runtime.view_check import DepthView, ViewAgreement, view_agreement
 
 
 # The test split is the training recipe's validation split of each scene (scripts/train_recipe.sh;
@@ -194,7 +194,6 @@ def measure(candidates: list[Candidate], bundle: Path, threads: int, progress=pr
     from dinoreg_edge.errors import InputError
     from dinoreg_edge.runtime.acceptance import free_space_violation
     from dinoreg_edge.runtime.pipeline import Registrar
-    from dinoreg_edge.runtime.view_check import view_agreement
 
     registrar = Registrar(bundle, threads=threads, acceptance=None)
     cache: dict[tuple[str, bool], Any] = {}
@@ -209,7 +208,10 @@ def measure(candidates: list[Candidate], bundle: Path, threads: int, progress=pr
                 K[0, 2] = color.shape[1] - 1 - K[0, 2]
             else:
                 K = f.K
-            cache[key] = registrar.prepare_rgbd(color, depth, K)
+            frame = registrar.prepare_rgbd(color, depth, K)
+            # the rule is off here, so the runtime keeps no view: build the one it would read
+            frame.view = DepthView.from_rgbd(color, depth, K)
+            cache[key] = frame
         return cache[key]
 
     rows = []

@@ -29,7 +29,8 @@ of the two frames of a pair (``ref_*`` / ``src_*``) are summed because a pair ne
 ``geometric`` (KPConv-FPN subgraph), ``fusion+transformer`` (fusion subgraph: window aggregation,
 fusion and the visual-geometric transformer), ``coarse_matching``, ``fine_matching`` (fine subgraph,
 Sinkhorn), ``correspondences``, ``lgr``, ``icp`` (the verified ICP refinement), ``acceptance``
-(each frame's sub-sampled depth view and the pair's acceptance rule, :mod:`runtime.view_check`). A stage a sample did not reach (a registration that failed
+(each frame's sub-sampled depth view and the pair's acceptance rule, :mod:`runtime.view_check`).
+A stage a sample did not reach (a registration that failed
 early) counts as 0 ms in that sample; ``failed`` says how many samples that concerns.
 
 **Modes.** ``pairwise``: one sample = prepare ref + prepare src + register (``Registrar``), the cost

@@ -184,7 +184,9 @@ class Registrar:
         clock.lap("geometry")
         frame = self._finish(geometry, None if rgbd.image is None else rgbd.image[None], timings, clock,
                              self._icp_cloud(rgbd.dense_points, seed))
-        if T_color_depth is None:  # the view check needs depth on the colour image's pixel grid
+        # only a rule with a view part reads the view (a few ms per frame), and it needs depth on
+        # the colour image's pixel grid
+        if T_color_depth is None and self.acceptance is not None and self.acceptance.view is not None:
             frame.view = DepthView.from_rgbd(color_bgr, depth_m, rgbd.K, min_depth, max_depth)
             clock.lap("view")
         return frame

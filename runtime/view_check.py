@@ -10,8 +10,8 @@ projected into the ref camera and compared with the ref depth there (and the oth
 * *occluded*: behind it (the ref camera could not have seen it; not counted).
 
 Over the consistent pixels the two images' intensities are compared (normalised cross-correlation,
-so exposure and gain changes do not matter), once smoothed and once as band-pass detail. A right pose gives few free-space pixels and
-correlated intensities; a pose between two frames of different places - or between a view and its
+so exposure and gain changes do not matter), once smoothed and once as band-pass detail. A right
+pose gives few free-space pixels and correlated intensities; a pose between two frames of different places - or between a view and its
 mirror image, whose geometry a rigid motion can nearly match - gives many, or uncorrelated colours.
 The acceptance rule (:mod:`runtime.acceptance`) reads these numbers. Frames without a depth image
 (LiDAR, ready-made clouds) have no view and fall back to the sparse free-space check there.
@@ -27,7 +27,7 @@ from dinoreg_edge.calib.projection import project_points
 from dinoreg_edge.core.depth import check_intrinsics, depth_to_points
 from dinoreg_edge.core.transforms import invert_transform
 
-VIEW_STRIDE = 4                # pixels: 640x480 -> a 160x120 view (19 200 samples, about 1 ms a check)
+VIEW_STRIDE = 4                # pixels: 640x480 -> a 160x120 view (19 200 samples)
 DEPTH_MARGIN_M = 0.03          # consistent within max(3 cm, 3 % of the depth): Kinect / RealSense noise
 DEPTH_MARGIN_REL = 0.03        # plus a pixel's footprint at a slanted surface
 MIN_CONSISTENT_PIXELS = 50     # fewer shared pixels: the correlation is not measured (0)

@@ -126,6 +126,12 @@ def test_item4_unrelated_frames_come_back_failed_and_a_true_pair_ok(registrar) -
     mirrored = registrar.register(registrar.prepare_rgbd(color, depth, K), registrar.prepare_rgbd(*_mirror(color, depth, K)))
     assert mirrored.status == "failed" and mirrored.reason.startswith("not accepted")
     assert np.array_equal(mirrored.T, np.eye(4)) and mirrored.T_lgr is not None   # the estimate kept for diagnosis
+    from dinoreg_edge.runtime.pipeline import Registrar
+
+    # the view is built only for a rule that reads it: not on the hot path of an unchecked registrar
+    unchecked = Registrar(registrar.bundle, threads=2, acceptance=None)
+    assert unchecked.prepare_rgbd(color, depth, K).view is None
+    assert registrar.prepare_rgbd(color, depth, K).view is not None
     shelf = require(DATA / "apc-shelf" / "seq-A")
     c2, d2, K2, _ = load_rgbd(shelf, 0)
     other = registrar.register(registrar.prepare_rgbd(color, depth, K), registrar.prepare_rgbd(c2, d2, K2))
