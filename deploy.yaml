@@ -25,11 +25,14 @@ runtime:
   refine: icp                # after LGR: icp (kept only when the learned matches verify it) | none
   acceptance: bundle         # bundle: frames the bundle's calibrated rule does not trust come back
                              # failed and do not move the trajectory (README "Acceptance") | off
+  tracking: icp              # icp: verify each frame's predicted motion by ICP and run the model only
+                             # when that fails (README "Latency") | off: the model on every frame
 
 keyframe:
   min_inliers: 30            # below this against the keyframe, the frame becomes the new keyframe
   min_confidence: 0.05       # inlier ratio
   max_interval: 30           # frames
+  min_tracked_overlap: 0.7   # a tracked frame sharing less of its points with the keyframe -> new keyframe
 
 # A run never replaces an earlier one: `run` refuses a non-empty outputs.dir (or --out) unless
 # `run --overwrite`, and touches nothing there before the source has opened.

@@ -44,8 +44,9 @@ class RuntimeConfig(_Strict):
     keep_latest_only: Literal["auto", "always", "never"] = "auto"  # auto: for live or real-time sources
     refine: Literal["icp", "none"] = "icp"        # after LGR: verified ICP (runtime/icp.py) or nothing
     acceptance: Literal["bundle", "off"] = "bundle"   # the bundle's calibrated acceptance rule, or none
+    tracking: Literal["icp", "off"] = "icp"       # verify the predicted motion by ICP before the model (runtime/tracking.py)
 
-    @field_validator("acceptance", mode="before")
+    @field_validator("acceptance", "tracking", mode="before")
     @classmethod
     def _yaml_off(cls, v: Any) -> Any:
         # YAML 1.1 (PyYAML's safe_load) reads an unquoted `off` as false: mean what was written
@@ -56,6 +57,7 @@ class KeyframeConfig(_Strict):
     min_inliers: int = Field(30, ge=3)            # fewer inliers against the keyframe -> new keyframe
     min_confidence: float = Field(0.05, ge=0, le=1)  # inlier ratio (an overlap proxy)
     max_interval: int = Field(30, ge=1)           # frames after which a new keyframe is taken anyway
+    min_tracked_overlap: float = Field(0.7, gt=0, le=1)  # a tracked frame overlapping the keyframe less -> new keyframe
 
 
 RECORDING_DIR = "recording"                       # outputs.dir / this: the recording (outputs.record)

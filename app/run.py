@@ -34,7 +34,6 @@ from typing import Any, Callable, Iterator
 
 from dinoreg_edge.app.deploy_config import DeployConfig
 from dinoreg_edge.app.frame_feeder import LatestFrameFeeder
-from dinoreg_edge.app.keyframes import KeyframePolicy
 from dinoreg_edge.app.run_outputs import OutputError, RunOutputs, write_summary
 from dinoreg_edge.app.run_stats import RunStats, SourceDrops
 from dinoreg_edge.app.stream_session import StreamSession
@@ -197,6 +196,7 @@ def run_stream(config: DeployConfig, max_frames: int | None = None, out_dir: Pat
     """
     from dinoreg_edge.runtime.acceptance import acceptance_for
     from dinoreg_edge.runtime.pipeline import Registrar, StreamRegistrar
+    from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
 
     out = out_dir if out_dir is not None else config.resolve(config.outputs.dir)
     check_out_dir(out, "--out" if out_dir is not None else "outputs.dir", overwrite)
@@ -213,7 +213,8 @@ def run_stream(config: DeployConfig, max_frames: int | None = None, out_dir: Pat
         source.open()
         outputs = RunOutputs(out, config.outputs, overwrite)  # only now: an earlier run's files are replaced
         recorder = _make_recorder(config, out)
-        session = StreamSession(StreamRegistrar(registrar, capacity=3), KeyframePolicy.from_config(config.keyframe),
+        stream = StreamRegistrar(registrar, capacity=3, tracking=config.runtime.tracking)
+        session = StreamSession(stream, KeyframePolicy.from_config(config.keyframe),
                                 stats, config.runtime.latency_budget_ms, calibration, recorder)
     except BaseException:
         try:

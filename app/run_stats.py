@@ -26,6 +26,7 @@ class RunStats:
     frames_in: int = 0
     processed: int = 0
     registered: int = 0
+    tracked: int = 0                    # of the registered: by a verified motion prediction (runtime/tracking.py)
     failed: int = 0
     bad_frames: int = 0
     errors: int = 0

@@ -15,10 +15,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from dinoreg_edge.app.keyframes import KeyframePolicy
 from dinoreg_edge.app.run_outputs import OutputError
 from dinoreg_edge.app.run_stats import RunStats
 from dinoreg_edge.errors import InputError
+from dinoreg_edge.runtime.stream_tracker import KeyframePolicy, StreamTracker
 
 log = logging.getLogger("dinoreg_edge.app.run")
 
@@ -26,18 +26,19 @@ log = logging.getLogger("dinoreg_edge.app.run")
 class StreamSession:
     """Registers each frame against the current keyframe of a ``StreamRegistrar`` (``stream``).
 
-    World poses: the first frame is the world origin and the first keyframe; a registered frame's
-    pose is the keyframe's pose times its registration; a failed one holds the last pose (tracking
-    lost) and, as the :class:`KeyframePolicy` asks, re-anchors there as the new keyframe.
+    The poses and keyframes are a :class:`~dinoreg_edge.runtime.stream_tracker.StreamTracker`'s:
+    the first frame is the world origin and the first keyframe; a registered frame's pose is the
+    keyframe's pose times its registration; a failed one holds the last pose (tracking lost) and, as
+    the :class:`KeyframePolicy` asks, re-anchors there as the new keyframe. With tracking on
+    (``runtime.tracking: icp``) most frames are registered by verifying the predicted motion with ICP.
     """
 
     def __init__(self, stream: Any, policy: KeyframePolicy, stats: RunStats, latency_budget_ms: float,
                  calibration: Any = None, recorder: Any = None) -> None:
         self.stream, self.registrar = stream, stream.registrar
-        self.policy, self.stats, self.latency_budget_ms = policy, stats, latency_budget_ms
+        self.tracker = StreamTracker(stream, policy)
+        self.stats, self.latency_budget_ms = stats, latency_budget_ms
         self.calibration, self.recorder = calibration, recorder
-        self.key_id: Any = None
-        self.T_world_key, self.T_world_last, self.since_key = np.eye(4), np.eye(4), 0
 
     def process(self, frame: Any, write_pose: Callable[[float, np.ndarray], None]) -> dict[str, Any]:
         """One frame in: its record out (``write_pose(timestamp, T_world)`` is called for a good frame)."""
@@ -78,38 +79,32 @@ class StreamSession:
         if camera is None:
             raise InputError("frame has no camera calibration (set 'calibration' in deploy.yaml)")
         if frame.is_rgbd:
-            return self.registrar.prepare_rgbd(frame.color, frame.depth, camera.K)
+            return self.registrar.prepare_rgbd(frame.color, frame.depth, camera.K, lazy=self.stream.tracking != "off")
         T_cl = getattr(calibration, "T_cam_lidar", None)
         T_cl = T_cl if T_cl is not None else frame.T_cam_lidar
         return self.registrar.prepare_lidar(frame.color, frame.points, camera.K, T_cl, (camera.height, camera.width))
 
-    def _take_keyframe(self, key_id: Any, T_world: np.ndarray) -> None:
-        self.key_id, self.T_world_key, self.since_key = key_id, T_world, 0
-        self.stream.pin(key_id)
-        self.stats.keyframes += 1
-
     def _track(self, frame: Any, record: dict[str, Any]) -> np.ndarray:
         """The frame's world pose; fills the record's registration fields."""
-        self.stream.add_prepared(frame.index, self._prepare(frame))
-        if self.key_id is None:
-            T_world = np.eye(4)
-            self._take_keyframe(frame.index, T_world)
-            record.update(status="keyframe", keyframe=int(self.key_id))
+        step = self.tracker.step(frame.index, self._prepare(frame))
+        result = step.result
+        if result is None:
+            record.update(status="keyframe", keyframe=int(step.keyframe))
         else:
-            result = self.stream.register(self.key_id, frame.index)
-            self.since_key += 1
-            record.update(status=result.status, reason=result.reason, keyframe=int(self.key_id),
+            record.update(status=result.status, reason=result.reason, keyframe=int(step.keyframe),
+                          method="tracked" if result.tracked else "model",
                           inliers=int(result.inliers), confidence=round(result.confidence, 4),
                           T_key=np.round(result.T, 6).tolist(),
                           timings_ms={k: round(v, 2) for k, v in result.timings_ms.items()})
+            if result.tracking is not None and not result.tracked:
+                record["tracking_refused"] = result.tracking["reason"]
             if result.ok:
                 self.stats.registered += 1
-                T_world = self.T_world_key @ result.T
+                self.stats.tracked += int(result.tracked)
             else:
                 self.stats.failed += 1
-                T_world = self.T_world_last  # tracking lost: hold the last pose and re-anchor here
-            if self.policy.new_keyframe(result.ok, result.inliers, result.confidence, self.since_key):
-                self._take_keyframe(frame.index, T_world)
+            if step.new_keyframe:
                 record["new_keyframe"] = True
-        self.T_world_last = T_world
-        return T_world
+        if step.new_keyframe:
+            self.stats.keyframes += 1
+        return step.T_world

@@ -28,16 +28,24 @@ of the two frames of a pair (``ref_*`` / ``src_*``) are summed because a pair ne
 ``visual`` (DINOv2 subgraph), ``mapping`` (superpoint -> pixel mapping + window gather),
 ``geometric`` (KPConv-FPN subgraph), ``fusion+transformer`` (fusion subgraph: window aggregation,
 fusion and the visual-geometric transformer), ``coarse_matching``, ``fine_matching`` (fine subgraph,
-Sinkhorn), ``correspondences``, ``lgr``, ``icp`` (the verified ICP refinement), ``acceptance``
+Sinkhorn), ``correspondences``, ``lgr``, ``icp`` (the verified ICP refinement), ``tracking`` (streams: a frame's ICP cloud and the
+verified ICP from the predicted pose), ``acceptance``
 (each frame's sub-sampled depth view and the pair's acceptance rule, :mod:`runtime.view_check`).
 A stage a sample did not reach (a registration that failed
 early) counts as 0 ms in that sample; ``failed`` says how many samples that concerns.
 
 **Modes.** ``pairwise``: one sample = prepare ref + prepare src + register (``Registrar``), the cost
 of registering two fresh frames. ``stream`` (with ``--stream``, reported in addition to pairwise):
-the pair's ref frame is the keyframe, prepared once outside the timing; one sample = one new frame
-(the src) prepared once and registered against the keyframe (``StreamRegistrar``), i.e. the per-frame
-cost of ``dinoreg-edge run``: per-frame stages of one frame + the per-pair stages.
+the per-frame cost of ``dinoreg-edge run``: ``--stream-frames`` consecutive frames of a real scan
+(default: redkitchen frames 0, 1, 2, ...; synthetic frames when it is absent) go through ``run``'s
+own loop (:class:`~dinoreg_edge.runtime.stream_tracker.StreamTracker` over a ``StreamRegistrar``,
+the deploy file's ``runtime.tracking`` and ``keyframe`` settings), and one sample = one frame after
+the first: prepared once and registered against its keyframe, by tracking (``tracking`` stage:
+the frame's ICP cloud and the verified ICP, :mod:`runtime.tracking`) or, when tracking refuses it,
+by the model (the per-frame stages that then run, and the per-pair stages). Each repeat replays
+the frames with a fresh tracker. ``--vs-tracking`` sets the tracking mode of the ``--vs`` bundle's
+stream (default: the same), so that a stream that tracks can be timed against one that runs the
+model on every frame, interleaved.
 
 **Numbers.** Latencies are wall-clock (``time.perf_counter``). ``fps = 1000 / end_to_end_ms.p50``
 (pairs per second pairwise, frames per second streaming); ``throughput_fps`` = samples / total timed
@@ -92,12 +100,13 @@ from dinoreg_edge.data.locations import DEFAULT_DEPLOY, REDKITCHEN
 from dinoreg_edge.errors import InputError
 
 if TYPE_CHECKING:
-    from dinoreg_edge.runtime.pipeline import PreparedFrame, Registrar, RegistrationResult
+    from dinoreg_edge.runtime.pipeline import Registrar, RegistrationResult
 
 DEFAULT_SCAN = REDKITCHEN
 FRAME_GAP = 20          # default real pairs: frames (i, i + FRAME_GAP)
 PAIR_STRIDE = 40        # ... for i = 0, PAIR_STRIDE, 2 * PAIR_STRIDE, ...
 DEFAULT_NUM_PAIRS = 3
+DEFAULT_STREAM_FRAMES = 60
 DEFAULT_MAX_POINTS = 30000
 PERCENTILES = (50, 90, 99)
 
@@ -113,6 +122,7 @@ STAGES: dict[str, tuple[str, ...]] = {
     "correspondences": ("correspondences",),
     "lgr": ("lgr",),
     "icp": ("icp",),
+    "tracking": ("tracking_cloud", "tracking"),   # a tracked frame: its ICP cloud, the verified ICP
     "acceptance": ("view", "acceptance"),   # each frame's sub-sampled view, then the pair's rule
 }
 _RUNTIME_TO_STAGE = {key: stage for stage, keys in STAGES.items() for key in keys}
@@ -161,6 +171,7 @@ class Sample:
     stages: dict[str, float]
     status: str
     reason: str = ""
+    tracked: bool = False
 
 
 @dataclass
@@ -273,25 +284,57 @@ def load_profile_pairs(pairs: Path | None, num_pairs: int | None = None, scan: P
     return loaded, f"synthetic: {n} pairs (overlap 0.5, seeds 0..{n - 1})"
 
 
+@dataclass
+class StreamFrames:
+    """Consecutive frames of one recording: colour (H, W, 3) uint8 BGR, depth (H, W) m, K (3, 3)."""
+
+    colors: list[np.ndarray]
+    depths: list[np.ndarray]
+    K: np.ndarray
+    description: str
+
+
+def load_stream_frames(count: int, scan: Path = DEFAULT_SCAN) -> StreamFrames:
+    """``count`` consecutive frames of the 3DMatch-format ``scan`` when present, else of a synthetic stream."""
+    if count < 2:
+        raise InputError(f"stream frames must be >= 2 (a keyframe and one frame), got {count}")
+    if is_scan(scan):
+        frames = list_frames(scan)[0][:count]
+        if len(frames) >= 2:
+            loaded = [read_rgbd(f.color, f.depth) for f in frames]
+            return StreamFrames([c for c, _ in loaded], [d for _, d in loaded], read_scene_intrinsics(scan),
+                                f"real: {scan.name} frames {frames[0].index}-{frames[-1].index}")
+    from dinoreg_edge.devices.synthetic import SyntheticSource
+
+    with SyntheticSource(num_frames=count, seed=0) as source:
+        frames = list(source)
+    return StreamFrames([f.color for f in frames], [f.depth for f in frames], frames[0].camera.K,
+                        f"synthetic: {len(frames)} frames (seed 0)")
+
+
 # ---------------------------------------------------------------------------------------------
 # Timing
 # ---------------------------------------------------------------------------------------------
 
 
 class _Side:
-    """One bundle under test: its registrar, stream registrar, keyframe cache and samples."""
+    """One bundle under test: its registrar, stream tracker and samples."""
 
-    def __init__(self, bundle: Path, threads: int, max_points: int | None, label: str, refine: str = "icp") -> None:
-        from dinoreg_edge.runtime.pipeline import Registrar, StreamRegistrar
+    def __init__(self, bundle: Path, threads: int, max_points: int | None, label: str, refine: str = "icp",
+                 tracking: str = "icp", keyframe: Any = None) -> None:
+        from dinoreg_edge.runtime.pipeline import Registrar
+        from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
 
         self.rss_added_mb: float | None = 0.0
         rss0 = current_rss_mb()
         self.bundle = Path(bundle)
         self.label = label
         self.registrar: Registrar = Registrar(self.bundle, threads=threads, max_points=max_points, refine=refine)
-        self.stream = StreamRegistrar(self.registrar)
+        self.tracking = tracking
+        # deploy.yaml's keyframe section, or its defaults
+        self.policy = KeyframePolicy.from_config(keyframe) if keyframe is not None else KeyframePolicy(30, 0.05, 30)
+        self.tracker = None
         self.preset = str(self.registrar.bundle.manifest.model.get("preset", "?"))
-        self.keyframes: dict[int, PreparedFrame] = {}
         self.samples: dict[str, list[Sample]] = {"pairwise": [], "stream": []}
         self._grew(rss0)
 
@@ -320,24 +363,31 @@ class _Side:
         self._grew(rss0)
         return Sample(wall, cpu, merge_stage_timings(result.timings_ms), result.status, result.reason)
 
-    def run_stream(self, index: int, pair: RGBDPair, count: int) -> Sample:
+    def restart_stream(self) -> None:
+        """A fresh stream (``run``'s loop): the next :meth:`run_stream` frame is its first keyframe."""
+        from dinoreg_edge.runtime.pipeline import StreamRegistrar
+        from dinoreg_edge.runtime.stream_tracker import StreamTracker
+
+        self.tracker = StreamTracker(StreamRegistrar(self.registrar, capacity=3, tracking=self.tracking), self.policy)
+
+    def run_stream(self, index: int, frames: StreamFrames) -> Sample | None:
+        """Frame ``index`` into the stream; its sample (None for the stream's first frame, the keyframe)."""
         rss0 = current_rss_mb()
-        # the keyframe is paid for once per pair, outside the timing (a stream prepares it once)
-        if index not in self.keyframes:
-            self.keyframes[index] = self._prepare(pair.ref_color, pair.ref_depth, pair)
-        key, new = ("keyframe", index), ("frame", index, count)
-        self.stream.add_prepared(key, self.keyframes[index])
-        self.stream.pin(key)
         c0, t0 = time.process_time(), time.perf_counter()
         try:
-            frame = self.stream.add_rgbd(new, pair.src_color, pair.src_depth, pair.K)
+            frame = self.registrar.prepare_rgbd(frames.colors[index], frames.depths[index], frames.K,
+                                                lazy=self.tracking != "off")
         except InputError as exc:
-            raise InputError(f"{pair.name} with bundle {self.bundle}: {exc}") from None
-        result: RegistrationResult = self.stream.register(key, new)
+            raise InputError(f"stream frame {index} with bundle {self.bundle}: {exc}") from None
+        step = self.tracker.step(index, frame)
         wall, cpu = (time.perf_counter() - t0) * 1e3, time.process_time() - c0
         self._grew(rss0)
-        timings = {**frame.timings_ms, **result.timings_ms}  # stream.register dropped the per-frame stages
-        return Sample(wall, cpu, merge_stage_timings(timings), result.status, result.reason)
+        if step.result is None:
+            return None
+        result: RegistrationResult = step.result
+        # the frame's own stages (paid when it was added) and the pair's (the stream's result keeps only those)
+        timings = {**{f"src_{k}": v for k, v in frame.timings_ms.items()}, **result.timings_ms}
+        return Sample(wall, cpu, merge_stage_timings(timings), result.status, result.reason, result.tracked)
 
     def block(self, mode: str, threads: int) -> dict[str, Any]:
         """The JSON summary of one mode (see the module docstring for each key)."""
@@ -362,6 +412,7 @@ class _Side:
             "rss_added_mb": None if self.rss_added_mb is None else round(self.rss_added_mb, 1),
             "cpu_s": round(cpu_s, 4), "wall_s": round(wall_s, 4), "cpu_util": round(cpu_s / wall_s, 4),
             "registered": sum(s.status == "ok" for s in samples), "failed": sum(s.status != "ok" for s in samples),
+            "tracked": sum(s.tracked for s in samples), "tracking": self.tracking if mode == "stream" else None,
             "failure_reasons": reasons, "over_budget": [],
         }
 
@@ -377,23 +428,25 @@ def _label(path: Path, taken: set[str]) -> str:
 def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = None, stream: bool = False,
                 vs: Path | None = None, warmup: int = 2, repeats: int = 5, deploy: Path | None = None,
                 num_pairs: int | None = None, json_out: Path | None = None, plot: Path | None = None,
-                pairs_root: Path | None = None, progress: Callable[[str, int], None] | None = None) -> dict[str, Any]:
+                pairs_root: Path | None = None, progress: Callable[[str, int], None] | None = None,
+                stream_frames: int = DEFAULT_STREAM_FRAMES, vs_tracking: str | None = None) -> dict[str, Any]:
     """Profile ``bundle`` (and ``vs``, alternately) on a ``threads``-CPU budget; returns the JSON report.
 
     Args:
         bundle: bundle folder under test.
         pairs: pairs file; None -> real redkitchen pairs, else synthetic (see the module docstring).
         threads: CPU budget (None -> ``runtime.threads`` of the deploy file, else 2).
-        stream: also time the streaming mode.
+        stream: also time the streaming mode (``stream_frames`` consecutive frames, module docstring).
         vs: a second bundle folder, run alternately with ``bundle``; adds ``vs`` and ``speedup_p50``.
-        warmup: untimed runs of the first pair per bundle and mode.
-        repeats: timed passes over all pairs.
+        warmup: untimed runs of the first pair per bundle and mode (streams: untimed frames).
+        repeats: timed passes over all pairs (streams: over the frames, each with a fresh tracker).
         deploy: deploy.yaml with the budgets (None -> the repository's deploy.yaml if it exists).
         num_pairs: number of pairs (default: all of a pairs file, 3 otherwise).
         json_out, plot: also write the report as JSON / a PNG (:func:`plot_profile`).
         pairs_root: folder the pairs file's relative paths are resolved against (default: its folder).
         progress: called after every (warm-up or timed) run with a short message and the total
             number of runs.
+        vs_tracking: the ``vs`` bundle's stream tracking mode ('icp' | 'off'; None: the deploy file's).
 
     Returns:
         The report: the pairwise block of ``bundle`` at the top level (``stages``, ``end_to_end_ms``,
@@ -401,6 +454,8 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
         ``stream`` (a block of the same shape) with ``stream``, ``vs`` (the other bundle's blocks) and
         ``speedup_p50`` (its end-to-end p50 / this one's) with ``vs``, and the run's settings.
     """
+    from dinoreg_edge.runtime.tracking import check_tracking_mode
+
     if warmup < 0:
         raise InputError(f"warmup must be >= 0, got {warmup}")
     if repeats < 1:
@@ -415,33 +470,47 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
         threads = int(config.runtime.threads) if config is not None else 2
     max_points = config.runtime.max_points if config is not None else DEFAULT_MAX_POINTS
     refine = config.runtime.refine if config is not None else "icp"
+    tracking = config.runtime.tracking if config is not None else "icp"
+    trackings = [tracking, check_tracking_mode(vs_tracking) if vs_tracking is not None else tracking]
+    keyframe = config.keyframe if config is not None else None
     modes = ["pairwise", "stream"] if stream else ["pairwise"]
 
     load_before = _load_average()
     with pin_process(threads) as pinning:
         data, source = load_profile_pairs(pairs, num_pairs, pairs_root=pairs_root)
-        total = len(modes) * (2 if vs is not None else 1) * (warmup + repeats * len(data))
+        sequence = load_stream_frames(stream_frames) if stream else None
+        per_pass = {"pairwise": len(data), "stream": (len(sequence.colors) if sequence else 0)}
+        total = sum((2 if vs is not None else 1) * (warmup + repeats * per_pass[m]) for m in modes)
         say = (lambda msg: progress(msg, total)) if progress is not None else (lambda _msg: None)
         sides: list[_Side] = []
-        for path in [bundle] + ([vs] if vs is not None else []):
-            side = _Side(Path(path), threads, max_points, _label(Path(path), {s.label for s in sides}), refine)
+        for k, path in enumerate([bundle] + ([vs] if vs is not None else [])):
+            side = _Side(Path(path), threads, max_points, _label(Path(path), {s.label for s in sides}), refine,
+                         trackings[k], keyframe)
             for mode in modes:  # warm-up: session creation, first-run allocations, caches
+                if mode == "stream":
+                    side.restart_stream()
                 for w in range(warmup):
                     if mode == "pairwise":
                         side.run_pairwise(data[0])
                     else:
-                        side.run_stream(0, data[0], -1 - w)
+                        side.run_stream(min(w, len(sequence.colors) - 1), sequence)
                     say(f"warm-up {side.label} {mode}")
             sides.append(side)
         for rep in range(repeats):
             for i, pair in enumerate(data):
-                for mode in modes:
-                    for side in sides:  # alternate: A, B, A, B, ...
-                        if mode == "pairwise":
-                            side.samples[mode].append(side.run_pairwise(pair))
-                        else:
-                            side.samples[mode].append(side.run_stream(i, pair, rep))
-                        say(f"{side.label} {mode} {pair.name}")
+                for side in sides:  # alternate: A, B, A, B, ...
+                    side.samples["pairwise"].append(side.run_pairwise(pair))
+                    say(f"{side.label} pairwise {pair.name}")
+        if stream:
+            for rep in range(repeats):
+                for side in sides:
+                    side.restart_stream()
+                for i in range(len(sequence.colors)):
+                    for side in sides:  # alternate frame by frame
+                        sample = side.run_stream(i, sequence)
+                        if sample is not None:
+                            side.samples["stream"].append(sample)
+                        say(f"{side.label} stream frame {i}")
         peak = round(peak_rss_mb(), 1)
 
     reports = []
@@ -465,6 +534,8 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
             mine["stage_speedup_p50"] = {
                 n: (round(theirs["stages"][n]["p50"] / st["p50"], 4) if st["p50"] > 0 else None)
                 for n, st in mine["stages"].items() if n in theirs["stages"]}
+    if stream:
+        report.update(stream_data=sequence.description, stream_frames=len(sequence.colors))
     report.update(pairs=len(data), data=source, warmup=warmup, repeats=repeats, pinning=pinning,
                   budgets=budgets.to_json(), peak_rss_scope="process" + (" (both bundles loaded)" if vs else ""),
                   load_average={"before": load_before, "after": _load_average()})
@@ -507,7 +578,8 @@ def render_table(report: dict[str, Any]):
                         f"{report['repeats']} repeats")
     table.add_column("stage")
     for b in blocks:
-        table.add_column(f"{b['label']}\n{b['mode']}", justify="right")
+        mode = b["mode"] + (f" (tracking {b['tracking']})" if b["mode"] == "stream" and b.get("tracking") else "")
+        table.add_column(f"{b['label']}\n{mode}", justify="right")
     table.add_column("budget", justify="right")
     names = _ordered_stages({n for b in blocks for n in b["stages"]})
 
@@ -526,7 +598,8 @@ def render_table(report: dict[str, Any]):
             ("peak RSS MiB", lambda b: f"{b['peak_rss_mb']:.0f}"),
             ("RSS added MiB", lambda b: "-" if b.get("rss_added_mb") is None else f"{b['rss_added_mb']:.0f}"),
             ("CPU s / util", lambda b: f"{b['cpu_s']:.1f} / {b['cpu_util']:.2f}"),
-            ("registered", lambda b: f"{b['registered']}/{b['samples']}")]
+            ("registered", lambda b: f"{b['registered']}/{b['samples']}"),
+            ("tracked", lambda b: f"{b.get('tracked', 0)}/{b['samples']}" if b["mode"] == "stream" else "")]
     if "vs" in report:
         rows.append(("speedup p50", lambda b: f"{b['speedup_p50']:.2f}x" if "speedup_p50" in b else ""))
     for title, fn in rows:
@@ -557,6 +630,9 @@ def print_report(report: dict[str, Any], console=None) -> None:
     blas = ", ".join(f"{b['library']} {b['threads']}" for b in p["openblas"]) or "none loaded"
     console.print(f"pinned: CPUs {p['affinity']['cpus']} ({p['affinity']['note']}); ONNX Runtime intra-op "
                   f"{p['onnxruntime']['intra_op_threads']}, inter-op 1; OpenBLAS: {blas}")
+    if "stream_data" in report:
+        console.print(f"stream: {report['stream_data']}, each frame against its keyframe ({report['repeats']} "
+                      "passes, a fresh tracker each)")
     console.print(f"data: {report['data']}; budgets: {report['budgets']['source'] or 'none'}; "
                   f"peak RSS is per {report['peak_rss_scope']}")
     load = report.get("load_average") or {}

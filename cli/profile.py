@@ -25,6 +25,8 @@ def command(
     warmup: Annotated[int, typer.Option("--warmup", min=0, help="Untimed runs per bundle and mode.")] = 2,
     repeats: Annotated[int, typer.Option("--repeats", min=1, help="Timed passes over all pairs.")] = 5,
     deploy: Annotated[Optional[Path], typer.Option("--deploy", help="deploy.yaml with the budgets (default: the repo's).")] = None,
+    stream_frames: Annotated[int, typer.Option("--stream-frames", min=2, help="Consecutive frames the stream mode replays.")] = 60,
+    vs_tracking: Annotated[Optional[str], typer.Option("--vs-tracking", help="Stream tracking of the --vs bundle: icp | off (default: the deploy file's).")] = None,
 ) -> None:
     """Per-stage latency, fps, peak memory and CPU time on a thread budget, against the deploy budgets."""
     from dinoreg_edge.core.threads import THREAD_ENV
@@ -48,7 +50,7 @@ def command(
             tick(done[0], total)
 
         report = run_profile(bundle, pairs, threads, stream, vs, warmup, repeats, deploy, num_pairs, json_out, plot,
-                             pairs_root=root, progress=advance)
+                             pairs_root=root, progress=advance, stream_frames=stream_frames, vs_tracking=vs_tracking)
     print_report(report, Console(width=None if sys.stdout.isatty() else 120))
     if json_out is not None:
         console.print(f"JSON: {json_out}")

@@ -42,7 +42,7 @@ def command(
     else:
         dropped = ", ".join(f"{n} {cause.replace('_', ' ')}" for cause, n in summary["dropped"].items() if n)
         typer.echo(f"{summary['processed']} frames processed ({summary['registered']} registered, "
-                   f"{summary['failed']} failed), {summary['dropped_total']} dropped ({dropped or 'none'}), "
+                   f"{summary.get('tracked', 0)} of them by tracking, {summary['failed']} failed), {summary['dropped_total']} dropped ({dropped or 'none'}), "
                    f"{summary['keyframes']} keyframes, {summary['fps']:.2f} frames/s; stopped by {summary['stopped_by']}")
         typer.echo(f"trajectory: {Path(summary['out']) / config.outputs.trajectory}")
     if not summary["ok"]:

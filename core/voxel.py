@@ -24,16 +24,24 @@ def check_points(points: np.ndarray, name: str = "points", dtype: type = np.floa
     return points
 
 
-def voxel_subsample(points: np.ndarray, voxel_size: float, dtype: type = np.float32) -> np.ndarray:
+def voxel_subsample(points: np.ndarray, voxel_size: float, dtype: type = np.float32,
+                    weights: np.ndarray | None = None, return_weights: bool = False
+                    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Barycentres of the points falling in each occupied voxel of a grid anchored at the origin.
 
     Args:
         points: (N, 3) finite points in metres.
         voxel_size: voxel edge length in metres (> 0).
         dtype: ``np.float32`` (default) or ``np.float64``: the points are binned and averaged in it.
+        weights: (N,) positive point weights (default: 1 each). Points that are themselves the
+            barycentres of a finer grid nested in this one (``voxel_size`` a whole multiple of the
+            finer voxel), weighted by how many points each averaged, give this grid's barycentres
+            of the original points (up to rounding) at a fraction of the cost.
+        return_weights: also return each voxel's total weight (its point count when unweighted).
 
     Returns:
-        (M, 3) ``dtype`` barycentres, M <= N, ordered by voxel key (deterministic).
+        (M, 3) ``dtype`` barycentres, M <= N, ordered by voxel key (deterministic); with
+        ``return_weights`` also (M,) float64 total weights.
     """
     points = check_points(points, dtype=dtype)
     if not voxel_size > 0:
@@ -47,9 +55,19 @@ def voxel_subsample(points: np.ndarray, voxel_size: float, dtype: type = np.floa
     flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
     _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
+    if weights is None:
+        total = counts.astype(np.float64)
+        weighted = points
+    else:
+        weights = np.asarray(weights, dtype=np.float64).reshape(-1)
+        if weights.shape[0] != points.shape[0]:
+            raise GeometryError(f"weights: expected one per point ({points.shape[0]}), got {weights.shape[0]}")
+        total = np.bincount(inverse, weights=weights, minlength=counts.shape[0])
+        weighted = points * weights[:, None]
     # np.bincount sums in float64 and is much faster than np.add.at for large clouds.
     sums = np.stack(
-        [np.bincount(inverse, weights=points[:, axis], minlength=counts.shape[0]) for axis in range(3)],
+        [np.bincount(inverse, weights=weighted[:, axis], minlength=counts.shape[0]) for axis in range(3)],
         axis=1,
     )
-    return (sums / counts[:, None]).astype(points.dtype)
+    centres = (sums / total[:, None]).astype(points.dtype)
+    return (centres, total) if return_weights else centres

@@ -58,6 +58,8 @@ class IcpSettings:
         max_rotation_deg, max_translation_m: ICP is vetoed when it moves further from the LGR pose.
         max_target_points, max_source_points: caps on the dense clouds (seeded random subsets),
             which bound the cost on large frames.
+        min_step: a round also stops once a Gauss-Newton step is below this (radians and metres;
+            1e-4: 0.006 deg and 0.1 mm), well inside any error that matters; None: Open3D's criterion only.
     """
 
     distances_m: tuple[float, ...]
@@ -69,6 +71,7 @@ class IcpSettings:
     max_translation_m: float = float("inf")
     max_target_points: int = 8000
     max_source_points: int = 3000
+    min_step: float | None = 1e-4
 
     def __post_init__(self) -> None:
         if not self.distances_m or not all(np.isfinite(d) and d > 0 for d in self.distances_m):
@@ -177,7 +180,12 @@ class _Fit:
     rmse: float             # RMSE of the partner distances, metres (0 when P = 0)
 
 
-def _match(tree: cKDTree, moved: np.ndarray, max_distance: float, workers: int) -> _Fit:
+PARALLEL_QUERY_MIN = 20000  # fewer query points: one thread (starting workers costs more than they save)
+
+
+def nearest_partners(tree: cKDTree, moved: np.ndarray, max_distance: float, workers: int) -> _Fit:
+    """Each row of ``moved`` (N, 3) paired with its nearest tree point within ``max_distance`` (metres)."""
+    workers = workers if len(moved) >= PARALLEL_QUERY_MIN else 1
     dist, idx = tree.query(moved, k=1, distance_upper_bound=max_distance, workers=workers)
     ok = np.isfinite(dist)
     n = int(ok.sum())
@@ -186,7 +194,8 @@ def _match(tree: cKDTree, moved: np.ndarray, max_distance: float, workers: int) 
 
 def point_to_plane_icp(ref: np.ndarray, src: np.ndarray, T_init: np.ndarray, max_distance: float,
                        iterations: int = ICP_ITERATIONS, ref_normals: np.ndarray | None = None,
-                       tree: cKDTree | None = None, workers: int = 2) -> tuple[np.ndarray, float, float]:
+                       tree: cKDTree | None = None, workers: int = 2,
+                       min_step: float | None = None) -> tuple[np.ndarray, float, float]:
     """Point-to-plane ICP of src onto ref from ``T_init`` (the algorithm of Open3D's ``registration_icp``).
 
     Each iteration pairs every moved src point with its nearest ref point within ``max_distance``,
@@ -197,6 +206,8 @@ def point_to_plane_icp(ref: np.ndarray, src: np.ndarray, T_init: np.ndarray, max
         ref, src: (N_r, 3), (N_s, 3) float64 points, metres. ref_normals: (N_r, 3) (estimated when None).
         T_init: (4, 4) initial src -> ref pose.
         max_distance: pairing distance, metres.
+        min_step: also stop once a step rotates less than this (radians) and moves less than this
+            (metres); None: Open3D's criterion only.
 
     Returns:
         (T (4, 4), fitness = paired fraction of src, inlier RMSE in metres), both measured at T.
@@ -205,7 +216,7 @@ def point_to_plane_icp(ref: np.ndarray, src: np.ndarray, T_init: np.ndarray, max
     normals = estimate_normals(ref, max_distance, tree=tree, workers=workers) if ref_normals is None else ref_normals
     T = np.asarray(T_init, dtype=np.float64).copy()
     moved = transform_points(T, src)
-    fit = _match(tree, moved, max_distance, workers)
+    fit = nearest_partners(tree, moved, max_distance, workers)
     for _ in range(int(iterations)):
         p, q, n = moved[fit.src_index], ref[fit.ref_index], normals[fit.ref_index]
         keep = np.any(n != 0.0, axis=1)
@@ -223,8 +234,10 @@ def point_to_plane_icp(ref: np.ndarray, src: np.ndarray, T_init: np.ndarray, max
         update[:3, 3] = step[3:]
         T = update @ T
         moved = transform_points(update, moved)
-        previous, fit = fit, _match(tree, moved, max_distance, workers)
+        previous, fit = fit, nearest_partners(tree, moved, max_distance, workers)
         if abs(previous.fitness - fit.fitness) < CONVERGENCE and abs(previous.rmse - fit.rmse) < CONVERGENCE:
+            break
+        if min_step is not None and np.abs(step).max() < min_step:
             break
     return T, fit.fitness, fit.rmse
 
@@ -285,7 +298,7 @@ def refine_with_icp(ref_cloud: np.ndarray | IcpTarget, src_cloud: np.ndarray, T_
     fitness, rmse = 0.0, 0.0
     for dist in settings.distances_m:
         T, fitness, rmse = point_to_plane_icp(target.points, src, T, float(dist), settings.iterations, target.normals,
-                                              target.tree, threads)
+                                              target.tree, threads, settings.min_step)
     before = int(inlier_mask(T_init, ref_points, src_points, settings.verify_radius_m).sum())
     after = int(inlier_mask(T, ref_points, src_points, settings.verify_radius_m).sum())
     reason = _veto(T_init, T, before, after, settings)

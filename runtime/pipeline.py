@@ -20,7 +20,7 @@ from dinoreg_edge.runtime.view_check import DepthView, view_agreement
 from dinoreg_edge.runtime.bundle import Bundle
 from dinoreg_edge.errors import ConfigError, GeometryError, InputError
 from dinoreg_edge.runtime.frame_geometry import FrameGeometry, prepare_frame_geometry
-from dinoreg_edge.core.depth import check_intrinsics
+from dinoreg_edge.core.depth import check_intrinsics, depth_to_points
 from dinoreg_edge.core.voxel import voxel_subsample
 from dinoreg_edge.runtime.feeds import (fine_feeds, frame_windows, fusion_feeds, geometric_feeds, patch_points,
                                         split_geometric, visual_feeds)
@@ -28,7 +28,8 @@ from dinoreg_edge.runtime.icp import IcpSettings, IcpTarget, cap_points, check_r
 from dinoreg_edge.runtime.lgr import inlier_mask, local_to_global_registration
 from dinoreg_edge.runtime.matching import extract_correspondences, superpoint_matching
 from dinoreg_edge.runtime.model_spec import RuntimeModelSpec
-from dinoreg_edge.runtime.preprocess import prepare_rgbd_frame, preprocess_image
+from dinoreg_edge.runtime.tracking import TrackOutcome, TrackingSettings, check_tracking_mode, track_with_icp
+from dinoreg_edge.runtime.preprocess import check_same_grid, prepare_rgbd_frame, preprocess_image
 
 MIN_INLIERS = 3
 
@@ -61,9 +62,12 @@ class PreparedFrame:
             a reference of the ICP refinement and reused after (a stream's keyframe).
         view: the frame's depth (and intensity) image, sub-sampled, for the acceptance rule's dense
             view check (:mod:`runtime.view_check`); None for frames without a depth image (LiDAR).
+        pending: for a lazily prepared frame (``prepare_rgbd(lazy=True)``: the ICP cloud and the
+            view only, what tracking needs), its inputs, until :meth:`Registrar.complete` runs the
+            model's per-frame stages; ``geometry`` is None until then.
     """
 
-    geometry: FrameGeometry
+    geometry: FrameGeometry | None
     image: np.ndarray | None
     coarse: np.ndarray | None = None
     fine: np.ndarray | None = None
@@ -72,6 +76,26 @@ class PreparedFrame:
     icp_cloud: np.ndarray | None = None
     icp_target: IcpTarget | None = None
     view: DepthView | None = None
+    pending: RgbdInput | None = None
+
+    @property
+    def complete(self) -> bool:
+        """Whether the model's per-frame stages have run (False for a lazily prepared frame)."""
+        return self.geometry is not None
+
+
+@dataclass(frozen=True)
+class RgbdInput:
+    """The inputs of a lazily prepared RGB-D frame, kept until its model stages are needed.
+
+    Attributes: colour (H, W, 3) uint8 BGR or None, depth (H, W) metres, K (3, 3), and the keyword
+    arguments of :meth:`Registrar.prepare_rgbd`.
+    """
+
+    color_bgr: np.ndarray | None
+    depth_m: np.ndarray
+    K: np.ndarray
+    options: dict[str, Any]
 
 
 @dataclass
@@ -109,16 +133,31 @@ class RegistrationResult:
     T_lgr: np.ndarray | None = None
     refinement: dict[str, Any] | None = None
     patch_index: np.ndarray | None = None
+    tracking: dict[str, Any] | None = None
 
     @property
     def ok(self) -> bool:
         return self.status == "ok"
 
+    @property
+    def tracked(self) -> bool:
+        """Whether the pose came from tracking (a verified prediction) rather than the model."""
+        return bool(self.tracking is not None and self.tracking.get("accepted"))
+
     def to_json(self) -> dict[str, Any]:
         return {"status": self.status, "reason": self.reason, "T": self.T.tolist(), "inliers": int(self.inliers),
                 "num_correspondences": int(self.num_correspondences), "confidence": float(self.confidence),
                 "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()},
-                "T_lgr": None if self.T_lgr is None else self.T_lgr.tolist(), "refinement": self.refinement}
+                "T_lgr": None if self.T_lgr is None else self.T_lgr.tolist(), "refinement": self.refinement,
+                "tracking": self.tracking}
+
+    @classmethod
+    def from_tracking(cls, outcome: TrackOutcome) -> "RegistrationResult":
+        """An accepted tracking outcome as a result: ``inliers`` = overlapping src points, ``confidence``
+        = their share; no learned correspondences."""
+        z3 = np.zeros((0, 3))
+        return cls("ok", "", outcome.T, z3, z3, np.zeros(0), np.zeros(0, bool), outcome.paired, 0, outcome.fitness,
+                   np.zeros((0, 2), np.int64), {"tracking": outcome.ms}, tracking=outcome.to_json())
 
     @classmethod
     def failed(cls, reason: str, timings_ms: dict[str, float] | None = None,
@@ -159,6 +198,7 @@ class Registrar:
         self.icp = IcpSettings.for_model(self.spec.acceptance_radius, self.spec.positive_radius,
                                          self.spec.pyramid.voxel_size)
         self.max_points = max_points
+        self.tracking = TrackingSettings.for_model(self.icp, None if self.acceptance is None else self.acceptance.view)
         # the exported embedding tables cover superpoint distances up to this (metres)
         self.max_extent_m = float(self.bundle.manifest.model.get("max_superpoint_distance_m") or np.inf)
 
@@ -166,17 +206,67 @@ class Registrar:
     def prepare_rgbd(self, color_bgr: np.ndarray | None, depth_m: np.ndarray, K: np.ndarray,
                      pixel_noise: np.ndarray | None = None, seed: int = 0,
                      min_depth: float = 0.1, max_depth: float = 6.0,
-                     T_color_depth: np.ndarray | None = None) -> PreparedFrame:
+                     T_color_depth: np.ndarray | None = None, lazy: bool = False) -> PreparedFrame:
         """Colour (H, W, 3) uint8 BGR + depth (H, W) m + K (3, 3) -> :class:`PreparedFrame`.
 
         ``T_color_depth`` (4, 4): depth-camera -> colour-camera extrinsics for sensors whose depth is
         not registered to the colour image (identity when it is); superpoints are mapped through it.
         ``pixel_noise`` (S, 2): offsets added to the superpoints' projected pixels (stress tests).
+        ``lazy``: prepare only what tracking needs (the dense ICP cloud and, with a view rule, the
+        view); the model's stages run when :meth:`complete` (or :meth:`register`) needs them.
         """
-        timings: dict[str, float] = {}
-        clock = _Clock(timings)
         if self.spec.has_visual and color_bgr is None:
             raise InputError("this bundle has a visual branch: a colour image is needed")
+        options = dict(pixel_noise=pixel_noise, seed=seed, min_depth=min_depth, max_depth=max_depth,
+                       T_color_depth=T_color_depth)
+        if lazy:
+            return self._prepare_for_tracking(RgbdInput(color_bgr, check_same_grid(color_bgr, depth_m), check_intrinsics(K),
+                                                        options))
+        return self._prepare_rgbd(color_bgr, depth_m, K, **options)
+
+    def _prepare_for_tracking(self, inputs: RgbdInput) -> PreparedFrame:
+        timings: dict[str, float] = {}
+        clock = _Clock(timings)
+        o = inputs.options
+        # the same dense cloud as the full preparation, so a frame that falls back to the model
+        # registers exactly as a pairwise one
+        raw = depth_to_points(inputs.depth_m, inputs.K, o["min_depth"], o["max_depth"])
+        if len(raw) < 3:
+            raise GeometryError(f"the depth image has {len(raw)} valid pixels in [{o['min_depth']}, {o['max_depth']}] m")
+        dense = voxel_subsample(raw, self.icp.cloud_voxel_m or self.spec.pyramid.voxel_size)
+        frame = PreparedFrame(None, None, timings_ms=timings, icp_cloud=self._icp_cloud(dense, o["seed"]),
+                              pending=inputs)
+        clock.lap("tracking_cloud")
+        if o["T_color_depth"] is None and self._wants_view:
+            frame.view = DepthView.from_rgbd(inputs.color_bgr, inputs.depth_m, inputs.K, o["min_depth"], o["max_depth"])
+            clock.lap("view")
+        return frame
+
+    def complete(self, frame: PreparedFrame) -> PreparedFrame:
+        """Run a lazily prepared frame's model stages (in place; a no-op for a complete frame)."""
+        if frame.complete:
+            return frame
+        inputs = frame.pending
+        if inputs is None:
+            raise InputError("a prepared frame without geometry must keep its inputs (prepare_rgbd(lazy=True))")
+        full = self._prepare_rgbd(inputs.color_bgr, inputs.depth_m, inputs.K, with_view=False, **inputs.options)
+        frame.geometry, frame.image, frame.coarse, frame.fine, frame.windows = (
+            full.geometry, full.image, full.coarse, full.fine, full.windows)
+        for key, value in full.timings_ms.items():
+            frame.timings_ms[key] = frame.timings_ms.get(key, 0.0) + value
+        frame.pending = None
+        return frame
+
+    @property
+    def _wants_view(self) -> bool:
+        """Whether frames need a depth view: only a rule with a view part reads one (a few ms per frame)."""
+        return self.acceptance is not None and self.acceptance.view is not None
+
+    def _prepare_rgbd(self, color_bgr: np.ndarray | None, depth_m: np.ndarray, K: np.ndarray,
+                      pixel_noise: np.ndarray | None, seed: int, min_depth: float, max_depth: float,
+                      T_color_depth: np.ndarray | None, with_view: bool = True) -> PreparedFrame:
+        timings: dict[str, float] = {}
+        clock = _Clock(timings)
         rgbd = prepare_rgbd_frame(color_bgr if self.spec.has_visual else None, depth_m, K, self.spec.pyramid.voxel_size,
                                   self.spec.input_hw, min_depth, max_depth, self.max_points, seed,
                                   dense_voxel=self._icp_voxel)
@@ -184,9 +274,8 @@ class Registrar:
         clock.lap("geometry")
         frame = self._finish(geometry, None if rgbd.image is None else rgbd.image[None], timings, clock,
                              self._icp_cloud(rgbd.dense_points, seed))
-        # only a rule with a view part reads the view (a few ms per frame), and it needs depth on
-        # the colour image's pixel grid
-        if T_color_depth is None and self.acceptance is not None and self.acceptance.view is not None:
+        # the view needs depth on the colour image's pixel grid
+        if with_view and T_color_depth is None and self._wants_view:
             frame.view = DepthView.from_rgbd(color_bgr, depth_m, rgbd.K, min_depth, max_depth)
             clock.lap("view")
         return frame
@@ -288,7 +377,12 @@ class Registrar:
 
     # ------------------------------------------------------------------ per pair
     def register(self, ref: PreparedFrame, src: PreparedFrame) -> RegistrationResult:
-        """Register ``src`` to ``ref`` (steps 6-10); data-dependent failures give a 'failed' result."""
+        """Register ``src`` to ``ref`` (steps 6-10); data-dependent failures give a 'failed' result.
+
+        A lazily prepared frame gets its model stages first (:meth:`complete`).
+        """
+        self.complete(ref)
+        self.complete(src)
         timings = {f"ref_{k}": v for k, v in ref.timings_ms.items()}
         timings.update({f"src_{k}": v for k, v in src.timings_ms.items()})
         clock = _Clock(timings)
@@ -355,6 +449,15 @@ class Registrar:
         return RegistrationResult("ok", "", T, corr.ref_points, corr.src_points, corr.scores, mask, count, len(corr),
                                   count / len(corr), pairs, timings, lgr.T, refinement, corr.patch_index)
 
+    def track(self, ref: PreparedFrame, src: PreparedFrame, T_prior: np.ndarray) -> TrackOutcome:
+        """Refine and verify a predicted pose ``T_prior`` (4, 4, src -> ref) by ICP alone
+        (:mod:`runtime.tracking`); no model stage runs. The ref's ICP target is built once and kept."""
+        if ref.icp_cloud is None or src.icp_cloud is None:
+            raise InputError("tracking needs both frames' dense clouds (prepare the frames with lazy=True or refine='icp')")
+        if ref.icp_target is None:
+            ref.icp_target = IcpTarget.build(ref.icp_cloud, self.icp.distances_m[0], self.threads)
+        return track_with_icp(ref.icp_target, src.icp_cloud, T_prior, self.tracking, ref.view, src.view, self.threads)
+
     def register_rgbd(self, ref_color, ref_depth, src_color, src_depth, K) -> RegistrationResult:
         """One RGB-D pair end to end. Too few superpoints etc. give a 'failed' result with the reason."""
         frames = []
@@ -372,11 +475,16 @@ class StreamRegistrar:
     ``add(key, ...)`` prepares and caches a frame; ``register(ref_key, src_key)`` costs only the
     per-pair steps. The cache keeps the ``capacity`` most recent frames (keyframes can be pinned).
     With a 'pair'-normalised bundle the geometric subgraph runs per pair (no backbone caching).
+
+    With ``tracking='icp'`` (:mod:`runtime.tracking`) frames are added lazily (the ICP cloud and the
+    view only) and ``register(..., T_prior=...)`` first tries to verify the predicted pose by ICP; the
+    model's stages run only for a frame whose prediction fails (and for its keyframe, once).
     """
 
-    def __init__(self, registrar: Registrar, capacity: int = 4) -> None:
+    def __init__(self, registrar: Registrar, capacity: int = 4, tracking: str = "off") -> None:
         self.registrar = registrar
         self.capacity = max(2, int(capacity))
+        self.tracking = check_tracking_mode(tracking)
         self.frames: dict[Any, PreparedFrame] = {}
         self.pinned: set[Any] = set()
 
@@ -385,7 +493,8 @@ class StreamRegistrar:
         return self.registrar.spec.norm_mode == "frame"
 
     def add_rgbd(self, key: Any, color_bgr, depth_m, K, **kwargs) -> PreparedFrame:
-        frame = self.registrar.prepare_rgbd(color_bgr, depth_m, K, **kwargs)
+        lazy = self.tracking != "off" and kwargs.get("T_color_depth") is None
+        frame = self.registrar.prepare_rgbd(color_bgr, depth_m, K, lazy=lazy, **kwargs)
         self._store(key, frame)
         return frame
 
@@ -402,12 +511,36 @@ class StreamRegistrar:
             victim = next(k for k in self.frames if k not in self.pinned and k != key)
             del self.frames[victim]
 
-    def register(self, ref_key: Any, src_key: Any) -> RegistrationResult:
+    def register(self, ref_key: Any, src_key: Any, T_prior: np.ndarray | None = None,
+                 model: bool = True) -> RegistrationResult:
+        """``src`` against ``ref``: by tracking from ``T_prior`` (4, 4, src -> ref) when tracking is on
+        and a prior is given, else (or when tracking refuses the prediction) by the model; with
+        ``model=False`` a refused prediction comes back ``failed`` (its reason says why) instead.
+
+        The result's timings hold the pair's stages and any per-frame stage that ran in this call (a
+        lazily prepared frame's model stages); the rest was paid when the frame was added.
+        """
         try:
             ref, src = self.frames[ref_key], self.frames[src_key]
         except KeyError as exc:
             raise InputError(f"frame {exc.args[0]!r} is not in the stream cache") from None
+        outcome = None
+        if self.tracking != "off" and T_prior is not None and ref.icp_cloud is not None and src.icp_cloud is not None:
+            outcome = self.registrar.track(ref, src, T_prior)
+            if outcome.accepted:
+                return RegistrationResult.from_tracking(outcome)
+            if not model:
+                refused = RegistrationResult.failed(f"tracking refused the predicted pose: {outcome.reason}",
+                                                    {"tracking": outcome.ms})
+                refused.tracking = outcome.to_json()
+                return refused
+        before = {f"ref_{k}": v for k, v in ref.timings_ms.items()}
+        before.update({f"src_{k}": v for k, v in src.timings_ms.items()})
         result = self.registrar.register(ref, src)
-        # per-frame work was already paid when the frame was added: report only this pair's cost
-        result.timings_ms = {k: v for k, v in result.timings_ms.items() if not k.startswith(("ref_", "src_"))}
+        # per-frame work paid when the frame was added is not this call's: keep only what ran now
+        result.timings_ms = {k: v - before.get(k, 0.0) for k, v in result.timings_ms.items()
+                             if not k.startswith(("ref_", "src_")) or v - before.get(k, 0.0) > 0.0}
+        if outcome is not None:
+            result.tracking = outcome.to_json()
+            result.timings_ms["tracking"] = outcome.ms
         return result

@@ -68,6 +68,17 @@ class PreprocessedFrame:
     dense_points: np.ndarray | None = None
 
 
+def check_same_grid(color_bgr: np.ndarray | None, depth_m: np.ndarray) -> np.ndarray:
+    """``depth_m`` as an array, after checking that the colour image (or None) shares its pixel grid."""
+    depth_m = np.asarray(depth_m)
+    if color_bgr is not None and np.asarray(color_bgr).shape[:2] != depth_m.shape[:2]:
+        raise InputError(
+            f"depth is {depth_m.shape[1] if depth_m.ndim > 1 else '?'}x{depth_m.shape[0]} but the colour image is "
+            f"{color_bgr.shape[1]}x{color_bgr.shape[0]}: they must share one pixel grid"
+        )
+    return depth_m
+
+
 def prepare_rgbd_frame(
     color_bgr: np.ndarray | None,
     depth_m: np.ndarray,
@@ -92,15 +103,18 @@ def prepare_rgbd_frame(
         dense_voxel: also keep the cloud voxelised at this finer size, metres (``dense_points``).
     """
     K = check_intrinsics(K)
-    depth_m = np.asarray(depth_m)
-    if color_bgr is not None and np.asarray(color_bgr).shape[:2] != depth_m.shape[:2]:
-        raise InputError(
-            f"depth is {depth_m.shape[1] if depth_m.ndim > 1 else '?'}x{depth_m.shape[0]} but the colour image is "
-            f"{color_bgr.shape[1]}x{color_bgr.shape[0]}: they must share one pixel grid"
-        )
+    depth_m = check_same_grid(color_bgr, depth_m)
     raw = depth_to_points(depth_m, K, min_depth, max_depth)
-    points = voxel_subsample(raw, voxel_size)
-    dense = None if dense_voxel is None else voxel_subsample(raw, dense_voxel)
+    dense = None
+    if dense_voxel is None:
+        points = voxel_subsample(raw, voxel_size)
+    else:
+        dense, counts = voxel_subsample(raw, dense_voxel, return_weights=True)
+        ratio = voxel_size / dense_voxel
+        # the model's grid nests the dense one: voxelise the dense barycentres, weighted by their
+        # point counts (the same barycentres, an eighth of the points to bin)
+        nested = abs(ratio - round(ratio)) < 1e-9 and round(ratio) >= 1
+        points = voxel_subsample(dense, voxel_size, weights=counts) if nested else voxel_subsample(raw, voxel_size)
     if max_points is not None and points.shape[0] > max_points:
         keep = np.sort(np.random.default_rng(seed).choice(points.shape[0], max_points, replace=False))
         points = points[keep]

@@ -141,7 +141,7 @@ def test_item4_unrelated_frames_come_back_failed_and_a_true_pair_ok(registrar) -
 def test_item4_a_refused_frame_does_not_move_the_trajectory(registrar) -> None:
     from types import SimpleNamespace
 
-    from dinoreg_edge.app.keyframes import KeyframePolicy
+    from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
     from dinoreg_edge.app.run_stats import RunStats
     from dinoreg_edge.app.stream_session import StreamSession
     from dinoreg_edge.calib.camera import Camera

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dinoreg_edge.app.deploy_config import KeyframeConfig
-from dinoreg_edge.app.keyframes import KeyframePolicy
+from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
 from dinoreg_edge.app.run_outputs import tum_line
 from dinoreg_edge.app.run_stats import RunStats
 from dinoreg_edge.app.stream_session import StreamSession
@@ -41,10 +41,12 @@ def test_policy_decides_from_plain_values(ok, inliers, confidence, since, expect
 class _FakeStream:
     """A StreamRegistrar stand-in: each registration result is scripted."""
 
+    tracking = "off"
+
     def __init__(self, results):
         self.results = list(results)
-        self.pins, self.added, self.pairs = [], [], []
-        self.registrar = SimpleNamespace(prepare_rgbd=lambda color, depth, K: ("prepared", float(depth.mean())))
+        self.pins, self.added, self.pairs, self.priors = [], [], [], []
+        self.registrar = SimpleNamespace(prepare_rgbd=lambda color, depth, K, lazy=False: ("prepared", float(depth.mean())))
 
     def add_prepared(self, key, prepared):
         self.added.append(key)
@@ -52,8 +54,13 @@ class _FakeStream:
     def pin(self, key):
         self.pins.append(key)
 
-    def register(self, ref, src):
+    @property
+    def frames(self):
+        return set(self.added)
+
+    def register(self, ref, src, T_prior=None, model=True):
         self.pairs.append((ref, src))
+        self.priors.append(None if T_prior is None else float(T_prior[0, 3]))
         return self.results.pop(0)
 
 
@@ -61,7 +68,8 @@ def _result(ok, inliers, dx):
     T = np.eye(4)
     T[0, 3] = dx
     return SimpleNamespace(ok=ok, status="ok" if ok else "failed", reason="" if ok else "too few inliers",
-                           inliers=inliers, confidence=0.5 if ok else 0.0, T=T, timings_ms={"fine": 1.234})
+                           inliers=inliers, confidence=0.5 if ok else 0.0, T=T, timings_ms={"fine": 1.234},
+                           tracked=False, tracking=None)
 
 
 def _frame(i, camera=True, depth=1.0):
@@ -85,8 +93,12 @@ def test_session_chains_poses_through_keyframes_and_holds_the_pose_when_lost():
     assert [round(x, 6) for _, x in poses] == [0.0, 0.1, 0.2, 0.3, 0.3, 0.8]
     assert [ts for ts, _ in poses] == pytest.approx([0.1 * i for i in range(6)])
     assert (stats.frames_in, stats.processed, stats.registered, stats.failed, stats.keyframes) == (6, 6, 4, 1, 3)
-    assert list(records[1]) == ["index", "timestamp", "status", "reason", "keyframe", "inliers", "confidence",
-                                "T_key", "timings_ms", "latency_ms"]
+    assert list(records[1]) == ["index", "timestamp", "status", "reason", "keyframe", "method", "inliers",
+                                "confidence", "T_key", "timings_ms", "latency_ms"]
+    # constant-velocity prior against the keyframe: world x 0, 0.1 -> 0.2 (key 0); after the new keyframe at
+    # frame 2 (x 0.2): 0.3 - 0.2; frame 4 failed: the motion is unknown, so the last pose (key 4) -> 0
+    assert stream.priors == [pytest.approx(0.0), pytest.approx(0.2), pytest.approx(0.1), pytest.approx(0.2),
+                             pytest.approx(0.0)]
     assert records[1]["timings_ms"] == {"fine": 1.23} and records[1]["T_key"][0][3] == 0.1
 
 
@@ -111,7 +123,7 @@ def test_session_counts_and_skips_a_bad_frame_and_an_error():
 def test_session_uses_the_deploy_calibration_over_the_frame_camera():
     seen = []
     stream = _FakeStream([])
-    stream.registrar = SimpleNamespace(prepare_rgbd=lambda color, depth, K: seen.append(K))
+    stream.registrar = SimpleNamespace(prepare_rgbd=lambda color, depth, K, lazy=False: seen.append(K))
     K = np.diag([500.0, 500.0, 1.0])
     StreamSession(stream, POLICY, RunStats(), 1e9, calibration=SimpleNamespace(camera=SimpleNamespace(K=K))).process(
         _frame(0), lambda ts, T: None)
@@ -122,3 +134,34 @@ def test_tum_line_format():
     T = np.eye(4)
     T[:3, 3] = [1, 2, 3]
     assert tum_line(1.5, T) == "1.500000 1.000000 2.000000 3.000000 0.00000000 0.00000000 0.00000000 1.00000000\n"
+
+
+def test_tracker_moves_the_keyframe_to_the_last_frame_when_tracking_refuses_a_prediction():
+    from dinoreg_edge.runtime.stream_tracker import StreamTracker
+
+    def tracked(dx, overlap=0.9):
+        r = _result(True, 5000, dx)
+        r.confidence, r.tracked, r.tracking = overlap, True, {"accepted": True}
+        return r
+
+    refused = SimpleNamespace(ok=False, status="failed", reason="tracking refused the predicted pose: overlap",
+                              inliers=0, confidence=0.0, T=np.eye(4), timings_ms={}, tracked=False,
+                              tracking={"accepted": False, "reason": "overlap"})
+    stream = _FakeStream([tracked(0.1), tracked(0.2), refused, tracked(0.1)])
+    stream.tracking = "icp"
+    calls = []
+    register = stream.register
+
+    def spy(ref, src, T_prior=None, model=True):
+        calls.append((ref, src, model))
+        return register(ref, src, T_prior, model)
+
+    stream.register = spy
+    tracker = StreamTracker(stream, KeyframePolicy(30, 0.05, 30, 0.5))
+    steps = [tracker.step(i, ("frame", i)) for i in range(4)]
+    # frame 1 is tracked against key 0 with the model allowed (the last frame is the keyframe); frame 2
+    # too; frame 3 first against key 0 without the model, refused, then against frame 2 (model allowed)
+    assert calls == [(0, 1, True), (0, 2, False), (0, 3, False), (2, 3, True)]
+    assert [s.rekeyed for s in steps] == [False, False, False, True]
+    assert steps[3].keyframe == 2 and stream.pins[-1] == 2
+    assert [round(float(s.T_world[0, 3]), 6) for s in steps] == [0.0, 0.1, 0.2, 0.3]

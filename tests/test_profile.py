@@ -154,10 +154,10 @@ def test_bad_inputs(tmp_path):
         run_profile(fake, vs=tmp_path / "nope")
 
 
-def _check_block(b: dict, mode: str, samples: int) -> None:
+def _check_block(b: dict, mode: str, samples: int, stages: set[str] | None = None) -> None:
     assert BLOCK_KEYS <= set(b), BLOCK_KEYS - set(b)
     assert b["mode"] == mode and b["threads"] == 2 and b["samples"] == samples
-    assert set(STAGES) - {"mapping", "visual"} <= set(b["stages"])
+    assert (set(STAGES) - {"mapping", "visual", "tracking"} if stages is None else stages) <= set(b["stages"])
     for stats in [*b["stages"].values(), b["end_to_end_ms"]]:
         assert set(stats) == {"p50", "p90", "p99"}
         assert 0.0 <= stats["p50"] <= stats["p90"] <= stats["p99"]
@@ -203,21 +203,31 @@ def test_profile_pairwise_and_stream(tiny_bundle, real_pairs_file, tmp_path):
     calls = []
 
     report = run_profile(bundle, pairs=real_pairs_file, threads=2, stream=True, warmup=1, repeats=2, deploy=tiny,
-                         json_out=out_json, plot=out_png, progress=lambda m, n: calls.append(n))
+                         json_out=out_json, plot=out_png, progress=lambda m, n: calls.append(n), stream_frames=4,
+                         vs=bundle, vs_tracking="off")
 
-    # 2 modes x (1 warm-up + 2 repeats x 2 pairs); the progress total says so
-    assert len(calls) == 2 * (1 + 2 * 2) and set(calls) == {len(calls)}
+    # 2 bundles x (pairwise: 1 warm-up + 2 repeats x 2 pairs; stream: 1 warm-up + 2 repeats x 4 frames)
+    assert len(calls) == 2 * ((1 + 2 * 2) + (1 + 2 * 4)) and set(calls) == {len(calls)}
     assert report["pairs"] == 2 and report["warmup"] == 1 and report["repeats"] == 2
-    assert "vs" not in report and "speedup_p50" not in report
+    assert report["stream_frames"] == 4 and report["stream_data"].startswith("real: redkitchen frames 0-3")
     _check_block(report, "pairwise", 4)
-    _check_block(report["stream"], "stream", 4)
-    # stream: one new frame per sample, so its per-frame stage costs about half the pairwise one (two frames)
+    # stream: 3 frames after the keyframe per pass; tracked by ICP (a random-weight model would not register)
+    _check_block(report["stream"], "stream", 6, {"tracking"})
+    assert report["stream"]["tracking"] == "icp" and report["stream"]["tracked"] == 6
+    assert report["stream"]["end_to_end_ms"]["p50"] < 0.5 * report["stages"]["preprocess+geometry"]["p50"]
+    # the --vs side streams with the model on every frame: its per-frame stages run for one frame
+    model_stream = report["vs"]["stream"]
+    _check_block(model_stream, "stream", 6, {"preprocess+geometry", "geometric", "fusion+transformer"})
+    assert model_stream["tracking"] == "off" and model_stream["tracked"] == 0
     per_frame = "preprocess+geometry"
-    assert report["stream"]["stages"][per_frame]["p50"] < 0.8 * report["stages"][per_frame]["p50"]
-    # tiny budgets: both budgeted stages and the end-to-end latency are flagged in both modes
-    for b in (report, report["stream"]):
-        assert {f["stage"] for f in b["over_budget"]} == {"fusion+transformer", "preprocess+geometry", "end_to_end"}
-        assert all(f["p50"] > f["budget"] for f in b["over_budget"])
+    assert model_stream["stages"][per_frame]["p50"] < 0.8 * report["stages"][per_frame]["p50"]
+    assert report["stream"]["speedup_p50"] > 1.5
+    # tiny budgets: the budgeted stages that ran and the end-to-end latency are flagged
+    assert {f["stage"] for f in report["over_budget"]} == {"fusion+transformer", "preprocess+geometry", "end_to_end"}
+    assert {f["stage"] for f in model_stream["over_budget"]} == {"fusion+transformer", "preprocess+geometry",
+                                                                  "end_to_end"}
+    assert {f["stage"] for f in report["stream"]["over_budget"]} == {"end_to_end"}
+    assert all(f["p50"] > f["budget"] for b in (report, model_stream) for f in b["over_budget"])
     assert report["budgets"]["source"] == str(tiny) and report["budgets"]["end_to_end_ms"] == 0.001
     assert report["pinning"]["threads"] == 2 and report["pinning"]["onnxruntime"]["intra_op_threads"] == 2
     if affinity is not None:

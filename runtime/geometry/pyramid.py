@@ -16,6 +16,8 @@ from dinoreg_edge.errors import GeometryError
 from dinoreg_edge.runtime.geometry.config import PyramidConfig
 from scipy.spatial import cKDTree
 
+PARALLEL_QUERY_MIN = 100_000  # query points x neighbours below which one thread is faster (measured)
+
 
 @dataclass
 class Pyramid:
@@ -64,6 +66,8 @@ def radius_neighbors(
     """
     tree = cKDTree(supports)
     k = min(limit, supports.shape[0])
+    if queries.shape[0] * k < PARALLEL_QUERY_MIN:  # starting the workers costs more than they save
+        workers = 1
     # scipy reports "no neighbour within the bound" with index == len(supports): the shadow index.
     _, idx = tree.query(queries, k=k, distance_upper_bound=radius * (1 + 1e-6), workers=workers)
     idx = np.asarray(idx, dtype=np.int64).reshape(queries.shape[0], k)
