@@ -238,7 +238,8 @@ class Registrar:
                               pending=inputs)
         clock.lap("tracking_cloud")
         if o["T_color_depth"] is None and self._wants_view:
-            frame.view = DepthView.from_rgbd(inputs.color_bgr, inputs.depth_m, inputs.K, o["min_depth"], o["max_depth"])
+            frame.view = DepthView.from_rgbd(inputs.color_bgr, inputs.depth_m, inputs.K, o["min_depth"], o["max_depth"],
+                                             detail=self._reads_detail)
             clock.lap("view")
         return frame
 
@@ -262,6 +263,11 @@ class Registrar:
         """Whether frames need a depth view: only a rule with a view part reads one (a few ms per frame)."""
         return self.acceptance is not None and self.acceptance.view is not None
 
+    @property
+    def _reads_detail(self) -> bool:
+        """Whether the view rule reads the band-pass detail correlation (-1 switches that test off)."""
+        return self._wants_view and self.acceptance.view.min_detail_correlation > -1.0
+
     def _prepare_rgbd(self, color_bgr: np.ndarray | None, depth_m: np.ndarray, K: np.ndarray,
                       pixel_noise: np.ndarray | None, seed: int, min_depth: float, max_depth: float,
                       T_color_depth: np.ndarray | None, with_view: bool = True) -> PreparedFrame:
@@ -276,7 +282,7 @@ class Registrar:
                              self._icp_cloud(rgbd.dense_points, seed))
         # the view needs depth on the colour image's pixel grid
         if with_view and T_color_depth is None and self._wants_view:
-            frame.view = DepthView.from_rgbd(color_bgr, depth_m, rgbd.K, min_depth, max_depth)
+            frame.view = DepthView.from_rgbd(color_bgr, depth_m, rgbd.K, min_depth, max_depth, detail=self._reads_detail)
             clock.lap("view")
         return frame
 

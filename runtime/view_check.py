@@ -61,9 +61,11 @@ class DepthView:
 
     @classmethod
     def from_rgbd(cls, color_bgr: np.ndarray | None, depth_m: np.ndarray, K: np.ndarray,
-                  min_depth: float = 0.1, max_depth: float = 6.0, stride: int = VIEW_STRIDE) -> "DepthView | None":
+                  min_depth: float = 0.1, max_depth: float = 6.0, stride: int = VIEW_STRIDE,
+                  detail: bool = True) -> "DepthView | None":
         """A view of a (H, W) depth map in metres (and its registered (H, W, 3) uint8 BGR colour image,
-        or None) with intrinsics K (3, 3); None when no pixel has a valid depth."""
+        or None) with intrinsics K (3, 3); None when no pixel has a valid depth. ``detail=False``
+        leaves the band-pass channel at 0 (a rule that does not read it saves its two blurs)."""
         K = check_intrinsics(K)
         depth = np.asarray(depth_m, dtype=np.float32)[::stride, ::stride]
         depth = np.where(np.isfinite(depth) & (depth >= min_depth) & (depth <= max_depth), depth, 0.0).astype(np.float32)
@@ -77,9 +79,9 @@ class DepthView:
             full = cv2.cvtColor(np.ascontiguousarray(color_bgr), cv2.COLOR_BGR2GRAY).astype(np.float32) / 255.0
             # blurred over the stride so that a sample stands for its cell, not one pixel of texture
             smooth = cv2.GaussianBlur(full, (0, 0), stride / 2.0)
-            detail = smooth - cv2.GaussianBlur(full, (0, 0), stride * 2.0)
-            grey = np.ascontiguousarray(np.stack([smooth, detail], axis=2)[::stride, ::stride][: depth.shape[0],
-                                                                                               : depth.shape[1]])
+            band = smooth - cv2.GaussianBlur(full, (0, 0), stride * 2.0) if detail else np.zeros_like(smooth)
+            grey = np.ascontiguousarray(np.stack([smooth, band], axis=2)[::stride, ::stride][: depth.shape[0],
+                                                                                             : depth.shape[1]])
             intensity = grey[pixels[:, 1].astype(np.intp), pixels[:, 0].astype(np.intp)]
         cell = np.ones((3, 3), np.uint8)
         near = cv2.erode(np.where(depth > 0, depth, np.inf).astype(np.float32), cell, borderValue=np.inf)

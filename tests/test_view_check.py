@@ -68,3 +68,13 @@ def test_rendered_room_true_pose_versus_wrong_poses() -> None:
     for wrong in (shifted, turned):
         bad = view_agreement(ref, src, wrong)
         assert bad.free_space > 0.5 and bad.consistent < 0.05, bad
+
+
+def test_a_view_without_detail_keeps_the_smooth_channel_and_zeros_the_band_pass():
+    rng = np.random.default_rng(3)
+    color = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    depth = np.full((120, 160), 2.0, np.float32)
+    K = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
+    full, lean = DepthView.from_rgbd(color, depth, K), DepthView.from_rgbd(color, depth, K, detail=False)
+    np.testing.assert_array_equal(lean.grey[..., 0], full.grey[..., 0])
+    assert not lean.grey[..., 1].any() and full.grey[..., 1].any()
