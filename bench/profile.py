@@ -429,7 +429,8 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
                 vs: Path | None = None, warmup: int = 2, repeats: int = 5, deploy: Path | None = None,
                 num_pairs: int | None = None, json_out: Path | None = None, plot: Path | None = None,
                 pairs_root: Path | None = None, progress: Callable[[str, int], None] | None = None,
-                stream_frames: int = DEFAULT_STREAM_FRAMES, vs_tracking: str | None = None) -> dict[str, Any]:
+                stream_frames: int = DEFAULT_STREAM_FRAMES, vs_tracking: str | None = None,
+                tracking: str | None = None) -> dict[str, Any]:
     """Profile ``bundle`` (and ``vs``, alternately) on a ``threads``-CPU budget; returns the JSON report.
 
     Args:
@@ -446,7 +447,8 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
         pairs_root: folder the pairs file's relative paths are resolved against (default: its folder).
         progress: called after every (warm-up or timed) run with a short message and the total
             number of runs.
-        vs_tracking: the ``vs`` bundle's stream tracking mode ('icp' | 'off'; None: the deploy file's).
+        tracking, vs_tracking: the stream tracking mode ('icp' | 'off') of ``bundle`` / ``vs`` (None: the
+            deploy file's ``runtime.tracking``).
 
     Returns:
         The report: the pairwise block of ``bundle`` at the top level (``stages``, ``end_to_end_ms``,
@@ -470,8 +472,8 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
         threads = int(config.runtime.threads) if config is not None else 2
     max_points = config.runtime.max_points if config is not None else DEFAULT_MAX_POINTS
     refine = config.runtime.refine if config is not None else "icp"
-    tracking = config.runtime.tracking if config is not None else "icp"
-    trackings = [tracking, check_tracking_mode(vs_tracking) if vs_tracking is not None else tracking]
+    deployed = config.runtime.tracking if config is not None else "icp"
+    trackings = [check_tracking_mode(t) if t is not None else deployed for t in (tracking, vs_tracking)]
     keyframe = config.keyframe if config is not None else None
     modes = ["pairwise", "stream"] if stream else ["pairwise"]
 

@@ -6,7 +6,8 @@
   pairs, per overlap bin (:func:`bench.evaluate.run_benchmark`), and the INT8 - FP32 differences in
   percentage points.
 * ``latency`` (with evaluation pairs): :func:`bench.profile.run_profile` with the two bundles run
-  alternately (A, B, A, B) on the thread budget, pairwise and streaming, per stage, with speedups.
+  alternately (A, B, A, B) on the thread budget, pairwise and streaming (tracking off: the model on
+  every frame, which is what quantization speeds up), per stage, with speedups.
 """
 from __future__ import annotations
 
@@ -60,8 +61,10 @@ def latency_section(fp32: Path, int8: Path, pairs: Path, root: Path | None, thre
     """Interleaved profile of the INT8 bundle against the FP32 one, pairwise and streaming."""
     from dinoreg_edge.bench.profile import run_profile
 
+    # the model's per-frame cost is what quantization changes: stream with the model on every frame
+    # (tracking off; a tracked frame runs no subgraph), a keyframe and one frame per latency pair
     rep = run_profile(int8, pairs, threads=threads, stream=True, vs=fp32, repeats=repeats, num_pairs=num_pairs,
-                      pairs_root=root)
+                      pairs_root=root, stream_frames=(num_pairs or 3) + 1, tracking="off", vs_tracking="off")
 
     def block(b: dict[str, Any]) -> dict[str, Any]:
         return {"end_to_end_ms_p50": b["end_to_end_ms"]["p50"],

@@ -149,15 +149,16 @@ class RegistrationResult:
                 "num_correspondences": int(self.num_correspondences), "confidence": float(self.confidence),
                 "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()},
                 "T_lgr": None if self.T_lgr is None else self.T_lgr.tolist(), "refinement": self.refinement,
-                "tracking": self.tracking}
+                **({} if self.tracking is None else {"tracking": self.tracking})}  # streams only
 
     @classmethod
-    def from_tracking(cls, outcome: TrackOutcome) -> "RegistrationResult":
+    def from_tracking(cls, outcome: TrackOutcome, ms: float | None = None) -> "RegistrationResult":
         """An accepted tracking outcome as a result: ``inliers`` = overlapping src points, ``confidence``
-        = their share; no learned correspondences."""
+        = their share; no learned correspondences. ``ms``: the stage's wall time (default: the ICP's)."""
         z3 = np.zeros((0, 3))
         return cls("ok", "", outcome.T, z3, z3, np.zeros(0), np.zeros(0, bool), outcome.paired, 0, outcome.fitness,
-                   np.zeros((0, 2), np.int64), {"tracking": outcome.ms}, tracking=outcome.to_json())
+                   np.zeros((0, 2), np.int64), {"tracking": outcome.ms if ms is None else ms},
+                   tracking=outcome.to_json())
 
     @classmethod
     def failed(cls, reason: str, timings_ms: dict[str, float] | None = None,
@@ -530,14 +531,16 @@ class StreamRegistrar:
             ref, src = self.frames[ref_key], self.frames[src_key]
         except KeyError as exc:
             raise InputError(f"frame {exc.args[0]!r} is not in the stream cache") from None
-        outcome = None
+        outcome, tracking_ms = None, 0.0
         if self.tracking != "off" and T_prior is not None and ref.icp_cloud is not None and src.icp_cloud is not None:
+            t0 = time.perf_counter()
             outcome = self.registrar.track(ref, src, T_prior)
+            tracking_ms = (time.perf_counter() - t0) * 1e3   # with the keyframe's ICP target, built once
             if outcome.accepted:
-                return RegistrationResult.from_tracking(outcome)
+                return RegistrationResult.from_tracking(outcome, tracking_ms)
             if not model:
                 refused = RegistrationResult.failed(f"tracking refused the predicted pose: {outcome.reason}",
-                                                    {"tracking": outcome.ms})
+                                                    {"tracking": tracking_ms})
                 refused.tracking = outcome.to_json()
                 return refused
         before = {f"ref_{k}": v for k, v in ref.timings_ms.items()}
@@ -548,5 +551,5 @@ class StreamRegistrar:
                              if not k.startswith(("ref_", "src_")) or v - before.get(k, 0.0) > 0.0}
         if outcome is not None:
             result.tracking = outcome.to_json()
-            result.timings_ms["tracking"] = outcome.ms
+            result.timings_ms["tracking"] = tracking_ms
         return result

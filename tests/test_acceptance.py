@@ -138,7 +138,8 @@ def test_item4_unrelated_frames_come_back_failed_and_a_true_pair_ok(registrar) -
     assert other.status == "failed" and other.reason.startswith("not accepted")
 
 
-def test_item4_a_refused_frame_does_not_move_the_trajectory(registrar) -> None:
+@pytest.mark.parametrize("tracking", ["off", "icp"])
+def test_item4_a_refused_frame_does_not_move_the_trajectory(registrar, tracking) -> None:
     from types import SimpleNamespace
 
     from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
@@ -153,11 +154,16 @@ def test_item4_a_refused_frame_does_not_move_the_trajectory(registrar) -> None:
     mc, md, _ = _mirror(color, depth, K)  # K's principal point is the centre here, so the camera stays valid
     frames = [SimpleNamespace(index=i, timestamp=float(i), is_rgbd=True, color=c, depth=d, camera=camera,
                               points=None, T_cam_lidar=None) for i, (c, d) in enumerate([(color, depth), (mc, md)])]
-    session = StreamSession(StreamRegistrar(registrar, capacity=3), KeyframePolicy(30, 0.05, 30), RunStats(), 1e9)
+    # with tracking on, the mirror image is first tried as a tracked frame: tracking must refuse it
+    # too, and the model's answer then goes through the same rule
+    session = StreamSession(StreamRegistrar(registrar, capacity=3, tracking=tracking), KeyframePolicy(30, 0.05, 30),
+                            RunStats(), 1e9)
     poses = []
     records = [session.process(f, lambda ts, T: poses.append(T.copy())) for f in frames]
     assert [r["status"] for r in records] == ["keyframe", "failed"]
     assert "not accepted" in records[1]["reason"]
+    assert records[1]["method"] == "model"
+    assert ("tracking_refused" in records[1]) == (tracking == "icp")
     assert np.array_equal(poses[1], poses[0])   # held: the refused estimate did not move the trajectory
 
 

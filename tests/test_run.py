@@ -37,10 +37,20 @@ def test_unquoted_off_turns_the_acceptance_rule_off(tmp_path):
     assert config.runtime.acceptance == "off"
 
 
+def test_unquoted_off_turns_tracking_off_and_a_wrong_mode_is_named(tmp_path):
+    config = load_deploy_config(_write(tmp_path, tmp_path, runtime={"tracking": False}))
+    assert config.runtime.tracking == "off"
+    with pytest.raises(InputError, match="runtime.tracking"):
+        load_deploy_config(_write(tmp_path, tmp_path, runtime={"tracking": "kalman"}))
+    with pytest.raises(InputError, match="keyframe.min_tracked_overlap"):
+        load_deploy_config(_write(tmp_path, tmp_path, keyframe={"min_tracked_overlap": 1.5}))
+
+
 def test_repo_deploy_yaml_is_valid():
     config = load_deploy_config(ROOT / "deploy.yaml")
     assert config.source.type == "synthetic" and config.runtime.threads == 2
     assert config.runtime.refine == "icp" and config.runtime.acceptance == "bundle"
+    assert config.runtime.tracking == "icp" and config.keyframe.min_tracked_overlap == 0.7
 
 
 @pytest.mark.parametrize("patch, field", [
