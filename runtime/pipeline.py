@@ -4,7 +4,10 @@
 spatial mapping + window gather); ``Registrar.register`` does the per-pair work (fusion
 subgraph, coarse matching, fine subgraph, correspondences, LGR, verified ICP refinement
 (:mod:`runtime.icp`)). With a per-frame-normalised
-model a stream prepares each frame once (:class:`StreamRegistrar`).
+model a stream prepares each frame once (:class:`StreamRegistrar`). With tracking on, a stream's
+frames are prepared lazily (the dense ICP cloud and the depth view only) and a predicted pose is
+verified by ICP first (``Registrar.track``, :mod:`runtime.tracking`); the model's per-frame stages
+run (``Registrar.complete``) only for a frame that needs them.
 """
 from __future__ import annotations
 
