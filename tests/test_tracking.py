@@ -202,3 +202,38 @@ def test_trajectory_bench_on_real_frames(tmp_path):
             run_trajectory(scan, ["kalman"])
         except InputError as exc:
             raise SystemExit(str(exc)) from None
+
+
+def test_run_on_a_real_tum_replay_tracks_and_follows_the_ground_truth(tmp_path):
+    """`run` end to end (deploy.yaml -> replay -> trajectory.txt) with tracking on, against TUM's motion capture."""
+    import json
+
+    import yaml
+
+    from dinoreg_edge.app.deploy_config import load_deploy_config
+    from dinoreg_edge.app.run import run_stream
+    from dinoreg_edge.data.tum import read_tum_sequence
+
+    tum = require(DATA / "tum-fr1-xyz")
+    deploy = tmp_path / "deploy.yaml"
+    deploy.write_text(yaml.safe_dump({"bundle": str(require(BUNDLE)), "source": {"type": "tum", "path": str(tum)},
+                                      "runtime": {"threads": 2}, "outputs": {"dir": str(tmp_path / "out")}}))
+    summary = run_stream(load_deploy_config(deploy), max_frames=15, say=lambda _m: None)
+    assert summary["ok"] and summary["processed"] == 15
+    assert summary["tracked"] >= 12 and summary["tracked"] <= summary["registered"] == 14
+    records = [json.loads(line) for line in (tmp_path / "out" / "frames.jsonl").read_text().splitlines()]
+    assert sum(r.get("method") == "tracked" for r in records) == summary["tracked"]
+    # trajectory.txt (TUM format, camera-to-world from the first frame) against the motion capture
+    rows = np.loadtxt(tmp_path / "out" / "trajectory.txt")
+    seq = read_tum_sequence(tum)
+    gt = [seq.pose(i) for i in range(15)]
+    est = []
+    for tx, ty, tz, qx, qy, qz, qw in rows[:, 1:]:
+        from scipy.spatial.transform import Rotation
+
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = Rotation.from_quat([qx, qy, qz, qw]).as_matrix(), [tx, ty, tz]
+        est.append(T)
+    gt = np.asarray([np.full((4, 4), np.nan) if g is None else g for g in gt])
+    err = trajectory_error(np.asarray(est), gt)
+    assert err.ate_rmse_m < 0.03 and err.rpe_rotation_rmse_deg < 1.5
