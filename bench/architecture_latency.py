@@ -1,0 +1,117 @@
+"""What a cheaper architecture would cost: pairwise latency of random-weight variants of a preset.
+
+    python -m dinoreg_edge.bench.architecture_latency [--preset tiny] [--variant base --variant angle_k=1
+        --variant sinkhorn=20 --variant voxel=0.04 --variant kernel=8 ...] [--num-pairs 3] [--repeats 2]
+        [--threads 2] [--json-out OUT.json]
+
+Before retraining for speed, measure which change buys what. Each variant is the preset with
+overrides, exported with random weights (``export``'s own path, parity-checked) to a temporary
+bundle and profiled pairwise (:func:`bench.profile.run_profile`, real redkitchen pairs, pinned
+threads). Latency of the subgraphs depends on the shapes, not the weights; the later numpy stages
+(correspondences, LGR, ICP) depend on what a random model matches, so only the per-frame stages and
+the network stages are comparable across variants. Overrides (several per variant, comma separated):
+
+* ``angle_k=K``: angle neighbours of the geometric structure embedding (tables looked up N x N x K);
+* ``sinkhorn=N``: Sinkhorn iterations of the fine matching;
+* ``voxel=V``: input voxel, metres (radii and kernel sigma scale with it: fewer points and superpoints);
+* ``kernel=K``: kernel points per KPConv.
+
+Prints a table of p50 ms per stage and JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from dinoreg_edge.errors import InputError
+
+STAGES = ("preprocess+geometry", "visual", "geometric", "fusion+transformer", "fine_matching")
+
+
+def variant_config(preset: str, spec: str):
+    """The preset's config with the overrides of ``spec`` ('base' or 'key=value,key=value')."""
+    from dinoreg_edge.model.config import build_preset
+
+    cfg = build_preset(preset)
+    if spec == "base":
+        return cfg
+    for item in spec.split(","):
+        key, _, value = item.partition("=")
+        if key not in ("angle_k", "sinkhorn", "kernel", "voxel"):
+            raise InputError(f"variant {spec!r}: unknown override {key!r}; expected angle_k, sinkhorn, voxel, kernel")
+        try:
+            if key == "angle_k":
+                cfg = dataclasses.replace(cfg, transformer=dataclasses.replace(cfg.transformer, angle_k=int(value)))
+            elif key == "sinkhorn":
+                cfg = dataclasses.replace(cfg, matching=dataclasses.replace(cfg.matching, sinkhorn_iterations=int(value)))
+            elif key == "kernel":
+                cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, kernel_size=int(value)))
+            elif key == "voxel":
+                s = float(value) / cfg.pyramid.voxel_size
+                pyramid = dataclasses.replace(cfg.pyramid, voxel_size=float(value), init_radius=cfg.pyramid.init_radius * s)
+                backbone = dataclasses.replace(cfg.backbone, init_radius=cfg.backbone.init_radius * s,
+                                               init_sigma=cfg.backbone.init_sigma * s)
+                cfg = dataclasses.replace(cfg, pyramid=pyramid, backbone=backbone)
+        except ValueError:  # int() / float() of a non-number
+            raise InputError(f"variant {spec!r}: {item!r} needs a number after '='") from None
+    return cfg
+
+
+def measure(preset: str, variants: list[str], num_pairs: int, repeats: int, threads: int) -> dict[str, Any]:
+    from dinoreg_edge.bench.profile import run_profile
+    from dinoreg_edge.export.command import verification_frames
+    from dinoreg_edge.export.exporter import export_bundle
+    from dinoreg_edge.model.dinoreg import build_model
+
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="dinoreg-arch-") as tmp:
+        for k, spec in enumerate(variants):
+            config = variant_config(preset, spec)
+            model = build_model(config, seed=0)
+            frames, _ = verification_frames(config, None, 1)
+            bundle = Path(tmp) / f"variant-{k}"
+            export_bundle(model, bundle, frames, {"random_init": True, "seed": 0})
+            report = run_profile(bundle, threads=threads, repeats=repeats, num_pairs=num_pairs, warmup=1)
+            stages = {s: report["stages"][s]["p50"] for s in STAGES if s in report["stages"]}
+            rows.append({"variant": spec, "stages_p50_ms": stages, "network_and_frames_ms": round(sum(stages.values()), 1),
+                         "end_to_end_p50_ms": report["end_to_end_ms"]["p50"]})
+    return {"preset": preset, "threads": threads, "pairs": num_pairs, "repeats": repeats, "rows": rows}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", default="tiny")
+    parser.add_argument("--variant", action="append", default=None)
+    parser.add_argument("--num-pairs", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--json-out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    variants = args.variant or ["base"]
+    try:
+        for spec in variants:
+            variant_config(args.preset, spec)   # bad overrides fail before any export
+        report = measure(args.preset, variants, args.num_pairs, args.repeats, args.threads)
+    except InputError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{args.preset} variants, random weights, pairwise p50 ms, {args.threads} threads")
+    for col in ("variant", *STAGES, "sum", "end to end"):
+        table.add_column(col, justify="left" if col == "variant" else "right")
+    for r in report["rows"]:
+        table.add_row(r["variant"], *[f"{r['stages_p50_ms'].get(s, 0):.0f}" for s in STAGES],
+                      f"{r['network_and_frames_ms']:.0f}", f"{r['end_to_end_p50_ms']:.0f}")
+    Console().print(table)
+    print(json.dumps(report, indent=2))
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(report, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
