@@ -2,7 +2,7 @@
 
     python -m dinoreg_edge.bench.architecture_latency [--preset tiny] [--variant base --variant angle_k=1
         --variant sinkhorn=20 --variant voxel=0.04 --variant kernel=8 ...] [--num-pairs 3] [--repeats 2]
-        [--threads 2] [--json-out OUT.json]
+        [--threads 2] [--json-out OUT.json] [--checkpoint CKPT.pt] [--keep DIR]
 
 Before retraining for speed, measure which change buys what. Each variant is the preset with
 overrides, exported with random weights (``export``'s own path, parity-checked) to a temporary
@@ -15,6 +15,10 @@ the network stages are comparable across variants. Overrides (several per varian
 * ``sinkhorn=N``: Sinkhorn iterations of the fine matching;
 * ``voxel=V``: input voxel, metres (radii and kernel sigma scale with it: fewer points and superpoints);
 * ``kernel=K``: kernel points per KPConv.
+
+The overrides change no weight's shape, so ``--checkpoint`` loads a trained model's weights into
+each variant instead (strictly) and ``--keep DIR`` keeps the bundles (``DIR/<variant>``): ``bench``
+on them then measures what the change costs in accuracy before any fine-tuning.
 
 Prints a table of p50 ms per stage and JSON.
 """
@@ -32,11 +36,12 @@ from dinoreg_edge.errors import InputError
 STAGES = ("preprocess+geometry", "visual", "geometric", "fusion+transformer", "fine_matching")
 
 
-def variant_config(preset: str, spec: str):
-    """The preset's config with the overrides of ``spec`` ('base' or 'key=value,key=value')."""
+def variant_config(base: Any, spec: str):
+    """``base`` (a preset name or a ``DINORegConfig``) with the overrides of ``spec`` ('base' or
+    'key=value,key=value')."""
     from dinoreg_edge.model.config import build_preset
 
-    cfg = build_preset(preset)
+    cfg = build_preset(base) if isinstance(base, str) else base
     if spec == "base":
         return cfg
     for item in spec.split(","):
@@ -61,25 +66,52 @@ def variant_config(preset: str, spec: str):
     return cfg
 
 
-def measure(preset: str, variants: list[str], num_pairs: int, repeats: int, threads: int) -> dict[str, Any]:
+def _base_config(preset: str, checkpoint: Path | None):
+    from dinoreg_edge.model.checkpoint import read_checkpoint
+    from dinoreg_edge.model.config import DINORegConfig, build_preset
+
+    if checkpoint is None:
+        return build_preset(preset)
+    payload = read_checkpoint(checkpoint)
+    if not payload.get("config"):
+        raise InputError(f"checkpoint {checkpoint} carries no model config")
+    return DINORegConfig.from_dict(payload["config"])
+
+
+def _variant_model(config: Any, checkpoint: Path | None):
+    from dinoreg_edge.model.checkpoint import load_state_dict_checked, read_checkpoint
+    from dinoreg_edge.model.dinoreg import DINOReg, build_model
+
+    if checkpoint is None:
+        return build_model(config, seed=0)
+    model = DINOReg(config)
+    load_state_dict_checked(model, read_checkpoint(checkpoint)["state_dict"], strict=True)
+    return model.eval()
+
+
+def measure(preset: str, variants: list[str], num_pairs: int, repeats: int, threads: int,
+            checkpoint: Path | None = None, keep: Path | None = None) -> dict[str, Any]:
     from dinoreg_edge.bench.profile import run_profile
     from dinoreg_edge.export.command import verification_frames
     from dinoreg_edge.export.exporter import export_bundle
-    from dinoreg_edge.model.dinoreg import build_model
 
     rows = []
+    base = _base_config(preset, checkpoint)
     with tempfile.TemporaryDirectory(prefix="dinoreg-arch-") as tmp:
         for k, spec in enumerate(variants):
-            config = variant_config(preset, spec)
-            model = build_model(config, seed=0)
+            config = variant_config(base, spec)
+            model = _variant_model(config, checkpoint)
             frames, _ = verification_frames(config, None, 1)
-            bundle = Path(tmp) / f"variant-{k}"
-            export_bundle(model, bundle, frames, {"random_init": True, "seed": 0})
+            bundle = (Path(keep) if keep is not None else Path(tmp)) / spec.replace(",", "_").replace("=", "")
+            provenance = {"random_init": checkpoint is None, "seed": 0, "checkpoint": str(checkpoint),
+                          "variant": spec}
+            export_bundle(model, bundle, frames, provenance)
             report = run_profile(bundle, threads=threads, repeats=repeats, num_pairs=num_pairs, warmup=1)
             stages = {s: report["stages"][s]["p50"] for s in STAGES if s in report["stages"]}
             rows.append({"variant": spec, "stages_p50_ms": stages, "network_and_frames_ms": round(sum(stages.values()), 1),
                          "end_to_end_p50_ms": report["end_to_end_ms"]["p50"]})
-    return {"preset": preset, "threads": threads, "pairs": num_pairs, "repeats": repeats, "rows": rows}
+    return {"preset": preset, "checkpoint": None if checkpoint is None else str(checkpoint), "threads": threads,
+            "pairs": num_pairs, "repeats": repeats, "rows": rows}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -90,18 +122,22 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--json-out", type=Path, default=None)
+    parser.add_argument("--checkpoint", type=Path, default=None, help="trained weights instead of random ones")
+    parser.add_argument("--keep", type=Path, default=None, help="keep the bundles in this folder")
     args = parser.parse_args(argv)
     variants = args.variant or ["base"]
     try:
+        base = _base_config(args.preset, args.checkpoint)
         for spec in variants:
-            variant_config(args.preset, spec)   # bad overrides fail before any export
-        report = measure(args.preset, variants, args.num_pairs, args.repeats, args.threads)
+            variant_config(base, spec)   # bad overrides fail before any export
+        report = measure(args.preset, variants, args.num_pairs, args.repeats, args.threads, args.checkpoint, args.keep)
     except InputError as exc:
         raise SystemExit(f"error: {exc}") from None
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"{args.preset} variants, random weights, pairwise p50 ms, {args.threads} threads")
+    weights = "random weights" if args.checkpoint is None else f"weights of {args.checkpoint}"
+    table = Table(title=f"{args.preset} variants, {weights}, pairwise p50 ms, {args.threads} threads")
     for col in ("variant", *STAGES, "sum", "end to end"):
         table.add_column(col, justify="left" if col == "variant" else "right")
     for r in report["rows"]:
