@@ -1,0 +1,120 @@
+"""Where a subgraph's time goes, by ONNX operator: ONNX Runtime's profiler on a real pair's inputs.
+
+    python -m dinoreg_edge.bench.subgraph_ops --bundle models/default-int8 --subgraph fusion [--runs 5]
+        [--threads 2] [--json-out OUT.json]
+
+The pair (redkitchen frames 0 and 20 when the shared data is there, else a synthetic pair) is
+registered once with the runtime to capture each subgraph's feeds; then a profiling session of the
+subgraph (the runtime's session settings, ``enable_profiling``) runs them ``--runs`` times and the
+kernel times are summed per operator type and per node. Milliseconds are per run (the profiler's
+own overhead included, so the total is a little above ``profile``'s stage time).
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from dinoreg_edge.core.threads import pin_process
+from dinoreg_edge.errors import InputError
+
+
+def capture_feeds(bundle: Path, threads: int) -> tuple[dict[str, dict[str, Any]], str]:
+    """Each subgraph's feeds for one real (or synthetic) pair, and where the pair came from."""
+    from dinoreg_edge.bench.profile import load_profile_pairs
+    from dinoreg_edge.runtime.pipeline import Registrar
+
+    registrar = Registrar(bundle, threads=threads, acceptance=None)
+    pairs, source = load_profile_pairs(None, 1)
+    pair = pairs[0]
+    feeds: dict[str, dict[str, Any]] = {}
+    run = registrar.bundle.run
+
+    def capture(name: str, inputs: dict[str, Any]):
+        feeds.setdefault(name, inputs)
+        return run(name, inputs)
+
+    registrar.bundle.run = capture
+    registrar.register(registrar.prepare_rgbd(pair.ref_color, pair.ref_depth, pair.K),
+                       registrar.prepare_rgbd(pair.src_color, pair.src_depth, pair.K))
+    return feeds, source
+
+
+def profile_ops(bundle: Path, subgraph: str, runs: int = 5, threads: int = 2) -> dict[str, Any]:
+    """Per-operator and per-node kernel time (ms per run) of ``subgraph`` on a real pair's feeds."""
+    import onnxruntime as ort
+
+    from dinoreg_edge.runtime.bundle import Bundle, read_subgraph
+
+    if runs < 1:
+        raise InputError(f"--runs must be >= 1, got {runs}")
+    manifest = Bundle(bundle, threads=threads).manifest
+    sub = manifest.subgraph(subgraph)
+    if sub is None:
+        raise InputError(f"bundle {bundle} has no '{subgraph}' subgraph; it has "
+                         f"{', '.join(s.name for s in manifest.subgraphs)}")
+    with pin_process(threads):
+        feeds, source = capture_feeds(Path(bundle), threads)
+        if subgraph not in feeds:
+            raise InputError(f"the pair did not reach the '{subgraph}' subgraph (the registration stopped before it)")
+        with tempfile.TemporaryDirectory(prefix="dinoreg-ortprof-") as tmp:
+            options = ort.SessionOptions()
+            options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+            options.add_session_config_entry("session.intra_op.allow_spinning", "0")   # as the runtime
+            options.enable_profiling = True
+            options.profile_file_prefix = str(Path(tmp) / subgraph)
+            session = ort.InferenceSession(read_subgraph(Path(bundle), sub), options, providers=["CPUExecutionProvider"])
+            session.run(None, feeds[subgraph])      # warm-up, in the profile too: subtracted below
+            for _ in range(runs):
+                session.run(None, feeds[subgraph])
+            events = json.loads(Path(session.end_profiling()).read_text())
+    by_op: collections.Counter[str] = collections.Counter()
+    by_node: collections.Counter[str] = collections.Counter()
+    node_runs: collections.Counter[str] = collections.Counter()
+    for e in events:
+        if e.get("cat") == "Node" and e.get("name", "").endswith("_kernel_time"):
+            node_runs[e["name"]] += 1
+            by_op[e["args"]["op_name"]] += e["dur"]
+            by_node[e["name"][: -len("_kernel_time")]] += e["dur"]
+    total_runs = runs + 1
+    scale = 1.0 / (total_runs * 1e3)   # microseconds summed over the runs -> ms per run
+    total = sum(by_op.values()) * scale
+    return {"bundle": str(bundle), "subgraph": subgraph, "precision": sub.precision, "runs": runs, "threads": threads,
+            "data": source, "total_ms": round(total, 2),
+            "ops": [{"op": op, "ms": round(us * scale, 2), "share": round(us * scale / total, 4) if total else 0.0}
+                    for op, us in by_op.most_common()],
+            "nodes": [{"node": n, "ms": round(us * scale, 2)} for n, us in by_node.most_common(20)]}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--bundle", type=Path, required=True)
+    parser.add_argument("--subgraph", default="fusion")
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--json-out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    try:
+        report = profile_ops(args.bundle, args.subgraph, args.runs, args.threads)
+    except InputError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{report['subgraph']} ({report['precision']}): {report['total_ms']:.0f} ms per run, "
+                        f"{report['threads']} threads, {report['data']}")
+    for col in ("operator", "ms per run", "share"):
+        table.add_column(col, justify="left" if col == "operator" else "right")
+    for row in report["ops"][:15]:
+        table.add_row(row["op"], f"{row['ms']:.1f}", f"{100 * row['share']:.1f} %")
+    Console().print(table)
+    print(json.dumps(report, indent=2))
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(report, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
