@@ -20,13 +20,12 @@ The overrides change no weight's shape, so ``--checkpoint`` loads a trained mode
 each variant instead (strictly) and ``--keep DIR`` keeps the bundles (``DIR/<variant>``): ``bench``
 on them then measures what the change costs in accuracy before any fine-tuning.
 
-Prints a table of p50 ms per stage and JSON.
+Prints the JSON and a table of p50 ms per stage (random or the checkpoint's weights: ``checkpoint``).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -133,20 +132,11 @@ def main(argv: list[str] | None = None) -> None:
         report = measure(args.preset, variants, args.num_pairs, args.repeats, args.threads, args.checkpoint, args.keep)
     except InputError as exc:
         raise SystemExit(f"error: {exc}") from None
-    from rich.console import Console
-    from rich.table import Table
+    from dinoreg_edge.bench.common import emit
 
-    weights = "random weights" if args.checkpoint is None else f"weights of {args.checkpoint}"
-    table = Table(title=f"{args.preset} variants, {weights}, pairwise p50 ms, {args.threads} threads")
-    for col in ("variant", *STAGES, "sum", "end to end"):
-        table.add_column(col, justify="left" if col == "variant" else "right")
-    for r in report["rows"]:
-        table.add_row(r["variant"], *[f"{r['stages_p50_ms'].get(s, 0):.0f}" for s in STAGES],
-                      f"{r['network_and_frames_ms']:.0f}", f"{r['end_to_end_p50_ms']:.0f}")
-    Console().print(table)
-    print(json.dumps(report, indent=2))
-    if args.json_out is not None:
-        args.json_out.write_text(json.dumps(report, indent=2) + "\n")
+    rows = [(r["variant"], *[f"{r['stages_p50_ms'].get(s, 0):.0f}" for s in STAGES], f"{r['network_and_frames_ms']:.0f}",
+             f"{r['end_to_end_p50_ms']:.0f}") for r in report["rows"]]
+    emit(report, rows, ("variant", *STAGES, "sum", "end to end"), args.json_out)
 
 
 if __name__ == "__main__":

@@ -101,20 +101,10 @@ def main(argv: list[str] | None = None) -> None:
         report = profile_ops(args.bundle, args.subgraph, args.runs, args.threads)
     except InputError as exc:
         raise SystemExit(f"error: {exc}") from None
-    from rich.console import Console
-    from rich.table import Table
+    from dinoreg_edge.bench.common import emit
 
-    table = Table(title=f"{report['subgraph']} ({report['precision']}): {report['total_ms']:.0f} ms per run, "
-                        f"{report['threads']} threads, {report['data']}")
-    for col in ("operator", "ms per run", "share"):
-        table.add_column(col, justify="left" if col == "operator" else "right")
-    for row in report["ops"][:15]:
-        table.add_row(row["op"], f"{row['ms']:.1f}", f"{100 * row['share']:.1f} %")
-    Console().print(table)
-    print(json.dumps(report, indent=2))
-    if args.json_out is not None:
-        args.json_out.write_text(json.dumps(report, indent=2) + "\n")
-
+    rows = [(row["op"], f"{row['ms']:.1f}", f"{100 * row['share']:.1f} %") for row in report["ops"][:15]]
+    emit(report, rows, ("operator", "ms per run", "share"), args.json_out)
 
 if __name__ == "__main__":
     main()
