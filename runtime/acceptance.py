@@ -57,10 +57,18 @@ class ViewRule:
     def rejection(self, inliers: int, correspondences: int, agreement: ViewAgreement) -> str | None:
         """Why the estimate is not accepted, or None when it is."""
         ratio = inliers / correspondences if correspondences else 0.0
+        failed = [] if ratio >= self.min_inlier_ratio else [
+            f"inlier ratio {ratio:.3f} ({inliers} of {correspondences}) below {self.min_inlier_ratio:g}"]
+        return _not_accepted(failed + self.view_failures(agreement))
+
+    def view_rejection(self, agreement: ViewAgreement) -> str | None:
+        """The dense view tests alone (no learned correspondences: a tracked pose); None when they pass."""
+        return _not_accepted(self.view_failures(agreement))
+
+    def view_failures(self, agreement: ViewAgreement) -> list[str]:
+        """Each failed dense view test, said in words (empty when all pass)."""
         a = agreement
         checks = [
-            (ratio >= self.min_inlier_ratio, f"inlier ratio {ratio:.3f} ({inliers} of {correspondences}) below "
-                                             f"{self.min_inlier_ratio:g}"),
             (a.free_space <= self.max_free_space, f"under the pose {a.free_space:.1%} of the pixels land in space the "
                                                   f"other camera saw empty (at most {self.max_free_space:.0%})"),
             (a.consistent >= self.min_consistent, f"only {a.consistent:.1%} of the pixels land on the other view's "
@@ -71,10 +79,11 @@ class ViewRule:
              f"the image detail disagrees where the surfaces meet (detail correlation {a.detail_correlation:.2f}, "
              f"at least {self.min_detail_correlation:g})"),
         ]
-        failed = [why for passed, why in checks if not passed]
-        if not failed:
-            return None
-        return "not accepted: " + "; ".join(failed) + " (the frames may not show the same place)"
+        return [why for passed, why in checks if not passed]
+
+
+def _not_accepted(failed: list[str]) -> str | None:
+    return None if not failed else "not accepted: " + "; ".join(failed) + " (the frames may not show the same place)"
 
 
 def _check_range(rule: object, name: str, lo: float, hi: float) -> None:

@@ -48,7 +48,7 @@ class TrackingSettings:
         max_correction_deg, max_correction_m: most ICP may move the prediction.
         max_source_points: cap on the src cloud (a seeded random subset).
         min_step: an ICP round stops once a step is below this (radians and metres: 0.006 deg, 0.1 mm).
-        view: thresholds of the dense view check (its inlier-ratio field is not read), or None.
+        view: the dense view check's thresholds (``ViewRule.view_rejection``: no inlier ratio), or None.
     """
 
     distances_m: tuple[float, ...]
@@ -145,8 +145,7 @@ def track_with_icp(target: IcpTarget, src_cloud: np.ndarray, T_prior: np.ndarray
                   f"{settings.max_correction_deg:g} deg / {settings.max_correction_m:g} m)")
     elif settings.view is not None and ref_view is not None and src_view is not None:
         agreement = view_agreement(ref_view, src_view, T)
-        # the view rule's inlier-ratio test is about learned correspondences: pass it by construction
-        reason = settings.view.rejection(1, 1, agreement) or ""
+        reason = settings.view.view_rejection(agreement) or ""
     return TrackOutcome(T=T, accepted=reason == "", reason=reason, fitness=float(fit.fitness),
                         paired=len(fit.src_index), rmse=float(fit.rmse), correction_deg=correction_deg,
                         correction_m=correction_m, agreement=agreement, ms=(time.perf_counter() - t0) * 1e3)
