@@ -11,6 +11,7 @@ run (``Registrar.complete``) only for a frame that needs them.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,7 +24,7 @@ from dinoreg_edge.runtime.view_check import DepthView, view_agreement
 from dinoreg_edge.runtime.bundle import Bundle
 from dinoreg_edge.errors import ConfigError, GeometryError, InputError
 from dinoreg_edge.runtime.frame_geometry import FrameGeometry, prepare_frame_geometry
-from dinoreg_edge.core.depth import check_intrinsics, depth_to_points
+from dinoreg_edge.core.depth import check_intrinsics
 from dinoreg_edge.core.voxel import voxel_subsample
 from dinoreg_edge.runtime.feeds import (fine_feeds, frame_windows, fusion_feeds, geometric_feeds, patch_points,
                                         split_geometric, visual_feeds)
@@ -32,7 +33,8 @@ from dinoreg_edge.runtime.lgr import inlier_mask, local_to_global_registration
 from dinoreg_edge.runtime.matching import extract_correspondences, superpoint_matching
 from dinoreg_edge.runtime.model_spec import RuntimeModelSpec
 from dinoreg_edge.runtime.tracking import TrackOutcome, TrackingSettings, check_tracking_mode, track_with_icp
-from dinoreg_edge.runtime.preprocess import check_same_grid, prepare_rgbd_frame, preprocess_image
+from dinoreg_edge.runtime.preprocess import (DenseCloud, check_same_grid, dense_cloud, prepare_rgbd_frame,
+                                              preprocess_image)
 
 MIN_INLIERS = 3
 
@@ -91,14 +93,15 @@ class PreparedFrame:
 class RgbdInput:
     """The inputs of a lazily prepared RGB-D frame, kept until its model stages are needed.
 
-    Attributes: colour (H, W, 3) uint8 BGR or None, depth (H, W) metres, K (3, 3), and the keyword
-    arguments of :meth:`Registrar.prepare_rgbd`.
+    Attributes: colour (H, W, 3) uint8 BGR or None, depth (H, W) metres, K (3, 3), the keyword
+    arguments of :meth:`Registrar.prepare_rgbd`, and the dense cloud the tracking preparation built.
     """
 
     color_bgr: np.ndarray | None
     depth_m: np.ndarray
     K: np.ndarray
     options: dict[str, Any]
+    dense: DenseCloud | None = None   # the frame's dense cloud, reused by the model's stages
 
 
 @dataclass
@@ -232,14 +235,15 @@ class Registrar:
         timings: dict[str, float] = {}
         clock = _Clock(timings)
         o = inputs.options
-        # the same dense cloud as the full preparation, so a frame that falls back to the model
-        # registers exactly as a pairwise one
-        raw = depth_to_points(inputs.depth_m, inputs.K, o["min_depth"], o["max_depth"])
-        if len(raw) < 3:
-            raise GeometryError(f"the depth image has {len(raw)} valid pixels in [{o['min_depth']}, {o['max_depth']}] m")
-        dense = voxel_subsample(raw, self.icp.cloud_voxel_m or self.spec.pyramid.voxel_size)
-        frame = PreparedFrame(None, None, timings_ms=timings, icp_cloud=self._icp_cloud(dense, o["seed"]),
-                              pending=inputs)
+        # the same dense cloud as the full preparation (which reuses it), so a frame that falls back
+        # to the model registers exactly as a pairwise one
+        dense = dense_cloud(inputs.depth_m, inputs.K, self.icp.cloud_voxel_m or self.spec.pyramid.voxel_size,
+                            o["min_depth"], o["max_depth"])
+        if len(dense.points) < 3:
+            raise GeometryError(f"the depth image has {len(dense.points)} valid voxels in "
+                                f"[{o['min_depth']}, {o['max_depth']}] m")
+        frame = PreparedFrame(None, None, timings_ms=timings, icp_cloud=self._icp_cloud(dense.points, o["seed"]),
+                              pending=dataclasses.replace(inputs, dense=dense))
         clock.lap("tracking_cloud")
         if o["T_color_depth"] is None and self._wants_view:
             frame.view = DepthView.from_rgbd(inputs.color_bgr, inputs.depth_m, inputs.K, o["min_depth"], o["max_depth"],
@@ -254,7 +258,8 @@ class Registrar:
         inputs = frame.pending
         if inputs is None:
             raise InputError("a prepared frame without geometry must keep its inputs (prepare_rgbd(lazy=True))")
-        full = self._prepare_rgbd(inputs.color_bgr, inputs.depth_m, inputs.K, with_view=False, **inputs.options)
+        full = self._prepare_rgbd(inputs.color_bgr, inputs.depth_m, inputs.K, with_view=False, dense=inputs.dense,
+                                  **inputs.options)
         frame.geometry, frame.image, frame.coarse, frame.fine, frame.windows = (
             full.geometry, full.image, full.coarse, full.fine, full.windows)
         for key, value in full.timings_ms.items():
@@ -274,12 +279,13 @@ class Registrar:
 
     def _prepare_rgbd(self, color_bgr: np.ndarray | None, depth_m: np.ndarray, K: np.ndarray,
                       pixel_noise: np.ndarray | None, seed: int, min_depth: float, max_depth: float,
-                      T_color_depth: np.ndarray | None, with_view: bool = True) -> PreparedFrame:
+                      T_color_depth: np.ndarray | None, with_view: bool = True,
+                      dense: DenseCloud | None = None) -> PreparedFrame:
         timings: dict[str, float] = {}
         clock = _Clock(timings)
         rgbd = prepare_rgbd_frame(color_bgr if self.spec.has_visual else None, depth_m, K, self.spec.pyramid.voxel_size,
                                   self.spec.input_hw, min_depth, max_depth, self.max_points, seed,
-                                  dense_voxel=self._icp_voxel)
+                                  dense_voxel=self._icp_voxel, dense=dense)
         geometry = self._geometry(rgbd.points, rgbd.K, rgbd.image_hw, T_color_depth, pixel_noise)
         clock.lap("geometry")
         frame = self._finish(geometry, None if rgbd.image is None else rgbd.image[None], timings, clock,

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dinoreg_edge.errors import InputError
+from dinoreg_edge.errors import GeometryError, InputError
 from dinoreg_edge.core.depth import check_intrinsics, depth_to_points
 from dinoreg_edge.core.voxel import voxel_subsample
 
@@ -79,6 +79,30 @@ def check_same_grid(color_bgr: np.ndarray | None, depth_m: np.ndarray) -> np.nda
     return depth_m
 
 
+@dataclass(frozen=True)
+class DenseCloud:
+    """A depth image voxelised at ``voxel`` metres: barycentres (M, 3) float32 and how many pixels
+    each averaged (M,) float64 (the weights a nested coarser grid is built from)."""
+
+    points: np.ndarray
+    counts: np.ndarray
+    voxel: float
+
+
+def dense_cloud(depth_m: np.ndarray, K: np.ndarray, voxel: float, min_depth: float = 0.1,
+                max_depth: float = 6.0) -> DenseCloud:
+    """Depth (H, W) metres + K (3, 3) -> its :class:`DenseCloud` at ``voxel`` metres.
+
+    Raises:
+        GeometryError: no pixel has a depth in [min_depth, max_depth].
+    """
+    raw = depth_to_points(depth_m, K, min_depth, max_depth)
+    if len(raw) == 0:
+        raise GeometryError(f"the depth image has no valid pixel in [{min_depth}, {max_depth}] m")
+    points, counts = voxel_subsample(raw, voxel, return_weights=True)
+    return DenseCloud(points, counts, float(voxel))
+
+
 def prepare_rgbd_frame(
     color_bgr: np.ndarray | None,
     depth_m: np.ndarray,
@@ -90,6 +114,7 @@ def prepare_rgbd_frame(
     max_points: int | None = 30000,
     seed: int = 0,
     dense_voxel: float | None = None,
+    dense: DenseCloud | None = None,
 ) -> PreprocessedFrame:
     """Depth + colour -> voxelised cloud and model-ready image.
 
@@ -101,20 +126,22 @@ def prepare_rgbd_frame(
         input_hw: model input size or None (no visual branch).
         max_points: cap on the voxelised cloud (random subset, seeded; GeoTransformer caps at 30k).
         dense_voxel: also keep the cloud voxelised at this finer size, metres (``dense_points``).
+        dense: that dense cloud, already computed from this depth image (:func:`dense_cloud`, at
+            ``dense_voxel``): a lazily prepared stream frame's, so it is not computed twice.
     """
     K = check_intrinsics(K)
     depth_m = check_same_grid(color_bgr, depth_m)
-    raw = depth_to_points(depth_m, K, min_depth, max_depth)
-    dense = None
     if dense_voxel is None:
-        points = voxel_subsample(raw, voxel_size)
+        points = voxel_subsample(depth_to_points(depth_m, K, min_depth, max_depth), voxel_size)
     else:
-        dense, counts = voxel_subsample(raw, dense_voxel, return_weights=True)
+        if dense is None or dense.voxel != dense_voxel:
+            dense = dense_cloud(depth_m, K, dense_voxel, min_depth, max_depth)
         ratio = voxel_size / dense_voxel
         # the model's grid nests the dense one: voxelise the dense barycentres, weighted by their
         # point counts (the same barycentres, an eighth of the points to bin)
         nested = abs(ratio - round(ratio)) < 1e-9 and round(ratio) >= 1
-        points = voxel_subsample(dense, voxel_size, weights=counts) if nested else voxel_subsample(raw, voxel_size)
+        points = (voxel_subsample(dense.points, voxel_size, weights=dense.counts) if nested
+                  else voxel_subsample(depth_to_points(depth_m, K, min_depth, max_depth), voxel_size))
     if max_points is not None and points.shape[0] > max_points:
         keep = np.sort(np.random.default_rng(seed).choice(points.shape[0], max_points, replace=False))
         points = points[keep]
@@ -122,4 +149,4 @@ def prepare_rgbd_frame(
     if color_bgr is not None and input_hw is not None:
         image = preprocess_image(color_bgr, input_hw)
     return PreprocessedFrame(points=points, image=image, K=K, image_hw=(int(depth_m.shape[0]), int(depth_m.shape[1])),
-                             dense_points=dense)
+                             dense_points=None if dense is None else dense.points)

@@ -237,3 +237,25 @@ def test_run_on_a_real_tum_replay_tracks_and_follows_the_ground_truth(tmp_path):
     gt = np.asarray([np.full((4, 4), np.nan) if g is None else g for g in gt])
     err = trajectory_error(np.asarray(est), gt)
     assert err.ate_rmse_m < 0.03 and err.rpe_rotation_rmse_deg < 1.5
+
+
+def test_completing_a_lazy_frame_reuses_its_dense_cloud(registrar, monkeypatch):
+    from dinoreg_edge.runtime import pipeline, preprocess
+
+    scan = require(REDKITCHEN)
+    c0, d0, K, _ = load_rgbd(scan, 0)
+    calls = []
+    real = preprocess.dense_cloud
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "dense_cloud", counting)
+    monkeypatch.setattr(preprocess, "dense_cloud", counting)
+    frame = registrar.prepare_rgbd(c0, d0, K, lazy=True)
+    full = registrar.prepare_rgbd(c0, d0, K)
+    assert len(calls) == 2                   # one each
+    registrar.complete(frame)
+    assert len(calls) == 2                   # completion built no second dense cloud
+    np.testing.assert_array_equal(frame.geometry.superpoints, full.geometry.superpoints)
