@@ -30,6 +30,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from dinoreg_edge.bench.common import exit_bad_input
 from dinoreg_edge.errors import InputError
 
 STAGES = ("preprocess+geometry", "visual", "geometric", "fusion+transformer", "fine_matching")
@@ -131,7 +132,7 @@ def main(argv: list[str] | None = None) -> None:
             variant_config(base, spec)   # bad overrides fail before any export
         report = measure(args.preset, variants, args.num_pairs, args.repeats, args.threads, args.checkpoint, args.keep)
     except InputError as exc:
-        raise SystemExit(f"error: {exc}") from None
+        exit_bad_input("bench.architecture_latency", exc)
     from dinoreg_edge.bench.common import emit
 
     rows = [(r["variant"], *[f"{r['stages_p50_ms'].get(s, 0):.0f}" for s in STAGES], f"{r['network_and_frames_ms']:.0f}",

@@ -4,8 +4,9 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NoReturn
 
 from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.locations import SHARED_DATA
@@ -51,3 +52,9 @@ def emit(result: dict[str, Any], rows: list[tuple[str, ...]], header: tuple[str,
     print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
     for r in rows:
         print("  ".join(str(c).ljust(w) for c, w in zip(r, widths)))
+
+
+def exit_bad_input(prog: str, exc: Exception) -> NoReturn:
+    """End a bench script on bad input the project's way: one line on stderr, exit code 2."""
+    print(f"{prog}: error: {exc}", file=sys.stderr)
+    raise SystemExit(2)

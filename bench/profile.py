@@ -331,8 +331,11 @@ class _Side:
         self.label = label
         self.registrar: Registrar = Registrar(self.bundle, threads=threads, max_points=max_points, refine=refine)
         self.tracking = tracking
-        # deploy.yaml's keyframe section, or its defaults
-        self.policy = KeyframePolicy.from_config(keyframe) if keyframe is not None else KeyframePolicy(30, 0.05, 30)
+        if keyframe is None:  # no deploy file: its keyframe defaults
+            from dinoreg_edge.app.deploy_config import KeyframeConfig
+
+            keyframe = KeyframeConfig()
+        self.policy = KeyframePolicy.from_config(keyframe)
         self.tracker = None
         self.preset = str(self.registrar.bundle.manifest.model.get("preset", "?"))
         self.samples: dict[str, list[Sample]] = {"pairwise": [], "stream": []}

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from dinoreg_edge.core.threads import pin_process
+from dinoreg_edge.bench.common import exit_bad_input
 from dinoreg_edge.errors import InputError
 
 
@@ -100,7 +101,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         report = profile_ops(args.bundle, args.subgraph, args.runs, args.threads)
     except InputError as exc:
-        raise SystemExit(f"error: {exc}") from None
+        exit_bad_input("bench.subgraph_ops", exc)
     from dinoreg_edge.bench.common import emit
 
     rows = [(row["op"], f"{row['ms']:.1f}", f"{100 * row['share']:.1f} %") for row in report["ops"][:15]]

@@ -35,9 +35,11 @@ import numpy as np
 
 from dinoreg_edge.core.threads import pin_process
 from dinoreg_edge.core.trajectory_metrics import trajectory_error
+from dinoreg_edge.bench.common import exit_bad_input
 from dinoreg_edge.errors import InputError
 
 DEFAULT_BUNDLE = Path(__file__).resolve().parents[1] / "models" / "default-int8"
+RGBD_FORMATS = ("3dmatch", "tum")   # replay formats with colour, depth and ground-truth poses
 O3D_DEPTH_MAX_M = 4.0   # Open3D odometry's depth cut-off (its default is 3 m; the kitchen reaches 4)
 
 
@@ -59,6 +61,9 @@ def load_replay(scan: Path, fmt: str | None, start: int, frames: int) -> Replay:
     from dinoreg_edge.devices.replay import detect_format
 
     fmt = fmt or detect_format(scan)
+    if fmt not in RGBD_FORMATS:
+        raise InputError(f"{scan} is a {fmt} recording; the trajectory benchmark needs an RGB-D replay with "
+                         f"ground-truth poses ({' or '.join(RGBD_FORMATS)})")
     source = get_source_type(fmt).create(scan, start=start, stop=start + frames)
     colors, depths, gt, stamps, K = [], [], [], [], None
     with source:
@@ -227,7 +232,7 @@ def plot_trajectories(report: dict[str, Any], path: Path) -> None:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("scan", type=Path, help="3DMatch or TUM replay folder with ground-truth poses")
-    parser.add_argument("--format", choices=("3dmatch", "tum"), default=None)
+    parser.add_argument("--format", choices=RGBD_FORMATS, default=None)
     parser.add_argument("--start", type=int, default=0)
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--bundle", type=Path, default=DEFAULT_BUNDLE)
@@ -240,7 +245,7 @@ def main(argv: list[str] | None = None) -> None:
         report = run_trajectory(args.scan, args.tracker or list(TRACKERS), args.bundle, args.threads, args.start,
                                 args.frames, args.format)
     except InputError as exc:
-        raise SystemExit(f"error: {exc}") from None
+        exit_bad_input("bench.trajectory", exc)
     print_table(report)
     slim = {**{k: v for k, v in report.items() if k != "ground_truth"},
             "rows": [{k: v for k, v in r.items() if k != "poses"} for r in report["rows"]]}

@@ -196,12 +196,14 @@ def test_trajectory_bench_on_real_frames(tmp_path):
         assert row["frames"] == 8 and row["ate_rmse_m"] < 0.05
     assert report["rows"][0]["tracked"] == 7
     assert (tmp_path / "t.png").stat().st_size > 0
-    with pytest.raises(SystemExit, match="unknown tracker"):
-        from dinoreg_edge.bench.trajectory import run_trajectory
-        try:
-            run_trajectory(scan, ["kalman"])
-        except InputError as exc:
-            raise SystemExit(str(exc)) from None
+    from dinoreg_edge.bench.trajectory import run_trajectory
+
+    with pytest.raises(InputError, match="unknown tracker"):
+        run_trajectory(scan, ["kalman"])
+    # bad input on the command line: one line and exit code 2 (a LiDAR recording has no depth images)
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(require(DATA / "kitti-object"))])
+    assert exit_info.value.code == 2
 
 
 def test_run_on_a_real_tum_replay_tracks_and_follows_the_ground_truth(tmp_path):
