@@ -20,6 +20,16 @@ from dinoreg_edge.errors import InputError
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
+KDTREE_PARALLEL_MIN = 100_000  # query points x neighbours below which one KD-tree thread is faster
+
+
+def kdtree_workers(queries: int, neighbours: int, workers: int) -> int:
+    """KD-tree query threads for ``queries`` points x ``neighbours`` each: ``workers``, or 1 for a small
+    query, where starting the threads costs more than they save (measured on 2 cores: 3 000 nearest
+    neighbours take 1.4 ms on one thread and 1.8 ms on two; 10 000 x 34 take 24 ms and 18 ms)."""
+    return workers if queries * neighbours >= KDTREE_PARALLEL_MIN else 1
+
+
 def pin_threads(threads: int) -> None:
     """Limit OpenMP / BLAS / OpenCV (and PyTorch, when it is already imported) to ``threads``.
 

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from dinoreg_edge.core.threads import kdtree_workers
 from dinoreg_edge.core.transforms import transform_points
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.runtime.lgr import inlier_mask
@@ -148,7 +149,8 @@ def estimate_normals(points: np.ndarray, radius: float, max_nn: int = NORMAL_NEI
     ``max_nn`` nearest neighbours within ``radius`` (itself included); zero where fewer than 3."""
     tree = cKDTree(points) if tree is None else tree
     k = min(int(max_nn), len(points))
-    dist, idx = tree.query(points, k=k, distance_upper_bound=radius, workers=workers)
+    dist, idx = tree.query(points, k=k, distance_upper_bound=radius,
+                           workers=kdtree_workers(len(points), k, workers))
     dist, idx = dist.reshape(len(points), k), idx.reshape(len(points), k)
     valid = np.isfinite(dist)
     count = valid.sum(axis=1)
@@ -180,13 +182,10 @@ class _Fit:
     rmse: float             # RMSE of the partner distances, metres (0 when P = 0)
 
 
-PARALLEL_QUERY_MIN = 20000  # fewer query points: one thread (starting workers costs more than they save)
-
-
 def nearest_partners(tree: cKDTree, moved: np.ndarray, max_distance: float, workers: int) -> _Fit:
     """Each row of ``moved`` (N, 3) paired with its nearest tree point within ``max_distance`` (metres)."""
-    workers = workers if len(moved) >= PARALLEL_QUERY_MIN else 1
-    dist, idx = tree.query(moved, k=1, distance_upper_bound=max_distance, workers=workers)
+    dist, idx = tree.query(moved, k=1, distance_upper_bound=max_distance,
+                           workers=kdtree_workers(len(moved), 1, workers))
     ok = np.isfinite(dist)
     n = int(ok.sum())
     return _Fit(np.flatnonzero(ok), idx[ok], n / len(moved), float(np.sqrt(np.mean(dist[ok] ** 2))) if n else 0.0)

@@ -227,3 +227,11 @@ def test_icp_from_ground_truth_bench_stays_put_on_identical_frames(tmp_path, cap
     (pair,) = result["pairs"]
     assert pair["RRE_deg"] < 1e-3 and pair["RTE_m"] < 1e-5 and pair["fitness"] == 1.0
     assert result["bins"]["unbinned"]["n"] == 1 and "ICP-vs-GT RRE median (deg)" in out[1]
+
+
+def test_small_kdtree_queries_run_on_one_thread():
+    from dinoreg_edge.core.threads import kdtree_workers
+
+    assert kdtree_workers(3000, 1, 2) == 1          # an ICP round's source points
+    assert kdtree_workers(10186, 34, 2) == 2        # the pyramid's first stage
+    assert kdtree_workers(10186, 34, 1) == 1

@@ -11,12 +11,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dinoreg_edge.core.threads import kdtree_workers
 from dinoreg_edge.core.voxel import check_points, voxel_subsample
 from dinoreg_edge.errors import GeometryError
 from dinoreg_edge.runtime.geometry.config import PyramidConfig
 from scipy.spatial import cKDTree
-
-PARALLEL_QUERY_MIN = 100_000  # query points x neighbours below which one thread is faster (measured)
 
 
 @dataclass
@@ -66,8 +65,7 @@ def radius_neighbors(
     """
     tree = cKDTree(supports)
     k = min(limit, supports.shape[0])
-    if queries.shape[0] * k < PARALLEL_QUERY_MIN:  # starting the workers costs more than they save
-        workers = 1
+    workers = kdtree_workers(queries.shape[0], k, workers)
     # scipy reports "no neighbour within the bound" with index == len(supports): the shadow index.
     _, idx = tree.query(queries, k=k, distance_upper_bound=radius * (1 + 1e-6), workers=workers)
     idx = np.asarray(idx, dtype=np.int64).reshape(queries.shape[0], k)
