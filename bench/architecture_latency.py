@@ -25,7 +25,6 @@ Prints the JSON and a table of p50 ms per stage (random or the checkpoint's weig
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -38,32 +37,11 @@ STAGES = ("preprocess+geometry", "visual", "geometric", "fusion+transformer", "f
 
 def variant_config(base: Any, spec: str):
     """``base`` (a preset name or a ``DINORegConfig``) with the overrides of ``spec`` ('base' or
-    'key=value,key=value')."""
+    'key=value,key=value', :mod:`model.overrides`)."""
     from dinoreg_edge.model.config import build_preset
+    from dinoreg_edge.model.overrides import apply_overrides
 
-    cfg = build_preset(base) if isinstance(base, str) else base
-    if spec == "base":
-        return cfg
-    for item in spec.split(","):
-        key, _, value = item.partition("=")
-        if key not in ("angle_k", "sinkhorn", "kernel", "voxel"):
-            raise InputError(f"variant {spec!r}: unknown override {key!r}; expected angle_k, sinkhorn, voxel, kernel")
-        try:
-            if key == "angle_k":
-                cfg = dataclasses.replace(cfg, transformer=dataclasses.replace(cfg.transformer, angle_k=int(value)))
-            elif key == "sinkhorn":
-                cfg = dataclasses.replace(cfg, matching=dataclasses.replace(cfg.matching, sinkhorn_iterations=int(value)))
-            elif key == "kernel":
-                cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, kernel_size=int(value)))
-            elif key == "voxel":
-                s = float(value) / cfg.pyramid.voxel_size
-                pyramid = dataclasses.replace(cfg.pyramid, voxel_size=float(value), init_radius=cfg.pyramid.init_radius * s)
-                backbone = dataclasses.replace(cfg.backbone, init_radius=cfg.backbone.init_radius * s,
-                                               init_sigma=cfg.backbone.init_sigma * s)
-                cfg = dataclasses.replace(cfg, pyramid=pyramid, backbone=backbone)
-        except ValueError:  # int() / float() of a non-number
-            raise InputError(f"variant {spec!r}: {item!r} needs a number after '='") from None
-    return cfg
+    return apply_overrides(build_preset(base) if isinstance(base, str) else base, spec)
 
 
 def _base_config(preset: str, checkpoint: Path | None):

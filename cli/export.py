@@ -19,6 +19,9 @@ def command(
     seed: int = typer.Option(0, help="Seed of --random-init weights."),
     verify_scan: Optional[Path] = typer.Option(None, help="3DMatch scan folder for parity checks (default: shared redkitchen, else synthetic)."),
     verify_pairs: int = typer.Option(2, min=1, help="Pairs used for the parity check."),
+    override: Optional[list[str]] = typer.Option(
+        None, "--override", help="Architecture override key=value (angle_k, sinkhorn, voxel; kernel with "
+        "--random-init only), repeatable; e.g. --override sinkhorn=20. Recorded in the manifest."),
     threads: Threads = 2,
 ) -> None:
     """Export a checkpoint to a bundle of ONNX subgraphs, verified against PyTorch."""
@@ -30,7 +33,7 @@ def command(
 
     try:
         manifest = run_export(checkpoint, out, preset, image_size, random_init, seed, verify_scan, verify_pairs,
-                              progress=lambda msg: typer.echo(msg, err=True))
+                              progress=lambda msg: typer.echo(msg, err=True), overrides=override)
     except ExportError as exc:  # the graph was written but failed a check: a failed result, not bad input
         raise fail(str(exc), EXIT_FAILED) from None
     for sub in manifest["subgraphs"]:

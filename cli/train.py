@@ -57,6 +57,10 @@ def command(
     init: Annotated[Optional[Path], typer.Option(
         "--init", help="Fine-tune: start from this checkpoint's model (config and weights) with a new optimizer "
                        "and learning-rate schedule.")] = None,
+    override: Annotated[Optional[list[str]], typer.Option(
+        "--override", help="Architecture override key=value of the preset's or --init checkpoint's config (angle_k, "
+                           "sinkhorn, voxel; kernel without --init), repeatable; e.g. --override voxel=0.05. A "
+                           "resumed run keeps the config it was started with.")] = None,
     seed: Annotated[int, typer.Option("--seed")] = 0,
     threads: Threads = 2,
     device: Annotated[str, typer.Option("--device", help="auto (CUDA when present), cpu or cuda.")] = "auto",
@@ -76,7 +80,9 @@ def command(
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    model = _build_model(preset, seed, last if resume else None, init, vit_weights).to(device)
+    if resume and override:
+        raise InputError("--override changes a new run's model; a resumed run keeps the config it was started with")
+    model = _build_model(preset, seed, last if resume else None, init, vit_weights, override or []).to(device)
     train_config = TrainConfig(
         steps=steps, lr=lr, lr_decay=lr_decay, decay_steps=decay_steps, synthetic_fraction=synthetic_fraction,
         validate_every=validate_every if val_pairs else 0, checkpoint_every=checkpoint_every,
@@ -120,19 +126,28 @@ def _check_run_folder(out: Path, resume: bool, init: Path | None) -> Path:
     return last
 
 
-def _build_model(preset: str, seed: int, resume_from: Path | None, init: Path | None, vit_weights: Path | None):
-    """The model to train: a preset, the config of a run being resumed, or a checkpoint to fine-tune."""
+def _build_model(preset: str, seed: int, resume_from: Path | None, init: Path | None, vit_weights: Path | None,
+                 overrides: list[str] | None = None):
+    """The model to train: a preset, the config of a run being resumed, or a checkpoint to fine-tune,
+    with the architecture ``overrides`` (``model.overrides``) applied to a new run's config."""
     from dinoreg_edge.model.checkpoint import load_state_dict_checked, read_checkpoint
     from dinoreg_edge.model.config import PRESET_NAMES, build_preset
     from dinoreg_edge.model.dinoreg import build_model
+    from dinoreg_edge.model.overrides import apply_overrides, changes_weight_shapes
     from dinoreg_edge.model.trainer import model_config_of
     from dinoreg_edge.model.vit import load_dinov2_weights
 
     if preset not in PRESET_NAMES:
         raise InputError(f"unknown preset {preset!r}; expected one of {list(PRESET_NAMES)}")
+    overrides = list(overrides or [])
+    if init is not None and changes_weight_shapes(overrides):
+        raise InputError(f"override {', '.join(changes_weight_shapes(overrides))} changes weight shapes, so the --init "
+                         f"checkpoint {init} cannot load into it")
     source = resume_from or init
     config = model_config_of(source) if source is not None else build_preset(preset)
-    model = build_model(config, seed=seed)
+    model = build_model(apply_overrides(config, overrides), seed=seed)
+    if overrides:
+        logging.info("architecture overrides: %s", ", ".join(overrides))
     if init is not None:
         load_state_dict_checked(model, read_checkpoint(init)["state_dict"], strict=True)
         logging.info("fine-tuning from %s", init)

@@ -12,6 +12,7 @@ from dinoreg_edge.data.locations import REDKITCHEN
 from dinoreg_edge.model.checkpoint import load_model, read_checkpoint
 from dinoreg_edge.model.config import DINORegConfig, build_preset
 from dinoreg_edge.model.dinoreg import DINOReg, build_model
+from dinoreg_edge.model.overrides import apply_overrides, changes_weight_shapes, parse_overrides
 from dinoreg_edge.model.inputs import ModelFrame, frame_from_rgbd
 from dinoreg_edge.runtime.bundle import sha256_file
 from dinoreg_edge.errors import InputError
@@ -51,25 +52,37 @@ def verification_frames(config: DINORegConfig, scan: Path | None, pairs: int = 2
 
 def run_export(checkpoint: Path | None, out: Path, preset: str | None, image_size: tuple[int, int] | None,
                random_init: bool, seed: int, scan: Path | None, pairs: int,
-               progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Build the model, export and verify the bundle; returns the manifest."""
+               progress: Callable[[str], None] | None = None, overrides: list[str] | None = None) -> dict[str, Any]:
+    """Build the model, export and verify the bundle; returns the manifest.
+
+    ``overrides``: architecture overrides (``model.overrides``, e.g. ``["sinkhorn=20"]``) applied to
+    the checkpoint's config before export; recorded in the manifest's provenance.
+    """
+    overrides = list(overrides or [])
+    parse_overrides(overrides)  # a bad override fails before any work
     provenance: dict[str, Any] = {}
     if random_init:
         if checkpoint is not None:
             raise InputError("give either a checkpoint or --random-init, not both")
-        config = with_image_size(build_preset(preset or "standard"), image_size)
+        config = apply_overrides(with_image_size(build_preset(preset or "standard"), image_size), overrides)
         model: DINOReg = build_model(config, seed=seed)
         provenance.update(random_init=True, seed=seed, checkpoint=None)
     else:
         if checkpoint is None:
             raise InputError("a checkpoint is required (or --random-init to export an untrained preset)")
+        shaped = changes_weight_shapes(overrides)
+        if shaped:
+            raise InputError(f"override {', '.join(shaped)} changes weight shapes, so {checkpoint} cannot load into "
+                             "it; use it with --random-init only")
         model, report = load_model(checkpoint, preset=preset, strict=True)
-        if image_size is not None:
+        if image_size is not None or overrides:
             state = model.state_dict()
-            model = DINOReg(with_image_size(model.config, image_size)).eval()
+            model = DINOReg(apply_overrides(with_image_size(model.config, image_size), overrides)).eval()
             model.load_state_dict(state)
         provenance.update(random_init=False, checkpoint=str(checkpoint), checkpoint_sha256=sha256_file(checkpoint),
                           checkpoint_extra=json.loads(json.dumps(read_checkpoint(checkpoint).get("extra", {}), default=str)))
+    if overrides:
+        provenance["overrides"] = overrides
     frames, description = verification_frames(model.config, scan, pairs)
     provenance["verification_data"] = description
     return export_bundle(model, out, frames, provenance, progress=progress)
