@@ -244,15 +244,7 @@ class KPConv(nn.Module):
             )
         shadow = torch.full_like(s_points[:1], self.inf)
         rel = _gather(torch.cat([s_points, shadow], dim=0), neighbor_indices) - q_points.unsqueeze(1)  # (M, H, 3)
-        # |rel - x_k|^2 accumulated one coordinate at a time: same arithmetic as summing an
-        # (M, H, K, 3) difference tensor, without materialising it (~1.5x faster, memory bound).
-        sq_dist = torch.zeros_like(rel[..., :1])
-        for axis in range(self.dimension):
-            d = rel[..., axis : axis + 1] - self.kernel_points[:, axis]  # (M, H, K)
-            sq_dist = sq_dist + d * d
-        dist = torch.sqrt(sq_dist)  # (M, H, K)
-        influence = torch.clamp(1.0 - dist / self.sigma, min=0.0)  # linear correlation
-
+        influence = self.kernel_influence(rel)  # (M, H, K)
         nb_feats = _gather(_pad_zero_row(s_feats), neighbor_indices)  # (M, H, Cin)
         per_kernel = torch.matmul(influence.transpose(1, 2), nb_feats)  # (M, K, Cin)
         # Sum over kernel points folded into one GEMM: (M, K*Cin) @ (K*Cin, Cout).
@@ -266,6 +258,29 @@ class KPConv(nn.Module):
         if self.bias is not None:
             out = out + self.bias
         return out
+
+    def kernel_influence(self, rel: torch.Tensor) -> torch.Tensor:
+        """Linear correlation ``max(0, 1 - |rel_h - x_k| / sigma)`` of every neighbour with every kernel point.
+
+        ``|rel - x|^2 / sigma^2 = (|rel|^2 - 2 rel.x + |x|^2) / sigma^2`` is one matrix product of
+        the neighbours' augmented coordinates ``[rel, |rel|^2, 1]`` (M, H, 5) with a (5, K) table
+        of the kernel points scaled by 1 / sigma^2: the (M, H, K) differences are never formed
+        coordinate by coordinate (the backbone's hottest loop is memory bound; this reads and
+        writes it about half as often). Cancellation can leave a square a rounding error below
+        zero; it is clamped before the square root.
+
+        Args:
+            rel: (M, H, 3) neighbour coordinates relative to their query point, metres.
+
+        Returns:
+            (M, H, K) influence in [0, 1].
+        """
+        kp = self.kernel_points.to(rel.dtype)  # (K, 3)
+        table = torch.cat([-2.0 * kp, torch.ones_like(kp[:, :1]), (kp * kp).sum(dim=1, keepdim=True)], dim=1)
+        table = (table / (self.sigma * self.sigma)).t()  # (5, K)
+        augmented = torch.cat([rel, (rel * rel).sum(dim=-1, keepdim=True), torch.ones_like(rel[..., :1])], dim=-1)
+        scaled_sq = torch.relu(torch.matmul(augmented, table))  # (M, H, K): |rel - x_k|^2 / sigma^2
+        return torch.relu(1.0 - torch.sqrt(scaled_sq))
 
     def extra_repr(self) -> str:
         return (

@@ -76,6 +76,30 @@ def preprocess(float_path: Path, out_path: Path) -> Path:
             return float_path
 
 
+COORDINATE_INNER_DIM = 8  # a weight MatMul with an inner dimension this small is a coordinate product
+
+
+def coordinate_matmuls(model_path: Path) -> list[str]:
+    """Names of the MatMul nodes whose constant operand has an inner dimension <= COORDINATE_INNER_DIM.
+
+    Such a product is geometry, not a learned layer: KPConv's squared distances to its kernel
+    points, ``[p, |p|^2, 1] @ (5, K)`` (model/kpconv.py), expand ``|p - x|^2`` into terms that
+    cancel, which 8-bit activations cannot carry (the tiny geometric subgraph fell to cosine 0.75
+    with them quantized), and a 5-deep integer GEMM saves nothing. They stay float.
+    """
+    import onnx
+
+    model = onnx.load(str(model_path), load_external_data=False)
+    shapes = {init.name: tuple(init.dims) for init in model.graph.initializer}
+    names = []
+    for node in model.graph.node:
+        if node.op_type == "MatMul" and len(node.input) == 2 and node.input[1] in shapes:
+            dims = shapes[node.input[1]]
+            if len(dims) >= 2 and dims[-2] <= COORDINATE_INNER_DIM:
+                names.append(node.name)
+    return names
+
+
 def quantize_qdq(model_path: Path, out_path: Path, policy: SubgraphPolicy, calib_feeds: Sequence[dict[str, np.ndarray]],
                  excluded: Sequence[str], cache: Path, method: str = "minmax") -> None:
     """One ``quantize_static`` call (QDQ, INT8 per-channel symmetric weights)."""
@@ -151,9 +175,10 @@ def quantize_subgraph(
     cache = workdir / f"{name}.calibration.json"
     excluded: list[str] = []
     ranking: list[str] | None = None
+    always_float = coordinate_matmuls(pre)
     for round_no in range(max_rounds + 1):
         say(f"{name}: quantizing ({len(excluded)} node(s) kept float)")
-        quantize_qdq(pre, out_path, policy, calib_feeds, excluded, cache, method)
+        quantize_qdq(pre, out_path, policy, calib_feeds, always_float + excluded, cache, method)
         quantized = make_session(out_path, threads)
         errors = subgraph_errors(reference_outputs, lambda f: quantized.run(None, f), held_feeds, output_names)
         result.rounds.append({"excluded": len(excluded), "worst_cosine": errors["worst_cosine"],
@@ -176,10 +201,14 @@ def quantize_subgraph(
     result.quantized_nodes = count_quantized(out_path, policy.op_types)
     result.tolerance_met = bool(errors["worst_cosine"] >= tolerance)
     if min_speedup > 0:
-        fp32_ms, int8_ms = time_alternately([reference, quantized], held_feeds[0])
+        # timed on the largest held-back sample: a frame-sized input is where the time goes (a small
+        # close-range sample is dominated by per-node overheads and would decide for the wrong case)
+        sample = max(held_feeds, key=lambda f: sum(np.asarray(v).size for v in f.values()))
+        fp32_ms, int8_ms = time_alternately([reference, quantized], sample)
         speedup = fp32_ms / max(int8_ms, 1e-9)
         result.timing = {"fp32_ms": round(fp32_ms, 3), "int8_ms": round(int8_ms, 3), "speedup": round(speedup, 3),
-                         "threads": threads, "min_speedup": min_speedup}
+                         "threads": threads, "min_speedup": min_speedup,
+                         "sample_elements": int(sum(np.asarray(v).size for v in sample.values()))}
         say(f"{name}: INT8 {int8_ms:.1f} ms vs FP32 {fp32_ms:.1f} ms ({speedup:.2f}x)")
         if speedup < min_speedup:
             del quantized

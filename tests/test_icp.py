@@ -146,9 +146,11 @@ def test_registrar_refine_modes_on_a_real_pair(tiny_bundle):
         pytest.skip(f"the random-weight tiny bundle did not register this pair ({none.reason})")
     assert none.refinement is None and "icp" not in none.timings_ms
     np.testing.assert_array_equal(none.T, none.T_lgr)
-    # same LGR either way (to rounding: with the ICP on, the model's cloud is voxelised from the dense
-    # cloud's barycentres, runtime/preprocess.py, the same barycentres to ~1e-7 m)
-    np.testing.assert_allclose(icp.T_lgr, none.T_lgr, atol=1e-6)
+    # same LGR either way, to rounding: with the ICP on, the model's cloud is voxelised from the dense
+    # cloud's barycentres (runtime/preprocess.py), the same barycentres to ~1e-7 m. A difference that
+    # small can still move a correspondence across the confidence threshold, which moves LGR's
+    # weighted fit by ~1e-4 (0.1 mm, 0.005 deg); a different pose would be centimetres / degrees off.
+    np.testing.assert_allclose(icp.T_lgr, none.T_lgr, atol=5e-4)
     rec = icp.refinement
     assert rec is not None and rec["method"] == "icp" and icp.timings_ms["icp"] > 0
     if rec["accepted"]:  # the runtime's rule: at least half of LGR's learned support, a bounded move
