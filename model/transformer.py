@@ -248,6 +248,40 @@ class GeometricStructureEmbedding(nn.Module):
         """points (N, 3) metres -> shared r_hat (N, N, D)."""
         return self.shared_projection(self.structure_embedding(points))
 
+    def rotated_projection(self, points: torch.Tensor, cos_pp: torch.Tensor, sin_pp: torch.Tensor,
+                           num_heads: int) -> torch.Tensor:
+        """``R(p'_j) r_hat_ij`` per head, with the rotation folded into ``W^R``.
+
+        ``R(p'_j) (W^R a + b) = (R(p'_j) W^R) a + R(p'_j) b``: the key's rotation is applied to the
+        (D, D) projection once per key, (N, D, D), instead of to the (N, N, D) embedding, and the
+        projection becomes one matrix product per key. The same numbers as
+        ``rotate_geometric_embedding(split_heads(forward(points)), ...)`` up to rounding, without
+        the rotation's passes over the largest tensor of the transformer (and, with the bias kept
+        apart, without adding it to that tensor).
+
+        Args:
+            points: (N, 3) metres.
+            cos_pp, sin_pp: (N, D/2) rotary tables of p' (head h uses columns [h*hd/2, (h+1)*hd/2)).
+            num_heads: H.
+
+        Returns:
+            geo: (H, N, N, hd), [h, i, j] = R(p'_j) (W^R a_ij) restricted to head h, where
+                a_ij = LeakyReLU(r_ij);
+            bias: (H, N, hd), [h, j] = R(p'_j) b^R restricted to head h. The full embedding is
+                ``geo[h, i, j] + bias[h, j]``; the bias is kept apart because its score term,
+                q_i . bias_j, is an (N, N) matrix product per layer instead of an (N, N, D) addition.
+        """
+        d_idx, a_idx = self.geometric_indices(points)
+        # key-major (j, i) layout, so that the product below is batched over keys; distances are
+        # symmetric and the angle indices are scalars, so transposing them is cheap
+        act = self.act(self.combine(d_idx.transpose(0, 1), a_idx.transpose(0, 1)))  # (N_j, N_i, D)
+        n = points.shape[0]
+        weight_t = self.proj_r.weight.t().unsqueeze(0)  # (1, D_in, D_out)
+        rotated_w = apply_rotary(weight_t, cos_pp.unsqueeze(1), sin_pp.unsqueeze(1))  # (N_j, D_in, D_out)
+        rotated_b = apply_rotary(self.proj_r.bias.unsqueeze(0), cos_pp, sin_pp)  # (N_j, D_out)
+        out = torch.matmul(act, rotated_w)  # (N_j, N_i, D_out)
+        return out.reshape(n, n, num_heads, -1).permute(2, 1, 0, 3), _split_heads(rotated_b, num_heads)
+
 
 # ----------------------------------------------------------------------------------------------
 # Rotary (mixed) positional embedding
@@ -322,14 +356,21 @@ class MixedPositionalEmbedding(nn.Module):
 
 
 def _combine_scores(
-    q_a: torch.Tensor, k_a: torch.Tensor, q_b: Optional[torch.Tensor], r_b: Optional[torch.Tensor]
+    q_a: torch.Tensor, k_a: torch.Tensor, q_b: Optional[torch.Tensor], r_b: Optional[torch.Tensor],
+    r_bias: Optional[torch.Tensor] = None,
 ) -> torch.Tensor:
-    """(q_a.k_a + q_b.r_b) / sqrt(hd). q (H, N, hd), k (H, M, hd), r (H, N, M, hd) -> (H, N, M)."""
+    """(q_a.k_a + q_b.(r_b + r_bias)) / sqrt(hd).
+
+    q (H, N, hd), k (H, M, hd), r_b (H, N, M, hd), r_bias (H, M, hd) or None (a per-key part of
+    r_b kept apart) -> (H, N, M).
+    """
     scores = torch.matmul(q_a, k_a.transpose(-1, -2))
     if r_b is not None:
         # Batched mat-vec over (h, n): r_b (H, N, M, hd) @ q_b (H, N, hd, 1). Written as matmul rather
         # than einsum so the large r_b is used in place (einsum may permute/copy it every layer).
         scores = scores + torch.matmul(r_b, q_b.unsqueeze(-1)).squeeze(-1)
+        if r_bias is not None:
+            scores = scores + torch.matmul(q_b, r_bias.transpose(-1, -2))
     return scores / math.sqrt(q_a.shape[-1])
 
 
@@ -387,8 +428,10 @@ class CloudPositions:
         mode: the ``pe`` mode it was computed for ('mixed' | 'geometric' | 'none').
         num_points: N.
         geo: (H, N, N, hd) shared embedding r_hat split per head; in 'mixed' mode already rotated by
-            its key's angles, R(p'_j) r_hat_ij. None in 'none' mode.
+            its key's angles and without its bias, R(p'_j) W^R LeakyReLU(r_ij). None in 'none' mode.
         cos_p, sin_p, cos_pp, sin_pp: (H, N, hd/2) rotary tables of p and p' ('mixed' only, else None).
+        geo_bias: (H, N, hd) the embedding's rotated bias per key, R(p'_j) b^R ('mixed' only): the
+            embedding is ``geo[h, i, j] + geo_bias[h, j]``.
     """
 
     mode: str
@@ -398,6 +441,7 @@ class CloudPositions:
     sin_p: Optional[torch.Tensor] = None
     cos_pp: Optional[torch.Tensor] = None
     sin_pp: Optional[torch.Tensor] = None
+    geo_bias: Optional[torch.Tensor] = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -482,6 +526,7 @@ class MixedSelfAttention(_AttentionBase):
                 apply_rotary(k, pos.cos_p, pos.sin_p),
                 apply_rotary(q, pos.cos_pp, pos.sin_pp),
                 pos.geo,
+                pos.geo_bias,
             )
         elif self.pe == "geometric":
             scores = _combine_scores(q, k, q, pos.geo)
@@ -595,17 +640,18 @@ class VisualGeometricTransformer(nn.Module):
         if self.pe == "none":
             return CloudPositions("none", n)
         h = self.num_heads
-        geo = _split_heads(self.embedding(points), h)  # (H, N, N, hd)
         if self.pe == "geometric":
-            return CloudPositions("geometric", n, geo=geo.contiguous())
+            return CloudPositions("geometric", n, geo=_split_heads(self.embedding(points), h).contiguous())
         if uv is None:
             raise TransformerInputError("pe='mixed' needs uv, the (N, 2) normalised pixel positions")
         _check_cloud("uv", uv, 2, rows=n)
         p, pp = self.positional(uv.to(points.dtype))  # uv likewise cast to the model's dtype
         cos_p, sin_p = rotary_cos_sin(_split_heads(p, h))  # (H, N, hd/2)
-        cos_pp, sin_pp = rotary_cos_sin(_split_heads(pp, h))
-        geo = rotate_geometric_embedding(geo, cos_pp, sin_pp)
-        return CloudPositions("mixed", n, geo=geo, cos_p=cos_p, sin_p=sin_p, cos_pp=cos_pp, sin_pp=sin_pp)
+        cos_pp_full, sin_pp_full = rotary_cos_sin(pp)  # (N, D/2)
+        geo, geo_bias = self.embedding.rotated_projection(points, cos_pp_full, sin_pp_full, h)
+        cos_pp, sin_pp = _split_heads(cos_pp_full, h), _split_heads(sin_pp_full, h)
+        return CloudPositions("mixed", n, geo=geo, cos_p=cos_p, sin_p=sin_p, cos_pp=cos_pp, sin_pp=sin_pp,
+                              geo_bias=geo_bias)
 
     def forward_encoded(
         self,

@@ -247,6 +247,27 @@ def test_geometric_embedding_rejects_bad_clouds():
 # ---------------------------------------------------------------------------------------------
 
 
+def test_rotated_projection_equals_rotating_the_projected_embedding():
+    """The key rotation folded into W^R (and the bias kept apart) is the same embedding as
+    R(p'_j) applied to r_hat_ij, the paper's definition, per pair and head."""
+    torch.manual_seed(2)
+    d, h, n = 16, 2, 9
+    model = VisualGeometricTransformer(d, hidden_dim=d, output_dim=d, num_heads=h, blocks=("self",), mlp_hidden=8)
+    pts, uv = _cloud(n, seed=4), torch.rand(n, 2)
+    with torch.no_grad():
+        _, pp = model.positional(uv)
+        geo, bias = model.embedding.rotated_projection(pts, torch.cos(pp), torch.sin(pp), h)
+        r_hat = model.embedding(pts).double()
+    assert geo.shape == (h, n, n, d // h) and bias.shape == (h, n, d // h)
+    hd = d // h
+    for hh in range(h):
+        c, a = slice(hh * hd, (hh + 1) * hd), slice(hh * hd // 2, (hh + 1) * hd // 2)
+        for i in range(n):
+            for j in range(n):
+                want = _rot_matrix(pp[j, a].double()) @ r_hat[i, j, c]
+                assert torch.allclose((geo[hh, i, j] + bias[hh, j]).double(), want, atol=1e-5)
+
+
 def test_self_attention_layer_matches_naive_per_pair_computation():
     torch.manual_seed(0)
     d, h, n = 16, 2, 6
