@@ -63,8 +63,7 @@ def _bundle_method(bundle_dir: Path, threads: int, refine: str = "icp", acceptan
     def run(rc, rd, sc, sd, K, T_gt):
         t0 = time.perf_counter()
         try:
-            ref = registrar.prepare_rgbd(rc, rd, K)
-            src = registrar.prepare_rgbd(sc, sd, K)
+            ref, src = registrar.prepare_rgbd_pair(rc, rd, sc, sd, K)
         except GeometryError as exc:
             return {"T": np.eye(4), "corr": None, "PIR": None, "status": "failed", "reason": str(exc),
                     "ms": (time.perf_counter() - t0) * 1e3}

@@ -35,7 +35,10 @@ A stage a sample did not reach (a registration that failed
 early) counts as 0 ms in that sample; ``failed`` says how many samples that concerns.
 
 **Modes.** ``pairwise``: one sample = prepare ref + prepare src + register (``Registrar``), the cost
-of registering two fresh frames. ``stream`` (with ``--stream``, reported in addition to pairwise):
+of registering two fresh frames. The two frames are prepared side by side
+(``Registrar.prepare_rgbd_pair``), so their stages overlap in wall time: ``overlap_ms`` (the table's
+*frames side by side* row, ms p50) is how much of the frames' stage time ran beside the other
+frame's; the stages minus it add up to the end-to-end time. ``stream`` (with ``--stream``, reported in addition to pairwise):
 the per-frame cost of ``dinoreg-edge run``: ``--stream-frames`` consecutive frames of a real scan
 (default: redkitchen frames 0, 1, 2, ...; synthetic frames when it is absent) go through ``run``'s
 own loop (:class:`~dinoreg_edge.runtime.stream_tracker.StreamTracker` over a ``StreamRegistrar``,
@@ -121,7 +124,7 @@ STAGES: dict[str, tuple[str, ...]] = {
     "fine_matching": ("fine_matching",),
     "correspondences": ("correspondences",),
     "lgr": ("lgr",),
-    "icp": ("icp",),
+    "icp": ("icp_target", "icp"),   # the ref's ICP target (built while the pair is prepared), the ICP
     "tracking": ("tracking_cloud", "tracking"),   # a tracked frame: its ICP cloud, the verified ICP
     "acceptance": ("view", "acceptance"),   # each frame's sub-sampled view, then the pair's rule
 }
@@ -172,6 +175,7 @@ class Sample:
     status: str
     reason: str = ""
     tracked: bool = False
+    overlap_ms: float = 0.0   # frame-stage time run side by side with the other frame's (pairwise)
 
 
 @dataclass
@@ -350,21 +354,22 @@ class _Side:
         else:
             self.rss_added_mb += max(0.0, now - before)
 
-    def _prepare(self, color: np.ndarray, depth: np.ndarray, pair: RGBDPair):
-        try:
-            return self.registrar.prepare_rgbd(color, depth, pair.K)
-        except InputError as exc:  # GeometryError etc.: say which pair and bundle
-            raise InputError(f"{pair.name} with bundle {self.bundle}: {exc}") from None
-
     def run_pairwise(self, pair: RGBDPair) -> Sample:
         rss0 = current_rss_mb()
         c0, t0 = time.process_time(), time.perf_counter()
-        ref = self._prepare(pair.ref_color, pair.ref_depth, pair)
-        src = self._prepare(pair.src_color, pair.src_depth, pair)
+        try:
+            ref, src = self.registrar.prepare_rgbd_pair(pair.ref_color, pair.ref_depth, pair.src_color,
+                                                        pair.src_depth, pair.K)
+        except InputError as exc:  # GeometryError etc.: say which pair and bundle
+            raise InputError(f"{pair.name} with bundle {self.bundle}: {exc}") from None
+        prepared_ms = (time.perf_counter() - t0) * 1e3
         result = self.registrar.register(ref, src)
         wall, cpu = (time.perf_counter() - t0) * 1e3, time.process_time() - c0
         self._grew(rss0)
-        return Sample(wall, cpu, merge_stage_timings(result.timings_ms), result.status, result.reason)
+        # the two frames were prepared side by side: their stages add up to more than the wall time
+        frame_ms = sum(ref.timings_ms.values()) + sum(src.timings_ms.values())
+        return Sample(wall, cpu, merge_stage_timings(result.timings_ms), result.status, result.reason,
+                      overlap_ms=max(0.0, frame_ms - prepared_ms))
 
     def restart_stream(self) -> None:
         """A fresh stream (``run``'s loop): the next :meth:`run_stream` frame is its first keyframe."""
@@ -417,6 +422,7 @@ class _Side:
             "registered": sum(s.status == "ok" for s in samples), "failed": sum(s.status != "ok" for s in samples),
             "tracked": sum(s.tracked for s in samples), "tracking": self.tracking if mode == "stream" else None,
             "failure_reasons": reasons, "over_budget": [],
+            "overlap_ms": percentiles([s.overlap_ms for s in samples]),
         }
 
 
@@ -604,7 +610,9 @@ def render_table(report: dict[str, Any]):
             ("RSS added MiB", lambda b: "-" if b.get("rss_added_mb") is None else f"{b['rss_added_mb']:.0f}"),
             ("CPU s / util", lambda b: f"{b['cpu_s']:.1f} / {b['cpu_util']:.2f}"),
             ("registered", lambda b: f"{b['registered']}/{b['samples']}"),
-            ("tracked", lambda b: f"{b.get('tracked', 0)}/{b['samples']}" if b["mode"] == "stream" else "")]
+            ("tracked", lambda b: f"{b.get('tracked', 0)}/{b['samples']}" if b["mode"] == "stream" else ""),
+            ("frames side by side", lambda b: f"-{b['overlap_ms']['p50']:.0f}" if b.get("overlap_ms", {}).get("p50")
+             else "")]
     if "vs" in report:
         rows.append(("speedup p50", lambda b: f"{b['speedup_p50']:.2f}x" if "speedup_p50" in b else ""))
     for title, fn in rows:

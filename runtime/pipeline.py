@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -208,6 +209,7 @@ class Registrar:
         self.tracking = TrackingSettings.for_model(self.icp, None if self.acceptance is None else self.acceptance.view)
         # the exported embedding tables cover superpoint distances up to this (metres)
         self.max_extent_m = float(self.bundle.manifest.model.get("max_superpoint_distance_m") or np.inf)
+        self._pair_pool: ThreadPoolExecutor | None = None  # prepare_rgbd_pair's two workers, made on first use
 
     # ------------------------------------------------------------------ per frame
     def prepare_rgbd(self, color_bgr: np.ndarray | None, depth_m: np.ndarray, K: np.ndarray,
@@ -474,14 +476,45 @@ class Registrar:
             ref.icp_target = IcpTarget.build(ref.icp_cloud, self.icp.distances_m[0], self.threads)
         return track_with_icp(ref.icp_target, src.icp_cloud, T_prior, self.tracking, ref.view, src.view, self.threads)
 
-    def register_rgbd(self, ref_color, ref_depth, src_color, src_depth, K) -> RegistrationResult:
-        """One RGB-D pair end to end. Too few superpoints etc. give a 'failed' result with the reason."""
-        frames = []
-        for which, color, depth in (("reference", ref_color, ref_depth), ("source", src_color, src_depth)):
+    def prepare_rgbd_pair(self, ref_color: np.ndarray | None, ref_depth: np.ndarray, src_color: np.ndarray | None,
+                          src_depth: np.ndarray, K: np.ndarray, **options: Any) -> tuple[PreparedFrame, PreparedFrame]:
+        """Both frames of a pair prepared from scratch (:meth:`prepare_rgbd`, ``options`` passed to both),
+        side by side on a budget of two threads or more, with the reference's ICP target built in its
+        worker.
+
+        Why: much of a frame's preparation is single-threaded numpy (depth -> clouds, the pyramid), and
+        the network stages release the GIL, so two frames keep two cores busy where one frame after the
+        other leaves one idle. Each frame's stage timings are its own; they overlap in wall time.
+
+        Raises:
+            GeometryError: naming the frame ('reference frame: ...') that has too little geometry.
+        """
+        def prepare(which: str, color, depth) -> PreparedFrame:
             try:
-                frames.append(self.prepare_rgbd(color, depth, K))
-            except GeometryError as exc:  # say which frame it was
-                return RegistrationResult.failed(f"{which} frame: {exc}")
+                frame = self.prepare_rgbd(color, depth, K, **options)
+            except GeometryError as exc:
+                raise GeometryError(f"{which} frame: {exc}") from None
+            if which == "reference" and self.refine == "icp" and frame.icp_cloud is not None:
+                clock = _Clock(frame.timings_ms)
+                frame.icp_target = IcpTarget.build(frame.icp_cloud, self.icp.distances_m[0], self.threads)
+                clock.lap("icp_target")
+            return frame
+
+        jobs = (("reference", ref_color, ref_depth), ("source", src_color, src_depth))
+        if self.threads < 2:
+            return prepare(*jobs[0]), prepare(*jobs[1])
+        if self._pair_pool is None:
+            self._pair_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="dinoreg-prepare")
+        ref, src = (self._pair_pool.submit(prepare, *job) for job in jobs)
+        return ref.result(), src.result()
+
+    def register_rgbd(self, ref_color, ref_depth, src_color, src_depth, K) -> RegistrationResult:
+        """One RGB-D pair end to end (:meth:`prepare_rgbd_pair`, :meth:`register`). Too few superpoints
+        etc. give a 'failed' result with the reason."""
+        try:
+            frames = self.prepare_rgbd_pair(ref_color, ref_depth, src_color, src_depth, K)
+        except GeometryError as exc:
+            return RegistrationResult.failed(str(exc))
         return self.register(*frames)
 
 

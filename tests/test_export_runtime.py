@@ -102,6 +102,29 @@ def test_stream_caches_per_frame_work_and_matches_pairwise(tiny_bundle):
         stream.register(0, 10)
 
 
+def test_pair_prepared_side_by_side_equals_one_frame_after_the_other(tiny_bundle):
+    """prepare_rgbd_pair (two workers) gives the frames prepare_rgbd gives one by one, the reference
+    with its ICP target already built, and names the frame that has no geometry."""
+    from dinoreg_edge.errors import GeometryError
+
+    out, _ = tiny_bundle
+    registrar = Registrar(out, threads=2)
+    (rc, rd, K, _), (sc, sd, _, _) = load_rgbd(REDKITCHEN, 0), load_rgbd(REDKITCHEN, 10)
+    ref, src = registrar.prepare_rgbd_pair(rc, rd, sc, sd, K)
+    one, two = registrar.prepare_rgbd(rc, rd, K), registrar.prepare_rgbd(sc, sd, K)
+    for got, want in ((ref, one), (src, two)):
+        np.testing.assert_array_equal(got.geometry.superpoints, want.geometry.superpoints)
+        np.testing.assert_array_equal(got.coarse, want.coarse)
+        np.testing.assert_array_equal(got.fine, want.fine)
+        np.testing.assert_array_equal(got.windows, want.windows)
+    assert ref.icp_target is not None and src.icp_target is None and "icp_target" in ref.timings_ms
+    np.testing.assert_array_equal(registrar.register(ref, src).T, registrar.register(one, two).T)
+    with pytest.raises(GeometryError, match="^source frame: "):
+        registrar.prepare_rgbd_pair(rc, rd, sc, np.zeros_like(sd), K)
+    failed = registrar.register_rgbd(rc, np.zeros_like(rd), sc, sd, K)
+    assert failed.status == "failed" and failed.reason.startswith("reference frame: ")
+
+
 def test_lidar_frames_are_cropped_to_the_camera_and_mapped(tiny_bundle, kitti):
     from dinoreg_edge.calib.formats import load_calibration
 

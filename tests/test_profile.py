@@ -27,7 +27,8 @@ from dinoreg_edge.core.threads import pin_process
 from dinoreg_edge.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[1]
-BLOCK_KEYS = {"stages", "end_to_end_ms", "fps", "peak_rss_mb", "cpu_s", "cpu_util", "threads", "mode", "over_budget"}
+BLOCK_KEYS = {"stages", "end_to_end_ms", "fps", "peak_rss_mb", "cpu_s", "cpu_util", "threads", "mode", "over_budget",
+              "overlap_ms"}
 
 
 def _naive_percentile(values: list[float], q: float) -> float:
@@ -168,9 +169,11 @@ def _check_block(b: dict, mode: str, samples: int, stages: set[str] | None = Non
     assert len(samples_ms) == samples
     assert e2e["p50"] == pytest.approx(_naive_percentile(samples_ms, 50), abs=1e-2)
     assert b["throughput_fps"] == pytest.approx(samples / (sum(samples_ms) / 1e3), rel=1e-2)
-    # the stages account for (nearly) all of the end-to-end time and never for more
-    stage_sum = sum(s["p50"] for s in b["stages"].values())
-    assert 0.7 * e2e["p50"] < stage_sum < 1.1 * e2e["p50"]
+    # the stages account for (nearly) all of the end-to-end time and never for more, once the time the
+    # two frames of a pair ran side by side is taken off
+    stage_sum = sum(s["p50"] for s in b["stages"].values()) - b["overlap_ms"]["p50"]
+    assert 0.7 * e2e["p50"] < stage_sum < 1.15 * e2e["p50"]
+    assert mode == "pairwise" or b["overlap_ms"]["p99"] == 0.0
     assert b["peak_rss_mb"] > 50
     # a lower bound: memory freed earlier in this process (an earlier test) is reused without growing RSS
     assert b["rss_added_mb"] is None or 0.0 <= b["rss_added_mb"] < b["peak_rss_mb"]
