@@ -249,25 +249,22 @@ class Correspondences:
         return int(self.scores.shape[0])
 
 
-def _topk_mask(scores: np.ndarray, k: int, axis: int) -> np.ndarray:
-    """Bool mask of the k largest entries along ``axis`` (ties: lower index wins).
+def _in_group_topk(group: np.ndarray, value: np.ndarray, tiebreak: np.ndarray, k: int) -> np.ndarray:
+    """Whether each entry is among the ``k`` largest values of its group (ties: lower ``tiebreak`` wins).
 
-    Same result as taking the first k of a stable descending argsort, but O(n) (3x faster on the
-    (256, 64, 64) pipeline tensor): np.partition finds the k-th largest value v and everything >= v
-    is in; only in the rows where ties at v overflow k are the ties trimmed to the lowest indices.
+    Args:
+        group, value, tiebreak: (C,) group ids, values and tie-break indices of C entries.
+
+    Returns:
+        (C,) bool, in the entries' order.
     """
-    s = np.ascontiguousarray(np.moveaxis(scores, axis, -1))  # partition is fastest on the last axis
-    n = s.shape[-1]
-    k = min(k, n)
-    kth = np.partition(s, n - k, axis=-1)[..., n - k : n - k + 1]
-    greater = s > kth
-    mask = greater | (s == kth)
-    over = mask.sum(axis=-1) > k
-    if over.any():
-        g, e = greater[over], s[over] == kth[over]
-        room = k - g.sum(axis=-1, keepdims=True)
-        mask[over] = g | (e & (np.cumsum(e, axis=-1) <= room))
-    return np.moveaxis(mask, -1, axis)
+    order = np.lexsort((tiebreak, -value, group))  # by group, then value descending, then tie-break
+    g = group[order]
+    starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
+    rank = np.arange(len(g)) - np.repeat(starts, np.diff(np.r_[starts, len(g)]))
+    out = np.empty(len(g), dtype=bool)
+    out[order] = rank < k
+    return out
 
 
 def extract_correspondences(
@@ -316,7 +313,8 @@ def extract_correspondences(
         raise MatchingError(f"log_scores: expected a (P, K+1, L+1) array, got shape {log_scores.shape}")
     if not np.issubdtype(log_scores.dtype, np.floating):
         raise MatchingError(f"log_scores: expected a float array, got dtype {log_scores.dtype}")
-    if np.isnan(log_scores).any() or np.isposinf(log_scores).any():
+    top = float(log_scores.max()) if log_scores.size else 0.0  # max propagates NaN: one pass checks both
+    if np.isnan(top) or top == np.inf:
         # -inf is legitimate (log of a zero probability, e.g. masked padding); NaN and +inf are not.
         raise MatchingError("log_scores: contains NaN or +inf (only finite values or -inf are allowed)")
     topk = _positive_int(topk, "topk")
@@ -340,21 +338,24 @@ def extract_correspondences(
     ref_knn_masks = _bool_mask(ref_knn_masks, "ref_knn_masks", (p, k_ref))
     src_knn_masks = _bool_mask(src_knn_masks, "src_knn_masks", (p, k_src))
 
-    scores = log_scores[:, :k_ref, :k_src] if has_dustbin else log_scores
-    scores = np.exp(scores)
-    valid = ref_knn_masks[:, :, None] & src_knn_masks[:, None, :]
-    scores = np.where(valid, scores, 0.0).astype(scores.dtype, copy=False)
-
-    if p == 0 or k_ref == 0 or k_src == 0:
-        corr = np.zeros((p, k_ref, k_src), dtype=bool)
-    else:
-        from_ref = _topk_mask(scores, topk, axis=2)  # best src points of each ref point
-        from_src = _topk_mask(scores, topk, axis=1)  # best ref points of each src point
-        corr = (from_ref & from_src) if mutual else (from_ref | from_src)
-        corr &= scores > threshold
-        corr &= valid
-
-    b, i, j = np.nonzero(corr)
+    log_p = log_scores[:, :k_ref, :k_src] if has_dustbin else log_scores
+    # Only real entries above the threshold can be kept, and whether such an entry is in the top-k of
+    # its row (column) depends only on the entries at least as large, which are above the threshold
+    # too: the top-k tests run on the candidates alone (a few per row) instead of the (P, K, L)
+    # tensor. Candidates are found in the log domain with a margin, then tested exactly on exp.
+    floor = np.log(threshold) - 1e-3 if threshold > 0 else -np.inf
+    candidate = log_p > floor
+    candidate &= ref_knn_masks[:, :, None]
+    candidate &= src_knn_masks[:, None, :]
+    b, i, j = np.nonzero(candidate)
+    values = np.exp(log_p[b, i, j])
+    above = values > threshold
+    b, i, j, values = b[above], i[above], j[above], values[above]
+    if len(b):
+        from_ref = _in_group_topk(b * k_ref + i, values, j, topk)  # best src points of each ref point
+        from_src = _in_group_topk(b * k_src + j, values, i, topk)  # best ref points of each src point
+        keep = (from_ref & from_src) if mutual else (from_ref | from_src)
+        b, i, j, values = b[keep], i[keep], j[keep], values[keep]
     ref_idx = src_idx = None
     if ref_knn_indices is not None:
         ref_knn_indices = _index_array(ref_knn_indices, "ref_knn_indices", (p, k_ref))
@@ -365,7 +366,7 @@ def extract_correspondences(
     return Correspondences(
         ref_points=ref_knn_points[b, i],
         src_points=src_knn_points[b, j],
-        scores=scores[b, i, j],
+        scores=values,
         patch_index=b.astype(np.int64),
         ref_indices=ref_idx,
         src_indices=src_idx,
