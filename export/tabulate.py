@@ -48,12 +48,9 @@ class ScalarTable(nn.Module):
         i0 = torch.floor(pos)
         w = (pos - i0).unsqueeze(-1)
         i0 = i0.long()
-        # Gather a row and the difference to the next one: one pass fewer over the (N, N, D) lookup
-        # than subtracting two gathered rows, the same float32 numbers. The differences are a
-        # function of constants only, so ONNX Runtime folds them when it loads the graph (the file
-        # stays the size of one table).
-        delta = torch.cat([self.table[1:] - self.table[:-1], torch.zeros_like(self.table[:1])], dim=0)
-        return self.table[i0] + delta[i0] * w
+        lo = self.table[i0]
+        hi = self.table[i0 + 1]
+        return lo + (hi - lo) * w
 
 
 class TabulatedGeometricStructureEmbedding(GeometricStructureEmbedding):

@@ -201,9 +201,10 @@ def quantize_subgraph(
     result.quantized_nodes = count_quantized(out_path, policy.op_types)
     result.tolerance_met = bool(errors["worst_cosine"] >= tolerance)
     if min_speedup > 0:
-        # timed on the largest held-back sample: a frame-sized input is where the time goes (a small
-        # close-range sample is dominated by per-node overheads and would decide for the wrong case)
-        sample = max(held_feeds, key=lambda f: sum(np.asarray(v).size for v in f.values()))
+        # timed on the largest recorded sample (calibration or held back: timing is no accuracy test):
+        # a frame-sized input is where the time goes; a small close-range sample is dominated by
+        # per-node overheads and decided for float where real frames run faster in INT8
+        sample = max([*calib_feeds, *held_feeds], key=lambda f: sum(np.asarray(v).size for v in f.values()))
         fp32_ms, int8_ms = time_alternately([reference, quantized], sample)
         speedup = fp32_ms / max(int8_ms, 1e-9)
         result.timing = {"fp32_ms": round(fp32_ms, 3), "int8_ms": round(int8_ms, 3), "speedup": round(speedup, 3),
