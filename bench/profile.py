@@ -57,7 +57,8 @@ of that bundle and mode; ``cpu_util = cpu_s / wall_s`` (1.0 = one core busy, at 
 ``peak_rss_mb`` = the process's peak resident set so far (``getrusage`` ``ru_maxrss``, MiB), read at
 the end of the run: with ``--vs`` both bundles are loaded in the process, so it covers both;
 ``rss_added_mb`` is the resident memory that bundle's own work added (the sum of the increases of
-the current RSS over its load, warm-up and timed runs, read outside the timed window; Linux only;
+the current RSS past the process's high-water mark over its load, warm-up and timed runs, read
+outside the timed window; Linux only;
 a lower bound: memory the process freed earlier (the other bundle's, an earlier profile's) is
 reused without growing the RSS, and frees are not subtracted). It grows over the first runs while
 ONNX Runtime's memory arenas expand, so few repeats understate the steady state; for a clean
@@ -176,6 +177,12 @@ class Sample:
     reason: str = ""
     tracked: bool = False
     overlap_ms: float = 0.0   # frame-stage time run side by side with the other frame's (pairwise)
+
+
+class _RssHighWater:
+    """The highest current RSS (MiB) any profiled bundle's sample has left so far in this process."""
+
+    mb: float = 0.0
 
 
 @dataclass
@@ -348,11 +355,15 @@ class _Side:
     def _grew(self, before: float | None) -> None:
         # resident memory this bundle's own work added (ONNX Runtime arenas grow over the first runs);
         # read outside the timed window. None where /proc is unavailable.
+        # Only growth past the process's high-water mark counts: a pair prepared on two workers frees
+        # and re-grows its working set every sample, which a sum of raw increases counted each time.
         now = current_rss_mb()
         if before is None or now is None or self.rss_added_mb is None:
             self.rss_added_mb = None
         else:
-            self.rss_added_mb += max(0.0, now - before)
+            floor = max(before, _RssHighWater.mb)
+            self.rss_added_mb += max(0.0, now - floor)
+            _RssHighWater.mb = max(_RssHighWater.mb, now)
 
     def run_pairwise(self, pair: RGBDPair) -> Sample:
         rss0 = current_rss_mb()
