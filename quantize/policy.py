@@ -8,7 +8,7 @@ Quantizing the cheap elementwise, reshape and gather ops around them would only 
 Quantize/Dequantize round trips. LayerNorm, Softmax, GELU, the normalisations, the embedding
 lookups and the activation x activation products therefore stay float in every subgraph.
 
-The fine subgraph (the score product + 100 Sinkhorn iterations) stays float as a whole: Sinkhorn
+The fine subgraph (the score product + the Sinkhorn iterations) stays float as a whole: Sinkhorn
 produces the log-probabilities that the correspondence threshold (0.05) reads directly, and its
 iterations are tiny matrix-vector products that integer kernels would not speed up.
 
