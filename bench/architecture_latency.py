@@ -20,7 +20,8 @@ The overrides change no weight's shape, so ``--checkpoint`` loads a trained mode
 each variant instead (strictly) and ``--keep DIR`` keeps the bundles (``DIR/<variant>``): ``bench``
 on them then measures what the change costs in accuracy before any fine-tuning.
 
-Prints the JSON and a table of p50 ms per stage (random or the checkpoint's weights: ``checkpoint``).
+Prints the JSON and a table of p50 ms per stage (random or the checkpoint's weights: ``checkpoint``);
+``sum`` is the listed stages less the time the pair's two frames ran side by side (``overlap_p50_ms``).
 """
 from __future__ import annotations
 
@@ -45,48 +46,31 @@ def variant_config(base: Any, spec: str):
 
 
 def _base_config(preset: str, checkpoint: Path | None):
-    from dinoreg_edge.model.checkpoint import read_checkpoint
-    from dinoreg_edge.model.config import DINORegConfig, build_preset
+    """The config the variants override: the preset's, or the checkpoint's own."""
+    from dinoreg_edge.model.config import build_preset
+    from dinoreg_edge.model.trainer import model_config_of
 
-    if checkpoint is None:
-        return build_preset(preset)
-    payload = read_checkpoint(checkpoint)
-    if not payload.get("config"):
-        raise InputError(f"checkpoint {checkpoint} carries no model config")
-    return DINORegConfig.from_dict(payload["config"])
-
-
-def _variant_model(config: Any, checkpoint: Path | None):
-    from dinoreg_edge.model.checkpoint import load_state_dict_checked, read_checkpoint
-    from dinoreg_edge.model.dinoreg import DINOReg, build_model
-
-    if checkpoint is None:
-        return build_model(config, seed=0)
-    model = DINOReg(config)
-    load_state_dict_checked(model, read_checkpoint(checkpoint)["state_dict"], strict=True)
-    return model.eval()
+    return build_preset(preset) if checkpoint is None else model_config_of(checkpoint)
 
 
 def measure(preset: str, variants: list[str], num_pairs: int, repeats: int, threads: int,
             checkpoint: Path | None = None, keep: Path | None = None) -> dict[str, Any]:
     from dinoreg_edge.bench.profile import run_profile
-    from dinoreg_edge.export.command import verification_frames
-    from dinoreg_edge.export.exporter import export_bundle
+    from dinoreg_edge.export.command import run_export
 
     rows = []
-    base = _base_config(preset, checkpoint)
     with tempfile.TemporaryDirectory(prefix="dinoreg-arch-") as tmp:
-        for k, spec in enumerate(variants):
-            config = variant_config(base, spec)
-            model = _variant_model(config, checkpoint)
-            frames, _ = verification_frames(config, None, 1)
+        for spec in variants:
             bundle = (Path(keep) if keep is not None else Path(tmp)) / spec.replace(",", "_").replace("=", "")
-            provenance = {"random_init": checkpoint is None, "seed": 0, "checkpoint": str(checkpoint),
-                          "variant": spec}
-            export_bundle(model, bundle, frames, provenance)
+            # export's own path: random weights (seed 0) or the checkpoint's, the override recorded
+            run_export(checkpoint, bundle, preset if checkpoint is None else None, None, checkpoint is None, 0, None, 1,
+                       overrides=[spec])
             report = run_profile(bundle, threads=threads, repeats=repeats, num_pairs=num_pairs, warmup=1)
             stages = {s: report["stages"][s]["p50"] for s in STAGES if s in report["stages"]}
-            rows.append({"variant": spec, "stages_p50_ms": stages, "network_and_frames_ms": round(sum(stages.values()), 1),
+            # the two frames are prepared side by side: their overlap is taken off the stages' sum
+            overlap = report.get("overlap_ms", {}).get("p50", 0.0)
+            rows.append({"variant": spec, "stages_p50_ms": stages, "overlap_p50_ms": overlap,
+                         "network_and_frames_ms": round(sum(stages.values()) - overlap, 1),
                          "end_to_end_p50_ms": report["end_to_end_ms"]["p50"]})
     return {"preset": preset, "checkpoint": None if checkpoint is None else str(checkpoint), "threads": threads,
             "pairs": num_pairs, "repeats": repeats, "rows": rows}
@@ -105,9 +89,13 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     variants = args.variant or ["base"]
     try:
+        from dinoreg_edge.model.overrides import check_loadable
+
         base = _base_config(args.preset, args.checkpoint)
         for spec in variants:
             variant_config(base, spec)   # bad overrides fail before any export
+            if args.checkpoint is not None:
+                check_loadable(spec, args.checkpoint)
         report = measure(args.preset, variants, args.num_pairs, args.repeats, args.threads, args.checkpoint, args.keep)
     except InputError as exc:
         exit_bad_input("bench.architecture_latency", exc)

@@ -133,16 +133,15 @@ def _build_model(preset: str, seed: int, resume_from: Path | None, init: Path | 
     from dinoreg_edge.model.checkpoint import load_state_dict_checked, read_checkpoint
     from dinoreg_edge.model.config import PRESET_NAMES, build_preset
     from dinoreg_edge.model.dinoreg import build_model
-    from dinoreg_edge.model.overrides import apply_overrides, changes_weight_shapes
+    from dinoreg_edge.model.overrides import apply_overrides, check_loadable
     from dinoreg_edge.model.trainer import model_config_of
     from dinoreg_edge.model.vit import load_dinov2_weights
 
     if preset not in PRESET_NAMES:
         raise InputError(f"unknown preset {preset!r}; expected one of {list(PRESET_NAMES)}")
     overrides = list(overrides or [])
-    if init is not None and changes_weight_shapes(overrides):
-        raise InputError(f"override {', '.join(changes_weight_shapes(overrides))} changes weight shapes, so the --init "
-                         f"checkpoint {init} cannot load into it")
+    if init is not None:
+        check_loadable(overrides, init)
     source = resume_from or init
     config = model_config_of(source) if source is not None else build_preset(preset)
     model = build_model(apply_overrides(config, overrides), seed=seed)

@@ -12,7 +12,7 @@ from dinoreg_edge.data.locations import REDKITCHEN
 from dinoreg_edge.model.checkpoint import load_model, read_checkpoint
 from dinoreg_edge.model.config import DINORegConfig, build_preset
 from dinoreg_edge.model.dinoreg import DINOReg, build_model
-from dinoreg_edge.model.overrides import apply_overrides, changes_weight_shapes, parse_overrides
+from dinoreg_edge.model.overrides import apply_overrides, check_loadable, parse_overrides
 from dinoreg_edge.model.inputs import ModelFrame, frame_from_rgbd
 from dinoreg_edge.runtime.bundle import sha256_file
 from dinoreg_edge.errors import InputError
@@ -70,10 +70,7 @@ def run_export(checkpoint: Path | None, out: Path, preset: str | None, image_siz
     else:
         if checkpoint is None:
             raise InputError("a checkpoint is required (or --random-init to export an untrained preset)")
-        shaped = changes_weight_shapes(overrides)
-        if shaped:
-            raise InputError(f"override {', '.join(shaped)} changes weight shapes, so {checkpoint} cannot load into "
-                             "it; use it with --random-init only")
+        check_loadable(overrides, checkpoint)
         model, report = load_model(checkpoint, preset=preset, strict=True)
         if image_size is not None or overrides:
             state = model.state_dict()

@@ -9,6 +9,7 @@ changes the kernel weights' shape: it is for latency studies with random weights
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Iterable
 
 from dinoreg_edge.errors import InputError
@@ -44,27 +45,31 @@ def apply_overrides(config: DINORegConfig, spec: str | Iterable[str]) -> DINOReg
             number = float(value)
         except ValueError:
             raise InputError(f"override {key}={value!r}: {key} needs a number") from None
-        if number <= 0 or (key != "voxel" and number != int(number)):
+        if not math.isfinite(number) or number <= 0 or (key != "voxel" and number != int(number)):
             raise InputError(f"override {key}={value!r}: expected a positive {'number' if key == 'voxel' else 'integer'}")
-        try:
-            if key == "angle_k":
-                cfg = dataclasses.replace(cfg, transformer=dataclasses.replace(cfg.transformer, angle_k=int(value)))
-            elif key == "sinkhorn":
-                cfg = dataclasses.replace(cfg, matching=dataclasses.replace(cfg.matching, sinkhorn_iterations=int(value)))
-            elif key == "kernel":
-                cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, kernel_size=int(value)))
-            elif key == "voxel":
-                scale = float(value) / cfg.pyramid.voxel_size
-                pyramid = dataclasses.replace(cfg.pyramid, voxel_size=float(value),
-                                              init_radius=cfg.pyramid.init_radius * scale)
-                backbone = dataclasses.replace(cfg.backbone, init_radius=cfg.backbone.init_radius * scale,
-                                               init_sigma=cfg.backbone.init_sigma * scale)
-                cfg = dataclasses.replace(cfg, pyramid=pyramid, backbone=backbone)
-        except ValueError:  # int() / float() of a non-number
-            raise InputError(f"override {key}={value!r}: {key} needs a number") from None
+        if key == "angle_k":
+            cfg = dataclasses.replace(cfg, transformer=dataclasses.replace(cfg.transformer, angle_k=int(number)))
+        elif key == "sinkhorn":
+            cfg = dataclasses.replace(cfg, matching=dataclasses.replace(cfg.matching, sinkhorn_iterations=int(number)))
+        elif key == "kernel":
+            cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, kernel_size=int(number)))
+        elif key == "voxel":
+            scale = number / cfg.pyramid.voxel_size
+            pyramid = dataclasses.replace(cfg.pyramid, voxel_size=number, init_radius=cfg.pyramid.init_radius * scale)
+            backbone = dataclasses.replace(cfg.backbone, init_radius=cfg.backbone.init_radius * scale,
+                                           init_sigma=cfg.backbone.init_sigma * scale)
+            cfg = dataclasses.replace(cfg, pyramid=pyramid, backbone=backbone)
     return cfg
 
 
 def changes_weight_shapes(spec: str | Iterable[str]) -> list[str]:
     """The keys of ``spec`` that change a weight's shape (a checkpoint will not load with them)."""
     return [k for k, _ in parse_overrides(spec) if k in WEIGHT_SHAPE_KEYS]
+
+
+def check_loadable(spec: str | Iterable[str], checkpoint: object) -> None:
+    """Raise InputError when ``spec`` changes a weight's shape, so ``checkpoint``'s weights cannot load."""
+    shaped = changes_weight_shapes(spec)
+    if shaped:
+        raise InputError(f"override {', '.join(shaped)} changes weight shapes, so the checkpoint {checkpoint} cannot "
+                         "load into it (use it with random weights only)")

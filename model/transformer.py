@@ -249,7 +249,7 @@ class GeometricStructureEmbedding(nn.Module):
         return self.shared_projection(self.structure_embedding(points))
 
     def rotated_projection(self, points: torch.Tensor, cos_pp: torch.Tensor, sin_pp: torch.Tensor,
-                           num_heads: int) -> torch.Tensor:
+                           num_heads: int) -> tuple[torch.Tensor, torch.Tensor]:
         """``R(p'_j) r_hat_ij`` per head, with the rotation folded into ``W^R``.
 
         ``R(p'_j) (W^R a + b) = (R(p'_j) W^R) a + R(p'_j) b``: the key's rotation is applied to the

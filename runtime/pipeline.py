@@ -445,10 +445,7 @@ class Registrar:
                                       lgr.inlier_mask, int(lgr.inlier_count), len(corr), 0.0, pairs, timings, lgr.T)
         T, mask, refinement = lgr.T, lgr.inlier_mask, None
         if self.refine == "icp":
-            if ref.icp_target is None:
-                cloud = rg.fine_points if ref.icp_cloud is None else ref.icp_cloud
-                ref.icp_target = IcpTarget.build(cloud, self.icp.distances_m[0], self.threads)
-            outcome = refine_with_icp(ref.icp_target, sg.fine_points if src.icp_cloud is None else src.icp_cloud,
+            outcome = refine_with_icp(self._icp_target(ref), sg.fine_points if src.icp_cloud is None else src.icp_cloud,
                                       lgr.T, corr.ref_points, corr.src_points, self.icp, self.threads)
             refinement = outcome.to_json()
             if outcome.accepted:
@@ -467,14 +464,19 @@ class Registrar:
         return RegistrationResult("ok", "", T, corr.ref_points, corr.src_points, corr.scores, mask, count, len(corr),
                                   count / len(corr), pairs, timings, lgr.T, refinement, corr.patch_index)
 
+    def _icp_target(self, frame: PreparedFrame) -> IcpTarget:
+        """The frame's ICP target (its dense cloud, else its fine points), built the first time it is asked for."""
+        if frame.icp_target is None:
+            cloud = frame.geometry.fine_points if frame.icp_cloud is None else frame.icp_cloud
+            frame.icp_target = IcpTarget.build(cloud, self.icp.distances_m[0], self.threads)
+        return frame.icp_target
+
     def track(self, ref: PreparedFrame, src: PreparedFrame, T_prior: np.ndarray) -> TrackOutcome:
         """Refine and verify a predicted pose ``T_prior`` (4, 4, src -> ref) by ICP alone
         (:mod:`runtime.tracking`); no model stage runs. The ref's ICP target is built once and kept."""
         if ref.icp_cloud is None or src.icp_cloud is None:
             raise InputError("tracking needs both frames' dense clouds (prepare the frames with lazy=True or refine='icp')")
-        if ref.icp_target is None:
-            ref.icp_target = IcpTarget.build(ref.icp_cloud, self.icp.distances_m[0], self.threads)
-        return track_with_icp(ref.icp_target, src.icp_cloud, T_prior, self.tracking, ref.view, src.view, self.threads)
+        return track_with_icp(self._icp_target(ref), src.icp_cloud, T_prior, self.tracking, ref.view, src.view, self.threads)
 
     def prepare_rgbd_pair(self, ref_color: np.ndarray | None, ref_depth: np.ndarray, src_color: np.ndarray | None,
                           src_depth: np.ndarray, K: np.ndarray, **options: Any) -> tuple[PreparedFrame, PreparedFrame]:
@@ -494,9 +496,9 @@ class Registrar:
                 frame = self.prepare_rgbd(color, depth, K, **options)
             except GeometryError as exc:
                 raise GeometryError(f"{which} frame: {exc}") from None
-            if which == "reference" and self.refine == "icp" and frame.icp_cloud is not None:
+            if which == "reference" and self.refine == "icp":
                 clock = _Clock(frame.timings_ms)
-                frame.icp_target = IcpTarget.build(frame.icp_cloud, self.icp.distances_m[0], self.threads)
+                self._icp_target(frame)
                 clock.lap("icp_target")
             return frame
 
