@@ -61,17 +61,27 @@ def depth_to_points(
     dtype = check_float_dtype(dtype)
     d = depth.astype(dtype, copy=False)
     with np.errstate(invalid="ignore"):
-        valid = np.isfinite(d) & (d >= min_depth) & (d <= max_depth)
+        # NaN compares false and +-inf falls outside any finite range: no separate isfinite pass
+        valid = (d >= min_depth) & (d <= max_depth)
+    if not np.isfinite(min_depth) or not np.isfinite(max_depth):
+        valid &= np.isfinite(d)
     if not valid.any():
         raise GeometryError(
             f"depth: no valid pixel in the {depth.shape[1]}x{depth.shape[0]} depth map "
             f"(all zero, NaN or outside [{min_depth}, {max_depth}] m; is the depth scale right?)"
         )
-    v, u = np.nonzero(valid)
-    z = d[v, u]
-    x = (u - K[0, 2]) * z / K[0, 0]
-    y = (v - K[1, 2]) * z / K[1, 1]
-    points = np.stack([x, y, z], axis=1).astype(dtype)
+    z = d[valid]
+    # (u - cx) and (v - cy) per pixel, masked like the depth: the same float64 products as the
+    # per-point formula x = (u - cx) z / fx, without the (N,) index arrays of np.nonzero
+    H, W = depth.shape
+    du = np.broadcast_to(np.arange(W, dtype=np.float64) - K[0, 2], (H, W))[valid]
+    dv = np.broadcast_to((np.arange(H, dtype=np.float64) - K[1, 2])[:, None], (H, W))[valid]
+    points = np.empty((z.shape[0], 3), dtype=dtype)
+    points[:, 0] = du * z / K[0, 0]
+    points[:, 1] = dv * z / K[1, 1]
+    points[:, 2] = z
     if return_pixels:
-        return points, np.stack([u, v], axis=1).astype(dtype)
+        u = du + K[0, 2]
+        v = dv + K[1, 2]
+        return points, np.stack([np.rint(u), np.rint(v)], axis=1).astype(dtype)
     return points

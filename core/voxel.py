@@ -15,6 +15,8 @@ def check_points(points: np.ndarray, name: str = "points", dtype: type = np.floa
     if points.shape[0] == 0:
         raise GeometryError(f"{name}: the point cloud is empty")
     points = points.astype(check_float_dtype(dtype), copy=False)
+    if np.isfinite(points).all():   # one pass over the array; the rows are looked at only on failure
+        return points
     bad = ~np.isfinite(points).all(axis=1)
     if bad.any():
         raise GeometryError(
@@ -22,6 +24,33 @@ def check_points(points: np.ndarray, name: str = "points", dtype: type = np.floa
             f"(first at index {int(np.argmax(bad))})"
         )
     return points
+
+
+def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """(N,) int64 key of each point's voxel (N, 3 metres) in a grid of ``voxel_size`` anchored at the origin."""
+    if not voxel_size > 0:
+        raise GeometryError(f"voxel_size must be > 0 metres, got {voxel_size}")
+    # one coordinate at a time: reductions over an (N, 3) array's rows are strided and several
+    # times slower than over its columns taken one by one (20 -> 3 ms for a 640x480 depth image)
+    cells = [np.floor(points[:, axis] / voxel_size) for axis in range(3)]
+    low = [float(c.min()) for c in cells]
+    span = [int(float(c.max()) - lo) + 1 for c, lo in zip(cells, low)]
+    if np.prod(np.asarray(span, dtype=np.float64)) >= 2.0**62:
+        raise GeometryError(f"points span too large a volume for voxel size {voxel_size} m")
+    # shifted to non-negative and packed into one key, so that np.unique works on a 1-D array; int32
+    # when the keys fit (any indoor frame at 1.5 cm): np.unique sorts them about twice as fast
+    dtype = np.int32 if np.prod(np.asarray(span, dtype=np.float64)) < 2.0**31 else np.int64
+    keys = [(c - lo).astype(dtype) for c, lo in zip(cells, low)]
+    return (keys[0] * dtype(span[1]) + keys[1]) * dtype(span[2]) + keys[2]
+
+
+def occupied_voxels(points: np.ndarray, voxel_size: float) -> int:
+    """How many voxels of the grid :func:`voxel_subsample` uses hold at least one of ``points`` (N, 3) m.
+
+    For points that are barycentres of a grid nested in this one, it equals the number of points
+    :func:`voxel_subsample` (and every coarser nested stage of a pyramid built from it) would keep.
+    """
+    return int(np.unique(_voxel_keys(check_points(points), voxel_size)).shape[0])
 
 
 def voxel_subsample(points: np.ndarray, voxel_size: float, dtype: type = np.float32,
@@ -44,16 +73,7 @@ def voxel_subsample(points: np.ndarray, voxel_size: float, dtype: type = np.floa
         ``return_weights`` also (M,) float64 total weights.
     """
     points = check_points(points, dtype=dtype)
-    if not voxel_size > 0:
-        raise GeometryError(f"voxel_size must be > 0 metres, got {voxel_size}")
-    keys = np.floor(points / voxel_size).astype(np.int64)
-    # Shift to non-negative and pack into one int64 key so np.unique works on a 1-D array.
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    if np.prod(span.astype(np.float64)) >= 2.0**62:
-        raise GeometryError(f"points span too large a volume for voxel size {voxel_size} m")
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    _, inverse, counts = np.unique(_voxel_keys(points, voxel_size), return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
     if weights is None:
         total = counts.astype(np.float64)
