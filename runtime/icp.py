@@ -29,8 +29,10 @@ edge process, in memory, for one small step. The tests check it against Open3D.
 """
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -60,7 +62,14 @@ class IcpSettings:
         max_target_points, max_source_points: caps on the dense clouds (seeded random subsets),
             which bound the cost on large frames.
         min_step: a round also stops once a Gauss-Newton step is below this (radians and metres;
-            1e-4: 0.006 deg and 0.1 mm), well inside any error that matters; None: Open3D's criterion only.
+            3e-4: 0.017 deg and 0.3 mm), well inside any error that matters; None: Open3D's criterion
+            only. Open3D's criterion alone rarely ends a round: one of 3000 points entering or
+            leaving the pairing radius changes the fitness by 3e-4, and the last steps shrink slowly
+            (1e-4 took 10-14 iterations in the last two rounds, 3e-4 takes 4-10).
+        coarse_rounds, coarse_source_points: the first ``coarse_rounds`` rounds pair only a seeded
+            subset of this many source points. Those rounds (pairing radii >= the verify radius)
+            only bring the pose into the fine rounds' reach, which a third of the points does as
+            well at a third of the cost; the fine rounds, which decide the pose, pair all of them.
     """
 
     distances_m: tuple[float, ...]
@@ -72,7 +81,9 @@ class IcpSettings:
     max_translation_m: float = float("inf")
     max_target_points: int = 8000
     max_source_points: int = 3000
-    min_step: float | None = 1e-4
+    min_step: float | None = 3e-4
+    coarse_rounds: int = 0
+    coarse_source_points: int = 1000
 
     def __post_init__(self) -> None:
         if not self.distances_m or not all(np.isfinite(d) and d > 0 for d in self.distances_m):
@@ -101,7 +112,7 @@ class IcpSettings:
         dense = 0.5 * float(voxel_size)
         return cls(distances_m=(float(acceptance_radius), float(positive_radius), 0.5 * float(positive_radius), dense),
                    verify_radius_m=float(positive_radius), cloud_voxel_m=dense, min_support_ratio=0.5,
-                   max_rotation_deg=30.0, max_translation_m=3.0 * float(acceptance_radius))
+                   max_rotation_deg=30.0, max_translation_m=3.0 * float(acceptance_radius), coarse_rounds=2)
 
 
 @dataclass(frozen=True)
@@ -144,20 +155,32 @@ def check_refine_mode(mode: str) -> str:
 
 
 def estimate_normals(points: np.ndarray, radius: float, max_nn: int = NORMAL_NEIGHBOURS,
-                     tree: cKDTree | None = None, workers: int = 2) -> np.ndarray:
+                     tree: cKDTree | None = None, workers: int = 2, rows: slice = slice(None)) -> np.ndarray:
     """(N, 3) metres -> (N, 3) unit normals (sign arbitrary): smallest principal axis of each point's
-    ``max_nn`` nearest neighbours within ``radius`` (itself included); zero where fewer than 3."""
+    ``max_nn`` nearest neighbours within ``radius`` (itself included); zero where fewer than 3.
+
+    ``rows``: only these points' normals, (R, 3) (each point's normal depends on the whole cloud
+    but on no other normal, so a cloud's normals can be computed in parts, side by side).
+    """
     tree = cKDTree(points) if tree is None else tree
     k = min(int(max_nn), len(points))
-    dist, idx = tree.query(points, k=k, distance_upper_bound=radius,
-                           workers=kdtree_workers(len(points), k, workers))
-    dist, idx = dist.reshape(len(points), k), idx.reshape(len(points), k)
+    query = points[rows]
+    dist, idx = tree.query(query, k=k, distance_upper_bound=radius,
+                           workers=kdtree_workers(len(query), k, workers))
+    dist, idx = dist.reshape(len(query), k), idx.reshape(len(query), k)
     valid = np.isfinite(dist)
     count = valid.sum(axis=1)
-    padded = np.concatenate([points, np.zeros((1, 3))])[np.where(valid, idx, len(points))]  # (N, k, 3)
-    mean = padded.sum(axis=1) / np.maximum(count, 1)[:, None]
-    centred = (padded - mean[:, None]) * valid[..., None]
-    cov = np.einsum("nki,nkj->nij", centred, centred)
+    idx = np.where(valid, idx, 0)
+    n = np.maximum(count, 1).astype(np.float64)
+    # neighbour offsets from the point itself (no cancellation), one (N, k) array per axis, zero
+    # where there is no neighbour; the covariance from its six moments: (N, k) products instead of
+    # an (N, k, 3) x (N, k, 3) contraction (45 -> 24 ms for an 8000-point ICP target)
+    offsets = [np.where(valid, points[:, axis][idx] - query[:, axis, None], 0.0) for axis in range(3)]
+    mean = [o.sum(axis=1) / n for o in offsets]
+    cov = np.empty((len(query), 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            cov[:, a, b] = cov[:, b, a] = np.einsum("nk,nk->n", offsets[a], offsets[b]) / n - mean[a] * mean[b]
     _, vectors = np.linalg.eigh(cov)            # ascending eigenvalues
     normals = vectors[:, :, 0]
     normals[count < 3] = 0.0
@@ -253,13 +276,26 @@ class IcpTarget:
     normals: np.ndarray
 
     @classmethod
-    def build(cls, cloud: np.ndarray, normal_radius: float, workers: int = 2) -> "IcpTarget":
+    def build(cls, cloud: np.ndarray, normal_radius: float, workers: int = 2,
+              parts: int = 1, run: Callable[[list[Callable[[], np.ndarray]]], list[np.ndarray]] | None = None
+              ) -> "IcpTarget":
+        """The target of ``cloud`` (N, 3) m, its normals from the neighbours within ``normal_radius``.
+
+        ``parts`` > 1 with ``run`` (a function that runs a list of jobs, e.g. on a thread pool, and
+        returns their results in order): the normals are computed in that many row blocks by ``run``;
+        the same normals as in one block.
+        """
         if cloud.ndim != 2 or cloud.shape[1] != 3 or len(cloud) < 3:
             raise InputError(f"ICP ref_cloud: expected an (N >= 3, 3) array of points, got shape {cloud.shape}")
         points = np.asarray(cloud, dtype=np.float64)
         tree = cKDTree(points)
         # point-to-plane needs the target's normals only; their sign does not matter to it
-        return cls(points, tree, estimate_normals(points, normal_radius, tree=tree, workers=workers))
+        if parts <= 1 or run is None:
+            return cls(points, tree, estimate_normals(points, normal_radius, tree=tree, workers=workers))
+        bounds = np.linspace(0, len(points), int(parts) + 1).astype(int)
+        jobs = [functools.partial(estimate_normals, points, normal_radius, tree=tree, workers=1, rows=slice(a, b))
+                for a, b in zip(bounds[:-1], bounds[1:])]
+        return cls(points, tree, np.concatenate(run(jobs), axis=0))
 
 
 def cap_points(points: np.ndarray, limit: int, seed: int = 0) -> np.ndarray:
@@ -292,12 +328,14 @@ def refine_with_icp(ref_cloud: np.ndarray | IcpTarget, src_cloud: np.ndarray, T_
     target = ref_cloud if isinstance(ref_cloud, IcpTarget) else IcpTarget.build(
         cap_points(np.asarray(ref_cloud), settings.max_target_points), settings.distances_m[0], threads)
     src = cap_points(np.asarray(src_cloud, dtype=np.float64), settings.max_source_points)
+    coarse_src = cap_points(src, settings.coarse_source_points, seed=1)
     T_init = np.asarray(T_init, dtype=np.float64)
     T = T_init
     fitness, rmse = 0.0, 0.0
-    for dist in settings.distances_m:
-        T, fitness, rmse = point_to_plane_icp(target.points, src, T, float(dist), settings.iterations, target.normals,
-                                              target.tree, threads, settings.min_step)
+    for round_index, dist in enumerate(settings.distances_m):
+        points = coarse_src if round_index < settings.coarse_rounds else src
+        T, fitness, rmse = point_to_plane_icp(target.points, points, T, float(dist), settings.iterations,
+                                              target.normals, target.tree, threads, settings.min_step)
     before = int(inlier_mask(T_init, ref_points, src_points, settings.verify_radius_m).sum())
     after = int(inlier_mask(T, ref_points, src_points, settings.verify_radius_m).sum())
     reason = _veto(T_init, T, before, after, settings)

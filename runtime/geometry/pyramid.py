@@ -53,17 +53,19 @@ class Pyramid:
 
 
 def radius_neighbors(
-    queries: np.ndarray, supports: np.ndarray, radius: float, limit: int, workers: int = 2
+    queries: np.ndarray, supports: np.ndarray, radius: float, limit: int, workers: int = 2,
+    tree: cKDTree | None = None,
 ) -> np.ndarray:
     """Up to ``limit`` support points within ``radius`` of each query, nearest first.
 
     Args:
         queries: (Q, 3) float32; supports: (S, 3) float32; radius in metres.
+        tree: a KD-tree of ``supports`` already built (a stage's points serve three queries).
 
     Returns:
         (Q, limit) int64 indices into ``supports``; missing entries hold the shadow index S.
     """
-    tree = cKDTree(supports)
+    tree = cKDTree(supports) if tree is None else tree
     k = min(limit, supports.shape[0])
     workers = kdtree_workers(queries.shape[0], k, workers)
     # scipy reports "no neighbour within the bound" with index == len(supports): the shadow index.
@@ -120,24 +122,27 @@ def build_pyramid(
         points.append(np.concatenate([c[i] for c in per_cloud_points], axis=0))
         lengths.append(np.asarray(sizes, dtype=np.int64))
 
+    # one KD-tree per cloud and stage: its points are the supports of that stage's neighbours, of
+    # the next stage's subsampling and of the previous stage's upsampling
+    trees = [[cKDTree(stage) for stage in c] for c in per_cloud_points]
     for i in range(config.num_stages):
         radius = config.stage_radius(i)
         sizes = lengths[i].tolist()
         offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).tolist()
-        local = [radius_neighbors(c[i], c[i], radius, config.neighbor_limits[i], workers)
-                 for c in per_cloud_points]
+        local = [radius_neighbors(c[i], c[i], radius, config.neighbor_limits[i], workers, t[i])
+                 for c, t in zip(per_cloud_points, trees)]
         neighbors.append(_stack(local, offsets, points[i].shape[0], sizes))
         if i < config.num_stages - 1:
-            local = [radius_neighbors(c[i + 1], c[i], radius, config.neighbor_limits[i], workers)
-                     for c in per_cloud_points]
+            local = [radius_neighbors(c[i + 1], c[i], radius, config.neighbor_limits[i], workers, t[i])
+                     for c, t in zip(per_cloud_points, trees)]
             subsampling.append(_stack(local, offsets, points[i].shape[0], sizes))
             if i == 0:
                 upsampling.append(np.zeros((0, config.neighbor_limits[1]), dtype=np.int64))
                 continue
             sub_sizes = lengths[i + 1].tolist()
             sub_offsets = np.concatenate([[0], np.cumsum(sub_sizes)[:-1]]).tolist()
-            local = [radius_neighbors(c[i], c[i + 1], 2 * radius, config.neighbor_limits[i + 1], workers)
-                     for c in per_cloud_points]
+            local = [radius_neighbors(c[i], c[i + 1], 2 * radius, config.neighbor_limits[i + 1], workers, t[i + 1])
+                     for c, t in zip(per_cloud_points, trees)]
             upsampling.append(_stack(local, sub_offsets, points[i + 1].shape[0], sub_sizes))
     return Pyramid(points, lengths, neighbors, subsampling, upsampling)
 
