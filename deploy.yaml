@@ -28,6 +28,8 @@ runtime:
                              # failed and do not move the trajectory (README "Acceptance") | off
   tracking: icp              # icp: verify each frame's predicted motion by ICP and run the model only
                              # when that fails (README "Latency") | off: the model on every frame
+  model_scale: auto          # the network's unit of length: auto (coarser for room-scale frames, chosen
+                             # per pair from the depth; README "Model scale") | a number >= 1 | 1: metres
 
 keyframe:
   min_inliers: 30            # below this against the keyframe, the frame becomes the new keyframe

@@ -14,7 +14,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationIn
 from pydantic_core import PydanticCustomError
 
 from dinoreg_edge.devices.registry import UnknownSourceError, get_source_type
-from dinoreg_edge.errors import InputError
+from dinoreg_edge.errors import ConfigError, InputError
+from dinoreg_edge.runtime.model_scale import ModelScaleRule
 
 
 class _Strict(BaseModel):
@@ -45,12 +46,22 @@ class RuntimeConfig(_Strict):
     refine: Literal["icp", "none"] = "icp"        # after LGR: verified ICP (runtime/icp.py) or nothing
     acceptance: Literal["bundle", "off"] = "bundle"   # the bundle's calibrated acceptance rule, or none
     tracking: Literal["icp", "off"] = "icp"       # verify the predicted motion by ICP before the model (runtime/tracking.py)
+    model_scale: str | float = "auto"             # the network's unit of length: auto (per pair) or >= 1 (runtime/model_scale.py)
 
     @field_validator("acceptance", "tracking", mode="before")
     @classmethod
     def _yaml_off(cls, v: Any) -> Any:
         # YAML 1.1 (PyYAML's safe_load) reads an unquoted `off` as false: mean what was written
         return "off" if v is False else v
+
+    @field_validator("model_scale", mode="before")
+    @classmethod
+    def _scale(cls, v: Any) -> str | float:
+        try:
+            rule = ModelScaleRule.parse(v)
+        except ConfigError as exc:
+            raise PydanticCustomError("model_scale", "{reason}", {"reason": str(exc)}) from None
+        return "auto" if rule.fixed is None else rule.fixed
 
 
 class KeyframeConfig(_Strict):

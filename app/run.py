@@ -207,7 +207,8 @@ def run_stream(config: DeployConfig, max_frames: int | None = None, out_dir: Pat
         bundle = resolve_bundle(config, say)
         registrar = Registrar(bundle, threads=config.runtime.threads, max_points=config.runtime.max_points,
                               bounded_memory=True,  # a stream must not grow: no ORT arena
-                              refine=config.runtime.refine, acceptance=acceptance_for(config.runtime.acceptance))
+                              refine=config.runtime.refine, acceptance=acceptance_for(config.runtime.acceptance),
+                              model_scale=config.runtime.model_scale)
         _check_source_fits_bundle(config, source_type, registrar, bundle)
         calibration, stats = _load_calibration(config), RunStats()
         source.open()

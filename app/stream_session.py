@@ -98,6 +98,8 @@ class StreamSession:
                           timings_ms={k: round(v, 2) for k, v in result.timings_ms.items()})
             if result.tracking is not None and not result.tracked:
                 record["tracking_refused"] = result.tracking["reason"]
+            if not result.tracked:
+                record["model_scale"] = float(result.model_scale)
             if result.ok:
                 self.stats.registered += 1
                 self.stats.tracked += int(result.tracked)

@@ -31,6 +31,7 @@ from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.pairs import PairSpec, load_pairs
 from dinoreg_edge.errors import GeometryError, InputError
 from dinoreg_edge.runtime.icp import check_refine_mode
+from dinoreg_edge.runtime.model_scale import ModelScaleRule, pose_to_model_units
 
 ProgressFn = Callable[[int, int], None]
 # --------------------------------------------------------------------------------------------------
@@ -51,14 +52,16 @@ def _baseline_method(name: str) -> MethodFn:
     return run
 
 
-def _bundle_method(bundle_dir: Path, threads: int, refine: str = "icp", acceptance: str = "off") -> MethodFn:
+def _bundle_method(bundle_dir: Path, threads: int, refine: str = "icp", acceptance: str = "off",
+                   model_scale: str | float = "auto") -> MethodFn:
     from dinoreg_edge.runtime.acceptance import acceptance_for
     from dinoreg_edge.runtime.pipeline import Registrar
 
     # by default the registration itself, every estimate kept: RR counts how often the pose is
     # right (the acceptance rule's own false-accept / false-reject rates are bench/acceptance.py's
     # job); acceptance 'bundle' measures what register / run return, a refused pair counting as missed
-    registrar = Registrar(bundle_dir, threads=threads, refine=refine, acceptance=acceptance_for(acceptance))
+    registrar = Registrar(bundle_dir, threads=threads, refine=refine, acceptance=acceptance_for(acceptance),
+                          model_scale=model_scale)
 
     def run(rc, rd, sc, sd, K, T_gt):
         t0 = time.perf_counter()
@@ -69,7 +72,9 @@ def _bundle_method(bundle_dir: Path, threads: int, refine: str = "icp", acceptan
                     "ms": (time.perf_counter() - t0) * 1e3}
         result = registrar.register(ref, src)
         ms = (time.perf_counter() - t0) * 1e3
-        pir = M.patch_inlier_ratio_from_geometry(ref.geometry, src.geometry, result.superpoint_pairs, T_gt) \
+        # the geometry is in the model's units (runtime.model_scale): the ground truth too
+        pir = M.patch_inlier_ratio_from_geometry(ref.geometry, src.geometry, result.superpoint_pairs,
+                                                 pose_to_model_units(T_gt, ref.scale), M.PATCH_RADIUS / ref.scale) \
             if len(result.superpoint_pairs) else None
         return {"T": result.T, "corr": (result.ref_points, result.src_points), "PIR": pir, "status": result.status,
                 "reason": result.reason, "ms": ms}
@@ -102,9 +107,9 @@ def _checkpoint_method(path: Path, threads: int) -> MethodFn:
 
 
 def _make_method(method: tuple[str, Any] | tuple[str, Any, str], threads: int) -> tuple[str, MethodFn]:
-    if not isinstance(method, (tuple, list)) or not (len(method) == 2 or (len(method) in (3, 4) and method[0] == "bundle")):
-        raise InputError("method must be ('bundle', dir[, refine[, acceptance]]), ('checkpoint', path) or "
-                         f"('baseline', name), got {method!r}")
+    if not isinstance(method, (tuple, list)) or not (len(method) == 2 or (len(method) in (3, 4, 5) and method[0] == "bundle")):
+        raise InputError("method must be ('bundle', dir[, refine[, acceptance[, model_scale]]]), ('checkpoint', path) "
+                         f"or ('baseline', name), got {method!r}")
     kind, arg = method[0], method[1]
     if kind == "baseline":
         return f"baseline:{arg}", _baseline_method(str(arg))
@@ -112,9 +117,11 @@ def _make_method(method: tuple[str, Any] | tuple[str, Any, str], threads: int) -
         if not Path(arg).is_dir():
             raise InputError(f"bundle folder not found: {arg}")
         refine = check_refine_mode(method[2] if len(method) >= 3 else "icp")
-        acceptance = method[3] if len(method) == 4 else "off"
-        label = f"bundle:{arg} refine={refine}" + ("" if acceptance == "off" else f" acceptance={acceptance}")
-        return label, _bundle_method(Path(arg), threads, refine, acceptance)
+        acceptance = method[3] if len(method) >= 4 else "off"
+        scale = ModelScaleRule.parse(method[4] if len(method) == 5 else "auto")
+        label = (f"bundle:{arg} refine={refine}" + ("" if acceptance == "off" else f" acceptance={acceptance}")
+                 + ("" if scale.fixed is None else f" model_scale={scale.label}"))
+        return label, _bundle_method(Path(arg), threads, refine, acceptance, scale)
     if kind == "checkpoint":
         if not Path(arg).is_file():
             raise InputError(f"checkpoint not found: {arg}")

@@ -24,11 +24,12 @@ per pair, so machine noise hits both alike) and the ratios are reported.
 
 **Stages.** The runtime's timings are merged into profile stages (:data:`STAGES`); per-frame stages
 of the two frames of a pair (``ref_*`` / ``src_*``) are summed because a pair needs both:
-``preprocess+geometry`` (depth -> cloud, voxelisation, image resize/normalise, KPConv pyramid),
+``preprocess+geometry`` (depth -> dense cloud, the model scale's superpoint count (:mod:`runtime.model_scale`),
+voxelisation, image resize/normalise, KPConv pyramid),
 ``visual`` (DINOv2 subgraph), ``mapping`` (superpoint -> pixel mapping + window gather),
 ``geometric`` (KPConv-FPN subgraph), ``fusion+transformer`` (fusion subgraph: window aggregation,
 fusion and the visual-geometric transformer), ``coarse_matching``, ``fine_matching`` (fine subgraph,
-Sinkhorn), ``correspondences``, ``lgr``, ``icp`` (the verified ICP refinement), ``tracking`` (streams: a frame's ICP cloud and the
+Sinkhorn), ``correspondences``, ``lgr``, ``icp`` (the verified ICP refinement), ``tracking`` (streams: the
 verified ICP from the predicted pose), ``acceptance``
 (each frame's sub-sampled depth view and the pair's acceptance rule, :mod:`runtime.view_check`).
 A stage a sample did not reach (a registration that failed
@@ -116,7 +117,7 @@ PERCENTILES = (50, 90, 99)
 
 # profile stage -> runtime timing keys (without the ref_/src_ prefix) summed into it, in pipeline order
 STAGES: dict[str, tuple[str, ...]] = {
-    "preprocess+geometry": ("geometry",),
+    "preprocess+geometry": ("dense_cloud", "model_scale", "geometry"),   # depth -> dense cloud, the scale, the model's
     "visual": ("visual",),
     "mapping": ("mapping",),
     "geometric": ("geometric",),
@@ -126,7 +127,7 @@ STAGES: dict[str, tuple[str, ...]] = {
     "correspondences": ("correspondences",),
     "lgr": ("lgr",),
     "icp": ("icp_target", "icp"),   # the ref's ICP target (built while the pair is prepared), the ICP
-    "tracking": ("tracking_cloud", "tracking"),   # a tracked frame: its ICP cloud, the verified ICP
+    "tracking": ("tracking",),   # a tracked frame: the verified ICP (its dense cloud is preprocessing)
     "acceptance": ("view", "acceptance"),   # each frame's sub-sampled view, then the pair's rule
 }
 _RUNTIME_TO_STAGE = {key: stage for stage, keys in STAGES.items() for key in keys}
@@ -332,7 +333,7 @@ class _Side:
     """One bundle under test: its registrar, stream tracker and samples."""
 
     def __init__(self, bundle: Path, threads: int, max_points: int | None, label: str, refine: str = "icp",
-                 tracking: str = "icp", keyframe: Any = None) -> None:
+                 tracking: str = "icp", keyframe: Any = None, model_scale: str | float = "auto") -> None:
         from dinoreg_edge.runtime.pipeline import Registrar
         from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
 
@@ -340,7 +341,9 @@ class _Side:
         rss0 = current_rss_mb()
         self.bundle = Path(bundle)
         self.label = label
-        self.registrar: Registrar = Registrar(self.bundle, threads=threads, max_points=max_points, refine=refine)
+        self.registrar: Registrar = Registrar(self.bundle, threads=threads, max_points=max_points, refine=refine,
+                                              model_scale=model_scale)
+        self.model_scale = self.registrar.model_scale.label
         self.tracking = tracking
         if keyframe is None:  # no deploy file: its keyframe defaults
             from dinoreg_edge.app.deploy_config import KeyframeConfig
@@ -432,6 +435,7 @@ class _Side:
             "cpu_s": round(cpu_s, 4), "wall_s": round(wall_s, 4), "cpu_util": round(cpu_s / wall_s, 4),
             "registered": sum(s.status == "ok" for s in samples), "failed": sum(s.status != "ok" for s in samples),
             "tracked": sum(s.tracked for s in samples), "tracking": self.tracking if mode == "stream" else None,
+            "model_scale": self.model_scale,
             "failure_reasons": reasons, "over_budget": [],
             "overlap_ms": percentiles([s.overlap_ms for s in samples]),
         }
@@ -450,7 +454,8 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
                 num_pairs: int | None = None, json_out: Path | None = None, plot: Path | None = None,
                 pairs_root: Path | None = None, progress: Callable[[str, int], None] | None = None,
                 stream_frames: int = DEFAULT_STREAM_FRAMES, vs_tracking: str | None = None,
-                tracking: str | None = None) -> dict[str, Any]:
+                tracking: str | None = None, model_scale: str | float | None = None,
+                vs_model_scale: str | float | None = None) -> dict[str, Any]:
     """Profile ``bundle`` (and ``vs``, alternately) on a ``threads``-CPU budget; returns the JSON report.
 
     Args:
@@ -469,6 +474,8 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
             number of runs.
         tracking, vs_tracking: the stream tracking mode ('icp' | 'off') of ``bundle`` / ``vs`` (None: the
             deploy file's ``runtime.tracking``).
+        model_scale, vs_model_scale: the model scale ('auto' or a number >= 1, :mod:`runtime.model_scale`)
+            of ``bundle`` / ``vs`` (None: the deploy file's ``runtime.model_scale``, else 'auto').
 
     Returns:
         The report: the pairwise block of ``bundle`` at the top level (``stages``, ``end_to_end_ms``,
@@ -476,6 +483,7 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
         ``stream`` (a block of the same shape) with ``stream``, ``vs`` (the other bundle's blocks) and
         ``speedup_p50`` (its end-to-end p50 / this one's) with ``vs``, and the run's settings.
     """
+    from dinoreg_edge.runtime.model_scale import ModelScaleRule
     from dinoreg_edge.runtime.tracking import check_tracking_mode
 
     if warmup < 0:
@@ -494,6 +502,8 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
     refine = config.runtime.refine if config is not None else "icp"
     deployed = config.runtime.tracking if config is not None else "icp"
     trackings = [check_tracking_mode(t) if t is not None else deployed for t in (tracking, vs_tracking)]
+    deployed_scale = config.runtime.model_scale if config is not None else "auto"
+    scales = [ModelScaleRule.parse(x if x is not None else deployed_scale).label for x in (model_scale, vs_model_scale)]
     keyframe = config.keyframe if config is not None else None
     modes = ["pairwise", "stream"] if stream else ["pairwise"]
 
@@ -507,7 +517,7 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
         sides: list[_Side] = []
         for k, path in enumerate([bundle] + ([vs] if vs is not None else [])):
             side = _Side(Path(path), threads, max_points, _label(Path(path), {s.label for s in sides}), refine,
-                         trackings[k], keyframe)
+                         trackings[k], keyframe, scales[k])
             for mode in modes:  # warm-up: session creation, first-run allocations, caches
                 if mode == "stream":
                     side.restart_stream()
@@ -601,6 +611,7 @@ def render_table(report: dict[str, Any]):
     table.add_column("stage")
     for b in blocks:
         mode = b["mode"] + (f" (tracking {b['tracking']})" if b["mode"] == "stream" and b.get("tracking") else "")
+        mode += f"\nmodel scale {b.get('model_scale', 'auto')}"
         table.add_column(f"{b['label']}\n{mode}", justify="right")
     table.add_column("budget", justify="right")
     names = _ordered_stages({n for b in blocks for n in b["stages"]})

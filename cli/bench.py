@@ -10,7 +10,7 @@ import typer
 
 from dinoreg_edge.core.paths import check_output_file
 from dinoreg_edge.cli.progress import progress
-from dinoreg_edge.cli.options import JsonOut, PairsRoot, RefineModes, Threads
+from dinoreg_edge.cli.options import MODEL_SCALE_HELP, JsonOut, PairsRoot, RefineModes, Threads
 from dinoreg_edge.errors import InputError
 
 
@@ -24,6 +24,8 @@ def command(
     acceptance: Annotated[str, typer.Option("--acceptance", help="off (default): every estimate counts, the "
                           "registration itself; bundle: apply each bundle's acceptance rule as register / run do, "
                           "a refused pair counting as not registered.")] = "off",
+    model_scale: Annotated[Optional[list[str]], typer.Option("--model-scale", help=MODEL_SCALE_HELP + " Repeatable: one row per "
+                           "scale (bundles only; default auto).")] = None,
     bin: Annotated[Optional[list[str]], typer.Option("--bin", help="Only pairs of this overlap bin (3DMatch, 3DLoMatch); repeat for a row per bin.")] = None,
     limit: Annotated[Optional[int], typer.Option("--limit", help="Evaluate a fixed-seed random sample of N pairs.")] = None,
     json_out: JsonOut = None,
@@ -42,6 +44,7 @@ def command(
     from dinoreg_edge.bench.evaluate import format_table, run_benchmark, write_outputs
     from dinoreg_edge.runtime.acceptance import acceptance_for
     from dinoreg_edge.runtime.icp import check_refine_mode
+    from dinoreg_edge.runtime.model_scale import ModelScaleRule
 
     def as_list(v: Any) -> list:  # typer passes lists; Python callers may pass a single value
         return [] if v is None else (list(v) if isinstance(v, (list, tuple)) else [v])
@@ -50,7 +53,9 @@ def command(
         check_output_file(json_out, "--json-out", ".json")  # before the pairs are registered
     modes = [check_refine_mode(m) for m in as_list(refine)] or ["icp"]
     acceptance_for(acceptance)   # 'bundle' or 'off', checked before any pair is registered
-    chosen = ([("bundle", v, m, acceptance) for v in as_list(bundle) for m in modes] + [("checkpoint", v) for v in as_list(checkpoint)]
+    scales = [ModelScaleRule.parse(x).label for x in as_list(model_scale)] or ["auto"]
+    chosen = ([("bundle", v, m, acceptance, x) for v in as_list(bundle) for m in modes for x in scales]
+              + [("checkpoint", v) for v in as_list(checkpoint)]
               + [("baseline", v) for v in as_list(baseline)])
     if not chosen:
         raise InputError("bench: give at least one of --bundle, --checkpoint, --baseline")

@@ -6,6 +6,7 @@
 * ``--root DIR``: the folder a pairs file's image paths are relative to (default: the pairs file's folder).
 * ``--refine icp|none``: what runs after LGR.
 * ``--acceptance bundle|off``: the acceptance rule stored in the bundle (README "Acceptance"), or none.
+* ``--model-scale auto|S``: the network's unit of length (README "Model scale").
 """
 from __future__ import annotations
 
@@ -28,3 +29,6 @@ RefineModes = Annotated[Optional[list[str]], typer.Option(
 ACCEPTANCE_HELP = ("bundle: return 'failed' for estimates the bundle's calibrated acceptance rule does not trust "
                    "(frames of different places; none when the bundle has no rule); off: accept every estimate.")
 Acceptance = Annotated[str, typer.Option("--acceptance", help=ACCEPTANCE_HELP)]
+MODEL_SCALE_HELP = ("The network's unit of length: auto (coarser for room-scale frames, chosen per pair from the "
+                    "depth) or a number >= 1 (the network sees lengths divided by it; 1: metres).")
+ModelScale = Annotated[str, typer.Option("--model-scale", help=MODEL_SCALE_HELP)]

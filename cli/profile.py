@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from dinoreg_edge.core.paths import check_output_file
-from dinoreg_edge.cli.options import JsonOut, PairsRoot, ThreadsFromDeploy
+from dinoreg_edge.cli.options import MODEL_SCALE_HELP, JsonOut, PairsRoot, ThreadsFromDeploy
 
 
 def command(
@@ -27,6 +27,8 @@ def command(
     deploy: Annotated[Optional[Path], typer.Option("--deploy", help="deploy.yaml with the budgets (default: the repo's).")] = None,
     stream_frames: Annotated[int, typer.Option("--stream-frames", min=2, help="Consecutive frames the stream mode replays.")] = 60,
     vs_tracking: Annotated[Optional[str], typer.Option("--vs-tracking", help="Stream tracking of the --vs bundle: icp | off (default: the deploy file's).")] = None,
+    model_scale: Annotated[Optional[str], typer.Option("--model-scale", help=MODEL_SCALE_HELP + " Default: the deploy file's.")] = None,
+    vs_model_scale: Annotated[Optional[str], typer.Option("--vs-model-scale", help="Model scale of the --vs bundle (default: the deploy file's).")] = None,
 ) -> None:
     """Per-stage latency, fps, peak memory and CPU time on a thread budget, against the deploy budgets."""
     from dinoreg_edge.core.threads import THREAD_ENV
@@ -50,7 +52,8 @@ def command(
             tick(done[0], total)
 
         report = run_profile(bundle, pairs, threads, stream, vs, warmup, repeats, deploy, num_pairs, json_out, plot,
-                             pairs_root=root, progress=advance, stream_frames=stream_frames, vs_tracking=vs_tracking)
+                             pairs_root=root, progress=advance, stream_frames=stream_frames, vs_tracking=vs_tracking,
+                             model_scale=model_scale, vs_model_scale=vs_model_scale)
     print_report(report, Console(width=None if sys.stdout.isatty() else 120))
     if json_out is not None:
         console.print(f"JSON: {json_out}")

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from dinoreg_edge.cli.errors import EXIT_FAILED
-from dinoreg_edge.cli.options import Acceptance, JsonStdout, Refine, Threads
+from dinoreg_edge.cli.options import Acceptance, JsonStdout, ModelScale, Refine, Threads
 
 
 def command(
@@ -23,6 +23,7 @@ def command(
     json_out: JsonStdout = False,
     refine: Refine = "icp",
     acceptance: Acceptance = "bundle",
+    model_scale: ModelScale = "auto",
 ) -> None:
     """Register one RGB-D pair: the transform mapping source points into the reference frame.
 
@@ -39,9 +40,11 @@ def command(
     from dinoreg_edge.errors import InputError
     from dinoreg_edge.runtime.intrinsics import camera_for_images
     from dinoreg_edge.runtime.acceptance import acceptance_for
+    from dinoreg_edge.runtime.model_scale import ModelScaleRule
     from dinoreg_edge.runtime.pipeline import Registrar
 
     rule = acceptance_for(acceptance)
+    scale = ModelScaleRule.parse(model_scale)   # before the images are read
     if not intrinsics.is_file():
         raise InputError(f"intrinsics file not found: {intrinsics}")
     (rc, rd), (sc, sd) = read_rgbd(ref_color, ref_depth, depth_scale), read_rgbd(src_color, src_depth, depth_scale)
@@ -51,7 +54,8 @@ def command(
     camera = camera_for_images(intrinsics, (rd.shape[1], rd.shape[0]))
     rc, rd, undistorted = undistort_rgbd(camera, rc, rd)
     sc, sd, _ = undistort_rgbd(camera, sc, sd)
-    result = Registrar(bundle, threads=threads, refine=refine, acceptance=rule).register_rgbd(rc, rd, sc, sd, undistorted.K)
+    result = Registrar(bundle, threads=threads, refine=refine, acceptance=rule,
+                       model_scale=scale).register_rgbd(rc, rd, sc, sd, undistorted.K)
     if json_out:
         sys.stdout.write(json.dumps(result.to_json()) + "\n")
         if not result.ok:

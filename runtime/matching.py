@@ -13,6 +13,7 @@ Conventions follow GeoTransformer (point sets are batch-free ``(N, C)`` arrays).
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -247,6 +248,12 @@ class Correspondences:
 
     def __len__(self) -> int:
         return int(self.scores.shape[0])
+
+    def scaled(self, factor: float) -> "Correspondences":
+        """The same correspondences with both point sets multiplied by ``factor`` (a change of unit)."""
+        if factor == 1.0:
+            return self
+        return dataclasses.replace(self, ref_points=self.ref_points * factor, src_points=self.src_points * factor)
 
 
 def _in_group_topk(group: np.ndarray, value: np.ndarray, tiebreak: np.ndarray, k: int) -> np.ndarray:

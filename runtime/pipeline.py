@@ -12,6 +12,7 @@ run (``Registrar.complete``) only for a frame that needs them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -32,6 +33,8 @@ from dinoreg_edge.runtime.feeds import (fine_feeds, frame_windows, fusion_feeds,
 from dinoreg_edge.runtime.icp import IcpSettings, IcpTarget, cap_points, check_refine_mode, refine_with_icp
 from dinoreg_edge.runtime.lgr import inlier_mask, local_to_global_registration
 from dinoreg_edge.runtime.matching import extract_correspondences, superpoint_matching
+from dinoreg_edge.runtime.model_scale import (ModelScaleRule, pose_to_metres, pose_to_model_units, to_metres,
+                                               to_model_units)
 from dinoreg_edge.runtime.model_spec import RuntimeModelSpec
 from dinoreg_edge.runtime.tracking import TrackOutcome, TrackingSettings, check_tracking_mode, track_with_icp
 from dinoreg_edge.runtime.preprocess import (DenseCloud, check_same_grid, dense_cloud, prepare_rgbd_frame,
@@ -68,9 +71,14 @@ class PreparedFrame:
             a reference of the ICP refinement and reused after (a stream's keyframe).
         view: the frame's depth (and intensity) image, sub-sampled, for the acceptance rule's dense
             view check (:mod:`runtime.view_check`); None for frames without a depth image (LiDAR).
-        pending: for a lazily prepared frame (``prepare_rgbd(lazy=True)``: the ICP cloud and the
-            view only, what tracking needs), its inputs, until :meth:`Registrar.complete` runs the
-            model's per-frame stages; ``geometry`` is None until then.
+        inputs: an RGB-D frame's inputs. A lazily prepared frame (``prepare_rgbd(lazy=True)``: the
+            ICP cloud and the view only, what tracking needs) has ``geometry`` None until
+            :meth:`Registrar.complete` runs the model's per-frame stages from them; they are kept
+            after, so that the frame can be prepared again at another model scale for a partner
+            that needs a finer one. None for ready-made clouds and LiDAR frames.
+        scale: the model scale (:mod:`runtime.model_scale`) ``geometry`` and the features are in:
+            the network saw lengths divided by it; ``geometry``'s points are in units of ``scale`` m.
+        scale_limit: the coarsest model scale this frame allows (its own superpoint count).
     """
 
     geometry: FrameGeometry | None
@@ -82,7 +90,9 @@ class PreparedFrame:
     icp_cloud: np.ndarray | None = None
     icp_target: IcpTarget | None = None
     view: DepthView | None = None
-    pending: RgbdInput | None = None
+    inputs: RgbdInput | None = None
+    scale: float = 1.0
+    scale_limit: float = 1.0
 
     @property
     def complete(self) -> bool:
@@ -92,7 +102,7 @@ class PreparedFrame:
 
 @dataclass(frozen=True)
 class RgbdInput:
-    """The inputs of a lazily prepared RGB-D frame, kept until its model stages are needed.
+    """The inputs of an RGB-D frame, from which its model stages run (at the pair's model scale).
 
     Attributes: colour (H, W, 3) uint8 BGR or None, depth (H, W) metres, K (3, 3), the keyword
     arguments of :meth:`Registrar.prepare_rgbd`, and the dense cloud the tracking preparation built.
@@ -123,6 +133,8 @@ class RegistrationResult:
             when it did not run (``refine='none'`` or a failed LGR).
         patch_index: (C,) the row of ``superpoint_pairs`` each correspondence came from (None when
             failed before correspondences).
+        model_scale: the model scale the pair was registered at (:mod:`runtime.model_scale`); the
+            pose and the correspondences are in metres whatever it is.
     """
 
     status: str
@@ -141,6 +153,7 @@ class RegistrationResult:
     refinement: dict[str, Any] | None = None
     patch_index: np.ndarray | None = None
     tracking: dict[str, Any] | None = None
+    model_scale: float = 1.0
 
     @property
     def ok(self) -> bool:
@@ -156,6 +169,7 @@ class RegistrationResult:
                 "num_correspondences": int(self.num_correspondences), "confidence": float(self.confidence),
                 "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()},
                 "T_lgr": None if self.T_lgr is None else self.T_lgr.tolist(), "refinement": self.refinement,
+                "model_scale": float(self.model_scale),
                 **({} if self.tracking is None else {"tracking": self.tracking})}  # streams only
 
     @classmethod
@@ -169,10 +183,11 @@ class RegistrationResult:
 
     @classmethod
     def failed(cls, reason: str, timings_ms: dict[str, float] | None = None,
-               superpoint_pairs: np.ndarray | None = None) -> "RegistrationResult":
+               superpoint_pairs: np.ndarray | None = None, model_scale: float = 1.0) -> "RegistrationResult":
         z3 = np.zeros((0, 3))
         return cls("failed", reason, np.eye(4), z3, z3, np.zeros(0), np.zeros(0, bool), 0, 0, 0.0,
-                   np.zeros((0, 2), np.int64) if superpoint_pairs is None else superpoint_pairs, timings_ms or {})
+                   np.zeros((0, 2), np.int64) if superpoint_pairs is None else superpoint_pairs, timings_ms or {},
+                   model_scale=model_scale)
 
 
 class Registrar:
@@ -186,6 +201,8 @@ class Registrar:
         bounded_memory: no ONNX Runtime arena (long-running streams; see :class:`Bundle`).
         refine: 'icp' (default): LGR's estimate is refined by point-to-plane ICP on the fine clouds,
             kept only when the learned correspondences verify it (:mod:`runtime.icp`); 'none': LGR only.
+        model_scale: 'auto' (the default), a number >= 1 or a :class:`ModelScaleRule`: the unit of length
+            the network sees (:mod:`runtime.model_scale`); 1 is the unit it was trained in, metres.
         acceptance: the rule that turns an untrusted estimate into ``failed`` (:mod:`runtime.acceptance`).
             'bundle' (the default): the rule calibrated for this bundle and stored in its manifest
             (``python -m dinoreg_edge.bench.acceptance --write-bundle``), or none when the manifest has
@@ -194,8 +211,10 @@ class Registrar:
 
     def __init__(self, bundle: Bundle | str | Path, threads: int = 2, max_points: int | None = 30000,
                  bounded_memory: bool = False, refine: str = "icp",
-                 acceptance: AcceptanceRule | None | str = "bundle") -> None:
+                 acceptance: AcceptanceRule | None | str = "bundle",
+                 model_scale: str | float | ModelScaleRule = "auto") -> None:
         self.refine = check_refine_mode(refine)
+        self.model_scale = ModelScaleRule.parse(model_scale)
         self.bundle = bundle if isinstance(bundle, Bundle) else Bundle(bundle, threads=threads,
                                                                        bounded_memory=bounded_memory)
         self.acceptance = self.bundle.acceptance if acceptance == "bundle" else acceptance
@@ -206,6 +225,9 @@ class Registrar:
         self.icp = IcpSettings.for_model(self.spec.acceptance_radius, self.spec.positive_radius,
                                          self.spec.pyramid.voxel_size)
         self.max_points = max_points
+        # every RGB-D frame gets a dense cloud (the ICP's and tracking's, and the model scale's count)
+        self._dense_voxel = self.icp.cloud_voxel_m or self.spec.pyramid.voxel_size
+        self._superpoint_voxel = self.spec.pyramid.stage_voxel(self.spec.pyramid.num_stages - 1)
         self.tracking = TrackingSettings.for_model(self.icp, None if self.acceptance is None else self.acceptance.view)
         # the exported embedding tables cover superpoint distances up to this (metres)
         self.max_extent_m = float(self.bundle.manifest.model.get("max_superpoint_distance_m") or np.inf)
@@ -215,7 +237,8 @@ class Registrar:
     def prepare_rgbd(self, color_bgr: np.ndarray | None, depth_m: np.ndarray, K: np.ndarray,
                      pixel_noise: np.ndarray | None = None, seed: int = 0,
                      min_depth: float = 0.1, max_depth: float = 6.0,
-                     T_color_depth: np.ndarray | None = None, lazy: bool = False) -> PreparedFrame:
+                     T_color_depth: np.ndarray | None = None, lazy: bool = False,
+                     scale: float | None = None) -> PreparedFrame:
         """Colour (H, W, 3) uint8 BGR + depth (H, W) m + K (3, 3) -> :class:`PreparedFrame`.
 
         ``T_color_depth`` (4, 4): depth-camera -> colour-camera extrinsics for sensors whose depth is
@@ -223,50 +246,63 @@ class Registrar:
         ``pixel_noise`` (S, 2): offsets added to the superpoints' projected pixels (stress tests).
         ``lazy``: prepare only what tracking needs (the dense ICP cloud and, with a view rule, the
         view); the model's stages run when :meth:`complete` (or :meth:`register`) needs them.
+        ``scale``: the model scale of the model's stages (default: the coarsest this frame allows);
+        :meth:`register` prepares a frame again when its partner needs a finer one.
         """
         if self.spec.has_visual and color_bgr is None:
             raise InputError("this bundle has a visual branch: a colour image is needed")
         options = dict(pixel_noise=pixel_noise, seed=seed, min_depth=min_depth, max_depth=max_depth,
                        T_color_depth=T_color_depth)
-        if lazy:
-            return self._prepare_for_tracking(RgbdInput(color_bgr, check_same_grid(color_bgr, depth_m), check_intrinsics(K),
-                                                        options))
-        return self._prepare_rgbd(color_bgr, depth_m, K, **options)
+        frame = self._prepare_base(RgbdInput(color_bgr, check_same_grid(color_bgr, depth_m), check_intrinsics(K),
+                                             options))
+        return frame if lazy else self.complete(frame, scale)
 
-    def _prepare_for_tracking(self, inputs: RgbdInput) -> PreparedFrame:
+    def _prepare_base(self, inputs: RgbdInput) -> PreparedFrame:
+        """What every RGB-D frame needs first: the dense cloud (ICP, tracking, the model scale's
+        superpoint count), the ICP cloud, the view and the frame's scale limit."""
         timings: dict[str, float] = {}
         clock = _Clock(timings)
         o = inputs.options
-        # the same dense cloud as the full preparation (which reuses it), so a frame that falls back
-        # to the model registers exactly as a pairwise one
-        dense = dense_cloud(inputs.depth_m, inputs.K, self.icp.cloud_voxel_m or self.spec.pyramid.voxel_size,
-                            o["min_depth"], o["max_depth"])
+        dense = dense_cloud(inputs.depth_m, inputs.K, self._dense_voxel, o["min_depth"], o["max_depth"])
         if len(dense.points) < 3:
             raise GeometryError(f"the depth image has {len(dense.points)} valid voxels in "
                                 f"[{o['min_depth']}, {o['max_depth']}] m")
         frame = PreparedFrame(None, None, timings_ms=timings, icp_cloud=self._icp_cloud(dense.points, o["seed"]),
-                              pending=dataclasses.replace(inputs, dense=dense))
-        clock.lap("tracking_cloud")
+                              inputs=dataclasses.replace(inputs, dense=dense))
+        clock.lap("dense_cloud")
+        frame.scale_limit = frame.scale = self.model_scale.frame_limit(dense.points, self._superpoint_voxel)
+        clock.lap("model_scale")
         if o["T_color_depth"] is None and self._wants_view:
+            # the view needs depth on the colour image's pixel grid
             frame.view = DepthView.from_rgbd(inputs.color_bgr, inputs.depth_m, inputs.K, o["min_depth"], o["max_depth"],
                                              detail=self._reads_detail)
             clock.lap("view")
         return frame
 
-    def complete(self, frame: PreparedFrame) -> PreparedFrame:
-        """Run a lazily prepared frame's model stages (in place; a no-op for a complete frame)."""
-        if frame.complete:
+    def complete(self, frame: PreparedFrame, scale: float | None = None) -> PreparedFrame:
+        """Run an RGB-D frame's model stages at model ``scale`` (default: the frame's own limit), in
+        place; a no-op when they already ran at that scale.
+
+        Raises:
+            InputError: the frame has no inputs to prepare it from (a ready-made cloud) and was
+                prepared at another scale.
+        """
+        scale = frame.scale_limit if scale is None else float(scale)
+        if frame.complete and frame.scale == scale:
             return frame
-        inputs = frame.pending
+        inputs = frame.inputs
         if inputs is None:
+            if frame.complete:
+                raise InputError(f"a frame prepared from a ready-made cloud at model scale {frame.scale:g} cannot be "
+                                 f"prepared again at {scale:g} (give the Registrar a fixed model_scale)")
             raise InputError("a prepared frame without geometry must keep its inputs (prepare_rgbd(lazy=True))")
-        full = self._prepare_rgbd(inputs.color_bgr, inputs.depth_m, inputs.K, with_view=False, dense=inputs.dense,
+        full = self._prepare_rgbd(inputs.color_bgr, inputs.depth_m, inputs.K, dense=inputs.dense, scale=scale,
                                   **inputs.options)
         frame.geometry, frame.image, frame.coarse, frame.fine, frame.windows = (
             full.geometry, full.image, full.coarse, full.fine, full.windows)
+        frame.scale = scale
         for key, value in full.timings_ms.items():
             frame.timings_ms[key] = frame.timings_ms.get(key, 0.0) + value
-        frame.pending = None
         return frame
 
     @property
@@ -281,33 +317,34 @@ class Registrar:
 
     def _prepare_rgbd(self, color_bgr: np.ndarray | None, depth_m: np.ndarray, K: np.ndarray,
                       pixel_noise: np.ndarray | None, seed: int, min_depth: float, max_depth: float,
-                      T_color_depth: np.ndarray | None, with_view: bool = True,
-                      dense: DenseCloud | None = None) -> PreparedFrame:
+                      T_color_depth: np.ndarray | None, dense: DenseCloud, scale: float) -> PreparedFrame:
+        """The model's per-frame stages at model ``scale``: the cloud voxelised at the model voxel times
+        ``scale`` (metres) from the dense cloud, then divided by ``scale`` (the network's units)."""
         timings: dict[str, float] = {}
         clock = _Clock(timings)
-        rgbd = prepare_rgbd_frame(color_bgr if self.spec.has_visual else None, depth_m, K, self.spec.pyramid.voxel_size,
-                                  self.spec.input_hw, min_depth, max_depth, self.max_points, seed,
-                                  dense_voxel=self._icp_voxel, dense=dense)
-        geometry = self._geometry(rgbd.points, rgbd.K, rgbd.image_hw, T_color_depth, pixel_noise)
+        rgbd = prepare_rgbd_frame(color_bgr if self.spec.has_visual else None, depth_m, K,
+                                  self.spec.pyramid.voxel_size * scale, self.spec.input_hw, min_depth, max_depth,
+                                  self.max_points, seed, dense_voxel=dense.voxel, dense=dense)
+        geometry = self._geometry(to_model_units(rgbd.points, scale), rgbd.K, rgbd.image_hw,
+                                  None if T_color_depth is None else pose_to_model_units(T_color_depth, scale),
+                                  pixel_noise)
         clock.lap("geometry")
-        frame = self._finish(geometry, None if rgbd.image is None else rgbd.image[None], timings, clock,
-                             self._icp_cloud(rgbd.dense_points, seed))
-        # the view needs depth on the colour image's pixel grid
-        if with_view and T_color_depth is None and self._wants_view:
-            frame.view = DepthView.from_rgbd(color_bgr, depth_m, rgbd.K, min_depth, max_depth, detail=self._reads_detail)
-            clock.lap("view")
-        return frame
+        return self._finish(geometry, None if rgbd.image is None else rgbd.image[None], timings, clock)
 
     def prepare_cloud(self, points_cam: np.ndarray, color_bgr: np.ndarray | None, K: np.ndarray,
                       image_hw: tuple[int, int], pixel_noise: np.ndarray | None = None) -> PreparedFrame:
-        """A ready-made camera-frame cloud (N, 3) metres (used as stage 0 as given) + its colour image."""
+        """A ready-made camera-frame cloud (N, 3) metres (used as stage 0 as given) + its colour image.
+
+        It is prepared at the Registrar's fixed model scale, or at 1 with 'auto' (no depth to choose from).
+        """
         timings: dict[str, float] = {}
         clock = _Clock(timings)
         points = np.asarray(points_cam, np.float32)
-        geometry = self._geometry(points, np.asarray(K, np.float64), image_hw, None, pixel_noise)
+        scale = self._fixed_scale
+        geometry = self._geometry(to_model_units(points, scale), np.asarray(K, np.float64), image_hw, None, pixel_noise)
         image = self._model_image(color_bgr)
         clock.lap("geometry")
-        return self._finish(geometry, image, timings, clock, self._icp_cloud(self._dense(points)))
+        return self._finish(geometry, image, timings, clock, self._icp_cloud(self._dense(points)), scale)
 
     def prepare_lidar(self, color_bgr: np.ndarray | None, points_lidar: np.ndarray, K: np.ndarray,
                       T_cam_lidar: np.ndarray, image_hw: tuple[int, int] | None = None,
@@ -335,14 +372,21 @@ class Registrar:
             fov = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < H - 0.5)
         if not fov.any():
             raise GeometryError("no LiDAR point falls inside the camera image: check T_cam_lidar and K")
-        cloud = voxel_subsample(pts[fov], self.spec.pyramid.voxel_size)
+        scale = self._fixed_scale
+        cloud = voxel_subsample(pts[fov], self.spec.pyramid.voxel_size * scale)
         if self.max_points is not None and cloud.shape[0] > self.max_points:
             keep = np.sort(np.random.default_rng(seed).choice(cloud.shape[0], self.max_points, replace=False))
             cloud = cloud[keep]
-        geometry = self._geometry(cloud, np.asarray(K, np.float64), (int(H), int(W)), T_cam_lidar, pixel_noise)
+        geometry = self._geometry(to_model_units(cloud, scale), np.asarray(K, np.float64), (int(H), int(W)),
+                                  pose_to_model_units(T_cam_lidar, scale), pixel_noise)
         image = self._model_image(color_bgr)
         clock.lap("geometry")
-        return self._finish(geometry, image, timings, clock, self._icp_cloud(self._dense(pts[fov]), seed))
+        return self._finish(geometry, image, timings, clock, self._icp_cloud(self._dense(pts[fov]), seed), scale)
+
+    @property
+    def _fixed_scale(self) -> float:
+        """The model scale of frames without a depth image to choose one from: the fixed one, else 1."""
+        return 1.0 if self.model_scale.fixed is None else self.model_scale.fixed
 
     def _model_image(self, color_bgr: np.ndarray | None) -> np.ndarray | None:
         """(1, 3, H_in, W_in) network input, or None for geometry-only bundles."""
@@ -375,9 +419,9 @@ class Registrar:
         """The dense cloud capped at the ICP target size (a frame may be a reference later)."""
         return None if dense is None else cap_points(dense, self.icp.max_target_points, seed)
 
-    def _finish(self, geometry: FrameGeometry, image, timings, clock, icp_cloud: np.ndarray | None = None
-                ) -> PreparedFrame:
-        frame = PreparedFrame(geometry, image, timings_ms=timings, icp_cloud=icp_cloud)
+    def _finish(self, geometry: FrameGeometry, image, timings, clock, icp_cloud: np.ndarray | None = None,
+                scale: float = 1.0) -> PreparedFrame:
+        frame = PreparedFrame(geometry, image, timings_ms=timings, icp_cloud=icp_cloud, scale=scale, scale_limit=scale)
         if image is not None:
             fmap = self.bundle.run("visual", visual_feeds(image))[0]
             clock.lap("visual")
@@ -397,10 +441,14 @@ class Registrar:
     def register(self, ref: PreparedFrame, src: PreparedFrame) -> RegistrationResult:
         """Register ``src`` to ``ref`` (steps 6-10); data-dependent failures give a 'failed' result.
 
-        A lazily prepared frame gets its model stages first (:meth:`complete`).
+        Both frames run the model at the pair's model scale (:meth:`pair_scale`): a lazily prepared
+        frame gets its model stages first, a frame prepared at another scale gets them again
+        (:meth:`complete`). The network's output is in model units; the pose, the correspondences,
+        ICP and the acceptance rule are in metres.
         """
-        self.complete(ref)
-        self.complete(src)
+        scale = self.pair_scale(ref, src)
+        self.complete(ref, scale)
+        self.complete(src, scale)
         timings = {f"ref_{k}": v for k, v in ref.timings_ms.items()}
         timings.update({f"src_{k}": v for k, v in src.timings_ms.items()})
         clock = _Clock(timings)
@@ -412,11 +460,12 @@ class Registrar:
             clock.lap("geometric")
         rg, sg = ref.geometry, src.geometry
         for which, g in (("reference", rg), ("source", sg)):
-            extent = float(np.linalg.norm(g.superpoints.max(axis=0) - g.superpoints.min(axis=0)))
+            extent = float(np.linalg.norm(g.superpoints.max(axis=0) - g.superpoints.min(axis=0)))  # model units
             if extent > self.max_extent_m:
                 return RegistrationResult.failed(
-                    f"the {which} cloud spans {extent:.1f} m, more than the {self.max_extent_m:.0f} m this bundle's "
-                    "embedding tables cover (crop the cloud or re-export with a larger max distance)", timings)
+                    f"the {which} cloud spans {extent * scale:.1f} m, more than the {self.max_extent_m * scale:.0f} m "
+                    f"this bundle's embedding tables cover at model scale {scale:g} (crop the cloud or re-export "
+                    "with a larger max distance)", timings, model_scale=scale)
         windows = (ref.windows, src.windows) if s.has_visual else None
         ref_c, src_c = self.bundle.run("fusion", fusion_feeds(rc, sc, rg, sg, windows))
         clock.lap("fusion")
@@ -425,28 +474,34 @@ class Registrar:
         pairs = np.stack([ri, si], axis=1).astype(np.int64)
         clock.lap("coarse_matching")
         if len(ri) == 0:
-            return RegistrationResult.failed("no superpoint pair could be matched", timings, pairs)
+            return RegistrationResult.failed("no superpoint pair could be matched", timings, pairs, scale)
         feeds = fine_feeds(rf, sf, rg, sg, ri, si)
         log_probs = self.bundle.run("fine", feeds)[0]
         clock.lap("fine_matching")
-        ref_pts, src_pts = patch_points(rg, ri), patch_points(sg, si)
+        ref_pts, src_pts = to_metres(patch_points(rg, ri), scale), to_metres(patch_points(sg, si), scale)
         ref_masks, src_masks = feeds["ref_knn_masks"], feeds["src_knn_masks"]
         corr = extract_correspondences(log_probs, ref_pts, src_pts, ref_masks, src_masks, topk=s.topk,
                                        threshold=s.confidence_threshold, mutual=s.mutual)
         clock.lap("correspondences")
         if len(corr) < MIN_INLIERS:
             return RegistrationResult.failed(f"only {len(corr)} point correspondences passed the confidence threshold "
-                                             f"{s.confidence_threshold} (need {MIN_INLIERS})", timings, pairs)
-        lgr = local_to_global_registration(corr, s.acceptance_radius, s.correspondence_threshold, s.refinement_steps,
-                                           raise_on_failure=False)
+                                             f"{s.confidence_threshold} (need {MIN_INLIERS})", timings, pairs, scale)
+        # LGR's radii are the network's, in its units: it runs on the correspondences seen at the model scale
+        lgr = local_to_global_registration(corr.scaled(1.0 / scale), s.acceptance_radius, s.correspondence_threshold,
+                                           s.refinement_steps, raise_on_failure=False)
+        T_lgr = pose_to_metres(lgr.T, scale)
         clock.lap("lgr")
         if not lgr.success:
-            return RegistrationResult("failed", lgr.message, lgr.T, corr.ref_points, corr.src_points, corr.scores,
-                                      lgr.inlier_mask, int(lgr.inlier_count), len(corr), 0.0, pairs, timings, lgr.T)
-        T, mask, refinement = lgr.T, lgr.inlier_mask, None
+            return RegistrationResult("failed", lgr.message, T_lgr, corr.ref_points, corr.src_points, corr.scores,
+                                      lgr.inlier_mask, int(lgr.inlier_count), len(corr), 0.0, pairs, timings, T_lgr,
+                                      model_scale=scale)
+        T, refinement = T_lgr, None
+        # inliers in metres at the acceptance radius, what the acceptance rule was calibrated on
+        mask = lgr.inlier_mask if scale == 1.0 else inlier_mask(T, corr.ref_points, corr.src_points, s.acceptance_radius)
         if self.refine == "icp":
-            outcome = refine_with_icp(self._icp_target(ref), sg.fine_points if src.icp_cloud is None else src.icp_cloud,
-                                      lgr.T, corr.ref_points, corr.src_points, self.icp, self.threads)
+            src_cloud = to_metres(sg.fine_points, scale) if src.icp_cloud is None else src.icp_cloud
+            outcome = refine_with_icp(self._icp_target(ref), src_cloud, T_lgr, corr.ref_points, corr.src_points,
+                                      self.icp, self.threads)
             refinement = outcome.to_json()
             if outcome.accepted:
                 T = outcome.T
@@ -454,21 +509,30 @@ class Registrar:
             clock.lap("icp")
         count = int(mask.sum())
         rejected = None if self.acceptance is None else self.acceptance.rejection(
-            count, len(corr), lambda: free_space_violation(rg.fine_points, sg.fine_points, T),
+            count, len(corr), lambda: free_space_violation(to_metres(rg.fine_points, scale),
+                                                           to_metres(sg.fine_points, scale), T),
             lambda: None if ref.view is None or src.view is None else view_agreement(ref.view, src.view, T))
         clock.lap("acceptance")
         if rejected is not None:  # the estimate is kept in T_lgr / refinement for diagnosis, not returned as T
             return RegistrationResult("failed", rejected, np.eye(4), corr.ref_points, corr.src_points, corr.scores,
-                                      mask, count, len(corr), count / len(corr), pairs, timings, lgr.T, refinement,
-                                      corr.patch_index)
+                                      mask, count, len(corr), count / len(corr), pairs, timings, T_lgr, refinement,
+                                      corr.patch_index, model_scale=scale)
         return RegistrationResult("ok", "", T, corr.ref_points, corr.src_points, corr.scores, mask, count, len(corr),
-                                  count / len(corr), pairs, timings, lgr.T, refinement, corr.patch_index)
+                                  count / len(corr), pairs, timings, T_lgr, refinement, corr.patch_index,
+                                  model_scale=scale)
 
-    def _icp_target(self, frame: PreparedFrame) -> IcpTarget:
-        """The frame's ICP target (its dense cloud, else its fine points), built the first time it is asked for."""
+    def pair_scale(self, ref: PreparedFrame, src: PreparedFrame) -> float:
+        """The model scale a pair registers at: the finer of its frames' limits (a frame that cannot be
+        prepared again, a ready-made cloud, keeps the scale it was prepared at)."""
+        return self.model_scale.for_pair([f.scale_limit if f.inputs is not None else f.scale for f in (ref, src)])
+
+    def _icp_target(self, frame: PreparedFrame, run: Any = None) -> IcpTarget:
+        """The frame's ICP target (its dense cloud, else its fine points), built the first time it is
+        asked for; with ``run`` (:meth:`_side_by_side`) its normals in two halves side by side."""
         if frame.icp_target is None:
-            cloud = frame.geometry.fine_points if frame.icp_cloud is None else frame.icp_cloud
-            frame.icp_target = IcpTarget.build(cloud, self.icp.distances_m[0], self.threads)
+            cloud = to_metres(frame.geometry.fine_points, frame.scale) if frame.icp_cloud is None else frame.icp_cloud
+            frame.icp_target = IcpTarget.build(cloud, self.icp.distances_m[0], self.threads,
+                                               parts=1 if run is None else 2, run=run)
         return frame.icp_target
 
     def track(self, ref: PreparedFrame, src: PreparedFrame, T_prior: np.ndarray) -> TrackOutcome:
@@ -480,9 +544,9 @@ class Registrar:
 
     def prepare_rgbd_pair(self, ref_color: np.ndarray | None, ref_depth: np.ndarray, src_color: np.ndarray | None,
                           src_depth: np.ndarray, K: np.ndarray, **options: Any) -> tuple[PreparedFrame, PreparedFrame]:
-        """Both frames of a pair prepared from scratch (:meth:`prepare_rgbd`, ``options`` passed to both),
-        side by side on a budget of two threads or more, with the reference's ICP target built in its
-        worker.
+        """Both frames of a pair prepared from scratch (:meth:`prepare_rgbd`, ``options`` passed to both)
+        at the pair's model scale, side by side on a budget of two threads or more, with the
+        reference's ICP target built in its worker.
 
         Why: much of a frame's preparation is single-threaded numpy (depth -> clouds, the pyramid), and
         the network stages release the GIL, so two frames keep two cores busy where one frame after the
@@ -491,24 +555,41 @@ class Registrar:
         Raises:
             GeometryError: naming the frame ('reference frame: ...') that has too little geometry.
         """
-        def prepare(which: str, color, depth) -> PreparedFrame:
+        def run(which: str, step, *args) -> PreparedFrame:
             try:
-                frame = self.prepare_rgbd(color, depth, K, **options)
+                return step(*args)
             except GeometryError as exc:
                 raise GeometryError(f"{which} frame: {exc}") from None
-            if which == "reference" and self.refine == "icp":
-                clock = _Clock(frame.timings_ms)
-                self._icp_target(frame)
-                clock.lap("icp_target")
-            return frame
 
-        jobs = (("reference", ref_color, ref_depth), ("source", src_color, src_depth))
+        def base(color, depth) -> PreparedFrame:
+            return self.prepare_rgbd(color, depth, K, lazy=True, **options)
+
+        def model(frame: PreparedFrame, scale: float) -> PreparedFrame:
+            return self.complete(frame, scale)
+
+        def both(jobs):
+            return tuple(self._side_by_side([functools.partial(run, *job) for job in jobs]))
+
+        # the dense clouds first: the pair's model scale depends on both frames
+        ref, src = both((("reference", base, ref_color, ref_depth), ("source", base, src_color, src_depth)))
+        scale = self.pair_scale(ref, src)
+        ref, src = both((("reference", model, ref, scale), ("source", model, src, scale)))
+        if self.refine == "icp":
+            # the reference's ICP target, its normals in two halves side by side (a frame's model
+            # stages and the target on one worker would leave the other idle for as long)
+            clock = _Clock(ref.timings_ms)
+            self._icp_target(ref, run=self._side_by_side if self.threads >= 2 else None)
+            clock.lap("icp_target")
+        return ref, src
+
+    def _side_by_side(self, jobs: list[Any]) -> list[Any]:
+        """Run ``jobs`` (callables) on the pair's two workers (in turn on a budget of one thread); results in order."""
         if self.threads < 2:
-            return prepare(*jobs[0]), prepare(*jobs[1])
+            return [job() for job in jobs]
         if self._pair_pool is None:
             self._pair_pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="dinoreg-prepare")
-        ref, src = (self._pair_pool.submit(prepare, *job) for job in jobs)
-        return ref.result(), src.result()
+        futures = [self._pair_pool.submit(job) for job in jobs]
+        return [f.result() for f in futures]
 
     def register_rgbd(self, ref_color, ref_depth, src_color, src_depth, K) -> RegistrationResult:
         """One RGB-D pair end to end (:meth:`prepare_rgbd_pair`, :meth:`register`). Too few superpoints

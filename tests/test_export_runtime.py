@@ -21,6 +21,7 @@ from dinoreg_edge.core.depth import depth_to_points
 from dinoreg_edge.core.voxel import voxel_subsample
 from dinoreg_edge.core.image_io import read_depth
 from dinoreg_edge.core.transforms import relative_rotation_error_deg
+from dinoreg_edge.runtime.model_scale import pose_to_metres
 from dinoreg_edge.runtime.pipeline import Registrar, StreamRegistrar
 
 torch.set_num_threads(2)
@@ -42,27 +43,39 @@ def test_manifest_records_parity_and_hashes(tiny_bundle):
     assert manifest["provenance"]["random_init"] is True
 
 
-def test_runtime_matches_pytorch_end_to_end_on_real_pairs(tiny_bundle):
+@pytest.mark.parametrize("scale", [1.0, 1.5])
+def test_runtime_matches_pytorch_end_to_end_on_real_pairs(tiny_bundle, scale):
+    """The runtime against the PyTorch model; at model scale s against the PyTorch model fed the
+    depth divided by s (the runtime's pose in metres is that pose with its translation times s)."""
     out, _ = tiny_bundle
     cfg = build_preset("tiny")
     model = build_model(cfg, seed=SEED)
-    registrar = Registrar(out, threads=2, refine="none")  # the PyTorch model has no ICP stage
+    # the PyTorch model has no ICP stage
+    registrar = Registrar(out, threads=2, refine="none", model_scale=scale)
     same_pairs, rot_err, trans_err = [], [], []
     for i, j in PAIRS:
         c0, d0, K, _ = load_rgbd(REDKITCHEN, i)
         c1, d1, _, _ = load_rgbd(REDKITCHEN, j)
         with torch.no_grad():
-            ref_out = model(frame_from_rgbd(c0, d0, K, cfg), frame_from_rgbd(c1, d1, K, cfg))
+            ref_out = model(frame_from_rgbd(c0, d0 / scale, K, cfg), frame_from_rgbd(c1, d1 / scale, K, cfg))
         result = registrar.register(registrar.prepare_rgbd(c0, d0, K), registrar.prepare_rgbd(c1, d1, K))
+        assert result.model_scale == scale
         torch_pairs = set(zip(ref_out.ref_node_corr.tolist(), ref_out.src_node_corr.tolist()))
         ort_pairs = set(map(tuple, result.superpoint_pairs.tolist()))
         same_pairs.append(len(torch_pairs & ort_pairs) / len(torch_pairs))
-        T_ref, T_ort = ref_out.transform, result.T
+        T_ref, T_ort = pose_to_metres(ref_out.transform, scale), result.T
         rot_err.append(float(relative_rotation_error_deg(T_ort[:3, :3], T_ref[:3, :3])))
         trans_err.append(float(np.linalg.norm(T_ort[:3, 3] - T_ref[:3, 3])))
     print(f"superpoint pairs identical: {same_pairs}; rotation diff deg {rot_err}; translation diff m {trans_err}")
     assert min(same_pairs) >= 0.95
-    assert max(rot_err) < 0.1 and max(trans_err) < 1e-3
+    if scale == 1.0:
+        assert max(rot_err) < 0.1 and max(trans_err) < 1e-3
+    else:
+        # metres / 1.5 and voxels of 4.5 cm round differently from voxels of 3 cm on depth / 1.5: about
+        # 1 % of the input points fall in a neighbouring voxel, and a random-weight model's LGR can
+        # then pick another hypothesis on a pair; a wrong unit (translation not scaled back) is off
+        # by 5-15 cm on every pair
+        assert np.median(rot_err) < 0.2 and np.median(trans_err) < 5e-3
 
 
 def test_same_bundle_runs_2k_10k_30k_points(tiny_bundle):
@@ -227,7 +240,7 @@ def test_register_cli_json_and_exit_codes(tiny_bundle, tmp_path):
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert set(result) == {"status", "reason", "T", "inliers", "num_correspondences", "confidence", "timings_ms",
-                           "T_lgr", "refinement"}
+                           "T_lgr", "refinement", "model_scale"}
     assert np.array(result["T"]).shape == (4, 4)
     small = tmp_path / "small.png"
     cv2.imwrite(str(small), np.zeros((240, 320), np.uint16))

@@ -55,8 +55,9 @@ class _FakeRegistrar:
     seen: dict = {}
     status = "ok"
 
-    def __init__(self, bundle, threads=2, refine="icp", acceptance="bundle") -> None:
+    def __init__(self, bundle, threads=2, refine="icp", acceptance="bundle", model_scale="auto") -> None:
         _FakeRegistrar.acceptance = acceptance
+        _FakeRegistrar.model_scale = model_scale
 
     def register_rgbd(self, rc, rd, sc, sd, K):
         from dinoreg_edge.runtime.pipeline import RegistrationResult

@@ -217,7 +217,7 @@ def test_profile_pairwise_and_stream(tiny_bundle, real_pairs_file, tmp_path):
     # stream: 3 frames after the keyframe per pass; tracked by ICP (a random-weight model would not register)
     _check_block(report["stream"], "stream", 6, {"tracking"})
     assert report["stream"]["tracking"] == "icp" and report["stream"]["tracked"] == 6
-    assert report["stream"]["end_to_end_ms"]["p50"] < 0.5 * report["stages"]["preprocess+geometry"]["p50"]
+    assert report["stream"]["end_to_end_ms"]["p50"] < 0.5 * report["end_to_end_ms"]["p50"]
     # the --vs side streams with the model on every frame: its per-frame stages run for one frame
     model_stream = report["vs"]["stream"]
     _check_block(model_stream, "stream", 6, {"preprocess+geometry", "geometric", "fusion+transformer"})
@@ -229,7 +229,8 @@ def test_profile_pairwise_and_stream(tiny_bundle, real_pairs_file, tmp_path):
     assert {f["stage"] for f in report["over_budget"]} == {"fusion+transformer", "preprocess+geometry", "end_to_end"}
     assert {f["stage"] for f in model_stream["over_budget"]} == {"fusion+transformer", "preprocess+geometry",
                                                                   "end_to_end"}
-    assert {f["stage"] for f in report["stream"]["over_budget"]} == {"end_to_end"}
+    # a tracked frame's own preprocessing is its dense cloud
+    assert {f["stage"] for f in report["stream"]["over_budget"]} == {"preprocess+geometry", "end_to_end"}
     assert all(f["p50"] > f["budget"] for b in (report, model_stream) for f in b["over_budget"])
     assert report["budgets"]["source"] == str(tiny) and report["budgets"]["end_to_end_ms"] == 0.001
     assert report["pinning"]["threads"] == 2 and report["pinning"]["onnxruntime"]["intra_op_threads"] == 2

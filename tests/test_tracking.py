@@ -130,7 +130,7 @@ def test_a_lazy_frame_registers_exactly_as_a_fully_prepared_one(registrar):
     full = registrar.register(registrar.prepare_rgbd(c0, d0, K), registrar.prepare_rgbd(c1, d1, K))
     lazy_ref, lazy_src = registrar.prepare_rgbd(c0, d0, K, lazy=True), registrar.prepare_rgbd(c1, d1, K, lazy=True)
     lazy = registrar.register(lazy_ref, lazy_src)
-    assert lazy_ref.complete and lazy_src.complete and lazy_ref.pending is None
+    assert lazy_ref.complete and lazy_src.complete and lazy_ref.inputs is not None
     assert lazy.status == full.status == "ok"
     assert np.allclose(lazy.T, full.T, atol=1e-9)
     assert {"ref_geometry", "src_geometric", "fusion"} <= set(lazy.timings_ms)
