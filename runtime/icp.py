@@ -66,10 +66,6 @@ class IcpSettings:
             only. Open3D's criterion alone rarely ends a round: one of 3000 points entering or
             leaving the pairing radius changes the fitness by 3e-4, and the last steps shrink slowly
             (1e-4 took 10-14 iterations in the last two rounds, 3e-4 takes 4-10).
-        coarse_rounds, coarse_source_points: the first ``coarse_rounds`` rounds pair only a seeded
-            subset of this many source points. Those rounds (pairing radii >= the verify radius)
-            only bring the pose into the fine rounds' reach, which a third of the points does as
-            well at a third of the cost; the fine rounds, which decide the pose, pair all of them.
     """
 
     distances_m: tuple[float, ...]
@@ -82,8 +78,6 @@ class IcpSettings:
     max_target_points: int = 8000
     max_source_points: int = 3000
     min_step: float | None = 3e-4
-    coarse_rounds: int = 0
-    coarse_source_points: int = 1000
 
     def __post_init__(self) -> None:
         if not self.distances_m or not all(np.isfinite(d) and d > 0 for d in self.distances_m):
@@ -112,7 +106,7 @@ class IcpSettings:
         dense = 0.5 * float(voxel_size)
         return cls(distances_m=(float(acceptance_radius), float(positive_radius), 0.5 * float(positive_radius), dense),
                    verify_radius_m=float(positive_radius), cloud_voxel_m=dense, min_support_ratio=0.5,
-                   max_rotation_deg=30.0, max_translation_m=3.0 * float(acceptance_radius), coarse_rounds=2)
+                   max_rotation_deg=30.0, max_translation_m=3.0 * float(acceptance_radius))
 
 
 @dataclass(frozen=True)
@@ -328,13 +322,11 @@ def refine_with_icp(ref_cloud: np.ndarray | IcpTarget, src_cloud: np.ndarray, T_
     target = ref_cloud if isinstance(ref_cloud, IcpTarget) else IcpTarget.build(
         cap_points(np.asarray(ref_cloud), settings.max_target_points), settings.distances_m[0], threads)
     src = cap_points(np.asarray(src_cloud, dtype=np.float64), settings.max_source_points)
-    coarse_src = cap_points(src, settings.coarse_source_points, seed=1)
     T_init = np.asarray(T_init, dtype=np.float64)
     T = T_init
     fitness, rmse = 0.0, 0.0
-    for round_index, dist in enumerate(settings.distances_m):
-        points = coarse_src if round_index < settings.coarse_rounds else src
-        T, fitness, rmse = point_to_plane_icp(target.points, points, T, float(dist), settings.iterations,
+    for dist in settings.distances_m:
+        T, fitness, rmse = point_to_plane_icp(target.points, src, T, float(dist), settings.iterations,
                                               target.normals, target.tree, threads, settings.min_step)
     before = int(inlier_mask(T_init, ref_points, src_points, settings.verify_radius_m).sum())
     after = int(inlier_mask(T, ref_points, src_points, settings.verify_radius_m).sum())
