@@ -16,7 +16,7 @@ from dinoreg_edge.bench import baselines as B
 from dinoreg_edge.bench import evaluate as E
 from dinoreg_edge.core.metrics import rotation_translation_error
 from dinoreg_edge.data.pairs import write_pairs
-from dinoreg_edge.errors import InputError
+from dinoreg_edge.errors import ConfigError, InputError
 
 # 10-frame gaps (overlap ~0.9-1.0); both baselines register them (measured RRE < 1.1 deg, RTE < 4 cm)
 PAIRS = [(0, 10), (200, 210)]
@@ -151,8 +151,17 @@ def test_bench_refine_modes_give_a_row_each(tiny_pairs, tiny_bundle, tmp_path):
     runs = json.loads((tmp_path / "r.json").read_text())["runs"]
     assert [r["method"] for r in runs] == [f"bundle:{bundle} refine=icp", f"bundle:{bundle} refine=none"]
     assert len({r["per_pair_csv"] for r in runs}) == 2
-    with pytest.raises(InputError, match=r"\('bundle', dir\[, refine\[, acceptance\]\]\)"):
+    with pytest.raises(InputError, match=r"\('bundle', dir\[, refine\[, acceptance\[, model_scale\]\]\]\)"):
         E.run_benchmark(tiny_pairs, method=("baseline", "sift", "icp"))
+
+
+def test_bench_model_scales_give_a_row_each(tiny_pairs, tiny_bundle, tmp_path):
+    bundle, _ = tiny_bundle
+    with pytest.raises(ConfigError, match="model_scale: expected 'auto' or a number >= 1, got '0.5'"):
+        bench_command(tiny_pairs, bundle=bundle, model_scale=["0.5"])
+    bench_command(tiny_pairs, bundle=bundle, model_scale=["1", "auto"], limit=1, json_out=tmp_path / "s.json")
+    runs = json.loads((tmp_path / "s.json").read_text())["runs"]
+    assert [r["method"] for r in runs] == [f"bundle:{bundle} refine=icp model_scale=1", f"bundle:{bundle} refine=icp"]
 
 
 def test_bench_can_apply_the_bundles_acceptance_rule(tiny_pairs, tiny_bundle, tmp_path):

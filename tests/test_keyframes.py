@@ -69,7 +69,7 @@ def _result(ok, inliers, dx):
     T[0, 3] = dx
     return SimpleNamespace(ok=ok, status="ok" if ok else "failed", reason="" if ok else "too few inliers",
                            inliers=inliers, confidence=0.5 if ok else 0.0, T=T, timings_ms={"fine": 1.234},
-                           tracked=False, tracking=None)
+                           tracked=False, tracking=None, model_scale=1.5)
 
 
 def _frame(i, camera=True, depth=1.0):
@@ -94,7 +94,8 @@ def test_session_chains_poses_through_keyframes_and_holds_the_pose_when_lost():
     assert [ts for ts, _ in poses] == pytest.approx([0.1 * i for i in range(6)])
     assert (stats.frames_in, stats.processed, stats.registered, stats.failed, stats.keyframes) == (6, 6, 4, 1, 3)
     assert list(records[1]) == ["index", "timestamp", "status", "reason", "keyframe", "method", "inliers",
-                                "confidence", "T_key", "timings_ms", "latency_ms"]
+                                "confidence", "T_key", "timings_ms", "model_scale", "latency_ms"]
+    assert records[1]["method"] == "model" and records[1]["model_scale"] == 1.5
     # constant-velocity prior against the keyframe: world x 0, 0.1 -> 0.2 (key 0); after the new keyframe at
     # frame 2 (x 0.2): 0.3 - 0.2; frame 4 failed: the motion is unknown, so the last pose (key 4) -> 0
     assert stream.priors == [pytest.approx(0.0), pytest.approx(0.2), pytest.approx(0.1), pytest.approx(0.2),
