@@ -229,8 +229,8 @@ def measure(candidates: list[Candidate], bundle: Path, threads: int, progress=pr
         row.update(_features(result))
         if result.ok:
             ref_frame, src_frame = prepared(c.ref, False), prepared(c.src, c.mirror)
-            row["free_space"] = free_space_violation(ref_frame.geometry.fine_points, src_frame.geometry.fine_points,
-                                                     result.T)
+            # in metres, as the runtime's rule reads it (the geometry is in the model scale's units)
+            row["free_space"] = free_space_violation(ref_frame.fine_points_m, src_frame.fine_points_m, result.T)
             if ref_frame.view is not None and src_frame.view is not None:
                 row["view"] = view_agreement(ref_frame.view, src_frame.view, result.T).to_json()
         correct = False

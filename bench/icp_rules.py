@@ -51,8 +51,8 @@ def evaluate(pairs_files: list[Path], bundle: Path, root: Path | None, per_file:
             result = reg.register(ref, src)
             row: dict[str, Any] = {"pair": spec.name, "scene": _scene(spec.name), "bin": spec.bin, "ok": result.ok}
             if result.ok:
-                old = refine_with_icp(IcpTarget.build(ref.geometry.fine_points, first.distances_m[0], threads),
-                                      src.geometry.fine_points, result.T_lgr, result.ref_points, result.src_points,
+                old = refine_with_icp(IcpTarget.build(ref.fine_points_m, first.distances_m[0], threads),
+                                      src.fine_points_m, result.T_lgr, result.ref_points, result.src_points,
                                       first, threads)
                 poses = {"lgr": result.T_lgr, "first_rule": old.T, "runtime_rule": result.T}
                 row["kept"] = {"first_rule": old.accepted, "runtime_rule": bool(result.refinement["accepted"])}

@@ -59,7 +59,8 @@ def main(argv: list[str] | None = None) -> None:
             model = build_model(build_preset(manifest["model"]["preset"]), seed=manifest["provenance"]["seed"])
         else:
             model, _ = load_model(ckpt)
-    registrar = Registrar(bundle, threads=args.threads, refine="none")  # the same stages as the PyTorch model (no ICP)
+    # the same stages as the PyTorch model: no ICP, and the network in metres (model scale 1)
+    registrar = Registrar(bundle, threads=args.threads, refine="none", model_scale=1.0)
     cfg = model.config
     K = read_scene_intrinsics(scan)
 

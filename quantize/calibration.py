@@ -155,8 +155,10 @@ def record_calibration(bundle_dir: str | Path, source: Path, count: int, root: P
     for i, pair in enumerate(frames):
         before = {k: len(v) for k, v in bundle.recorded.items()}
         try:
-            ref = registrar.prepare_rgbd(pair.ref_color, pair.ref_depth, pair.K)
-            src = registrar.prepare_rgbd(pair.src_color, pair.src_depth, pair.K)
+            # lazily, so that register runs each frame's model stages once, at the pair's model scale:
+            # the inputs the deployed runtime feeds (runtime.model_scale), one frame after the other
+            ref = registrar.prepare_rgbd(pair.ref_color, pair.ref_depth, pair.K, lazy=True)
+            src = registrar.prepare_rgbd(pair.src_color, pair.src_depth, pair.K, lazy=True)
             registrar.register(ref, src)
         except GeometryError as exc:
             # a pair the runtime cannot prepare (too few points) is not calibration data; drop what it recorded

@@ -99,6 +99,13 @@ class PreparedFrame:
         """Whether the model's per-frame stages have run (False for a lazily prepared frame)."""
         return self.geometry is not None
 
+    @property
+    def fine_points_m(self) -> np.ndarray:
+        """(N_1, 3) the fine points in metres (``geometry.fine_points`` are in units of ``scale`` m)."""
+        if self.geometry is None:
+            raise InputError("a lazily prepared frame has no fine points until its model stages run (complete)")
+        return to_metres(self.geometry.fine_points, self.scale)
+
 
 @dataclass(frozen=True)
 class RgbdInput:
@@ -499,7 +506,7 @@ class Registrar:
         # inliers in metres at the acceptance radius, what the acceptance rule was calibrated on
         mask = lgr.inlier_mask if scale == 1.0 else inlier_mask(T, corr.ref_points, corr.src_points, s.acceptance_radius)
         if self.refine == "icp":
-            src_cloud = to_metres(sg.fine_points, scale) if src.icp_cloud is None else src.icp_cloud
+            src_cloud = src.fine_points_m if src.icp_cloud is None else src.icp_cloud
             outcome = refine_with_icp(self._icp_target(ref), src_cloud, T_lgr, corr.ref_points, corr.src_points,
                                       self.icp, self.threads)
             refinement = outcome.to_json()
@@ -509,8 +516,7 @@ class Registrar:
             clock.lap("icp")
         count = int(mask.sum())
         rejected = None if self.acceptance is None else self.acceptance.rejection(
-            count, len(corr), lambda: free_space_violation(to_metres(rg.fine_points, scale),
-                                                           to_metres(sg.fine_points, scale), T),
+            count, len(corr), lambda: free_space_violation(ref.fine_points_m, src.fine_points_m, T),
             lambda: None if ref.view is None or src.view is None else view_agreement(ref.view, src.view, T))
         clock.lap("acceptance")
         if rejected is not None:  # the estimate is kept in T_lgr / refinement for diagnosis, not returned as T
@@ -530,7 +536,7 @@ class Registrar:
         """The frame's ICP target (its dense cloud, else its fine points), built the first time it is
         asked for; with ``run`` (:meth:`_side_by_side`) its normals in two halves side by side."""
         if frame.icp_target is None:
-            cloud = to_metres(frame.geometry.fine_points, frame.scale) if frame.icp_cloud is None else frame.icp_cloud
+            cloud = frame.fine_points_m if frame.icp_cloud is None else frame.icp_cloud
             frame.icp_target = IcpTarget.build(cloud, self.icp.distances_m[0], self.threads,
                                                parts=1 if run is None else 2, run=run)
         return frame.icp_target

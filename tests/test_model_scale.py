@@ -101,6 +101,9 @@ def test_auto_scale_registers_a_room_scale_pair_in_metres(kitchen_pair):
     moved = (T_gt[:3, :3] @ result.src_points.T).T + T_gt[:3, 3]
     assert np.mean(np.linalg.norm(moved - result.ref_points, axis=1) < 0.1) > 0.3
     assert result.to_json()["model_scale"] == ref.scale
+    # the frame's geometry is in the model's units; fine_points_m is what metric consumers read
+    np.testing.assert_allclose(ref.fine_points_m, ref.geometry.fine_points * ref.scale, rtol=1e-6)
+    np.testing.assert_allclose(ref1.fine_points_m, ref1.geometry.fine_points)
 
 
 def test_a_pair_registers_at_the_finer_frames_scale_and_frames_are_prepared_again(kitchen_pair):
