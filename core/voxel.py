@@ -35,11 +35,12 @@ def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
     cells = [np.floor(points[:, axis] / voxel_size) for axis in range(3)]
     low = [float(c.min()) for c in cells]
     span = [int(float(c.max()) - lo) + 1 for c, lo in zip(cells, low)]
-    if np.prod(np.asarray(span, dtype=np.float64)) >= 2.0**62:
+    cells_spanned = float(np.prod(np.asarray(span, dtype=np.float64)))
+    if cells_spanned >= 2.0**62:
         raise GeometryError(f"points span too large a volume for voxel size {voxel_size} m")
     # shifted to non-negative and packed into one key, so that np.unique works on a 1-D array; int32
     # when the keys fit (any indoor frame at 1.5 cm): np.unique sorts them about twice as fast
-    dtype = np.int32 if np.prod(np.asarray(span, dtype=np.float64)) < 2.0**31 else np.int64
+    dtype = np.int32 if cells_spanned < 2.0**31 else np.int64
     keys = [(c - lo).astype(dtype) for c, lo in zip(cells, low)]
     return (keys[0] * dtype(span[1]) + keys[1]) * dtype(span[2]) + keys[2]
 

@@ -87,12 +87,12 @@ class ModelScaleRule:
 
 def to_model_units(points: np.ndarray, scale: float) -> np.ndarray:
     """(N, 3) metres -> (N, 3) in units of ``scale`` metres (the array itself at scale 1)."""
-    return points if scale == 1.0 else (points / np.asarray(scale, points.dtype)).astype(points.dtype, copy=False)
+    return points if scale == 1.0 else points / np.asarray(scale, points.dtype)
 
 
 def to_metres(points: np.ndarray, scale: float) -> np.ndarray:
     """(N, 3) in units of ``scale`` metres -> (N, 3) metres (the array itself at scale 1)."""
-    return points if scale == 1.0 else (points * np.asarray(scale, points.dtype)).astype(points.dtype, copy=False)
+    return points if scale == 1.0 else points * np.asarray(scale, points.dtype)
 
 
 def pose_to_model_units(T: np.ndarray, scale: float) -> np.ndarray:

@@ -503,8 +503,9 @@ class Registrar:
                                       lgr.inlier_mask, int(lgr.inlier_count), len(corr), 0.0, pairs, timings, T_lgr,
                                       model_scale=scale)
         T, refinement = T_lgr, None
-        # inliers in metres at the acceptance radius, what the acceptance rule was calibrated on
-        mask = lgr.inlier_mask if scale == 1.0 else inlier_mask(T, corr.ref_points, corr.src_points, s.acceptance_radius)
+        # inliers in metres at the acceptance radius, what the acceptance rule was calibrated on (LGR's
+        # own mask counts them at its radius in the network's units)
+        mask = inlier_mask(T, corr.ref_points, corr.src_points, s.acceptance_radius)
         if self.refine == "icp":
             src_cloud = src.fine_points_m if src.icp_cloud is None else src.icp_cloud
             outcome = refine_with_icp(self._icp_target(ref), src_cloud, T_lgr, corr.ref_points, corr.src_points,
