@@ -100,6 +100,8 @@ class StreamSession:
                 record["tracking_refused"] = result.tracking["reason"]
             if not result.tracked:
                 record["model_scale"] = float(result.model_scale)
+                if result.first_model_scale is not None:
+                    record["first_model_scale"] = float(result.first_model_scale)
             if result.ok:
                 self.stats.registered += 1
                 self.stats.tracked += int(result.tracked)

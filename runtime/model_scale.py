@@ -15,9 +15,19 @@ grids nest the dense grid, so the count of occupied superpoint voxels is the pyr
 count). Close-range frames stay at 1; room-scale ones get coarser. The steps are multiples of 1/2
 so that the model's input grid (the model voxel times ``s``) stays a whole multiple of the ICP's
 dense grid (half the model voxel) and is built from it.
+
+**A second opinion at scale 1.** A coarse scale sees fewer, coarser points, so its estimate is
+only as good as the geometry confirms. ``auto`` registers a pair again at scale 1, the unit the
+network was trained in, when ICP does not verify the coarse estimate (the learned correspondences
+lose their support under the ICP pose, or ICP moves too far from it: :mod:`runtime.icp`): the scale-1
+result is the one returned (:meth:`ModelScaleRule.second_opinion_scale`). On the validation pairs
+this is 3 of 140 kitchen pairs, all at 10-30 % overlap; the pairs ICP verifies (the rest) pay nothing.
+Without ICP (``refine='none'``) nothing can verify a coarse estimate, so ``auto`` keeps every pair at
+scale 1 (:meth:`ModelScaleRule.unverified`). A fixed scale is never changed.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -78,6 +88,23 @@ class ModelScaleRule:
                 break
             best = step
         return best
+
+    def unverified(self) -> "ModelScaleRule":
+        """The rule for registrations no ICP verifies (LGR alone): ``auto`` keeps the finest step
+        (scale 1: LGR at a coarse scale alone measured coarser poses, models/README.md); a fixed
+        scale stays as it is."""
+        return self if self.fixed is not None else dataclasses.replace(self, steps=self.steps[:1])
+
+    def second_opinion_scale(self, scale: float, icp_verified: bool | None) -> float | None:
+        """The scale to register a pair at again after a result at ``scale``, or None to keep it.
+
+        ``icp_verified``: whether ICP verified the estimate (None: ICP did not run, e.g. LGR failed or
+        ``refine='none'``). Only ``auto`` asks again, and only for an estimate ICP refused at a scale
+        coarser than the finest step (the network's own unit).
+        """
+        if self.fixed is not None or icp_verified is not False or scale <= self.steps[0]:
+            return None
+        return self.steps[0]
 
     @staticmethod
     def for_pair(limits: Sequence[float]) -> float:

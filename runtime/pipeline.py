@@ -142,6 +142,9 @@ class RegistrationResult:
             failed before correspondences).
         model_scale: the model scale the pair was registered at (:mod:`runtime.model_scale`); the
             pose and the correspondences are in metres whatever it is.
+        first_model_scale: the coarser scale tried first when ICP did not verify its estimate and the
+            pair was registered again at ``model_scale`` (its per-pair stage timings are added to
+            ``timings_ms``); None when the pair ran at one scale.
     """
 
     status: str
@@ -161,6 +164,7 @@ class RegistrationResult:
     patch_index: np.ndarray | None = None
     tracking: dict[str, Any] | None = None
     model_scale: float = 1.0
+    first_model_scale: float | None = None
 
     @property
     def ok(self) -> bool:
@@ -177,6 +181,7 @@ class RegistrationResult:
                 "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()},
                 "T_lgr": None if self.T_lgr is None else self.T_lgr.tolist(), "refinement": self.refinement,
                 "model_scale": float(self.model_scale),
+                **({} if self.first_model_scale is None else {"first_model_scale": float(self.first_model_scale)}),
                 **({} if self.tracking is None else {"tracking": self.tracking})}  # streams only
 
     @classmethod
@@ -210,6 +215,7 @@ class Registrar:
             kept only when the learned correspondences verify it (:mod:`runtime.icp`); 'none': LGR only.
         model_scale: 'auto' (the default), a number >= 1 or a :class:`ModelScaleRule`: the unit of length
             the network sees (:mod:`runtime.model_scale`); 1 is the unit it was trained in, metres.
+            With ``refine='none'``, ``auto`` keeps scale 1 (nothing would verify a coarse estimate).
         acceptance: the rule that turns an untrusted estimate into ``failed`` (:mod:`runtime.acceptance`).
             'bundle' (the default): the rule calibrated for this bundle and stored in its manifest
             (``python -m dinoreg_edge.bench.acceptance --write-bundle``), or none when the manifest has
@@ -222,6 +228,8 @@ class Registrar:
                  model_scale: str | float | ModelScaleRule = "auto") -> None:
         self.refine = check_refine_mode(refine)
         self.model_scale = ModelScaleRule.parse(model_scale)
+        if self.refine == "none":  # a coarse scale only where ICP can verify its estimate
+            self.model_scale = self.model_scale.unverified()
         self.bundle = bundle if isinstance(bundle, Bundle) else Bundle(bundle, threads=threads,
                                                                        bounded_memory=bounded_memory)
         self.acceptance = self.bundle.acceptance if acceptance == "bundle" else acceptance
@@ -451,9 +459,26 @@ class Registrar:
         Both frames run the model at the pair's model scale (:meth:`pair_scale`): a lazily prepared
         frame gets its model stages first, a frame prepared at another scale gets them again
         (:meth:`complete`). The network's output is in model units; the pose, the correspondences,
-        ICP and the acceptance rule are in metres.
+        ICP and the acceptance rule are in metres. When ICP does not verify an estimate of a coarse
+        automatic scale, the pair is registered again at scale 1 and that result is returned
+        (:meth:`ModelScaleRule.second_opinion_scale`; ``first_model_scale`` says so).
         """
         scale = self.pair_scale(ref, src)
+        result = self._register_at(ref, src, scale)
+        verified = None if result.refinement is None else bool(result.refinement.get("accepted"))
+        again = self.model_scale.second_opinion_scale(scale, verified)
+        if again is None or ref.inputs is None or src.inputs is None:  # a ready-made cloud keeps its scale
+            return result
+        self._side_by_side([functools.partial(self.complete, ref, again), functools.partial(self.complete, src, again)])
+        second = self._register_at(ref, src, again)
+        for key, value in result.timings_ms.items():  # the first try's per-pair stages (frames' stages add up already)
+            if not key.startswith(("ref_", "src_")):
+                second.timings_ms[key] = second.timings_ms.get(key, 0.0) + value
+        second.first_model_scale = scale
+        return second
+
+    def _register_at(self, ref: PreparedFrame, src: PreparedFrame, scale: float) -> RegistrationResult:
+        """:meth:`register` at one model ``scale`` (both frames prepared at it first)."""
         self.complete(ref, scale)
         self.complete(src, scale)
         timings = {f"ref_{k}": v for k, v in ref.timings_ms.items()}

@@ -138,7 +138,8 @@ def test_registrar_refine_modes_on_a_real_pair(tiny_bundle):
     sc, sd, _, _ = load_rgbd(scan, 10)
     results = {}
     for mode in ("none", "icp"):
-        reg = Registrar(bundle, threads=2, refine=mode)
+        # one model scale for both (with refine 'none', 'auto' keeps scale 1; with ICP it may coarsen)
+        reg = Registrar(bundle, threads=2, refine=mode, model_scale=1.0)
         results[mode] = reg.register_rgbd(rc, rd, sc, sd, K)
         assert reg.spec.positive_radius == pytest.approx(0.05)
     none, icp = results["none"], results["icp"]

@@ -69,7 +69,7 @@ def _result(ok, inliers, dx):
     T[0, 3] = dx
     return SimpleNamespace(ok=ok, status="ok" if ok else "failed", reason="" if ok else "too few inliers",
                            inliers=inliers, confidence=0.5 if ok else 0.0, T=T, timings_ms={"fine": 1.234},
-                           tracked=False, tracking=None, model_scale=1.5)
+                           tracked=False, tracking=None, model_scale=1.5, first_model_scale=None)
 
 
 def _frame(i, camera=True, depth=1.0):

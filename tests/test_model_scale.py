@@ -123,3 +123,46 @@ def test_a_pair_registers_at_the_finer_frames_scale_and_frames_are_prepared_agai
     assert reg.register(cloud, src).model_scale == 1.0 and src.scale == 1.0
     with pytest.raises(InputError, match="ready-made cloud at model scale 1"):
         reg.complete(cloud, 1.5)
+
+
+def test_second_opinion_only_for_an_automatic_coarse_estimate_icp_refused():
+    auto = ModelScaleRule()
+    assert auto.second_opinion_scale(1.5, icp_verified=False) == 1.0
+    assert auto.second_opinion_scale(2.0, icp_verified=False) == 1.0
+    assert auto.second_opinion_scale(2.0, icp_verified=True) is None     # ICP confirmed it
+    assert auto.second_opinion_scale(2.0, icp_verified=None) is None     # ICP did not run: nothing to go on
+    assert auto.second_opinion_scale(1.0, icp_verified=False) is None    # already the network's own unit
+    assert ModelScaleRule(fixed=2.0).second_opinion_scale(2.0, icp_verified=False) is None  # the user's choice
+
+
+def test_without_icp_auto_keeps_scale_1_and_a_fixed_scale_stays():
+    big = _plane(5.0)    # 2 with ICP (test above)
+    unverified = ModelScaleRule().unverified()
+    assert unverified.label == "auto" and unverified.frame_limit(big, SUPERPOINT_VOXEL) == 1.0
+    assert ModelScaleRule(fixed=2.0).unverified().frame_limit(big, SUPERPOINT_VOXEL) == 2.0
+    lgr_only = Registrar(MODELS_DIR / "default-int8", threads=1, refine="none")
+    assert lgr_only.model_scale == unverified
+    assert Registrar(lgr_only.bundle, threads=1, refine="none", model_scale=1.5).model_scale.fixed == 1.5
+
+
+def test_a_coarse_estimate_icp_refuses_is_registered_again_at_scale_1():
+    # redkitchen 410 -> 490 (12 % overlap): at the automatic 1.5 LGR lands 10 deg off and ICP's pose
+    # loses the learned support, so ICP refuses it; at scale 1 the pair registers (RMSE < 0.2 m)
+    require(REDKITCHEN)
+    from dinoreg_edge.core import metrics as M
+
+    c0, d0, K, p0 = load_rgbd(REDKITCHEN, 410)
+    c1, d1, _, p1 = load_rgbd(REDKITCHEN, 490)
+    T_gt = np.linalg.solve(p0, p1)
+    coarse = Registrar(MODELS_DIR / "default-int8", threads=2, acceptance=None, model_scale=1.5)
+    first = coarse.register(*coarse.prepare_rgbd_pair(c0, d0, c1, d1, K))
+    assert first.model_scale == 1.5 and first.refinement["accepted"] is False and first.first_model_scale is None
+    auto = Registrar(coarse.bundle, threads=2, acceptance=None)
+    ref, src = auto.prepare_rgbd_pair(c0, d0, c1, d1, K)
+    assert auto.pair_scale(ref, src) == 1.5
+    result = auto.register(ref, src)
+    assert result.first_model_scale == 1.5 and result.model_scale == 1.0 == ref.scale == src.scale
+    assert result.to_json()["first_model_scale"] == 1.5
+    cloud = M.rmse_source_cloud(d1, K)
+    assert M.registration_rmse(cloud, first.T, T_gt) > 0.2          # what the coarse scale alone returns
+    assert M.registration_rmse(cloud, result.T, T_gt) < 0.2
