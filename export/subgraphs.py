@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dinoreg_edge.model.dinoreg import DINOReg
+from dinoreg_edge.model.dinoreg import DINOReg, patch_pair_scores
 from dinoreg_edge.runtime.subgraphs import SUBGRAPHS, Layout
 
 
@@ -161,7 +161,7 @@ class FineGraph(nn.Module):
         self.scaling = bool(scaling)
 
     def forward(self, ref_knn_feats, src_knn_feats, ref_knn_masks, src_knn_masks):
-        scores = torch.einsum("pkc,plc->pkl", ref_knn_feats, src_knn_feats) / ref_knn_feats.shape[-1] ** 0.5
+        scores = patch_pair_scores(ref_knn_feats, src_knn_feats)
         if self.scaling:
             return self.optimal_transport.forward_scaling(scores, ref_knn_masks, src_knn_masks)
         return self.optimal_transport(scores, ref_knn_masks, src_knn_masks)

@@ -43,6 +43,15 @@ from dinoreg_edge.runtime.matching import (
 from torch import nn
 
 
+def patch_pair_scores(ref_knn_feats: torch.Tensor, src_knn_feats: torch.Tensor) -> torch.Tensor:
+    """Scaled dot products of the points of matched patch pairs: (P, K, C) x (P, L, C) -> (P, K, L).
+
+    One batched matrix product with the source transposed; as an ONNX graph that is a MatMul, which
+    ONNX Runtime's CPU kernels run ~3x faster than the equivalent ``Einsum`` with the same result.
+    """
+    return torch.matmul(ref_knn_feats, src_knn_feats.transpose(1, 2)) / ref_knn_feats.shape[-1] ** 0.5
+
+
 @dataclass
 class DINORegOutput:
     """Everything one forward pass produced (tensors on the model's device, numpy for matching).
@@ -249,7 +258,7 @@ class DINOReg(nn.Module):
         src_knn_idx = torch.from_numpy(sg.node_knn_indices).to(dev)[src_sel_t]
         ref_feats = torch.cat([ref_fine, ref_fine.new_zeros(1, ref_fine.shape[1])])[ref_knn_idx]  # (P, K, C)
         src_feats = torch.cat([src_fine, src_fine.new_zeros(1, src_fine.shape[1])])[src_knn_idx]
-        scores = torch.einsum("pkc,plc->pkl", ref_feats, src_feats) / ref_fine.shape[1] ** 0.5
+        scores = patch_pair_scores(ref_feats, src_feats)
         ref_masks = torch.from_numpy(rg.node_knn_masks).to(dev)[ref_sel_t]
         src_masks = torch.from_numpy(sg.node_knn_masks).to(dev)[src_sel_t]
         return self.optimal_transport(scores, ref_masks, src_masks), (ref_sel_t, src_sel_t)
