@@ -19,7 +19,7 @@ source:
 
 runtime:
   threads: 2                 # CPU budget (ONNX Runtime intra-op threads)
-  latency_budget_ms: 93      # per frame; frames over it are counted in the summary (the measured stream
+  latency_budget_ms: 88      # per frame; frames over it are counted in the summary (the measured stream
                              # p90 with tracking, README "Latency")
   max_points: 30000
   keep_latest_only: auto     # auto: drop stale frames for live / real-time sources
