@@ -64,12 +64,12 @@ class _FakeStream:
         return self.results.pop(0)
 
 
-def _result(ok, inliers, dx):
+def _result(ok, inliers, dx, first_model_scale=None):
     T = np.eye(4)
     T[0, 3] = dx
     return SimpleNamespace(ok=ok, status="ok" if ok else "failed", reason="" if ok else "too few inliers",
                            inliers=inliers, confidence=0.5 if ok else 0.0, T=T, timings_ms={"fine": 1.234},
-                           tracked=False, tracking=None, model_scale=1.5, first_model_scale=None)
+                           tracked=False, tracking=None, model_scale=1.5, first_model_scale=first_model_scale)
 
 
 def _frame(i, camera=True, depth=1.0):
@@ -79,8 +79,8 @@ def _frame(i, camera=True, depth=1.0):
 
 
 def test_session_chains_poses_through_keyframes_and_holds_the_pose_when_lost():
-    stream = _FakeStream([_result(True, 100, 0.1), _result(True, 10, 0.2), _result(True, 100, 0.1),
-                          _result(False, 0, 9.0), _result(True, 100, 0.5)])
+    stream = _FakeStream([_result(True, 100, 0.1), _result(True, 10, 0.2, first_model_scale=2.0),
+                          _result(True, 100, 0.1), _result(False, 0, 9.0), _result(True, 100, 0.5)])
     stats = RunStats()
     session = StreamSession(stream, POLICY, stats, latency_budget_ms=1e9)
     poses = []
@@ -96,6 +96,8 @@ def test_session_chains_poses_through_keyframes_and_holds_the_pose_when_lost():
     assert list(records[1]) == ["index", "timestamp", "status", "reason", "keyframe", "method", "inliers",
                                 "confidence", "T_key", "timings_ms", "model_scale", "latency_ms"]
     assert records[1]["method"] == "model" and records[1]["model_scale"] == 1.5
+    # a pair registered again at a finer scale after ICP refused the coarse estimate says which it tried first
+    assert records[2]["first_model_scale"] == 2.0 and "first_model_scale" not in records[3]
     # constant-velocity prior against the keyframe: world x 0, 0.1 -> 0.2 (key 0); after the new keyframe at
     # frame 2 (x 0.2): 0.3 - 0.2; frame 4 failed: the motion is unknown, so the last pose (key 4) -> 0
     assert stream.priors == [pytest.approx(0.0), pytest.approx(0.2), pytest.approx(0.1), pytest.approx(0.2),
