@@ -469,7 +469,7 @@ class Registrar:
         again = self.model_scale.second_opinion_scale(scale, verified)
         if again is None or ref.inputs is None or src.inputs is None:  # a ready-made cloud keeps its scale
             return result
-        self._side_by_side([functools.partial(self.complete, ref, again), functools.partial(self.complete, src, again)])
+        self._both_frames(self.complete, (ref, again), (src, again))
         second = self._register_at(ref, src, again)
         for key, value in result.timings_ms.items():  # the first try's per-pair stages (frames' stages add up already)
             if not key.startswith(("ref_", "src_")):
@@ -528,9 +528,6 @@ class Registrar:
                                       lgr.inlier_mask, int(lgr.inlier_count), len(corr), 0.0, pairs, timings, T_lgr,
                                       model_scale=scale)
         T, refinement = T_lgr, None
-        # inliers in metres at the acceptance radius, what the acceptance rule was calibrated on (LGR's
-        # own mask counts them at its radius in the network's units)
-        mask = inlier_mask(T, corr.ref_points, corr.src_points, s.acceptance_radius)
         if self.refine == "icp":
             src_cloud = src.fine_points_m if src.icp_cloud is None else src.icp_cloud
             outcome = refine_with_icp(self._icp_target(ref), src_cloud, T_lgr, corr.ref_points, corr.src_points,
@@ -538,8 +535,10 @@ class Registrar:
             refinement = outcome.to_json()
             if outcome.accepted:
                 T = outcome.T
-                mask = inlier_mask(T, corr.ref_points, corr.src_points, s.acceptance_radius)
             clock.lap("icp")
+        # inliers under the returned pose, in metres at the acceptance radius: what the acceptance rule
+        # was calibrated on (LGR's own mask counts them at its radius in the network's units)
+        mask = inlier_mask(T, corr.ref_points, corr.src_points, s.acceptance_radius)
         count = int(mask.sum())
         rejected = None if self.acceptance is None else self.acceptance.rejection(
             count, len(corr), lambda: free_space_violation(ref.fine_points_m, src.fine_points_m, T),
@@ -587,31 +586,32 @@ class Registrar:
         Raises:
             GeometryError: naming the frame ('reference frame: ...') that has too little geometry.
         """
-        def run(which: str, step, *args) -> PreparedFrame:
-            try:
-                return step(*args)
-            except GeometryError as exc:
-                raise GeometryError(f"{which} frame: {exc}") from None
-
         def base(color, depth) -> PreparedFrame:
             return self.prepare_rgbd(color, depth, K, lazy=True, **options)
 
-        def model(frame: PreparedFrame, scale: float) -> PreparedFrame:
-            return self.complete(frame, scale)
-
-        def both(jobs):
-            return tuple(self._side_by_side([functools.partial(run, *job) for job in jobs]))
-
         # the dense clouds first: the pair's model scale depends on both frames
-        ref, src = both((("reference", base, ref_color, ref_depth), ("source", base, src_color, src_depth)))
+        ref, src = self._both_frames(base, (ref_color, ref_depth), (src_color, src_depth))
         scale = self.pair_scale(ref, src)
-        ref, src = both((("reference", model, ref, scale), ("source", model, src, scale)))
+        self._both_frames(self.complete, (ref, scale), (src, scale))
         if self.refine == "icp":
             # the reference's ICP target, its normals in two halves side by side (a frame's model
             # stages and the target on one worker would leave the other idle for as long)
             clock = _Clock(ref.timings_ms)
             self._icp_target(ref, run=self._side_by_side if self.threads >= 2 else None)
             clock.lap("icp_target")
+        return ref, src
+
+    def _both_frames(self, step, ref_args: tuple, src_args: tuple) -> tuple[Any, Any]:
+        """``step(*ref_args)`` and ``step(*src_args)`` side by side (:meth:`_side_by_side`); a
+        GeometryError names its frame ('reference frame: ...')."""
+        def run(which: str, args: tuple) -> Any:
+            try:
+                return step(*args)
+            except GeometryError as exc:
+                raise GeometryError(f"{which} frame: {exc}") from None
+
+        ref, src = self._side_by_side([functools.partial(run, "reference", ref_args),
+                                       functools.partial(run, "source", src_args)])
         return ref, src
 
     def _side_by_side(self, jobs: list[Any]) -> list[Any]:
