@@ -12,6 +12,7 @@ until a name is used)::
 Sub-packages, lowest layer first (README "Architecture"): ``core``, ``calib``, ``data``, ``devices``,
 ``runtime``, ``model``, ``export``, ``quantize``, ``app``, ``bench``, ``cli``.
 """
+
 from __future__ import annotations
 
 import importlib

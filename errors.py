@@ -3,6 +3,7 @@
 Every error a user can trigger with bad input derives from :class:`InputError` (a ``ValueError``),
 so the command line can print one clear line and exit with code 2 instead of a traceback.
 """
+
 from __future__ import annotations
 
 

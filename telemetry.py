@@ -13,6 +13,7 @@ loaded by the embedding program, also calls the runtime switch.
 
 Opt-in: ``DINOREG_ALLOW_ORT_TELEMETRY=1`` leaves ONNX Runtime's own default alone.
 """
+
 from __future__ import annotations
 
 import os

@@ -9,12 +9,14 @@ a demo pair *passes* when RRE < 2 deg and RTE < 0.05 m (``metrics.passes``), and
 One PNG (:mod:`demo_figure`) shows the correspondences and the clouds before and
 after alignment.
 """
+
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -72,7 +74,8 @@ def default_bundle() -> Path:
         raise InputError(
             f"the default bundle is missing: {DEFAULT_BUNDLE} has no manifest.json; quantize the FP32 bundle with "
             f"`dinoreg-edge quantize {fp32} --calib SCAN_DIR --out {DEFAULT_BUNDLE}` (models/README.md has the "
-            "exact command), or pass --bundle DIR (--bundle untrained:tiny runs a random-weight stand-in)")
+            "exact command), or pass --bundle DIR (--bundle untrained:tiny runs a random-weight stand-in)"
+        )
     return DEFAULT_BUNDLE
 
 
@@ -106,11 +109,20 @@ def _median(values: list[float]) -> float:
     return float(np.median(values)) if values else float("nan")
 
 
-def run_demo(bundle: str | Path | None = None, count: int = DEFAULT_COUNT, pairs_file: Path | None = None,
-             root: Path | None = None, limit: int | None = None, figure: Path | None = DEFAULT_FIGURE,
-             threads: int = 2, seed: int = 0, say: Callable[[str], None] = lambda m: None,
-             progress: Callable[[int, int], None] | None = None, refine: str = "icp",
-             acceptance: str = "bundle") -> dict[str, Any]:
+def run_demo(
+    bundle: str | Path | None = None,
+    count: int = DEFAULT_COUNT,
+    pairs_file: Path | None = None,
+    root: Path | None = None,
+    limit: int | None = None,
+    figure: Path | None = DEFAULT_FIGURE,
+    threads: int = 2,
+    seed: int = 0,
+    say: Callable[[str], None] = lambda m: None,
+    progress: Callable[[int, int], None] | None = None,
+    refine: str = "icp",
+    acceptance: str = "bundle",
+) -> dict[str, Any]:
     """Register the demo pairs with the bundle; returns the JSON-ready summary.
 
     Args:
@@ -124,8 +136,8 @@ def run_demo(bundle: str | Path | None = None, count: int = DEFAULT_COUNT, pairs
             gives the LGR estimate's own errors (``RRE_lgr``, ``RTE_lgr``).
         acceptance: 'bundle' (the bundle's calibrated acceptance rule, :mod:`runtime.acceptance`) or 'off'.
     """
-    from dinoreg_edge.runtime.acceptance import acceptance_for
     from dinoreg_edge.app.demo_figure import MAX_FIGURE_ROWS, figure_panel, write_figure
+    from dinoreg_edge.runtime.acceptance import acceptance_for
     from dinoreg_edge.runtime.pipeline import Registrar
 
     if figure is not None:  # checked before any pair is computed
@@ -162,8 +174,9 @@ def run_demo(bundle: str | Path | None = None, count: int = DEFAULT_COUNT, pairs
     }
 
 
-def _demo_pairs(count: int, pairs_file: Path | None, root: Path | None, limit: int | None, seed: int,
-                say: Callable[[str], None]) -> tuple[int, Iterator[DemoPair], str]:
+def _demo_pairs(
+    count: int, pairs_file: Path | None, root: Path | None, limit: int | None, seed: int, say: Callable[[str], None]
+) -> tuple[int, Iterator[DemoPair], str]:
     """(number of pairs, the pairs, what the data is) for the demo: a pairs file's, or synthetic ones."""
     if pairs_file is not None:
         total, pairs = file_pairs(pairs_file, root, limit)
@@ -194,7 +207,7 @@ def _pair_row(pair: DemoPair, result: Any, total_ms: float) -> dict[str, Any]:
         "RTE_lgr": float(relative_translation_error(T_lgr[:3, 3], pair.T[:3, 3])),
         "refinement": result.refinement,
         "RMSE": rmse,
-        "registered": result.ok and M.is_registered(rmse),   # a refused pair is not an answer
+        "registered": result.ok and M.is_registered(rmse),  # a refused pair is not an answer
         "passed": result.ok and M.passes(rre, rte),
         "inliers": int(result.inliers),
         "num_correspondences": int(result.num_correspondences),
@@ -213,8 +226,10 @@ def _summary_fields(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "ms_per_pair": _median([r["timings_ms"]["total"] for r in rows]),
         "RR_definition": M.RR_DEFINITION,
         "pass_definition": M.PASS_DEFINITION,
-        "thresholds": {"pass": {"RRE_deg": M.PASS_RRE_DEG, "RTE_m": M.PASS_RTE_M},
-                       "RR": {"RMSE_m": M.RMSE_THRESHOLD, "voxel_m": M.RMSE_VOXEL}},
+        "thresholds": {
+            "pass": {"RRE_deg": M.PASS_RRE_DEG, "RTE_m": M.PASS_RTE_M},
+            "RR": {"RMSE_m": M.RMSE_THRESHOLD, "voxel_m": M.RMSE_VOXEL},
+        },
     }
 
 

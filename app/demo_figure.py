@@ -6,21 +6,23 @@ in green, up to :data:`MAX_OUTLIER_LINES` outliers in red), (b) both clouds befo
 (c) after the estimated T, as top-down x/z scatter plots of subsampled points (ref blue, src orange;
 camera frame: x right, z forward).
 """
+
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from dinoreg_edge.core.transforms import transform_points
 from dinoreg_edge.errors import GeometryError, InputError
 
-MAX_FIGURE_ROWS = 8       # a figure of hundreds of rows is unreadable: the first pairs only
+MAX_FIGURE_ROWS = 8  # a figure of hundreds of rows is unreadable: the first pairs only
 MAX_INLIER_LINES = 60
 MAX_OUTLIER_LINES = 8
-CLOUD_POINTS = 3000       # per cloud in the scatter plots
+CLOUD_POINTS = 3000  # per cloud in the scatter plots
 REF_COLOR, SRC_COLOR = "tab:blue", "tab:orange"
 
 
@@ -29,14 +31,14 @@ class FigurePanel:
     """What one row of the figure needs (small: images + subsampled clouds + drawn correspondences)."""
 
     title: str
-    ref_rgb: np.ndarray          # (H, W, 3) uint8 RGB
+    ref_rgb: np.ndarray  # (H, W, 3) uint8 RGB
     src_rgb: np.ndarray
-    ref_uv: np.ndarray           # (L, 2) pixels of the drawn correspondences in the ref image
-    src_uv: np.ndarray           # (L, 2) in the src image
-    line_inlier: np.ndarray      # (L,) bool
-    ref_cloud: np.ndarray        # (P, 3) ref camera frame
-    src_cloud: np.ndarray        # (Q, 3) src camera frame
-    T: np.ndarray                # (4, 4) estimate, src -> ref
+    ref_uv: np.ndarray  # (L, 2) pixels of the drawn correspondences in the ref image
+    src_uv: np.ndarray  # (L, 2) in the src image
+    line_inlier: np.ndarray  # (L,) bool
+    ref_cloud: np.ndarray  # (P, 3) ref camera frame
+    src_cloud: np.ndarray  # (Q, 3) src camera frame
+    T: np.ndarray  # (4, 4) estimate, src -> ref
 
 
 def _project(points: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -78,12 +80,24 @@ def figure_panel(pair, result, row: dict[str, Any], seed: int = 0) -> FigurePane
     verdict = "pass" if row["passed"] else "FAIL"
     reason = f" ({row['reason']})" if row["reason"] else ""
     refined = row.get("refinement")
-    icp = "" if not refined else (f" (LGR {row['RRE_lgr']:.2f} deg, ICP {'kept' if refined['accepted'] else 'rejected'})")
-    title = (f"{row['name']}: {row['status']}{reason}, {row['inliers']}/{row['num_correspondences']} inliers, "
-             f"RRE {row['RRE']:.2f} deg{icp}, RTE {row['RTE']:.3f} m -> {verdict}")
-    return FigurePanel(title, pair.ref_color[..., ::-1].copy(), pair.src_color[..., ::-1].copy(), ref_uv[idx],
-                       src_uv[idx], inl[idx], _cloud(pair.ref_depth, K, rng), _cloud(pair.src_depth, K, rng),
-                       np.asarray(result.T, np.float64))
+    icp = (
+        "" if not refined else (f" (LGR {row['RRE_lgr']:.2f} deg, ICP {'kept' if refined['accepted'] else 'rejected'})")
+    )
+    title = (
+        f"{row['name']}: {row['status']}{reason}, {row['inliers']}/{row['num_correspondences']} inliers, "
+        f"RRE {row['RRE']:.2f} deg{icp}, RTE {row['RTE']:.3f} m -> {verdict}"
+    )
+    return FigurePanel(
+        title,
+        pair.ref_color[..., ::-1].copy(),
+        pair.src_color[..., ::-1].copy(),
+        ref_uv[idx],
+        src_uv[idx],
+        inl[idx],
+        _cloud(pair.ref_depth, K, rng),
+        _cloud(pair.src_depth, K, rng),
+        np.asarray(result.T, np.float64),
+    )
 
 
 def _side_by_side(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -102,8 +116,13 @@ def _scatter(ax, ref: np.ndarray, src: np.ndarray, title: str) -> None:
     ax.legend(loc="upper right", fontsize=7, markerscale=8)
 
 
-def write_figure(panels: list[FigurePanel], path: str | Path, title: str = "", total: int | None = None,
-                 say: Callable[[str], None] = lambda m: None) -> Path | None:
+def write_figure(
+    panels: list[FigurePanel],
+    path: str | Path,
+    title: str = "",
+    total: int | None = None,
+    say: Callable[[str], None] = lambda m: None,
+) -> Path | None:
     """Write the PNG; returns its path, or None (said through ``say``) when matplotlib is not installed."""
     from dinoreg_edge.core.plotting import headless_pyplot
 

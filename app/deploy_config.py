@@ -3,6 +3,7 @@ outputs), validated with pydantic so an error names the field.
 
 Relative paths are relative to the YAML file's folder. Read with ``yaml.safe_load`` only.
 """
+
 from __future__ import annotations
 
 import os
@@ -23,9 +24,9 @@ class _Strict(BaseModel):
 
 
 class SourceConfig(_Strict):
-    type: str                                     # a registered source type (devices/registry.py)
-    path: Path | None = None                      # replay folder (replay types)
-    options: dict[str, Any] = Field(default_factory=dict)   # passed to the source's constructor
+    type: str  # a registered source type (devices/registry.py)
+    path: Path | None = None  # replay folder (replay types)
+    options: dict[str, Any] = Field(default_factory=dict)  # passed to the source's constructor
 
     @field_validator("type")
     @classmethod
@@ -39,14 +40,14 @@ class SourceConfig(_Strict):
 
 class RuntimeConfig(_Strict):
     threads: int = Field(2, ge=1)
-    latency_budget_ms: float = Field(1000.0, gt=0)          # per frame, end to end
+    latency_budget_ms: float = Field(1000.0, gt=0)  # per frame, end to end
     stage_budgets_ms: dict[str, float] = Field(default_factory=dict)
     max_points: int | None = Field(30000, ge=100)
     keep_latest_only: Literal["auto", "always", "never"] = "auto"  # auto: for live or real-time sources
-    refine: Literal["icp", "none"] = "icp"        # after LGR: verified ICP (runtime/icp.py) or nothing
-    acceptance: Literal["bundle", "off"] = "bundle"   # the bundle's calibrated acceptance rule, or none
-    tracking: Literal["icp", "off"] = "icp"       # verify the predicted motion by ICP before the model (runtime/tracking.py)
-    model_scale: str | float = "auto"             # the network's unit of length: auto (per pair) or >= 1 (runtime/model_scale.py)
+    refine: Literal["icp", "none"] = "icp"  # after LGR: verified ICP (runtime/icp.py) or nothing
+    acceptance: Literal["bundle", "off"] = "bundle"  # the bundle's calibrated acceptance rule, or none
+    tracking: Literal["icp", "off"] = "icp"  # verify the predicted motion by ICP before the model (runtime/tracking.py)
+    model_scale: str | float = "auto"  # the network's unit of length: auto (per pair) or >= 1 (runtime/model_scale.py)
 
     @field_validator("acceptance", "tracking", mode="before")
     @classmethod
@@ -65,13 +66,13 @@ class RuntimeConfig(_Strict):
 
 
 class KeyframeConfig(_Strict):
-    min_inliers: int = Field(30, ge=3)            # fewer inliers against the keyframe -> new keyframe
+    min_inliers: int = Field(30, ge=3)  # fewer inliers against the keyframe -> new keyframe
     min_confidence: float = Field(0.05, ge=0, le=1)  # inlier ratio (an overlap proxy)
-    max_interval: int = Field(30, ge=1)           # frames after which a new keyframe is taken anyway
+    max_interval: int = Field(30, ge=1)  # frames after which a new keyframe is taken anyway
     min_tracked_overlap: float = Field(0.7, gt=0, le=1)  # a tracked frame overlapping the keyframe less -> new keyframe
 
 
-RECORDING_DIR = "recording"                       # outputs.dir / this: the recording (outputs.record)
+RECORDING_DIR = "recording"  # outputs.dir / this: the recording (outputs.record)
 
 
 class OutputsConfig(_Strict):
@@ -79,7 +80,7 @@ class OutputsConfig(_Strict):
     trajectory: str = "trajectory.txt"
     frames: str = "frames.jsonl"
     summary: str = "summary.json"
-    record: bool = False                          # also record the stream as a 3DMatch scan folder
+    record: bool = False  # also record the stream as a 3DMatch scan folder
 
     @field_validator("trajectory", "frames", "summary")
     @classmethod
@@ -101,13 +102,13 @@ def _same_name(a: str, b: str) -> bool:
 
 
 class DeployConfig(_Strict):
-    bundle: str                                   # bundle folder, or "untrained:<preset>" (see run.resolve_bundle)
+    bundle: str  # bundle folder, or "untrained:<preset>" (see run.resolve_bundle)
     source: SourceConfig
-    calibration: Path | None = None               # overrides the source's own calibration
+    calibration: Path | None = None  # overrides the source's own calibration
     runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
     keyframe: KeyframeConfig = Field(default_factory=KeyframeConfig)
     outputs: OutputsConfig = Field(default_factory=OutputsConfig)
-    base_dir: Path = Path(".")                    # set by load_deploy_config: the YAML file's folder
+    base_dir: Path = Path(".")  # set by load_deploy_config: the YAML file's folder
 
     @field_validator("bundle")
     @classmethod

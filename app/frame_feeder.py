@@ -1,9 +1,11 @@
 """Keep-latest frame feeding for live or real-time sources: a reader thread keeps only the newest frame."""
+
 from __future__ import annotations
 
 import collections
 import threading
-from typing import Any, Iterator
+from collections.abc import Iterator
+from typing import Any
 
 
 class LatestFrameFeeder:

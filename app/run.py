@@ -22,6 +22,7 @@ names the file). A configuration whose every frame would be bad (a source withou
 bundle with a visual branch, a source without a camera and no ``calibration``), unknown
 ``source.options`` and an output folder that is a file are refused before the stream starts.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -29,8 +30,9 @@ import os
 import signal
 import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 from dinoreg_edge.app.deploy_config import DeployConfig
 from dinoreg_edge.app.frame_feeder import LatestFrameFeeder
@@ -67,15 +69,17 @@ def resolve_bundle(config: DeployConfig, say: Callable[[str], None] = print) -> 
         if not (path / "manifest.json").is_file():
             raise InputError(f"bundle: {path} is not a bundle folder (no manifest.json)")
         return path
-    preset = spec[len(UNTRAINED_PREFIX):] or "tiny"
+    preset = spec[len(UNTRAINED_PREFIX) :] or "tiny"
     cache = Path(os.environ.get("DINOREG_EDGE_CACHE", Path.home() / ".cache" / "dinoreg-edge"))
     path = cache / f"untrained-{preset}-seed0"
     if not (path / "manifest.json").is_file():
         try:
             from dinoreg_edge.export.command import run_export
         except ImportError as exc:
-            raise InputError(f"bundle '{spec}' must be exported first and this install has no PyTorch ({exc}); "
-                             "point 'bundle' at an exported bundle folder") from None
+            raise InputError(
+                f"bundle '{spec}' must be exported first and this install has no PyTorch ({exc}); "
+                "point 'bundle' at an exported bundle folder"
+            ) from None
         say(f"exporting an UNTRAINED (random-weight, seed 0) '{preset}' bundle to {path} (once)...")
         run_export(None, path, preset, None, True, 0, None, 1)
     return path
@@ -98,8 +102,9 @@ def make_source(config: DeployConfig):
     options = dict(s.options)
     if config.calibration is not None and source_type.camera_option is not None:
         if source_type.camera_option in options:
-            raise InputError(f"calibration and source.options.{source_type.camera_option} both give the camera; "
-                             "keep one")
+            raise InputError(
+                f"calibration and source.options.{source_type.camera_option} both give the camera; keep one"
+            )
         # the override reaches the reader itself: a recording without intrinsics opens with these
         options[source_type.camera_option] = str(config.resolve(config.calibration))
     try:
@@ -107,19 +112,24 @@ def make_source(config: DeployConfig):
     except (TypeError, ValueError) as exc:  # InputError is a ValueError: a source's own message, made one line
         message = str(exc)
         key = next((k for k in s.options if message.startswith((f"{k}:", f"{k} "))), None)
-        raise InputError(f"source.options.{message}" if key is not None else
-                         f"source '{s.type}' (source.options): {message}") from None
+        raise InputError(
+            f"source.options.{message}" if key is not None else f"source '{s.type}' (source.options): {message}"
+        ) from None
 
 
 def _check_source_fits_bundle(config: DeployConfig, source_type: SourceType, registrar: Any, bundle: Path) -> None:
     """Refuse a configuration whose every frame would be a bad frame, before the stream starts."""
     if not source_type.color and getattr(registrar.spec, "has_visual", False):
-        raise InputError(f"source.type '{source_type.name}' gives frames without a colour image, but the bundle "
-                         f"{bundle} has a visual branch that needs one: use a geometry-only bundle "
-                         "(preset 'geometric') or a source with a camera")
+        raise InputError(
+            f"source.type '{source_type.name}' gives frames without a colour image, but the bundle "
+            f"{bundle} has a visual branch that needs one: use a geometry-only bundle "
+            "(preset 'geometric') or a source with a camera"
+        )
     if not source_type.camera and config.calibration is None:
-        raise InputError(f"calibration: source.type '{source_type.name}' frames carry no camera calibration; "
-                         "set 'calibration' in deploy.yaml to the camera the points are projected into")
+        raise InputError(
+            f"calibration: source.type '{source_type.name}' frames carry no camera calibration; "
+            "set 'calibration' in deploy.yaml to the camera the points are projected into"
+        )
 
 
 def check_out_dir(out: Path, what: str, overwrite: bool) -> None:
@@ -133,8 +143,10 @@ def check_out_dir(out: Path, what: str, overwrite: bool) -> None:
         names = sorted(p.name for p in out.iterdir())
         if names:
             shown = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
-            raise InputError(f"{what} {out} is not empty ({shown}): a run never replaces an earlier one; "
-                             "choose a new folder (--out DIR) or pass --overwrite to replace its outputs")
+            raise InputError(
+                f"{what} {out} is not empty ({shown}): a run never replaces an earlier one; "
+                "choose a new folder (--out DIR) or pass --overwrite to replace its outputs"
+            )
 
 
 def _keep_latest(config: DeployConfig) -> bool:
@@ -180,9 +192,14 @@ def _stop_on_signals(stop: threading.Event, stats: RunStats) -> Iterator[None]:
             signal.signal(sig, handler)
 
 
-def run_stream(config: DeployConfig, max_frames: int | None = None, out_dir: Path | None = None,
-               say: Callable[[str], None] = print, on_frame: Callable[[int], None] | None = None,
-               overwrite: bool = True) -> dict[str, Any]:
+def run_stream(
+    config: DeployConfig,
+    max_frames: int | None = None,
+    out_dir: Path | None = None,
+    say: Callable[[str], None] = print,
+    on_frame: Callable[[int], None] | None = None,
+    overwrite: bool = True,
+) -> dict[str, Any]:
     """Run the deployment; returns the summary (also written to ``outputs.summary``).
 
     Args:
@@ -205,18 +222,29 @@ def run_stream(config: DeployConfig, max_frames: int | None = None, out_dir: Pat
     outputs = recorder = None
     try:  # start-up: anything raised here (bad input, Ctrl-C) leaves the output folder as it was
         bundle = resolve_bundle(config, say)
-        registrar = Registrar(bundle, threads=config.runtime.threads, max_points=config.runtime.max_points,
-                              bounded_memory=True,  # a stream must not grow: no ORT arena
-                              refine=config.runtime.refine, acceptance=acceptance_for(config.runtime.acceptance),
-                              model_scale=config.runtime.model_scale)
+        registrar = Registrar(
+            bundle,
+            threads=config.runtime.threads,
+            max_points=config.runtime.max_points,
+            bounded_memory=True,  # a stream must not grow: no ORT arena
+            refine=config.runtime.refine,
+            acceptance=acceptance_for(config.runtime.acceptance),
+            model_scale=config.runtime.model_scale,
+        )
         _check_source_fits_bundle(config, source_type, registrar, bundle)
         calibration, stats = _load_calibration(config), RunStats()
         source.open()
         outputs = RunOutputs(out, config.outputs, overwrite)  # only now: an earlier run's files are replaced
         recorder = _make_recorder(config, out)
         stream = StreamRegistrar(registrar, capacity=3, tracking=config.runtime.tracking)
-        session = StreamSession(stream, KeyframePolicy.from_config(config.keyframe),
-                                stats, config.runtime.latency_budget_ms, calibration, recorder)
+        session = StreamSession(
+            stream,
+            KeyframePolicy.from_config(config.keyframe),
+            stats,
+            config.runtime.latency_budget_ms,
+            calibration,
+            recorder,
+        )
     except BaseException:
         try:
             source.close()
@@ -248,7 +276,7 @@ def run_stream(config: DeployConfig, max_frames: int | None = None, out_dir: Pat
                     break
                 before, poses, dropped = stats.snapshot(), [], drops.records()  # drops before this frame came
                 try:
-                    record = session.process(frame, lambda ts, T: poses.append((ts, T)))
+                    record = session.process(frame, lambda ts, T: poses.append((ts, T)))  # noqa: B023 (called within this iteration)
                     outputs.write_frame(dropped + [record], poses[-1] if poses else None)
                 except OutputError as exc:  # disk full: nothing of this frame landed; stop with a summary
                     stats.restore(before)

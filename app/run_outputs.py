@@ -6,6 +6,7 @@ truncated back to where the frame began and :class:`OutputError` stops the strea
 at most the frame in flight, and the files never hold a torn line or a pose without its record.
 :meth:`RunOutputs.close` fsyncs them; ``summary.json`` is written to a temporary file and renamed.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -129,8 +130,10 @@ def remove_previous_run(out: Path, outputs: OutputsConfig) -> None:
     recording = out / RECORDING_DIR
     ours = recording.is_dir() and ((recording / TIMESTAMPS_FILE).is_file() or not any(recording.iterdir()))
     if recording.exists() and not ours and outputs.record:  # refused before anything is deleted
-        raise InputError(f"{recording} exists and is not a recording of this tool (no {TIMESTAMPS_FILE}); "
-                         "refusing to delete it: move it away or choose another output folder")
+        raise InputError(
+            f"{recording} exists and is not a recording of this tool (no {TIMESTAMPS_FILE}); "
+            "refusing to delete it: move it away or choose another output folder"
+        )
     for name in (outputs.trajectory, outputs.frames, outputs.summary):
         path = out / name
         if path.is_file() or path.is_symlink():

@@ -11,6 +11,7 @@ Every frame that did not make a trajectory line is counted once, by cause, in ``
   ``FrameSource.dropped_frames``);
 * ``stale``: overwritten by a newer frame while processing was behind (keep-latest feeding).
 """
+
 from __future__ import annotations
 
 import collections
@@ -26,7 +27,7 @@ class RunStats:
     frames_in: int = 0
     processed: int = 0
     registered: int = 0
-    tracked: int = 0                    # of the registered: by a verified motion prediction (runtime/tracking.py)
+    tracked: int = 0  # of the registered: by a verified motion prediction (runtime/tracking.py)
     failed: int = 0
     bad_frames: int = 0
     errors: int = 0
@@ -38,17 +39,17 @@ class RunStats:
     latency_ms_sum: float = 0.0
     latency_ms_max: float = 0.0
     stopped_by: str = "end of stream"
-    failure: str | None = None          # why the stream failed (source lost, outputs not writable), or None
+    failure: str | None = None  # why the stream failed (source lost, outputs not writable), or None
     source_stats: dict[str, int] = field(default_factory=dict)
 
     def fail(self, reason: str) -> None:
         """The stream stops because of ``reason`` and has failed (``run`` exits 1)."""
         self.stopped_by = self.failure = reason
 
-    def snapshot(self) -> "RunStats":
+    def snapshot(self) -> RunStats:
         return dataclasses.replace(self, source_stats=dict(self.source_stats))
 
-    def restore(self, snapshot: "RunStats") -> None:
+    def restore(self, snapshot: RunStats) -> None:
         """Undo the counting since ``snapshot`` (a frame whose outputs did not land); keeps ``stopped_by``."""
         for f in dataclasses.fields(self):
             if f.name != "stopped_by":
@@ -56,9 +57,14 @@ class RunStats:
 
     def dropped(self) -> dict[str, int]:
         """Frames without a trajectory line, by cause (module docstring)."""
-        return {"bad_frame": self.bad_frames, "error": self.errors, "unwritten": self.unwritten,
-                "source_skipped": int(self.source_stats.get("bad_frames", 0)),
-                "source_lost": int(self.source_stats.get("dropped_frames", 0)), "stale": self.skipped_latest}
+        return {
+            "bad_frame": self.bad_frames,
+            "error": self.errors,
+            "unwritten": self.unwritten,
+            "source_skipped": int(self.source_stats.get("bad_frames", 0)),
+            "source_lost": int(self.source_stats.get("dropped_frames", 0)),
+            "stale": self.skipped_latest,
+        }
 
     def to_json(self) -> dict[str, Any]:
         d = dict(self.__dict__)
@@ -90,6 +96,7 @@ class SourceDrops:
         self._observing = False
         original = getattr(source, "skip_bad", None)
         if callable(original):
+
             def skip_bad(what: str, why: str) -> None:
                 original(what, why)
                 self._skips.append((str(what), str(why)))  # after the count: the counter never lags a record
@@ -128,8 +135,10 @@ class SourceDrops:
             vars(self.source).pop("skip_bad", None)
             self._observing = False
         out = self.records()
-        totals = {"source_skipped": int(getattr(self.source, "bad_frames", 0)),
-                  "stale": int(getattr(self.feeder, "skipped", 0))}
+        totals = {
+            "source_skipped": int(getattr(self.source, "bad_frames", 0)),
+            "stale": int(getattr(self.feeder, "skipped", 0)),
+        }
         for cause, total in totals.items():
             if total > self._written[cause]:
                 out.append(self._record(cause, total - self._written[cause], reason="counted without details"))

@@ -6,12 +6,14 @@ counted and logged; the stream goes on either way, except when an output cannot 
 (:class:`~dinoreg_edge.app.run_outputs.OutputError`: the recording, on a full disk), which stops it.
 The record of a dropped frame names the cause (``dropped``: ``bad_frame`` or ``error``).
 """
+
 from __future__ import annotations
 
 import logging
 import time
 import traceback
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -33,8 +35,15 @@ class StreamSession:
     (``runtime.tracking: icp``) most frames are registered by verifying the predicted motion with ICP.
     """
 
-    def __init__(self, stream: Any, policy: KeyframePolicy, stats: RunStats, latency_budget_ms: float,
-                 calibration: Any = None, recorder: Any = None) -> None:
+    def __init__(
+        self,
+        stream: Any,
+        policy: KeyframePolicy,
+        stats: RunStats,
+        latency_budget_ms: float,
+        calibration: Any = None,
+        recorder: Any = None,
+    ) -> None:
         self.stream, self.registrar = stream, stream.registrar
         self.tracker = StreamTracker(stream, policy)
         self.stats, self.latency_budget_ms = stats, latency_budget_ms
@@ -91,11 +100,16 @@ class StreamSession:
         if result is None:
             record.update(status="keyframe", keyframe=int(step.keyframe))
         else:
-            record.update(status=result.status, reason=result.reason, keyframe=int(step.keyframe),
-                          method="tracked" if result.tracked else "model",
-                          inliers=int(result.inliers), confidence=round(result.confidence, 4),
-                          T_key=np.round(result.T, 6).tolist(),
-                          timings_ms={k: round(v, 2) for k, v in result.timings_ms.items()})
+            record.update(
+                status=result.status,
+                reason=result.reason,
+                keyframe=int(step.keyframe),
+                method="tracked" if result.tracked else "model",
+                inliers=int(result.inliers),
+                confidence=round(result.confidence, 4),
+                T_key=np.round(result.T, 6).tolist(),
+                timings_ms={k: round(v, 2) for k, v in result.timings_ms.items()},
+            )
             if result.tracking is not None and not result.tracked:
                 record["tracking_refused"] = result.tracking["reason"]
             if not result.tracked:

@@ -24,13 +24,15 @@ false-reject rates are reported on both splits (false rejects also among the *fi
 RRE < 2 deg and RTE < 5 cm). Prints JSON and a table; ``--write-bundle`` stores the rule in the
 bundle's manifest, where the runtime applies it by default.
 """
+
 from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -41,13 +43,12 @@ from dinoreg_edge.data.locations import MODELS_DIR, SHARED_DATA
 from dinoreg_edge.runtime.acceptance import AcceptanceRule, ViewRule
 from dinoreg_edge.runtime.view_check import DepthView, ViewAgreement, view_agreement
 
-
 # The test split is the training recipe's validation split of each scene (scripts/train_recipe.sh;
 # tests/test_acceptance.py checks that they agree), so "held out" means frames the multi-scene
 # default never trained on; the calibration split is drawn from the training frames.
-KITCHEN_TEST_FROM = 400                          # redkitchen frames 400-499
-DESK_TEST_FROM = 210                             # tum-fr1-xyz associated frames 210-
-SHELF_TEST_SEQUENCES = ("seq-L", "seq-tote")     # apc-shelf
+KITCHEN_TEST_FROM = 400  # redkitchen frames 400-499
+DESK_TEST_FROM = 210  # tum-fr1-xyz associated frames 210-
+SHELF_TEST_SEQUENCES = ("seq-L", "seq-tote")  # apc-shelf
 
 
 @dataclass(frozen=True)
@@ -64,8 +65,8 @@ class FrameRef:
 
 @dataclass(frozen=True)
 class Candidate:
-    kind: str            # "true" or one of the unrelated kinds
-    split: str           # "calibration" or "test"
+    kind: str  # "true" or one of the unrelated kinds
+    split: str  # "calibration" or "test"
     ref: FrameRef
     src: FrameRef
     mirror: bool = False
@@ -107,8 +108,15 @@ def _overlap(ref: FrameRef, src: FrameRef) -> float:
     return 0.0 if a is None or b is None else pair_overlap(a, b, np.linalg.solve(ref.pose, src.pose))
 
 
-def _pairs_of(frames: list[FrameRef], rng: np.random.Generator, want: int, lo: float, hi: float,
-              max_gap: int | None, tries: int = 400) -> Iterator[tuple[FrameRef, FrameRef, float]]:
+def _pairs_of(
+    frames: list[FrameRef],
+    rng: np.random.Generator,
+    want: int,
+    lo: float,
+    hi: float,
+    max_gap: int | None,
+    tries: int = 400,
+) -> Iterator[tuple[FrameRef, FrameRef, float]]:
     """Up to ``want`` random pairs of ``frames`` (ordered by index) with overlap in [lo, hi)."""
     found = 0
     for _ in range(tries):
@@ -134,35 +142,60 @@ def build_candidates(data: Path, per_split: int, seed: int = 0) -> list[Candidat
         return int(f.key.split(":")[1])
 
     splits = {
-        "calibration": {"kitchen": [f for f in kitchen if index(f) < KITCHEN_TEST_FROM],
-                        "shelf": [shelves[n] for n in names if n not in SHELF_TEST_SEQUENCES],
-                        "desk": [f for f in desk if index(f) < DESK_TEST_FROM]},
-        "test": {"kitchen": [f for f in kitchen if index(f) >= KITCHEN_TEST_FROM],
-                 "shelf": [shelves[n] for n in names if n in SHELF_TEST_SEQUENCES],
-                 "desk": [f for f in desk if index(f) >= DESK_TEST_FROM]},
+        "calibration": {
+            "kitchen": [f for f in kitchen if index(f) < KITCHEN_TEST_FROM],
+            "shelf": [shelves[n] for n in names if n not in SHELF_TEST_SEQUENCES],
+            "desk": [f for f in desk if index(f) < DESK_TEST_FROM],
+        },
+        "test": {
+            "kitchen": [f for f in kitchen if index(f) >= KITCHEN_TEST_FROM],
+            "shelf": [shelves[n] for n in names if n in SHELF_TEST_SEQUENCES],
+            "desk": [f for f in desk if index(f) >= DESK_TEST_FROM],
+        },
     }
     out: list[Candidate] = []
     share = max(1, per_split // 3)
     for split, s in splits.items():
         # true pairs: a third from each scene kind
-        out += [Candidate("true", split, a, b, overlap=ov) for a, b, ov in _pairs_of(s["kitchen"], rng, share, 0.1, 1.01, 60)]
+        out += [
+            Candidate("true", split, a, b, overlap=ov)
+            for a, b, ov in _pairs_of(s["kitchen"], rng, share, 0.1, 1.01, 60)
+        ]
         per_seq = max(1, share // len(s["shelf"]))
         for seq in s["shelf"]:
-            out += [Candidate("true", split, a, b, overlap=ov) for a, b, ov in _pairs_of(seq, rng, per_seq, 0.1, 1.01, None)]
-        out += [Candidate("true", split, a, b, overlap=ov) for a, b, ov in _pairs_of(s["desk"], rng, share, 0.1, 1.01, 40)]
+            out += [
+                Candidate("true", split, a, b, overlap=ov) for a, b, ov in _pairs_of(seq, rng, per_seq, 0.1, 1.01, None)
+            ]
+        out += [
+            Candidate("true", split, a, b, overlap=ov) for a, b, ov in _pairs_of(s["desk"], rng, share, 0.1, 1.01, 40)
+        ]
         # unrelated pairs
         quarter = max(1, per_split // 4)
         pools = [s["kitchen"], [f for seq in s["shelf"] for f in seq], s["desk"]]
         for _ in range(quarter):
             a, b = rng.choice(3, size=2, replace=False)
-            out.append(Candidate("different_scenes", split, pools[a][rng.integers(len(pools[a]))],
-                                 pools[b][rng.integers(len(pools[b]))]))
+            out.append(
+                Candidate(
+                    "different_scenes",
+                    split,
+                    pools[a][rng.integers(len(pools[a]))],
+                    pools[b][rng.integers(len(pools[b]))],
+                )
+            )
         for _ in range(quarter):
             a, b = rng.choice(len(s["shelf"]), size=2, replace=False)
-            out.append(Candidate("different_shelf_bins", split, s["shelf"][a][rng.integers(len(s["shelf"][a]))],
-                                 s["shelf"][b][rng.integers(len(s["shelf"][b]))]))
-        out += [Candidate("no_overlap", split, a, b, overlap=ov)
-                for a, b, ov in _pairs_of(s["kitchen"], rng, quarter, 0.0, 0.02, None)]
+            out.append(
+                Candidate(
+                    "different_shelf_bins",
+                    split,
+                    s["shelf"][a][rng.integers(len(s["shelf"][a]))],
+                    s["shelf"][b][rng.integers(len(s["shelf"][b]))],
+                )
+            )
+        out += [
+            Candidate("no_overlap", split, a, b, overlap=ov)
+            for a, b, ov in _pairs_of(s["kitchen"], rng, quarter, 0.0, 0.02, None)
+        ]
         for _ in range(quarter):
             pool = pools[int(rng.integers(3))]
             f = pool[rng.integers(len(pool))]
@@ -178,14 +211,22 @@ def _features(result: Any) -> dict[str, Any]:
     spread = np.sqrt(np.sort(np.linalg.eigvalsh(np.cov(inl.T)))) if len(inl) > 3 else np.zeros(3)
     allp = result.src_points
     spread_all = np.sqrt(np.sort(np.linalg.eigvalsh(np.cov(allp.T)))) if len(allp) > 3 else np.ones(3)
-    return {"status": result.status, "reason": result.reason, "inliers": int(result.inliers),
-            "correspondences": int(result.num_correspondences), "inlier_ratio": float(result.confidence),
-            "icp_kept": bool(ref.get("accepted", False)), "support": int(ref.get("support_icp", 0) if ref.get("accepted")
-                                                                     else ref.get("support_initial", 0)),
-            "icp_fitness": float(ref.get("fitness", 0.0)), "icp_rmse": float(ref.get("inlier_rmse", 0.0)),
-            "patches": int(len(patches)), "patches_half_inliers": int(sum(a >= 0.5 for a in agree)),
-            "patch_agreement": float(np.mean([a >= 0.5 for a in agree])) if agree else 0.0,
-            "inlier_spread": [float(x) for x in spread], "spread_all": [float(x) for x in spread_all]}
+    return {
+        "status": result.status,
+        "reason": result.reason,
+        "inliers": int(result.inliers),
+        "correspondences": int(result.num_correspondences),
+        "inlier_ratio": float(result.confidence),
+        "icp_kept": bool(ref.get("accepted", False)),
+        "support": int(ref.get("support_icp", 0) if ref.get("accepted") else ref.get("support_initial", 0)),
+        "icp_fitness": float(ref.get("fitness", 0.0)),
+        "icp_rmse": float(ref.get("inlier_rmse", 0.0)),
+        "patches": int(len(patches)),
+        "patches_half_inliers": int(sum(a >= 0.5 for a in agree)),
+        "patch_agreement": float(np.mean([a >= 0.5 for a in agree])) if agree else 0.0,
+        "inlier_spread": [float(x) for x in spread],
+        "spread_all": [float(x) for x in spread_all],
+    }
 
 
 def measure(candidates: list[Candidate], bundle: Path, threads: int, progress=print) -> list[dict[str, Any]]:
@@ -217,13 +258,29 @@ def measure(candidates: list[Candidate], bundle: Path, threads: int, progress=pr
     rows = []
     t0 = time.perf_counter()
     for n, c in enumerate(candidates, 1):
-        row: dict[str, Any] = {"kind": c.kind, "split": c.split, "ref": c.ref.key, "src": c.src.key,
-                               "mirror": c.mirror, "overlap": c.overlap}
+        row: dict[str, Any] = {
+            "kind": c.kind,
+            "split": c.split,
+            "ref": c.ref.key,
+            "src": c.src.key,
+            "mirror": c.mirror,
+            "overlap": c.overlap,
+        }
         try:
             result = registrar.register(prepared(c.ref, False), prepared(c.src, c.mirror))
         except InputError as exc:  # e.g. a frame without enough valid depth: it cannot be accepted
-            row.update(status="failed", reason=str(exc), inliers=0, correspondences=0, inlier_ratio=0.0,
-                       icp_kept=False, support=0, icp_fitness=0.0, icp_rmse=0.0, correct=False)
+            row.update(
+                status="failed",
+                reason=str(exc),
+                inliers=0,
+                correspondences=0,
+                inlier_ratio=0.0,
+                icp_kept=False,
+                support=0,
+                icp_fitness=0.0,
+                icp_rmse=0.0,
+                correct=False,
+            )
             rows.append(row)
             continue
         row.update(_features(result))
@@ -239,7 +296,7 @@ def measure(candidates: list[Candidate], bundle: Path, threads: int, progress=pr
             depth = read_rgbd(c.src.color, c.src.depth, c.src.depth_scale)[1]
             correct = M.is_registered(M.registration_rmse(M.rmse_source_cloud(depth, c.src.K), result.T, T_gt))
             rre, rte = M.rotation_translation_error(result.T, T_gt)
-            row["fine"] = bool(correct and M.passes(rre, rte))   # RRE < 2 deg and RTE < 5 cm as well
+            row["fine"] = bool(correct and M.passes(rre, rte))  # RRE < 2 deg and RTE < 5 cm as well
         row["correct"] = correct
         rows.append(row)
         if n % 20 == 0 or n == len(candidates):
@@ -255,9 +312,13 @@ def _view(row: dict[str, Any]) -> ViewAgreement | None:
 def rates(rows: list[dict[str, Any]], rule: AcceptanceRule) -> dict[str, Any]:
     """False-accept rate (unrelated pairs accepted) and false-reject rate (correctly registered true pairs
     rejected) of ``rule`` on measured rows, plus wrong accepts (true pairs registered wrongly but accepted)."""
+
     def accepted(r):
-        return r["status"] == "ok" and rule.rejection(r["inliers"], r["correspondences"],
-                                                      lambda: r.get("free_space", 1.0), lambda: _view(r)) is None
+        return (
+            r["status"] == "ok"
+            and rule.rejection(r["inliers"], r["correspondences"], lambda: r.get("free_space", 1.0), lambda: _view(r))
+            is None
+        )
 
     unrelated = [r for r in rows if r["kind"] != "true"]
     good = [r for r in rows if r["kind"] == "true" and r["correct"]]
@@ -267,12 +328,24 @@ def rates(rows: list[dict[str, Any]], rule: AcceptanceRule) -> dict[str, Any]:
     fine = [r for r in good if r.get("fine")]
     fr_fine = sum(not accepted(r) for r in fine)
     wa = sum(accepted(r) for r in wrong)
-    by_kind = {k: [sum(accepted(r) for r in unrelated if r["kind"] == k), sum(r["kind"] == k for r in unrelated)]
-               for k in sorted({r["kind"] for r in unrelated})}
-    return {"unrelated": len(unrelated), "false_accepts": fa, "false_accept_rate": fa / max(1, len(unrelated)),
-            "true_registered": len(good), "false_rejects": fr, "false_reject_rate": fr / max(1, len(good)),
-            "true_fine": len(fine), "false_rejects_fine": fr_fine, "false_reject_rate_fine": fr_fine / max(1, len(fine)),
-            "true_misregistered": len(wrong), "wrong_accepts": wa, "false_accepts_by_kind": by_kind}
+    by_kind = {
+        k: [sum(accepted(r) for r in unrelated if r["kind"] == k), sum(r["kind"] == k for r in unrelated)]
+        for k in sorted({r["kind"] for r in unrelated})
+    }
+    return {
+        "unrelated": len(unrelated),
+        "false_accepts": fa,
+        "false_accept_rate": fa / max(1, len(unrelated)),
+        "true_registered": len(good),
+        "false_rejects": fr,
+        "false_reject_rate": fr / max(1, len(good)),
+        "true_fine": len(fine),
+        "false_rejects_fine": fr_fine,
+        "false_reject_rate_fine": fr_fine / max(1, len(fine)),
+        "true_misregistered": len(wrong),
+        "wrong_accepts": wa,
+        "false_accepts_by_kind": by_kind,
+    }
 
 
 def choose_sparse_rule(rows: list[dict[str, Any]], must_accept: list[dict[str, Any]] = ()) -> AcceptanceRule:
@@ -280,25 +353,40 @@ def choose_sparse_rule(rows: list[dict[str, Any]], must_accept: list[dict[str, A
     image) with the fewest false accepts plus wrong accepts on ``rows``, then the fewest false rejects,
     then the loosest thresholds, among those that accept every row of ``must_accept``."""
     rows = [{k: v for k, v in r.items() if k != "view"} for r in rows]
-    grid = [AcceptanceRule(3, float(round(hi, 2)), float(round(lo, 2)), float(round(f, 2)))
-            for hi in np.arange(0.2, 0.505, 0.01) for lo in np.arange(0.05, hi + 1e-9, 0.01)
-            for f in np.arange(0.0, 0.205, 0.01)]
-    grid = [g for g in grid if all(rates([dict(r, kind="true", correct=True)], g)["false_rejects"] == 0
-                                   for r in must_accept)]
+    grid = [
+        AcceptanceRule(3, float(round(hi, 2)), float(round(lo, 2)), float(round(f, 2)))
+        for hi in np.arange(0.2, 0.505, 0.01)
+        for lo in np.arange(0.05, hi + 1e-9, 0.01)
+        for f in np.arange(0.0, 0.205, 0.01)
+    ]
+    grid = [
+        g
+        for g in grid
+        if all(rates([dict(r, kind="true", correct=True)], g)["false_rejects"] == 0 for r in must_accept)
+    ]
 
     def cost(g: AcceptanceRule):
         r = rates(rows, g)
-        return (r["false_accepts"] + r["wrong_accepts"], r["false_rejects"], g.min_inlier_ratio,
-                g.min_verified_ratio, -g.max_free_space)
+        return (
+            r["false_accepts"] + r["wrong_accepts"],
+            r["false_rejects"],
+            g.min_inlier_ratio,
+            g.min_verified_ratio,
+            -g.max_free_space,
+        )
 
     return min(grid, key=cost)
 
 
 # the view rule's grid: inlier ratio, free space, consistent, correlation, detail correlation
 # (a correlation threshold of -1 switches that test off)
-VIEW_GRID = (np.round(np.arange(0.0, 0.405, 0.01), 2), np.round(np.arange(0.02, 0.305, 0.01), 2),
-             np.round(np.arange(0.0, 0.405, 0.02), 2), np.r_[-1.0, np.round(np.arange(0.0, 0.905, 0.05), 2)],
-             np.r_[-1.0, np.round(np.arange(0.0, 0.805, 0.05), 2)])
+VIEW_GRID = (
+    np.round(np.arange(0.0, 0.405, 0.01), 2),
+    np.round(np.arange(0.02, 0.305, 0.01), 2),
+    np.round(np.arange(0.0, 0.405, 0.02), 2),
+    np.r_[-1.0, np.round(np.arange(0.0, 0.905, 0.05), 2)],
+    np.r_[-1.0, np.round(np.arange(0.0, 0.805, 0.05), 2)],
+)
 
 
 def choose_view_rule(rows: list[dict[str, Any]]) -> ViewRule | None:
@@ -309,16 +397,30 @@ def choose_view_rule(rows: list[dict[str, Any]]) -> ViewRule | None:
     have = [r for r in rows if r["status"] == "ok" and r.get("view")]
     if not have:
         return None
-    feats = np.array([[r["inlier_ratio"], -r["view"]["free_space"], r["view"]["consistent"],
-                       r["view"]["correlation"], r["view"]["detail_correlation"]] for r in have])
+    feats = np.array(
+        [
+            [
+                r["inlier_ratio"],
+                -r["view"]["free_space"],
+                r["view"]["consistent"],
+                r["view"]["correlation"],
+                r["view"]["detail_correlation"],
+            ]
+            for r in have
+        ]
+    )
     bad = np.array([r["kind"] != "true" or not r["correct"] for r in have])
     # every threshold as "feature >= value" (free space negated): a boolean (grid size, rows) per axis
     axes = [feats[None, :, k] >= (-g if k == 1 else g)[:, None] for k, g in enumerate(VIEW_GRID)]
     bad_rows, good_rows = np.flatnonzero(bad), np.flatnonzero(~bad)
     cost_bad = np.zeros([len(g) for g in VIEW_GRID], np.int32)
     cost_good = np.zeros_like(cost_bad)
-    rest = axes[1][:, None, None, None, :] & axes[2][None, :, None, None, :] & axes[3][None, None, :, None, :] \
+    rest = (
+        axes[1][:, None, None, None, :]
+        & axes[2][None, :, None, None, :]
+        & axes[3][None, None, :, None, :]
         & axes[4][None, None, None, :, :]
+    )
     for i in range(len(VIEW_GRID[0])):
         accepted = axes[0][i][None, None, None, None, :] & rest
         cost_bad[i] = accepted[..., bad_rows].sum(axis=-1)
@@ -335,8 +437,13 @@ def choose_view_rule(rows: list[dict[str, Any]]) -> ViewRule | None:
 def choose_rule(rows: list[dict[str, Any]], must_accept: list[dict[str, Any]] = ()) -> AcceptanceRule:
     """The sparse rule (:func:`choose_sparse_rule`) plus, when rows have views, the view rule for RGB-D pairs."""
     sparse = choose_sparse_rule(rows, must_accept)
-    return AcceptanceRule(sparse.min_inliers, sparse.min_inlier_ratio, sparse.min_verified_ratio,
-                          sparse.max_free_space, view=choose_view_rule(rows))
+    return AcceptanceRule(
+        sparse.min_inliers,
+        sparse.min_inlier_ratio,
+        sparse.min_verified_ratio,
+        sparse.max_free_space,
+        view=choose_view_rule(rows),
+    )
 
 
 def write_rule(bundle: Path, rule: AcceptanceRule, result: dict[str, Any], argv: list[str] | None) -> None:
@@ -348,9 +455,14 @@ def write_rule(bundle: Path, rule: AcceptanceRule, result: dict[str, Any], argv:
     path = bundle / "manifest.json"
     manifest = json.loads(path.read_text())
     args = sys.argv[1:] if argv is None else argv
-    manifest["acceptance"] = dict(rule.to_json(), calibration={
-        "command": "python -m dinoreg_edge.bench.acceptance " + " ".join(args),
-        "calibration": result["calibration"], "test": result["test"]})
+    manifest["acceptance"] = dict(
+        rule.to_json(),
+        calibration={
+            "command": "python -m dinoreg_edge.bench.acceptance " + " ".join(args),
+            "calibration": result["calibration"],
+            "test": result["test"],
+        },
+    )
     path.write_text(json.dumps(manifest, indent=2) + "\n")
 
 
@@ -362,12 +474,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rows-out", type=Path, default=None, help="also write every pair's features (JSON)")
-    parser.add_argument("--rows-in", type=Path, default=None, help="choose the rule on features measured before "
-                        "(a --rows-out file) instead of registering the pairs again")
+    parser.add_argument(
+        "--rows-in",
+        type=Path,
+        default=None,
+        help="choose the rule on features measured before (a --rows-out file) instead of registering the pairs again",
+    )
     parser.add_argument("--json-out", type=Path, default=None)
-    parser.add_argument("--write-bundle", action="store_true",
-                        help="store the chosen rule (and its measured rates) in the bundle's manifest, where "
-                             "Registrar(acceptance='bundle'), i.e. register, run and demo, apply it")
+    parser.add_argument(
+        "--write-bundle",
+        action="store_true",
+        help="store the chosen rule (and its measured rates) in the bundle's manifest, where "
+        "Registrar(acceptance='bundle'), i.e. register, run and demo, apply it",
+    )
     args = parser.parse_args(argv)
     pin_threads(args.threads)
     import json
@@ -376,27 +495,53 @@ def main(argv: list[str] | None = None) -> None:
         rows = json.loads(args.rows_in.read_text())
     else:
         candidates = build_candidates(args.data, args.per_split, args.seed)
-        print(f"{len(candidates)} pairs: {sum(c.related for c in candidates)} true, "
-              f"{sum(not c.related for c in candidates)} unrelated", flush=True)
+        print(
+            f"{len(candidates)} pairs: {sum(c.related for c in candidates)} true, "
+            f"{sum(not c.related for c in candidates)} unrelated",
+            flush=True,
+        )
         rows = measure(candidates, args.bundle, args.threads, progress=lambda m: print(m, flush=True))
     if args.rows_out is not None:
         args.rows_out.write_text(json.dumps(rows, indent=1) + "\n")
     calibration = [r for r in rows if r["split"] == "calibration"]
     rule = choose_rule(calibration)
-    result = {"bundle": str(args.bundle), "rule": asdict(rule),
-              "calibration": rates(calibration, rule), "test": rates([r for r in rows if r["split"] == "test"], rule)}
-    table = [(split, str(result[split]["unrelated"]), f"{100 * result[split]['false_accept_rate']:.1f}",
-              str(result[split]["true_registered"]), f"{100 * result[split]['false_reject_rate']:.1f}",
-              f"{result[split]['wrong_accepts']}/{result[split]['true_misregistered']}",
-              f"{100 * result[split]['false_reject_rate_fine']:.1f} of {result[split]['true_fine']}")
-             for split in ("calibration", "test")]
+    result = {
+        "bundle": str(args.bundle),
+        "rule": asdict(rule),
+        "calibration": rates(calibration, rule),
+        "test": rates([r for r in rows if r["split"] == "test"], rule),
+    }
+    table = [
+        (
+            split,
+            str(result[split]["unrelated"]),
+            f"{100 * result[split]['false_accept_rate']:.1f}",
+            str(result[split]["true_registered"]),
+            f"{100 * result[split]['false_reject_rate']:.1f}",
+            f"{result[split]['wrong_accepts']}/{result[split]['true_misregistered']}",
+            f"{100 * result[split]['false_reject_rate_fine']:.1f} of {result[split]['true_fine']}",
+        )
+        for split in ("calibration", "test")
+    ]
     print(f"rule: {rule}")
     if args.write_bundle:
         write_rule(args.bundle, rule, result, argv)
         print(f"wrote the rule into {args.bundle / 'manifest.json'} (field 'acceptance')")
-    emit(result, table, ("split", "unrelated pairs", "false accept %", "registered true pairs", "false reject %",
-                         "wrong accepted / misregistered", "false reject % of fine (RRE < 2 deg, RTE < 5 cm)"),
-         args.json_out)
+    emit(
+        result,
+        table,
+        (
+            "split",
+            "unrelated pairs",
+            "false accept %",
+            "registered true pairs",
+            "false reject %",
+            "wrong accepted / misregistered",
+            "false reject % of fine (RRE < 2 deg, RTE < 5 cm)",
+        ),
+        args.json_out,
+    )
+
 
 if __name__ == "__main__":
     main()

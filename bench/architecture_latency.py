@@ -23,6 +23,7 @@ on them then measures what the change costs in accuracy before any fine-tuning.
 Prints the JSON and a table of p50 ms per stage (random or the checkpoint's weights: ``checkpoint``);
 ``sum`` is the listed stages less the time the pair's two frames ran side by side (``overlap_p50_ms``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -53,8 +54,15 @@ def _base_config(preset: str, checkpoint: Path | None):
     return build_preset(preset) if checkpoint is None else model_config_of(checkpoint)
 
 
-def measure(preset: str, variants: list[str], num_pairs: int, repeats: int, threads: int,
-            checkpoint: Path | None = None, keep: Path | None = None) -> dict[str, Any]:
+def measure(
+    preset: str,
+    variants: list[str],
+    num_pairs: int,
+    repeats: int,
+    threads: int,
+    checkpoint: Path | None = None,
+    keep: Path | None = None,
+) -> dict[str, Any]:
     from dinoreg_edge.bench.profile import run_profile
     from dinoreg_edge.export.command import run_export
 
@@ -63,17 +71,38 @@ def measure(preset: str, variants: list[str], num_pairs: int, repeats: int, thre
         for spec in variants:
             bundle = (Path(keep) if keep is not None else Path(tmp)) / spec.replace(",", "_").replace("=", "")
             # export's own path: random weights (seed 0) or the checkpoint's, the override recorded
-            run_export(checkpoint, bundle, preset if checkpoint is None else None, None, checkpoint is None, 0, None, 1,
-                       overrides=[spec])
+            run_export(
+                checkpoint,
+                bundle,
+                preset if checkpoint is None else None,
+                None,
+                checkpoint is None,
+                0,
+                None,
+                1,
+                overrides=[spec],
+            )
             report = run_profile(bundle, threads=threads, repeats=repeats, num_pairs=num_pairs, warmup=1)
             stages = {s: report["stages"][s]["p50"] for s in STAGES if s in report["stages"]}
             # the two frames are prepared side by side: their overlap is taken off the stages' sum
             overlap = report.get("overlap_ms", {}).get("p50", 0.0)
-            rows.append({"variant": spec, "stages_p50_ms": stages, "overlap_p50_ms": overlap,
-                         "network_and_frames_ms": round(sum(stages.values()) - overlap, 1),
-                         "end_to_end_p50_ms": report["end_to_end_ms"]["p50"]})
-    return {"preset": preset, "checkpoint": None if checkpoint is None else str(checkpoint), "threads": threads,
-            "pairs": num_pairs, "repeats": repeats, "rows": rows}
+            rows.append(
+                {
+                    "variant": spec,
+                    "stages_p50_ms": stages,
+                    "overlap_p50_ms": overlap,
+                    "network_and_frames_ms": round(sum(stages.values()) - overlap, 1),
+                    "end_to_end_p50_ms": report["end_to_end_ms"]["p50"],
+                }
+            )
+    return {
+        "preset": preset,
+        "checkpoint": None if checkpoint is None else str(checkpoint),
+        "threads": threads,
+        "pairs": num_pairs,
+        "repeats": repeats,
+        "rows": rows,
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -93,7 +122,7 @@ def main(argv: list[str] | None = None) -> None:
 
         base = _base_config(args.preset, args.checkpoint)
         for spec in variants:
-            variant_config(base, spec)   # bad overrides fail before any export
+            variant_config(base, spec)  # bad overrides fail before any export
             if args.checkpoint is not None:
                 check_loadable(spec, args.checkpoint)
         report = measure(args.preset, variants, args.num_pairs, args.repeats, args.threads, args.checkpoint, args.keep)
@@ -101,8 +130,15 @@ def main(argv: list[str] | None = None) -> None:
         exit_bad_input("bench.architecture_latency", exc)
     from dinoreg_edge.bench.common import emit
 
-    rows = [(r["variant"], *[f"{r['stages_p50_ms'].get(s, 0):.0f}" for s in STAGES], f"{r['network_and_frames_ms']:.0f}",
-             f"{r['end_to_end_p50_ms']:.0f}") for r in report["rows"]]
+    rows = [
+        (
+            r["variant"],
+            *[f"{r['stages_p50_ms'].get(s, 0):.0f}" for s in STAGES],
+            f"{r['network_and_frames_ms']:.0f}",
+            f"{r['end_to_end_p50_ms']:.0f}",
+        )
+        for r in report["rows"]
+    ]
     emit(report, rows, ("variant", *STAGES, "sum", "end to end"), args.json_out)
 
 

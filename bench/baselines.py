@@ -29,16 +29,18 @@ Threads: Open3D has no thread setter; it reads ``OMP_NUM_THREADS`` when its Open
 so the benchmark sets it (:func:`core.threads.pin_threads`) before Open3D is first imported, which
 this module does lazily. OpenCV is pinned with ``cv2.setNumThreads``.
 """
+
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-from dinoreg_edge.errors import InputError
 from dinoreg_edge.core.depth import depth_to_points
+from dinoreg_edge.errors import InputError
 from dinoreg_edge.runtime.lgr import weighted_kabsch
 
 DEFAULT_VOXEL = 0.025
@@ -84,8 +86,8 @@ def _check_pair(ref_depth: np.ndarray, src_depth: np.ndarray, K: np.ndarray) -> 
 @dataclass
 class _FPFHCloud:
     pcd: Any
-    points: np.ndarray     # (N, 3) float64
-    feats: np.ndarray      # (N, 33) float64
+    points: np.ndarray  # (N, 3) float64
+    feats: np.ndarray  # (N, 33) float64
     feature: Any
 
 
@@ -96,7 +98,8 @@ def _fpfh_cloud(depth: np.ndarray, K: np.ndarray, voxel: float) -> _FPFHCloud:
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0 * voxel, max_nn=30))
     pcd.orient_normals_towards_camera_location(np.zeros(3))
     feature = o3d.pipelines.registration.compute_fpfh_feature(
-        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel, max_nn=100))
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel, max_nn=100)
+    )
     return _FPFHCloud(pcd, np.asarray(pcd.points), np.asarray(feature.data).T.copy(), feature)
 
 
@@ -124,8 +127,14 @@ def _fpfh_register(ref_depth, src_depth, K, voxel, mutual_filter, seed, max_iter
     o3d.utility.random.seed(int(seed))
     dist = 1.5 * voxel
     result = reg.registration_ransac_based_on_feature_matching(
-        src.pcd, ref.pcd, src.feature, ref.feature, mutual_filter, dist,
-        reg.TransformationEstimationPointToPoint(False), 3,
+        src.pcd,
+        ref.pcd,
+        src.feature,
+        ref.feature,
+        mutual_filter,
+        dist,
+        reg.TransformationEstimationPointToPoint(False),
+        3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
         reg.RANSACConvergenceCriteria(max_iterations, confidence),
     )
@@ -137,9 +146,18 @@ def _fpfh_corr(ref: _FPFHCloud, src: _FPFHCloud, mutual: bool) -> tuple[np.ndarr
     return ref.points[ri], src.points[si]
 
 
-def fpfh(ref_color: np.ndarray | None, ref_depth: np.ndarray, src_color: np.ndarray | None, src_depth: np.ndarray,
-         K: np.ndarray, voxel: float = DEFAULT_VOXEL, mutual_filter: bool = True, seed: int = 0,
-         max_iterations: int = 100000, confidence: float = 0.999) -> BaselineResult:
+def fpfh(
+    ref_color: np.ndarray | None,
+    ref_depth: np.ndarray,
+    src_color: np.ndarray | None,
+    src_depth: np.ndarray,
+    K: np.ndarray,
+    voxel: float = DEFAULT_VOXEL,
+    mutual_filter: bool = True,
+    seed: int = 0,
+    max_iterations: int = 100000,
+    confidence: float = 0.999,
+) -> BaselineResult:
     """FPFH + RANSAC (Open3D tutorial settings; see the module docstring). Colour is not used."""
     _check_pair(ref_depth, src_depth, K)
     t0 = time.perf_counter()
@@ -148,16 +166,35 @@ def fpfh(ref_color: np.ndarray | None, ref_depth: np.ndarray, src_color: np.ndar
     corr = _fpfh_corr(ref, src, mutual_filter)
     T = np.asarray(result.transformation, dtype=np.float64).copy()
     ok = len(result.correspondence_set) >= 3
-    return BaselineResult(T, corr, ms, "ok" if ok else "failed", "" if ok else "RANSAC found fewer than 3 inliers",
-                          {"fitness": float(result.fitness), "inlier_rmse": float(result.inlier_rmse),
-                           "ransac_inliers": len(result.correspondence_set),
-                           "points": [int(ref.points.shape[0]), int(src.points.shape[0])]})
+    return BaselineResult(
+        T,
+        corr,
+        ms,
+        "ok" if ok else "failed",
+        "" if ok else "RANSAC found fewer than 3 inliers",
+        {
+            "fitness": float(result.fitness),
+            "inlier_rmse": float(result.inlier_rmse),
+            "ransac_inliers": len(result.correspondence_set),
+            "points": [int(ref.points.shape[0]), int(src.points.shape[0])],
+        },
+    )
 
 
-def fpfh_icp(ref_color: np.ndarray | None, ref_depth: np.ndarray, src_color: np.ndarray | None, src_depth: np.ndarray,
-             K: np.ndarray, voxel: float = DEFAULT_VOXEL, mutual_filter: bool = True, seed: int = 0,
-             max_iterations: int = 100000, confidence: float = 0.999,
-             icp_distance: float | None = None, icp_iterations: int = 30) -> BaselineResult:
+def fpfh_icp(
+    ref_color: np.ndarray | None,
+    ref_depth: np.ndarray,
+    src_color: np.ndarray | None,
+    src_depth: np.ndarray,
+    K: np.ndarray,
+    voxel: float = DEFAULT_VOXEL,
+    mutual_filter: bool = True,
+    seed: int = 0,
+    max_iterations: int = 100000,
+    confidence: float = 0.999,
+    icp_distance: float | None = None,
+    icp_iterations: int = 30,
+) -> BaselineResult:
     """FPFH + RANSAC, then point-to-plane ICP (max distance ``icp_distance``, default 1.0 x voxel)."""
     _check_pair(ref_depth, src_depth, K)
     o3d = _o3d()
@@ -165,24 +202,45 @@ def fpfh_icp(ref_color: np.ndarray | None, ref_depth: np.ndarray, src_color: np.
     t0 = time.perf_counter()
     ref, src, result = _fpfh_register(ref_depth, src_depth, K, voxel, mutual_filter, seed, max_iterations, confidence)
     dist = ICP_DISTANCE_FACTOR * voxel if icp_distance is None else float(icp_distance)
-    icp = reg.registration_icp(src.pcd, ref.pcd, dist, result.transformation,
-                               reg.TransformationEstimationPointToPlane(),
-                               reg.ICPConvergenceCriteria(max_iteration=int(icp_iterations)))
+    icp = reg.registration_icp(
+        src.pcd,
+        ref.pcd,
+        dist,
+        result.transformation,
+        reg.TransformationEstimationPointToPlane(),
+        reg.ICPConvergenceCriteria(max_iteration=int(icp_iterations)),
+    )
     ms = (time.perf_counter() - t0) * 1e3
     corr = _fpfh_corr(ref, src, mutual_filter)
     T = np.asarray(icp.transformation, dtype=np.float64).copy()
     ok = len(result.correspondence_set) >= 3
-    return BaselineResult(T, corr, ms, "ok" if ok else "failed", "" if ok else "RANSAC found fewer than 3 inliers",
-                          {"ransac_fitness": float(result.fitness), "icp_fitness": float(icp.fitness),
-                           "icp_inlier_rmse": float(icp.inlier_rmse), "icp_distance": dist})
+    return BaselineResult(
+        T,
+        corr,
+        ms,
+        "ok" if ok else "failed",
+        "" if ok else "RANSAC found fewer than 3 inliers",
+        {
+            "ransac_fitness": float(result.fitness),
+            "icp_fitness": float(icp.fitness),
+            "icp_inlier_rmse": float(icp.inlier_rmse),
+            "icp_distance": dist,
+        },
+    )
 
 
 # --------------------------------------------------------------------------------------------------
 # SIFT
 
 
-def rigid_ransac(src: np.ndarray, ref: np.ndarray, threshold: float = SIFT_RANSAC_THRESHOLD,
-                 iterations: int = 2000, seed: int = 0, refinements: int = 5) -> tuple[np.ndarray, np.ndarray]:
+def rigid_ransac(
+    src: np.ndarray,
+    ref: np.ndarray,
+    threshold: float = SIFT_RANSAC_THRESHOLD,
+    iterations: int = 2000,
+    seed: int = 0,
+    refinements: int = 5,
+) -> tuple[np.ndarray, np.ndarray]:
     """Rigid transform from putative 3D correspondences by 3-point RANSAC.
 
     Each hypothesis is a Kabsch fit on 3 distinct random correspondences (fixed seed); the one with
@@ -209,7 +267,7 @@ def rigid_ransac(src: np.ndarray, ref: np.ndarray, threshold: float = SIFT_RANSA
     best, best_count = 0, -1
     thr2 = threshold * threshold
     for start in range(0, iterations, 256):
-        Rb, tb = R[start:start + 256], t[start:start + 256]
+        Rb, tb = R[start : start + 256], t[start : start + 256]
         pred = np.einsum("hij,cj->hci", Rb, src) + tb[:, None, :]
         counts = (((pred - ref[None]) ** 2).sum(-1) < thr2).sum(1)
         j = int(np.argmax(counts))
@@ -252,17 +310,27 @@ def _lift(kps: list, depth: np.ndarray, K: np.ndarray, min_depth: float = 0.1, m
     return np.stack([x, y, z], axis=1), valid
 
 
-def sift(ref_color: np.ndarray, ref_depth: np.ndarray, src_color: np.ndarray, src_depth: np.ndarray, K: np.ndarray,
-         ratio: float = SIFT_RATIO, threshold: float = SIFT_RANSAC_THRESHOLD, iterations: int = 2000,
-         seed: int = 0) -> BaselineResult:
+def sift(
+    ref_color: np.ndarray,
+    ref_depth: np.ndarray,
+    src_color: np.ndarray,
+    src_depth: np.ndarray,
+    K: np.ndarray,
+    ratio: float = SIFT_RATIO,
+    threshold: float = SIFT_RANSAC_THRESHOLD,
+    iterations: int = 2000,
+    seed: int = 0,
+) -> BaselineResult:
     """SIFT matches lifted to 3D + rigid RANSAC (see the module docstring)."""
     import cv2
 
     _check_pair(ref_depth, src_depth, K)
     for name, c, d in (("ref", ref_color, ref_depth), ("src", src_color, src_depth)):
         if c is None or np.asarray(c).ndim != 3 or np.asarray(c).shape[:2] != np.asarray(d).shape:
-            raise InputError(f"sift: the {name} colour image must be (H, W, 3) and match its depth map "
-                             f"{np.shape(d)}, got {None if c is None else np.shape(c)}")
+            raise InputError(
+                f"sift: the {name} colour image must be (H, W, 3) and match its depth map "
+                f"{np.shape(d)}, got {None if c is None else np.shape(c)}"
+            )
     K = np.asarray(K, np.float64)
     t0 = time.perf_counter()
     detector = cv2.SIFT_create()
@@ -282,11 +350,20 @@ def sift(ref_color: np.ndarray, ref_depth: np.ndarray, src_color: np.ndarray, sr
     T, inliers = rigid_ransac(src_pts, ref_pts, threshold, iterations, seed)
     ms = (time.perf_counter() - t0) * 1e3
     ok = int(inliers.sum()) >= 3
-    info = {"keypoints": [len(kr), len(ks)], "ratio_matches": len(good), "with_depth": int(keep.sum()),
-            "ransac_inliers": int(inliers.sum())}
-    return BaselineResult(T if ok else np.eye(4), (ref_pts, src_pts), ms, "ok" if ok else "failed",
-                          "" if ok else f"only {int(inliers.sum())} RANSAC inliers among {int(keep.sum())} matches",
-                          info)
+    info = {
+        "keypoints": [len(kr), len(ks)],
+        "ratio_matches": len(good),
+        "with_depth": int(keep.sum()),
+        "ransac_inliers": int(inliers.sum()),
+    }
+    return BaselineResult(
+        T if ok else np.eye(4),
+        (ref_pts, src_pts),
+        ms,
+        "ok" if ok else "failed",
+        "" if ok else f"only {int(inliers.sum())} RANSAC inliers among {int(keep.sum())} matches",
+        info,
+    )
 
 
 BASELINES: dict[str, Callable[..., BaselineResult]] = {"fpfh": fpfh, "fpfh_icp": fpfh_icp, "sift": sift}

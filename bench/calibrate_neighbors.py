@@ -6,20 +6,20 @@ Indoor: redkitchen depth frames 0-380 (every 20th), at 2.5 cm voxels (``INDOOR_P
 tiny preset's 3 cm voxels (``TINY_INDOOR_PYRAMID``). Outdoor: KITTI velodyne scans, 30 cm voxels.
 The results are the limits written in ``runtime/geometry/config.py``.
 """
+
 from __future__ import annotations
 
 import argparse
 import json
 from pathlib import Path
 
-
+from dinoreg_edge.core.depth import depth_to_points
+from dinoreg_edge.core.voxel import voxel_subsample
+from dinoreg_edge.data.locations import SHARED_DATA
 from dinoreg_edge.data.scans import read_scan_rgbd, read_scene_intrinsics
 from dinoreg_edge.devices.replay.kitti import read_velodyne_bin
-from dinoreg_edge.data.locations import SHARED_DATA
 from dinoreg_edge.runtime.geometry.config import INDOOR_PYRAMID, OUTDOOR_PYRAMID, TINY_INDOOR_PYRAMID, PyramidConfig
-from dinoreg_edge.core.depth import depth_to_points
 from dinoreg_edge.runtime.geometry.pyramid import calibrate_neighbor_limits
-from dinoreg_edge.core.voxel import voxel_subsample
 
 
 def main() -> None:
@@ -37,10 +37,15 @@ def main() -> None:
     ]
     wide = 128
     result = {
-        "indoor": calibrate_neighbor_limits(indoor, PyramidConfig(4, INDOOR_PYRAMID.voxel_size, INDOOR_PYRAMID.init_radius, (wide,) * 4)),
+        "indoor": calibrate_neighbor_limits(
+            indoor, PyramidConfig(4, INDOOR_PYRAMID.voxel_size, INDOOR_PYRAMID.init_radius, (wide,) * 4)
+        ),
         "indoor_tiny": calibrate_neighbor_limits(
-            tiny, PyramidConfig(4, TINY_INDOOR_PYRAMID.voxel_size, TINY_INDOOR_PYRAMID.init_radius, (wide,) * 4)),
-        "outdoor": calibrate_neighbor_limits(outdoor, PyramidConfig(5, OUTDOOR_PYRAMID.voxel_size, OUTDOOR_PYRAMID.init_radius, (wide,) * 5)),
+            tiny, PyramidConfig(4, TINY_INDOOR_PYRAMID.voxel_size, TINY_INDOOR_PYRAMID.init_radius, (wide,) * 4)
+        ),
+        "outdoor": calibrate_neighbor_limits(
+            outdoor, PyramidConfig(5, OUTDOOR_PYRAMID.voxel_size, OUTDOOR_PYRAMID.init_radius, (wide,) * 5)
+        ),
         "indoor_frames": len(indoor),
         "outdoor_frames": len(outdoor),
     }

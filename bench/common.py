@@ -1,12 +1,14 @@
 """Shared helpers for benchmark scripts: thread pinning, peak memory, JSON + table output."""
+
 from __future__ import annotations
 
 import argparse
 import json
 import statistics
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, NoReturn
+from typing import Any, NoReturn
 
 from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.locations import SHARED_DATA
@@ -14,7 +16,9 @@ from dinoreg_edge.data.locations import SHARED_DATA
 DEFAULT_DATA = SHARED_DATA
 
 
-def pairs_benchmark_args(doc: str, argv: list[str] | None, extra: Callable[[argparse.ArgumentParser], None] | None = None):
+def pairs_benchmark_args(
+    doc: str, argv: list[str] | None, extra: Callable[[argparse.ArgumentParser], None] | None = None
+):
     """Parse the options shared by the PyTorch-side pair benchmarks (--preset, --threads, --pairs,
     --repeats, --data, --json), pin the threads (PyTorch included) and return ``(args, scan_dir)``."""
     parser = argparse.ArgumentParser(description=doc.splitlines()[0])

@@ -15,14 +15,16 @@ Summary keys (``scene_mean`` values, the 3DMatch protocol's mean of per-scene me
 ``RTE_median_all`` (medians over all pairs), ``KITTI_RR``, ``ms_per_pair`` (mean), ``failed``,
 plus ``bin``, ``method``, ``scenes``, ``pair_mean`` and ``per_scene`` blocks and the run settings.
 """
+
 from __future__ import annotations
 
 import csv
 import json
 import math
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Optional, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -52,38 +54,61 @@ def _baseline_method(name: str) -> MethodFn:
     return run
 
 
-def _bundle_method(bundle_dir: Path, threads: int, refine: str = "icp", acceptance: str = "off",
-                   model_scale: str | float = "auto") -> MethodFn:
+def _bundle_method(
+    bundle_dir: Path, threads: int, refine: str = "icp", acceptance: str = "off", model_scale: str | float = "auto"
+) -> MethodFn:
     from dinoreg_edge.runtime.acceptance import acceptance_for
     from dinoreg_edge.runtime.pipeline import Registrar
 
     # by default the registration itself, every estimate kept: RR counts how often the pose is
     # right (the acceptance rule's own false-accept / false-reject rates are bench/acceptance.py's
     # job); acceptance 'bundle' measures what register / run return, a refused pair counting as missed
-    registrar = Registrar(bundle_dir, threads=threads, refine=refine, acceptance=acceptance_for(acceptance),
-                          model_scale=model_scale)
+    registrar = Registrar(
+        bundle_dir, threads=threads, refine=refine, acceptance=acceptance_for(acceptance), model_scale=model_scale
+    )
 
     def run(rc, rd, sc, sd, K, T_gt):
         t0 = time.perf_counter()
         try:
             ref, src = registrar.prepare_rgbd_pair(rc, rd, sc, sd, K)
         except GeometryError as exc:
-            return {"T": np.eye(4), "corr": None, "PIR": None, "status": "failed", "reason": str(exc),
-                    "ms": (time.perf_counter() - t0) * 1e3}
+            return {
+                "T": np.eye(4),
+                "corr": None,
+                "PIR": None,
+                "status": "failed",
+                "reason": str(exc),
+                "ms": (time.perf_counter() - t0) * 1e3,
+            }
         result = registrar.register(ref, src)
         ms = (time.perf_counter() - t0) * 1e3
         # the geometry is in the model's units (runtime.model_scale): the ground truth too
-        pir = M.patch_inlier_ratio_from_geometry(ref.geometry, src.geometry, result.superpoint_pairs,
-                                                 pose_to_model_units(T_gt, ref.scale), M.PATCH_RADIUS / ref.scale) \
-            if len(result.superpoint_pairs) else None
-        return {"T": result.T, "corr": (result.ref_points, result.src_points), "PIR": pir, "status": result.status,
-                "reason": result.reason, "ms": ms}
+        pir = (
+            M.patch_inlier_ratio_from_geometry(
+                ref.geometry,
+                src.geometry,
+                result.superpoint_pairs,
+                pose_to_model_units(T_gt, ref.scale),
+                M.PATCH_RADIUS / ref.scale,
+            )
+            if len(result.superpoint_pairs)
+            else None
+        )
+        return {
+            "T": result.T,
+            "corr": (result.ref_points, result.src_points),
+            "PIR": pir,
+            "status": result.status,
+            "reason": result.reason,
+            "ms": ms,
+        }
 
     return run
 
 
 def _checkpoint_method(path: Path, threads: int) -> MethodFn:
     import torch  # only this method needs PyTorch
+
     from dinoreg_edge.model.checkpoint import load_model
     from dinoreg_edge.model.inputs import frame_from_rgbd
     from dinoreg_edge.model.outcome import model_outcome
@@ -97,8 +122,14 @@ def _checkpoint_method(path: Path, threads: int) -> MethodFn:
             ref = frame_from_rgbd(rc, rd, K, model.config)
             src = frame_from_rgbd(sc, sd, K, model.config)
         except GeometryError as exc:
-            return {"T": np.eye(4), "corr": None, "PIR": None, "status": "failed", "reason": str(exc),
-                    "ms": (time.perf_counter() - t0) * 1e3}
+            return {
+                "T": np.eye(4),
+                "corr": None,
+                "PIR": None,
+                "status": "failed",
+                "reason": str(exc),
+                "ms": (time.perf_counter() - t0) * 1e3,
+            }
         with torch.no_grad():
             out = model(ref, src)
         return {**model_outcome(out, ref, src, T_gt), "ms": (time.perf_counter() - t0) * 1e3}
@@ -107,9 +138,13 @@ def _checkpoint_method(path: Path, threads: int) -> MethodFn:
 
 
 def _make_method(method: tuple[str, Any] | tuple[str, Any, str], threads: int) -> tuple[str, MethodFn]:
-    if not isinstance(method, (tuple, list)) or not (len(method) == 2 or (len(method) in (3, 4, 5) and method[0] == "bundle")):
-        raise InputError("method must be ('bundle', dir[, refine[, acceptance[, model_scale]]]), ('checkpoint', path) "
-                         f"or ('baseline', name), got {method!r}")
+    if not isinstance(method, (tuple, list)) or not (
+        len(method) == 2 or (len(method) in (3, 4, 5) and method[0] == "bundle")
+    ):
+        raise InputError(
+            "method must be ('bundle', dir[, refine[, acceptance[, model_scale]]]), ('checkpoint', path) "
+            f"or ('baseline', name), got {method!r}"
+        )
     kind, arg = method[0], method[1]
     if kind == "baseline":
         return f"baseline:{arg}", _baseline_method(str(arg))
@@ -119,8 +154,11 @@ def _make_method(method: tuple[str, Any] | tuple[str, Any, str], threads: int) -
         refine = check_refine_mode(method[2] if len(method) >= 3 else "icp")
         acceptance = method[3] if len(method) >= 4 else "off"
         scale = ModelScaleRule.parse(method[4] if len(method) == 5 else "auto")
-        label = (f"bundle:{arg} refine={refine}" + ("" if acceptance == "off" else f" acceptance={acceptance}")
-                 + ("" if scale.fixed is None else f" model_scale={scale.label}"))
+        label = (
+            f"bundle:{arg} refine={refine}"
+            + ("" if acceptance == "off" else f" acceptance={acceptance}")
+            + ("" if scale.fixed is None else f" model_scale={scale.label}")
+        )
         return label, _bundle_method(Path(arg), threads, refine, acceptance, scale)
     if kind == "checkpoint":
         if not Path(arg).is_file():
@@ -133,8 +171,9 @@ def _make_method(method: tuple[str, Any] | tuple[str, Any, str], threads: int) -
 # running
 
 
-def select_pairs(pairs: Sequence[PairSpec], bin: str | None = None, limit: int | None = None,
-                 seed: int = 0) -> list[PairSpec]:
+def select_pairs(
+    pairs: Sequence[PairSpec], bin: str | None = None, limit: int | None = None, seed: int = 0
+) -> list[PairSpec]:
     """Pairs of ``bin`` (None = all), then a fixed-seed sample of ``limit`` of them kept in file order."""
     pairs = list(pairs)
     if bin is not None:
@@ -160,7 +199,7 @@ def run_benchmark(
     limit: int | None = None,
     seed: int = 0,
     threads: int = 2,
-    progress: Optional[ProgressFn] = None,
+    progress: ProgressFn | None = None,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Run ``method`` on the pairs of a pairs file.
 
@@ -194,12 +233,26 @@ def run_benchmark(
         rd, sd = read_depth(p.ref_depth, p.depth_scale), read_depth(p.src_depth, p.depth_scale)
         for c, d, cp in ((rc, rd, p.ref_color), (sc, sd, p.src_color)):
             if c.shape[:2] != d.shape:
-                raise InputError(f"{cp}: colour is {c.shape[1]}x{c.shape[0]} but its depth is {d.shape[1]}x{d.shape[0]}"
-                                 " (depth must be registered to the colour image)")
+                raise InputError(
+                    f"{cp}: colour is {c.shape[1]}x{c.shape[0]} but its depth is {d.shape[1]}x{d.shape[0]}"
+                    " (depth must be registered to the colour image)"
+                )
         src_cloud = M.rmse_source_cloud(sd, p.K)
         out = fn(rc, rd, sc, sd, p.K, p.T)
-        m = M.pair_metrics(out["T"], p.T, src_cloud, out["corr"], out["PIR"], out["ms"], p.name, p.scene,
-                           p.overlap, p.bin, out["status"], out["reason"])
+        m = M.pair_metrics(
+            out["T"],
+            p.T,
+            src_cloud,
+            out["corr"],
+            out["PIR"],
+            out["ms"],
+            p.name,
+            p.scene,
+            p.overlap,
+            p.bin,
+            out["status"],
+            out["reason"],
+        )
         results.append(m)
         row = m.to_row()
         row.update(ref_index=p.ref_index, src_index=p.src_index, T_est=json.dumps(np.round(out["T"], 6).tolist()))
@@ -210,23 +263,49 @@ def run_benchmark(
     agg = M.summarize(results, by_scene=True)
     head = agg["scene_mean"]
     summary: dict[str, Any] = {
-        "method": label, "bin": bin, "n": len(results),
-        **{k: head[k] for k in ("PIR", "IR", "FMR", "RR", "pass", "RRE", "RTE", "RRE_median_registered",
-                                "RTE_median_registered", "RRE_median_all", "RTE_median_all",
-                                "KITTI_RR", "ms_per_pair", "failed")},
+        "method": label,
+        "bin": bin,
+        "n": len(results),
+        **{
+            k: head[k]
+            for k in (
+                "PIR",
+                "IR",
+                "FMR",
+                "RR",
+                "pass",
+                "RRE",
+                "RTE",
+                "RRE_median_registered",
+                "RTE_median_registered",
+                "RRE_median_all",
+                "RTE_median_all",
+                "KITTI_RR",
+                "ms_per_pair",
+                "failed",
+            )
+        },
         "scenes": sorted(agg["per_scene"]),
-        "scene_mean": head, "pair_mean": agg["pair_mean"], "per_scene": agg["per_scene"],
-        "settings": {"pairs_file": str(Path(pairs_path)), "root": str(pf.root), "limit": limit, "seed": seed,
-                     "threads": int(threads), "pairs_in_file": len(pf.pairs)},
+        "scene_mean": head,
+        "pair_mean": agg["pair_mean"],
+        "per_scene": agg["per_scene"],
+        "settings": {
+            "pairs_file": str(Path(pairs_path)),
+            "root": str(pf.root),
+            "limit": limit,
+            "seed": seed,
+            "threads": int(threads),
+            "pairs_in_file": len(pf.pairs),
+        },
         "definitions": {
             "PIR": "fraction of selected superpoint pairs with GT patch overlap > 0 (0.05 m point radius); null "
-                   "for methods without superpoints",
+            "for methods without superpoints",
             "IR": f"fraction of correspondences with ||T_gt src - ref|| < {M.IR_RADIUS} m",
             "FMR": f"fraction of pairs with IR >= {M.FMR_THRESHOLD}",
             "RR": f"fraction of pairs with {M.RR_DEFINITION}",
             "pass": f"fraction of pairs with {M.PASS_DEFINITION} (a fine registration)",
             "RRE/RTE": "mean over registered pairs (deg / m); *_median_registered / *_median_all: median "
-                       "over registered / all pairs",
+            "over registered / all pairs",
             "averaging": "mean of per-scene means (3DMatch protocol); pair_mean: mean over pairs",
             "ms_per_pair": "mean wall time per pair, images in memory -> T, pinned threads",
         },
@@ -252,8 +331,28 @@ def _json_safe(x: Any) -> Any:
 # output
 
 
-CSV_COLUMNS = ("name", "scene", "ref_index", "src_index", "overlap", "bin", "status", "PIR", "IR", "FMR",
-               "num_correspondences", "RMSE", "RR", "passed", "RRE", "RTE", "KITTI_RR", "ms", "reason", "T_est")
+CSV_COLUMNS = (
+    "name",
+    "scene",
+    "ref_index",
+    "src_index",
+    "overlap",
+    "bin",
+    "status",
+    "PIR",
+    "IR",
+    "FMR",
+    "num_correspondences",
+    "RMSE",
+    "RR",
+    "passed",
+    "RRE",
+    "RTE",
+    "KITTI_RR",
+    "ms",
+    "reason",
+    "T_est",
+)
 
 
 def write_outputs(summary: dict[str, Any], rows: Sequence[dict[str, Any]], json_out: str | Path) -> tuple[Path, Path]:
@@ -284,13 +383,41 @@ def format_table(summaries: dict[str, Any] | Sequence[dict[str, Any]], title: st
     if isinstance(summaries, dict):
         summaries = [summaries]
     table = Table(title=title)
-    for col in ("method", "bin", "n", "PIR %", "IR %", "FMR %", "RR %", "pass %", "RRE (deg)", "RTE (m)",
-                "RRE med reg", "RTE med reg", "RRE med all", "RTE med all", "ms/pair"):
+    for col in (
+        "method",
+        "bin",
+        "n",
+        "PIR %",
+        "IR %",
+        "FMR %",
+        "RR %",
+        "pass %",
+        "RRE (deg)",
+        "RTE (m)",
+        "RRE med reg",
+        "RTE med reg",
+        "RRE med all",
+        "RTE med all",
+        "ms/pair",
+    ):
         table.add_column(col, justify="left" if col in ("method", "bin") else "right")
     for s in summaries:
         f = lambda v, fmt: "-" if v is None else format(v, fmt)  # noqa: E731
-        table.add_row(escape(str(s["method"])), escape(str(s["bin"] or "all")), str(s["n"]), _pct(s["PIR"]), _pct(s["IR"]),
-                      _pct(s["FMR"]), _pct(s["RR"]), _pct(s.get("pass")), f(s["RRE"], ".2f"), f(s["RTE"], ".3f"),
-                      f(s.get("RRE_median_registered"), ".2f"), f(s.get("RTE_median_registered"), ".3f"),
-                      f(s["RRE_median_all"], ".2f"), f(s["RTE_median_all"], ".3f"), f(s["ms_per_pair"], ".0f"))
+        table.add_row(
+            escape(str(s["method"])),
+            escape(str(s["bin"] or "all")),
+            str(s["n"]),
+            _pct(s["PIR"]),
+            _pct(s["IR"]),
+            _pct(s["FMR"]),
+            _pct(s["RR"]),
+            _pct(s.get("pass")),
+            f(s["RRE"], ".2f"),
+            f(s["RTE"], ".3f"),
+            f(s.get("RRE_median_registered"), ".2f"),
+            f(s.get("RTE_median_registered"), ".3f"),
+            f(s["RRE_median_all"], ".2f"),
+            f(s["RTE_median_all"], ".3f"),
+            f(s["ms_per_pair"], ".0f"),
+        )
     return table

@@ -6,6 +6,7 @@
 Random weights (fixed seed): this measures cost, not accuracy. Pairs are redkitchen frames
 (i, i + 20). Prints one JSON object and a table of per-stage medians (ms).
 """
+
 from __future__ import annotations
 
 import time
@@ -19,9 +20,9 @@ def main(argv: list[str] | None = None) -> None:
     import numpy as np
     import torch
 
+    from dinoreg_edge.data.scans import read_scan_rgbd, read_scene_intrinsics
     from dinoreg_edge.model.config import build_preset
     from dinoreg_edge.model.dinoreg import build_model, describe
-    from dinoreg_edge.data.scans import read_scan_rgbd, read_scene_intrinsics
     from dinoreg_edge.model.inputs import frame_from_rgbd
 
     K = read_scene_intrinsics(scan)
@@ -54,15 +55,28 @@ def main(argv: list[str] | None = None) -> None:
                 stage_samples.setdefault(k, []).append(v)
     stages = {k: summarize(v) for k, v in stage_samples.items()}
     result = {
-        "preset": args.preset, "threads": args.threads, "pairs": args.pairs, "repeats": args.repeats,
-        "params": describe(model), "points_per_cloud_median": float(np.median(points)),
+        "preset": args.preset,
+        "threads": args.threads,
+        "pairs": args.pairs,
+        "repeats": args.repeats,
+        "params": describe(model),
+        "points_per_cloud_median": float(np.median(points)),
         "superpoints_per_cloud_median": float(np.median(superpoints)),
-        "preprocess_ms_per_frame": summarize(prep), "forward_ms": summarize(totals),
-        "stages_ms": stages, "peak_rss_mb": peak_rss_mb(), "rss_after_model_build_mb": rss_model,
+        "preprocess_ms_per_frame": summarize(prep),
+        "forward_ms": summarize(totals),
+        "stages_ms": stages,
+        "peak_rss_mb": peak_rss_mb(),
+        "rss_after_model_build_mb": rss_model,
     }
     rows = [(k, f"{v['median']:.1f}", f"{v['min']:.1f}", f"{v['max']:.1f}") for k, v in stages.items()]
-    rows.append(("forward (total)", f"{result['forward_ms']['median']:.1f}", f"{result['forward_ms']['min']:.1f}",
-                 f"{result['forward_ms']['max']:.1f}"))
+    rows.append(
+        (
+            "forward (total)",
+            f"{result['forward_ms']['median']:.1f}",
+            f"{result['forward_ms']['min']:.1f}",
+            f"{result['forward_ms']['max']:.1f}",
+        )
+    )
     rows.append(("preprocess / frame", f"{result['preprocess_ms_per_frame']['median']:.1f}", "", ""))
     rows.append(("peak RSS (MiB)", f"{result['peak_rss_mb']:.0f}", "", ""))
     emit(result, rows, ("stage", "median ms", "min", "max"), args.json_out)

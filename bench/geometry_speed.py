@@ -6,6 +6,7 @@ Per size: a real redkitchen frame back-projected, voxelised at the voxel size th
 that many points, then the 4-stage KPConv pyramid, the superpoint mapping and the patch partition
 (``runtime.frame_geometry.prepare_frame_geometry``). Prints JSON and a table of medians (ms).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,11 +27,11 @@ def main(argv: list[str] | None = None) -> None:
     pin_threads(args.threads)
     import numpy as np
 
-    from dinoreg_edge.runtime.frame_geometry import prepare_frame_geometry
-    from dinoreg_edge.runtime.geometry.config import INDOOR_PYRAMID
     from dinoreg_edge.core.depth import depth_to_points
     from dinoreg_edge.core.voxel import voxel_subsample
     from dinoreg_edge.data.scans import read_scan_rgbd, read_scene_intrinsics
+    from dinoreg_edge.runtime.frame_geometry import prepare_frame_geometry
+    from dinoreg_edge.runtime.geometry.config import INDOOR_PYRAMID
 
     scan = args.data / "redkitchen"
     K = read_scene_intrinsics(scan)
@@ -50,21 +51,36 @@ def main(argv: list[str] | None = None) -> None:
             t1 = time.perf_counter()
             cloud = voxel_subsample(pts, voxel)
             t2 = time.perf_counter()
-            g = prepare_frame_geometry(cloud, INDOOR_PYRAMID, 64, 8, K, depth.shape, (24, 32), 3,
-                                       workers=args.threads)
+            g = prepare_frame_geometry(cloud, INDOOR_PYRAMID, 64, 8, K, depth.shape, (24, 32), 3, workers=args.threads)
             t3 = time.perf_counter()
             backproject.append((t1 - t0) * 1e3)
             vox.append((t2 - t1) * 1e3)
             geom.append((t3 - t2) * 1e3)
-        entry = {"points": int(cloud.shape[0]), "voxel_m": voxel, "superpoints": g.num_superpoints,
-                 "backproject_ms": summarize(backproject), "voxelise_ms": summarize(vox),
-                 "pyramid_mapping_partition_ms": summarize(geom)}
+        entry = {
+            "points": int(cloud.shape[0]),
+            "voxel_m": voxel,
+            "superpoints": g.num_superpoints,
+            "backproject_ms": summarize(backproject),
+            "voxelise_ms": summarize(vox),
+            "pyramid_mapping_partition_ms": summarize(geom),
+        }
         result["sizes"][str(target)] = entry
-        rows.append((str(entry["points"]), f"{voxel * 100:.2f}", f"{np.median(backproject):.1f}",
-                     f"{np.median(vox):.1f}", f"{np.median(geom):.1f}",
-                     f"{np.median(backproject) + np.median(vox) + np.median(geom):.1f}"))
-    emit(result, rows, ("points", "voxel cm", "back-project ms", "voxelise ms", "pyramid+map+partition ms", "total ms"),
-         args.json_out)
+        rows.append(
+            (
+                str(entry["points"]),
+                f"{voxel * 100:.2f}",
+                f"{np.median(backproject):.1f}",
+                f"{np.median(vox):.1f}",
+                f"{np.median(geom):.1f}",
+                f"{np.median(backproject) + np.median(vox) + np.median(geom):.1f}",
+            )
+        )
+    emit(
+        result,
+        rows,
+        ("points", "voxel cm", "back-project ms", "voxelise ms", "pyramid+map+partition ms", "total ms"),
+        args.json_out,
+    )
 
 
 if __name__ == "__main__":

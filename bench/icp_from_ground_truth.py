@@ -9,6 +9,7 @@ starts *at* the ground-truth pose. On depth that is consistent with the poses it
 it moves (RRE / RTE between the ICP pose and the ground truth) is the accuracy against that ground
 truth that any depth-fitting refinement gives up. Prints JSON and a table of medians per bin.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,12 +33,12 @@ def main(argv: list[str] | None = None) -> None:
     import numpy as np
     from scipy.spatial.transform import Rotation
 
-    from dinoreg_edge.core.image_io import read_depth
     from dinoreg_edge.core.depth import depth_to_points
-    from dinoreg_edge.core.voxel import voxel_subsample
-    from dinoreg_edge.runtime.icp import estimate_normals, point_to_plane_icp
+    from dinoreg_edge.core.image_io import read_depth
     from dinoreg_edge.core.transforms import relative_rotation_error_deg, relative_translation_error
+    from dinoreg_edge.core.voxel import voxel_subsample
     from dinoreg_edge.data.pairs import load_pairs
+    from dinoreg_edge.runtime.icp import estimate_normals, point_to_plane_icp
 
     doc = load_pairs(args.pairs, args.root)
     per_bin: dict[str, list[tuple[float, float, float]]] = {}
@@ -55,21 +56,45 @@ def main(argv: list[str] | None = None) -> None:
         rre = float(relative_rotation_error_deg(T[:3, :3], T_gt[:3, :3]))
         rte = float(relative_translation_error(T[:3, 3], T_gt[:3, 3]))
         per_bin.setdefault(p.bin or "unbinned", []).append((rre, rte, fitness))
-        pairs.append({"name": p.name, "bin": p.bin, "overlap": p.overlap, "RRE_deg": rre, "RTE_m": rte,
-                      "fitness": fitness})
+        pairs.append(
+            {"name": p.name, "bin": p.bin, "overlap": p.overlap, "RRE_deg": rre, "RTE_m": rte, "fitness": fitness}
+        )
     summary = {}
     rows = []
     for name, values in sorted(per_bin.items()):
         v = np.array(values)
-        summary[name] = {"n": len(v), "RRE_median_deg": float(np.median(v[:, 0])), "RTE_median_m": float(np.median(v[:, 1])),
-                         "RRE_max_deg": float(v[:, 0].max()), "fitness_median": float(np.median(v[:, 2]))}
+        summary[name] = {
+            "n": len(v),
+            "RRE_median_deg": float(np.median(v[:, 0])),
+            "RTE_median_m": float(np.median(v[:, 1])),
+            "RRE_max_deg": float(v[:, 0].max()),
+            "fitness_median": float(np.median(v[:, 2])),
+        }
         s = summary[name]
-        rows.append((name, str(s["n"]), f"{s['RRE_median_deg']:.2f}", f"{s['RTE_median_m']:.3f}",
-                     f"{s['RRE_max_deg']:.2f}", f"{s['fitness_median']:.2f}"))
-    result = {"pairs_file": str(args.pairs), "voxel_m": VOXEL_M, "distances_m": list(DISTANCES_M),
-              "threads": args.threads, "bins": summary, "pairs": pairs}
-    emit(result, rows, ("bin", "n", "ICP-vs-GT RRE median (deg)", "RTE median (m)", "RRE max (deg)", "fitness"),
-         args.json_out)
+        rows.append(
+            (
+                name,
+                str(s["n"]),
+                f"{s['RRE_median_deg']:.2f}",
+                f"{s['RTE_median_m']:.3f}",
+                f"{s['RRE_max_deg']:.2f}",
+                f"{s['fitness_median']:.2f}",
+            )
+        )
+    result = {
+        "pairs_file": str(args.pairs),
+        "voxel_m": VOXEL_M,
+        "distances_m": list(DISTANCES_M),
+        "threads": args.threads,
+        "bins": summary,
+        "pairs": pairs,
+    }
+    emit(
+        result,
+        rows,
+        ("bin", "n", "ICP-vs-GT RRE median (deg)", "RTE median (m)", "RRE max (deg)", "fitness"),
+        args.json_out,
+    )
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ pose and correspondences. Per scene and bin it prints RR (RMSE < 0.2 m), fine RR
 RTE < 5 cm) and median RRE / RTE for LGR alone, the first rule and the runtime rule, and how often
 each rule kept its ICP pose. Ground truth: the pairs file's T.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -20,7 +21,13 @@ from typing import Any
 
 import numpy as np
 
-from dinoreg_edge.core.metrics import is_registered, passes, registration_rmse, rmse_source_cloud, rotation_translation_error
+from dinoreg_edge.core.metrics import (
+    is_registered,
+    passes,
+    registration_rmse,
+    rmse_source_cloud,
+    rotation_translation_error,
+)
 from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.pairs import load_pairs, read_pair
 from dinoreg_edge.runtime.icp import IcpSettings, IcpTarget, refine_with_icp
@@ -33,7 +40,9 @@ def _scene(name: str) -> str:
     return "apc-shelf" if scene.startswith("seq-") else scene
 
 
-def evaluate(pairs_files: list[Path], bundle: Path, root: Path | None, per_file: int, threads: int) -> list[dict[str, Any]]:
+def evaluate(
+    pairs_files: list[Path], bundle: Path, root: Path | None, per_file: int, threads: int
+) -> list[dict[str, Any]]:
     from dinoreg_edge.runtime.pipeline import Registrar
 
     reg = Registrar(bundle, threads=threads, refine="icp")
@@ -51,15 +60,25 @@ def evaluate(pairs_files: list[Path], bundle: Path, root: Path | None, per_file:
             result = reg.register(ref, src)
             row: dict[str, Any] = {"pair": spec.name, "scene": _scene(spec.name), "bin": spec.bin, "ok": result.ok}
             if result.ok:
-                old = refine_with_icp(IcpTarget.build(ref.fine_points_m, first.distances_m[0], threads),
-                                      src.fine_points_m, result.T_lgr, result.ref_points, result.src_points,
-                                      first, threads)
+                old = refine_with_icp(
+                    IcpTarget.build(ref.fine_points_m, first.distances_m[0], threads),
+                    src.fine_points_m,
+                    result.T_lgr,
+                    result.ref_points,
+                    result.src_points,
+                    first,
+                    threads,
+                )
                 poses = {"lgr": result.T_lgr, "first_rule": old.T, "runtime_rule": result.T}
                 row["kept"] = {"first_rule": old.accepted, "runtime_rule": bool(result.refinement["accepted"])}
                 cloud = rmse_source_cloud(pair.src_depth, pair.K)
                 for rule, T in poses.items():
                     rre, rte = rotation_translation_error(T, spec.T)
-                    row[rule] = {"RRE": float(rre), "RTE": float(rte), "RMSE": float(registration_rmse(cloud, T, spec.T))}
+                    row[rule] = {
+                        "RRE": float(rre),
+                        "RTE": float(rte),
+                        "RMSE": float(registration_rmse(cloud, T, spec.T)),
+                    }
             rows.append(row)
     return rows
 
@@ -75,7 +94,8 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             got = [r[rule] for r in rs if r["ok"]]
             reg = [g for g in got if is_registered(g["RMSE"])]
             entry[rule] = {
-                "RR": len(reg) / len(rs), "fine_RR": sum(passes(g["RRE"], g["RTE"]) for g in got) / len(rs),
+                "RR": len(reg) / len(rs),
+                "fine_RR": sum(passes(g["RRE"], g["RTE"]) for g in got) / len(rs),
                 "RRE_median": float(np.median([g["RRE"] for g in reg])) if reg else None,
                 "RTE_median": float(np.median([g["RTE"] for g in reg])) if reg else None,
             }
@@ -86,16 +106,23 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def table(summary: list[dict[str, Any]]) -> str:
-    lines = ["| scene | bin | pairs | " + " | ".join(f"{r}: RR / fine RR % (RRE, RTE med)" for r in RULES)
-             + " | ICP kept (first / runtime rule) |", "|" + "---|" * (4 + len(RULES))]
+    lines = [
+        "| scene | bin | pairs | "
+        + " | ".join(f"{r}: RR / fine RR % (RRE, RTE med)" for r in RULES)
+        + " | ICP kept (first / runtime rule) |",
+        "|" + "---|" * (4 + len(RULES)),
+    ]
     for e in summary:
         cells = []
         for rule in RULES:
             m = e[rule]
             med = "–" if m["RRE_median"] is None else f"{m['RRE_median']:.2f} deg, {m['RTE_median']:.3f} m"
             cells.append(f"{100 * m['RR']:.0f} / {100 * m['fine_RR']:.0f} ({med})")
-        lines.append(f"| {e['scene']} | {e['bin']} | {e['n']} | " + " | ".join(cells)
-                     + f" | {e['first_rule_kept']} / {e['runtime_rule_kept']} |")
+        lines.append(
+            f"| {e['scene']} | {e['bin']} | {e['n']} | "
+            + " | ".join(cells)
+            + f" | {e['first_rule_kept']} / {e['runtime_rule_kept']} |"
+        )
     return "\n".join(lines)
 
 

@@ -86,30 +86,32 @@ the first pair per bundle and mode precede ``--repeats`` timed passes over all p
 
 Torch-free: numpy, the runtime, devices, rich; matplotlib only for ``--plot``.
 """
+
 from __future__ import annotations
 
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from dinoreg_edge.core.memory import current_rss_mb, peak_rss_mb
+from dinoreg_edge.core.threads import pin_process
+from dinoreg_edge.data.locations import DEFAULT_DEPLOY, REDKITCHEN
 from dinoreg_edge.data.pairs import RGBDPair, load_pairs, read_pair, read_rgbd
 from dinoreg_edge.data.scans import is_scan, list_frames, read_scene_intrinsics
-from dinoreg_edge.core.threads import pin_process
-from dinoreg_edge.core.memory import current_rss_mb, peak_rss_mb
-from dinoreg_edge.data.locations import DEFAULT_DEPLOY, REDKITCHEN
 from dinoreg_edge.errors import InputError
 
 if TYPE_CHECKING:
     from dinoreg_edge.runtime.pipeline import Registrar, RegistrationResult
 
 DEFAULT_SCAN = REDKITCHEN
-FRAME_GAP = 20          # default real pairs: frames (i, i + FRAME_GAP)
-PAIR_STRIDE = 40        # ... for i = 0, PAIR_STRIDE, 2 * PAIR_STRIDE, ...
+FRAME_GAP = 20  # default real pairs: frames (i, i + FRAME_GAP)
+PAIR_STRIDE = 40  # ... for i = 0, PAIR_STRIDE, 2 * PAIR_STRIDE, ...
 DEFAULT_NUM_PAIRS = 3
 DEFAULT_STREAM_FRAMES = 60
 DEFAULT_MAX_POINTS = 30000
@@ -117,7 +119,7 @@ PERCENTILES = (50, 90, 99)
 
 # profile stage -> runtime timing keys (without the ref_/src_ prefix) summed into it, in pipeline order
 STAGES: dict[str, tuple[str, ...]] = {
-    "preprocess+geometry": ("dense_cloud", "model_scale", "geometry"),   # depth -> dense cloud, the scale, the model's
+    "preprocess+geometry": ("dense_cloud", "model_scale", "geometry"),  # depth -> dense cloud, the scale, the model's
     "visual": ("visual",),
     "mapping": ("mapping",),
     "geometric": ("geometric",),
@@ -126,9 +128,9 @@ STAGES: dict[str, tuple[str, ...]] = {
     "fine_matching": ("fine_matching",),
     "correspondences": ("correspondences",),
     "lgr": ("lgr",),
-    "icp": ("icp_target", "icp"),   # the ref's ICP target (built while the pair is prepared), the ICP
-    "tracking": ("tracking",),   # a tracked frame: the verified ICP (its dense cloud is preprocessing)
-    "acceptance": ("view", "acceptance"),   # each frame's sub-sampled view, then the pair's rule
+    "icp": ("icp_target", "icp"),  # the ref's ICP target (built while the pair is prepared), the ICP
+    "tracking": ("tracking",),  # a tracked frame: the verified ICP (its dense cloud is preprocessing)
+    "acceptance": ("view", "acceptance"),  # each frame's sub-sampled view, then the pair's rule
 }
 _RUNTIME_TO_STAGE = {key: stage for stage, keys in STAGES.items() for key in keys}
 END_TO_END = "end_to_end"
@@ -177,7 +179,7 @@ class Sample:
     status: str
     reason: str = ""
     tracked: bool = False
-    overlap_ms: float = 0.0   # frame-stage time run side by side with the other frame's (pairwise)
+    overlap_ms: float = 0.0  # frame-stage time run side by side with the other frame's (pairwise)
 
 
 class _RssHighWater:
@@ -208,8 +210,10 @@ def normalise_stage_budgets(raw: dict[str, float]) -> dict[str, float]:
     for key, value in raw.items():
         stage = key if key in STAGES else _RUNTIME_TO_STAGE.get(key)
         if stage is None:
-            raise InputError(f"runtime.stage_budgets_ms: unknown stage '{key}'; expected one of "
-                             f"{', '.join(STAGES)} (or the runtime names geometry, fusion)")
+            raise InputError(
+                f"runtime.stage_budgets_ms: unknown stage '{key}'; expected one of "
+                f"{', '.join(STAGES)} (or the runtime names geometry, fusion)"
+            )
         if not (float(value) > 0):
             raise InputError(f"runtime.stage_budgets_ms.{key}: a budget must be > 0 ms, got {value}")
         out[stage] = float(value)
@@ -223,8 +227,9 @@ def load_budgets(deploy: Path | None) -> tuple[Budgets, Any]:
     from dinoreg_edge.app.deploy_config import load_deploy_config
 
     config = load_deploy_config(deploy)
-    budgets = Budgets(normalise_stage_budgets(config.runtime.stage_budgets_ms),
-                      float(config.runtime.latency_budget_ms), str(deploy))
+    budgets = Budgets(
+        normalise_stage_budgets(config.runtime.stage_budgets_ms), float(config.runtime.latency_budget_ms), str(deploy)
+    )
     return budgets, config
 
 
@@ -258,8 +263,9 @@ def _load_average() -> float | None:
 # ---------------------------------------------------------------------------------------------
 
 
-def load_profile_pairs(pairs: Path | None, num_pairs: int | None = None, scan: Path = DEFAULT_SCAN,
-                       pairs_root: Path | None = None) -> tuple[list[RGBDPair], str]:
+def load_profile_pairs(
+    pairs: Path | None, num_pairs: int | None = None, scan: Path = DEFAULT_SCAN, pairs_root: Path | None = None
+) -> tuple[list[RGBDPair], str]:
     """The pairs to time and a description of where they came from.
 
     Args:
@@ -282,10 +288,15 @@ def load_profile_pairs(pairs: Path | None, num_pairs: int | None = None, scan: P
         frames = {f.index: f for f in list_frames(scan)[0]}
         starts = [i for i in (k * PAIR_STRIDE for k in range(n)) if i in frames and i + FRAME_GAP in frames]
         if starts:
-            loaded = [RGBDPair(f"frames {i}/{i + FRAME_GAP}",
-                               *read_rgbd(frames[i].color, frames[i].depth),
-                               *read_rgbd(frames[i + FRAME_GAP].color, frames[i + FRAME_GAP].depth), K)
-                      for i in starts]
+            loaded = [
+                RGBDPair(
+                    f"frames {i}/{i + FRAME_GAP}",
+                    *read_rgbd(frames[i].color, frames[i].depth),
+                    *read_rgbd(frames[i + FRAME_GAP].color, frames[i + FRAME_GAP].depth),
+                    K,
+                )
+                for i in starts
+            ]
             return loaded, f"real: {scan.name} frames (i, i+{FRAME_GAP}), i = {', '.join(map(str, starts))}"
     from dinoreg_edge.devices.synthetic import SyntheticScene
 
@@ -314,14 +325,22 @@ def load_stream_frames(count: int, scan: Path = DEFAULT_SCAN) -> StreamFrames:
         frames = list_frames(scan)[0][:count]
         if len(frames) >= 2:
             loaded = [read_rgbd(f.color, f.depth) for f in frames]
-            return StreamFrames([c for c, _ in loaded], [d for _, d in loaded], read_scene_intrinsics(scan),
-                                f"real: {scan.name} frames {frames[0].index}-{frames[-1].index}")
+            return StreamFrames(
+                [c for c, _ in loaded],
+                [d for _, d in loaded],
+                read_scene_intrinsics(scan),
+                f"real: {scan.name} frames {frames[0].index}-{frames[-1].index}",
+            )
     from dinoreg_edge.devices.synthetic import SyntheticSource
 
     with SyntheticSource(num_frames=count, seed=0) as source:
         frames = list(source)
-    return StreamFrames([f.color for f in frames], [f.depth for f in frames], frames[0].camera.K,
-                        f"synthetic: {len(frames)} frames (seed 0)")
+    return StreamFrames(
+        [f.color for f in frames],
+        [f.depth for f in frames],
+        frames[0].camera.K,
+        f"synthetic: {len(frames)} frames (seed 0)",
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -332,8 +351,17 @@ def load_stream_frames(count: int, scan: Path = DEFAULT_SCAN) -> StreamFrames:
 class _Side:
     """One bundle under test: its registrar, stream tracker and samples."""
 
-    def __init__(self, bundle: Path, threads: int, max_points: int | None, label: str, refine: str = "icp",
-                 tracking: str = "icp", keyframe: Any = None, model_scale: str | float = "auto") -> None:
+    def __init__(
+        self,
+        bundle: Path,
+        threads: int,
+        max_points: int | None,
+        label: str,
+        refine: str = "icp",
+        tracking: str = "icp",
+        keyframe: Any = None,
+        model_scale: str | float = "auto",
+    ) -> None:
         from dinoreg_edge.runtime.pipeline import Registrar
         from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
 
@@ -341,8 +369,9 @@ class _Side:
         rss0 = current_rss_mb()
         self.bundle = Path(bundle)
         self.label = label
-        self.registrar: Registrar = Registrar(self.bundle, threads=threads, max_points=max_points, refine=refine,
-                                              model_scale=model_scale)
+        self.registrar: Registrar = Registrar(
+            self.bundle, threads=threads, max_points=max_points, refine=refine, model_scale=model_scale
+        )
         self.model_scale = self.registrar.model_scale.label
         self.tracking = tracking
         if keyframe is None:  # no deploy file: its keyframe defaults
@@ -372,8 +401,9 @@ class _Side:
         rss0 = current_rss_mb()
         c0, t0 = time.process_time(), time.perf_counter()
         try:
-            ref, src = self.registrar.prepare_rgbd_pair(pair.ref_color, pair.ref_depth, pair.src_color,
-                                                        pair.src_depth, pair.K)
+            ref, src = self.registrar.prepare_rgbd_pair(
+                pair.ref_color, pair.ref_depth, pair.src_color, pair.src_depth, pair.K
+            )
         except InputError as exc:  # GeometryError etc.: say which pair and bundle
             raise InputError(f"{pair.name} with bundle {self.bundle}: {exc}") from None
         prepared_ms = (time.perf_counter() - t0) * 1e3
@@ -382,8 +412,14 @@ class _Side:
         self._grew(rss0)
         # the two frames were prepared side by side: their stages add up to more than the wall time
         frame_ms = sum(ref.timings_ms.values()) + sum(src.timings_ms.values())
-        return Sample(wall, cpu, merge_stage_timings(result.timings_ms), result.status, result.reason,
-                      overlap_ms=max(0.0, frame_ms - prepared_ms))
+        return Sample(
+            wall,
+            cpu,
+            merge_stage_timings(result.timings_ms),
+            result.status,
+            result.reason,
+            overlap_ms=max(0.0, frame_ms - prepared_ms),
+        )
 
     def restart_stream(self) -> None:
         """A fresh stream (``run``'s loop): the next :meth:`run_stream` frame is its first keyframe."""
@@ -397,8 +433,9 @@ class _Side:
         rss0 = current_rss_mb()
         c0, t0 = time.process_time(), time.perf_counter()
         try:
-            frame = self.registrar.prepare_rgbd(frames.colors[index], frames.depths[index], frames.K,
-                                                lazy=self.tracking != "off")
+            frame = self.registrar.prepare_rgbd(
+                frames.colors[index], frames.depths[index], frames.K, lazy=self.tracking != "off"
+            )
         except InputError as exc:
             raise InputError(f"stream frame {index} with bundle {self.bundle}: {exc}") from None
         step = self.tracker.step(index, frame)
@@ -423,8 +460,12 @@ class _Side:
             if s.status != "ok":
                 reasons[s.reason or s.status] = reasons.get(s.reason or s.status, 0) + 1
         return {
-            "bundle": str(self.bundle), "label": self.label, "preset": self.preset, "mode": mode,
-            "threads": threads, "samples": len(samples),
+            "bundle": str(self.bundle),
+            "label": self.label,
+            "preset": self.preset,
+            "mode": mode,
+            "threads": threads,
+            "samples": len(samples),
             "stages": {n: percentiles([s.stages.get(n, 0.0) for s in samples]) for n in names},
             "end_to_end_ms": end_to_end,
             "end_to_end_samples_ms": [round(v, 3) for v in e2e],
@@ -432,11 +473,16 @@ class _Side:
             "throughput_fps": round(len(samples) / wall_s, 4),
             "peak_rss_mb": None,
             "rss_added_mb": None if self.rss_added_mb is None else round(self.rss_added_mb, 1),
-            "cpu_s": round(cpu_s, 4), "wall_s": round(wall_s, 4), "cpu_util": round(cpu_s / wall_s, 4),
-            "registered": sum(s.status == "ok" for s in samples), "failed": sum(s.status != "ok" for s in samples),
-            "tracked": sum(s.tracked for s in samples), "tracking": self.tracking if mode == "stream" else None,
+            "cpu_s": round(cpu_s, 4),
+            "wall_s": round(wall_s, 4),
+            "cpu_util": round(cpu_s / wall_s, 4),
+            "registered": sum(s.status == "ok" for s in samples),
+            "failed": sum(s.status != "ok" for s in samples),
+            "tracked": sum(s.tracked for s in samples),
+            "tracking": self.tracking if mode == "stream" else None,
             "model_scale": self.model_scale,
-            "failure_reasons": reasons, "over_budget": [],
+            "failure_reasons": reasons,
+            "over_budget": [],
             "overlap_ms": percentiles([s.overlap_ms for s in samples]),
         }
 
@@ -449,13 +495,26 @@ def _label(path: Path, taken: set[str]) -> str:
     return label
 
 
-def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = None, stream: bool = False,
-                vs: Path | None = None, warmup: int = 2, repeats: int = 5, deploy: Path | None = None,
-                num_pairs: int | None = None, json_out: Path | None = None, plot: Path | None = None,
-                pairs_root: Path | None = None, progress: Callable[[str, int], None] | None = None,
-                stream_frames: int = DEFAULT_STREAM_FRAMES, vs_tracking: str | None = None,
-                tracking: str | None = None, model_scale: str | float | None = None,
-                vs_model_scale: str | float | None = None) -> dict[str, Any]:
+def run_profile(
+    bundle: Path,
+    pairs: Path | None = None,
+    threads: int | None = None,
+    stream: bool = False,
+    vs: Path | None = None,
+    warmup: int = 2,
+    repeats: int = 5,
+    deploy: Path | None = None,
+    num_pairs: int | None = None,
+    json_out: Path | None = None,
+    plot: Path | None = None,
+    pairs_root: Path | None = None,
+    progress: Callable[[str, int], None] | None = None,
+    stream_frames: int = DEFAULT_STREAM_FRAMES,
+    vs_tracking: str | None = None,
+    tracking: str | None = None,
+    model_scale: str | float | None = None,
+    vs_model_scale: str | float | None = None,
+) -> dict[str, Any]:
     """Profile ``bundle`` (and ``vs``, alternately) on a ``threads``-CPU budget; returns the JSON report.
 
     Args:
@@ -516,8 +575,16 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
         say = (lambda msg: progress(msg, total)) if progress is not None else (lambda _msg: None)
         sides: list[_Side] = []
         for k, path in enumerate([bundle] + ([vs] if vs is not None else [])):
-            side = _Side(Path(path), threads, max_points, _label(Path(path), {s.label for s in sides}), refine,
-                         trackings[k], keyframe, scales[k])
+            side = _Side(
+                Path(path),
+                threads,
+                max_points,
+                _label(Path(path), {s.label for s in sides}),
+                refine,
+                trackings[k],
+                keyframe,
+                scales[k],
+            )
             for mode in modes:  # warm-up: session creation, first-run allocations, caches
                 if mode == "stream":
                     side.restart_stream()
@@ -528,13 +595,13 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
                         side.run_stream(min(w, len(sequence.colors) - 1), sequence)
                     say(f"warm-up {side.label} {mode}")
             sides.append(side)
-        for rep in range(repeats):
-            for i, pair in enumerate(data):
+        for _rep in range(repeats):
+            for pair in data:
                 for side in sides:  # alternate: A, B, A, B, ...
                     side.samples["pairwise"].append(side.run_pairwise(pair))
                     say(f"{side.label} pairwise {pair.name}")
         if stream:
-            for rep in range(repeats):
+            for _rep in range(repeats):
                 for side in sides:
                     side.restart_stream()
                 for i in range(len(sequence.colors)):
@@ -565,12 +632,21 @@ def run_profile(bundle: Path, pairs: Path | None = None, threads: int | None = N
             mine["speedup_p50"] = round(theirs["end_to_end_ms"]["p50"] / mine["end_to_end_ms"]["p50"], 4)
             mine["stage_speedup_p50"] = {
                 n: (round(theirs["stages"][n]["p50"] / st["p50"], 4) if st["p50"] > 0 else None)
-                for n, st in mine["stages"].items() if n in theirs["stages"]}
+                for n, st in mine["stages"].items()
+                if n in theirs["stages"]
+            }
     if stream:
         report.update(stream_data=sequence.description, stream_frames=len(sequence.colors))
-    report.update(pairs=len(data), data=source, warmup=warmup, repeats=repeats, pinning=pinning,
-                  budgets=budgets.to_json(), peak_rss_scope="process" + (" (both bundles loaded)" if vs else ""),
-                  load_average={"before": load_before, "after": _load_average()})
+    report.update(
+        pairs=len(data),
+        data=source,
+        warmup=warmup,
+        repeats=repeats,
+        pinning=pinning,
+        budgets=budgets.to_json(),
+        peak_rss_scope="process" + (" (both bundles loaded)" if vs else ""),
+        load_average={"before": load_before, "after": _load_average()},
+    )
     if json_out is not None:
         json_out = Path(json_out)
         json_out.parent.mkdir(parents=True, exist_ok=True)
@@ -606,8 +682,10 @@ def render_table(report: dict[str, Any]):
     blocks = report_blocks(report)
     budgets = report.get("budgets", {})
     stage_budgets, e2e_budget = budgets.get("stages", {}), budgets.get("end_to_end_ms")
-    table = Table(title=f"latency ms (p50 / p90 / p99), {report['threads']} threads, {report['pairs']} pairs x "
-                        f"{report['repeats']} repeats")
+    table = Table(
+        title=f"latency ms (p50 / p90 / p99), {report['threads']} threads, {report['pairs']} pairs x "
+        f"{report['repeats']} repeats"
+    )
     table.add_column("stage")
     for b in blocks:
         mode = b["mode"] + (f" (tracking {b['tracking']})" if b["mode"] == "stream" and b.get("tracking") else "")
@@ -623,18 +701,29 @@ def render_table(report: dict[str, Any]):
         return f"[bold red]{text}[/]" if budget is not None and stats["p50"] > budget else text
 
     for n in names:
-        table.add_row(n, *[cell(b, b["stages"].get(n), stage_budgets.get(n)) for b in blocks],
-                      f"{stage_budgets[n]:.0f}" if n in stage_budgets else "")
-    table.add_row("[bold]end to end[/]", *[cell(b, b["end_to_end_ms"], e2e_budget) for b in blocks],
-                  f"{e2e_budget:.0f}" if e2e_budget else "", end_section=True)
-    rows = [("fps (1000 / p50)", lambda b: f"{b['fps']:.2f}"),
-            ("peak RSS MiB", lambda b: f"{b['peak_rss_mb']:.0f}"),
-            ("RSS added MiB", lambda b: "-" if b.get("rss_added_mb") is None else f"{b['rss_added_mb']:.0f}"),
-            ("CPU s / util", lambda b: f"{b['cpu_s']:.1f} / {b['cpu_util']:.2f}"),
-            ("registered", lambda b: f"{b['registered']}/{b['samples']}"),
-            ("tracked", lambda b: f"{b.get('tracked', 0)}/{b['samples']}" if b["mode"] == "stream" else ""),
-            ("frames side by side", lambda b: f"-{b['overlap_ms']['p50']:.0f}" if b.get("overlap_ms", {}).get("p50")
-             else "")]
+        table.add_row(
+            n,
+            *[cell(b, b["stages"].get(n), stage_budgets.get(n)) for b in blocks],
+            f"{stage_budgets[n]:.0f}" if n in stage_budgets else "",
+        )
+    table.add_row(
+        "[bold]end to end[/]",
+        *[cell(b, b["end_to_end_ms"], e2e_budget) for b in blocks],
+        f"{e2e_budget:.0f}" if e2e_budget else "",
+        end_section=True,
+    )
+    rows = [
+        ("fps (1000 / p50)", lambda b: f"{b['fps']:.2f}"),
+        ("peak RSS MiB", lambda b: f"{b['peak_rss_mb']:.0f}"),
+        ("RSS added MiB", lambda b: "-" if b.get("rss_added_mb") is None else f"{b['rss_added_mb']:.0f}"),
+        ("CPU s / util", lambda b: f"{b['cpu_s']:.1f} / {b['cpu_util']:.2f}"),
+        ("registered", lambda b: f"{b['registered']}/{b['samples']}"),
+        ("tracked", lambda b: f"{b.get('tracked', 0)}/{b['samples']}" if b["mode"] == "stream" else ""),
+        (
+            "frames side by side",
+            lambda b: f"-{b['overlap_ms']['p50']:.0f}" if b.get("overlap_ms", {}).get("p50") else "",
+        ),
+    ]
     if "vs" in report:
         rows.append(("speedup p50", lambda b: f"{b['speedup_p50']:.2f}x" if "speedup_p50" in b else ""))
     for title, fn in rows:
@@ -650,11 +739,15 @@ def print_report(report: dict[str, Any], console=None) -> None:
     console.print(render_table(report))
     for b in report_blocks(report):
         for f in b["over_budget"]:
-            console.print(f"[bold red]over budget[/] {b['label']} {b['mode']}: {f['stage']} p50 {f['p50']:.0f} ms "
-                          f"> {f['budget']:.0f} ms")
+            console.print(
+                f"[bold red]over budget[/] {b['label']} {b['mode']}: {f['stage']} p50 {f['p50']:.0f} ms "
+                f"> {f['budget']:.0f} ms"
+            )
         if b["failed"]:
-            console.print(f"[yellow]{b['label']} {b['mode']}: {b['failed']} of {b['samples']} registrations failed[/] "
-                          f"(their later stages count as 0 ms): {b['failure_reasons']}")
+            console.print(
+                f"[yellow]{b['label']} {b['mode']}: {b['failed']} of {b['samples']} registrations failed[/] "
+                f"(their later stages count as 0 ms): {b['failure_reasons']}"
+            )
     if "vs" in report:
         a, o = report["label"], report["vs"]["label"]
         msg = f"speedup_p50 = {o} p50 / {a} p50 = {report['speedup_p50']:.2f} pairwise"
@@ -663,17 +756,25 @@ def print_report(report: dict[str, Any], console=None) -> None:
         console.print(msg + f" (> 1: {a} is faster, < 1: {o} is faster)")
     p = report["pinning"]
     blas = ", ".join(f"{b['library']} {b['threads']}" for b in p["openblas"]) or "none loaded"
-    console.print(f"pinned: CPUs {p['affinity']['cpus']} ({p['affinity']['note']}); ONNX Runtime intra-op "
-                  f"{p['onnxruntime']['intra_op_threads']}, inter-op 1; OpenBLAS: {blas}")
+    console.print(
+        f"pinned: CPUs {p['affinity']['cpus']} ({p['affinity']['note']}); ONNX Runtime intra-op "
+        f"{p['onnxruntime']['intra_op_threads']}, inter-op 1; OpenBLAS: {blas}"
+    )
     if "stream_data" in report:
-        console.print(f"stream: {report['stream_data']}, each frame against its keyframe ({report['repeats']} "
-                      "passes, a fresh tracker each)")
-    console.print(f"data: {report['data']}; budgets: {report['budgets']['source'] or 'none'}; "
-                  f"peak RSS is per {report['peak_rss_scope']}")
+        console.print(
+            f"stream: {report['stream_data']}, each frame against its keyframe ({report['repeats']} "
+            "passes, a fresh tracker each)"
+        )
+    console.print(
+        f"data: {report['data']}; budgets: {report['budgets']['source'] or 'none'}; "
+        f"peak RSS is per {report['peak_rss_scope']}"
+    )
     load = report.get("load_average") or {}
     if load.get("before") is not None:
-        console.print(f"system load average (1 min): {load['before']} before, {load['after']} after "
-                      "(other work on the box competes for the same CPUs)")
+        console.print(
+            f"system load average (1 min): {load['before']} before, {load['after']} after "
+            "(other work on the box competes for the same CPUs)"
+        )
 
 
 def plot_profile(report: dict[str, Any], path: Path) -> Path:
@@ -689,8 +790,9 @@ def plot_profile(report: dict[str, Any], path: Path) -> Path:
     names = _ordered_stages({n for b in blocks for n in b["stages"]})
     colours = plt.get_cmap("tab10")
     labels = [f"{b['label']}\n{b['mode']}" for b in blocks]
-    fig, (ax_bar, ax_cdf) = plt.subplots(1, 2, figsize=(15, 2.2 + 1.0 * len(blocks)),
-                                         gridspec_kw={"width_ratios": [1.7, 1]})
+    fig, (ax_bar, ax_cdf) = plt.subplots(
+        1, 2, figsize=(15, 2.2 + 1.0 * len(blocks)), gridspec_kw={"width_ratios": [1.7, 1]}
+    )
     y = np.arange(len(blocks))[::-1]
     left = np.zeros(len(blocks))
     for k, n in enumerate(names):
@@ -701,8 +803,13 @@ def plot_profile(report: dict[str, Any], path: Path) -> Path:
                 ax_bar.text(x0 + w / 2, yi, f"{w:.0f}", ha="center", va="center", fontsize=8, color="white")
         left += widths
     for k, b in enumerate(blocks):
-        ax_bar.text(left[k] * 1.01, y[k], f"e2e p50 {b['end_to_end_ms']['p50']:.0f} ms\n"
-                    f"{b['fps']:.2f} fps", va="center", fontsize=8)
+        ax_bar.text(
+            left[k] * 1.01,
+            y[k],
+            f"e2e p50 {b['end_to_end_ms']['p50']:.0f} ms\n{b['fps']:.2f} fps",
+            va="center",
+            fontsize=8,
+        )
     ax_bar.set_yticks(y, labels)
     ax_bar.set_xlabel("p50 latency per stage (ms)")
     ax_bar.set_xlim(0, left.max() * 1.25)
@@ -712,8 +819,13 @@ def plot_profile(report: dict[str, Any], path: Path) -> Path:
     for k, b in enumerate(blocks):
         v = np.sort(np.asarray(b["end_to_end_samples_ms"]))
         # empirical CDF: 0 before the fastest sample, 1 at the slowest
-        ax_cdf.step(np.r_[v[0], v], np.r_[0.0, np.arange(1, len(v) + 1) / len(v)], where="post",
-                    label=labels[k].replace("\n", " "), linewidth=1.8)
+        ax_cdf.step(
+            np.r_[v[0], v],
+            np.r_[0.0, np.arange(1, len(v) + 1) / len(v)],
+            where="post",
+            label=labels[k].replace("\n", " "),
+            linewidth=1.8,
+        )
     if budget:
         ax_cdf.axvline(budget, color="red", linestyle="--", linewidth=1, label=f"budget {budget:.0f} ms")
     ax_cdf.set_xlabel("end-to-end latency (ms)")
@@ -722,8 +834,9 @@ def plot_profile(report: dict[str, Any], path: Path) -> Path:
     ax_cdf.grid(alpha=0.3)
     ax_cdf.legend(fontsize=8, loc="lower right")
     ax_cdf.set_title(f"end-to-end CDF ({report['pairs']} pairs x {report['repeats']} repeats)")
-    bundles = " vs ".join(dict.fromkeys(b["label"] + ("" if b["label"] == b["preset"] else f" ({b['preset']})")
-                                        for b in blocks))
+    bundles = " vs ".join(
+        dict.fromkeys(b["label"] + ("" if b["label"] == b["preset"] else f" ({b['preset']})") for b in blocks)
+    )
     fig.suptitle(f"dinoreg-edge profile: {bundles} - {report['threads']} threads", fontsize=12)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -7,6 +7,7 @@ The synthetic camera delivers frames in real time at ``--fps``; the run loop kee
 frame when it falls behind (and counts the rest). RSS is sampled every second; growth is measured
 from the end of a warm-up (the first 2 % of the run, at least 30 s) to the end. Prints JSON and a table.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,13 +40,25 @@ def main(argv: list[str] | None = None) -> None:
     from dinoreg_edge.app.run import run_stream
 
     w, h = (int(v) for v in args.size.lower().split("x"))
-    config = DeployConfig.model_validate({
-        "bundle": args.bundle, "base_dir": Path.cwd(),
-        "source": {"type": "synthetic", "options": {"num_frames": args.frames, "seed": 0, "width": w, "height": h,
-                                                    "fps": args.fps, "realtime": True}},
-        "runtime": {"threads": args.threads, "keep_latest_only": "always"},
-        "outputs": {"dir": str(args.out)},
-    })
+    config = DeployConfig.model_validate(
+        {
+            "bundle": args.bundle,
+            "base_dir": Path.cwd(),
+            "source": {
+                "type": "synthetic",
+                "options": {
+                    "num_frames": args.frames,
+                    "seed": 0,
+                    "width": w,
+                    "height": h,
+                    "fps": args.fps,
+                    "realtime": True,
+                },
+            },
+            "runtime": {"threads": args.threads, "keep_latest_only": "always"},
+            "outputs": {"dir": str(args.out)},
+        }
+    )
     samples: list[tuple[float, float]] = []
     done = threading.Event()
 
@@ -65,13 +78,26 @@ def main(argv: list[str] | None = None) -> None:
     after = [r for t, r in samples if t >= warm] or [r for _, r in samples]
     traj_lines = sum(1 for _ in open(args.out / "trajectory.txt"))
     result = {
-        "frames_source": args.frames, "fps_source": args.fps, "size": [w, h], "threads": args.threads,
-        "frames_in": summary["frames_in"], "processed": summary["processed"], "registered": summary["registered"],
-        "failed": summary["failed"], "bad_frames": summary["bad_frames"], "errors": summary["errors"],
-        "skipped_latest": summary["skipped_latest"], "keyframes": summary["keyframes"],
-        "fps_processed": summary["fps"], "wall_s": summary["wall_s"], "trajectory_lines": traj_lines,
-        "rss_start_mb": after[0], "rss_end_mb": after[-1], "rss_max_mb": max(r for _, r in samples),
-        "rss_growth_mb": after[-1] - after[0], "stopped_by": summary["stopped_by"],
+        "frames_source": args.frames,
+        "fps_source": args.fps,
+        "size": [w, h],
+        "threads": args.threads,
+        "frames_in": summary["frames_in"],
+        "processed": summary["processed"],
+        "registered": summary["registered"],
+        "failed": summary["failed"],
+        "bad_frames": summary["bad_frames"],
+        "errors": summary["errors"],
+        "skipped_latest": summary["skipped_latest"],
+        "keyframes": summary["keyframes"],
+        "fps_processed": summary["fps"],
+        "wall_s": summary["wall_s"],
+        "trajectory_lines": traj_lines,
+        "rss_start_mb": after[0],
+        "rss_end_mb": after[-1],
+        "rss_max_mb": max(r for _, r in samples),
+        "rss_growth_mb": after[-1] - after[0],
+        "stopped_by": summary["stopped_by"],
     }
     rows = [(k, f"{v:.2f}" if isinstance(v, float) else str(v)) for k, v in result.items()]
     emit(result, rows, ("metric", "value"), args.json_out)

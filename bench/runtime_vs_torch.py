@@ -8,15 +8,16 @@ and compared with the identical PyTorch model. Both sides get the same frames an
 the two run alternately within one process so machine noise hits both. Prints JSON and a table of
 medians (ms) with the PyTorch / runtime ratio.
 """
+
 from __future__ import annotations
 
 import tempfile
 import time
 from pathlib import Path
 
-from dinoreg_edge.data.scans import read_scan_rgbd, read_scene_intrinsics
 from dinoreg_edge.bench.common import emit, pairs_benchmark_args
 from dinoreg_edge.core.memory import peak_rss_mb
+from dinoreg_edge.data.scans import read_scan_rgbd, read_scene_intrinsics
 
 # runtime stage -> comparable PyTorch stage
 STAGES = {
@@ -31,8 +32,7 @@ STAGES = {
 
 
 def main(argv: list[str] | None = None) -> None:
-    args, scan = pairs_benchmark_args(
-        __doc__, argv, lambda p: p.add_argument("--bundle", type=Path, default=None))
+    args, scan = pairs_benchmark_args(__doc__, argv, lambda p: p.add_argument("--bundle", type=Path, default=None))
     import numpy as np
     import torch
 
@@ -91,14 +91,27 @@ def main(argv: list[str] | None = None) -> None:
                 rt_stage[stage].append(sum(result.timings_ms.get(k, 0.0) for k in rt_keys))
                 pt_stage[stage].append(sum(pt_times.get(k, 0.0) for k in pt_keys))
     med = lambda v: float(np.median(v))  # noqa: E731
-    stages = {s: {"runtime_ms": med(rt_stage[s]), "pytorch_ms": med(pt_stage[s]),
-                  "ratio": med(pt_stage[s]) / max(med(rt_stage[s]), 1e-9)} for s in STAGES}
+    stages = {
+        s: {
+            "runtime_ms": med(rt_stage[s]),
+            "pytorch_ms": med(pt_stage[s]),
+            "ratio": med(pt_stage[s]) / max(med(rt_stage[s]), 1e-9),
+        }
+        for s in STAGES
+    }
     result_json = {
-        "preset": cfg.name, "threads": args.threads, "pairs": args.pairs, "repeats": args.repeats,
+        "preset": cfg.name,
+        "threads": args.threads,
+        "pairs": args.pairs,
+        "repeats": args.repeats,
         "bundle": str(args.bundle) if args.bundle else "random-init export (seed 0)",
-        "end_to_end": {"runtime_ms": med(rt_total), "pytorch_ms": med(pt_total),
-                       "speedup": med(pt_total) / med(rt_total)},
-        "stages": stages, "peak_rss_mb": peak_rss_mb(),
+        "end_to_end": {
+            "runtime_ms": med(rt_total),
+            "pytorch_ms": med(pt_total),
+            "speedup": med(pt_total) / med(rt_total),
+        },
+        "stages": stages,
+        "peak_rss_mb": peak_rss_mb(),
     }
     rows = [(s, f"{v['pytorch_ms']:.1f}", f"{v['runtime_ms']:.1f}", f"{v['ratio']:.2f}x") for s, v in stages.items()]
     e = result_json["end_to_end"]

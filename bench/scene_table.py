@@ -11,6 +11,7 @@ seen or unseen. All rates are over every pair of the bin (failures count as
 not registered). Below the table: the release bar's cells 1-3 per run, and item 4 (unseen RR >=
 FPFH + RANSAC + ICP's) for each leave-one-scene-out fold (a run trained on all scenes but one).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -46,8 +47,9 @@ def _used_scenes(run: Path) -> set[str]:
     """Scenes the run trained on: ``RUN/fold.txt`` (written by ``scripts/train_recipe.sh``)."""
     path = run / "fold.txt"
     if not path.is_file():
-        raise InputError(f"{path} not found: the run's training scenes are unknown (a scripts/train_recipe.sh run "
-                         "writes it)")
+        raise InputError(
+            f"{path} not found: the run's training scenes are unknown (a scripts/train_recipe.sh run writes it)"
+        )
     return set(path.read_text().split())
 
 
@@ -62,20 +64,34 @@ def scene_rows(run: Path, baselines: Path) -> list[dict[str, Any]]:
         ours = _runs(ours_path)
         base = _runs(base_path) if base_path.is_file() else {}
         for bin_ in BINS:
-            icp, none, fpfh = _pick(ours, "refine=icp", bin_), _pick(ours, "refine=none", bin_), _pick(base, "fpfh_icp", bin_)
+            icp, none, fpfh = (
+                _pick(ours, "refine=icp", bin_),
+                _pick(ours, "refine=none", bin_),
+                _pick(base, "fpfh_icp", bin_),
+            )
             if icp is None:
                 continue
-            rows.append({
-                "run": run.name, "scene": scene, "seen": scene in seen, "bin": bin_, "n": icp["n"],
-                # a leave-one-scene-out fold trains on all scenes but one: its unseen rows are bar item 4
-                "fold_unseen": scene not in seen and len(seen & set(SCENES)) == len(SCENES) - 1,
-                "RR_icp": icp["RR"], "fine_icp": icp.get("pass"), "RR_lgr": None if none is None else none["RR"],
-                "fine_lgr": None if none is None else none.get("pass"),
-                "RR_fpfh_icp": None if fpfh is None else fpfh["RR"], "fine_fpfh_icp": None if fpfh is None else fpfh.get("pass"),
-                "RRE_icp": icp.get("RRE_median_registered"), "RTE_icp": icp.get("RTE_median_registered"),
-                "RRE_fpfh_icp": None if fpfh is None else fpfh.get("RRE_median_registered"),
-                "RTE_fpfh_icp": None if fpfh is None else fpfh.get("RTE_median_registered"),
-            })
+            rows.append(
+                {
+                    "run": run.name,
+                    "scene": scene,
+                    "seen": scene in seen,
+                    "bin": bin_,
+                    "n": icp["n"],
+                    # a leave-one-scene-out fold trains on all scenes but one: its unseen rows are bar item 4
+                    "fold_unseen": scene not in seen and len(seen & set(SCENES)) == len(SCENES) - 1,
+                    "RR_icp": icp["RR"],
+                    "fine_icp": icp.get("pass"),
+                    "RR_lgr": None if none is None else none["RR"],
+                    "fine_lgr": None if none is None else none.get("pass"),
+                    "RR_fpfh_icp": None if fpfh is None else fpfh["RR"],
+                    "fine_fpfh_icp": None if fpfh is None else fpfh.get("pass"),
+                    "RRE_icp": icp.get("RRE_median_registered"),
+                    "RTE_icp": icp.get("RTE_median_registered"),
+                    "RRE_fpfh_icp": None if fpfh is None else fpfh.get("RRE_median_registered"),
+                    "RTE_fpfh_icp": None if fpfh is None else fpfh.get("RTE_median_registered"),
+                }
+            )
     return rows
 
 
@@ -88,15 +104,18 @@ def _num(v: float | None, digits: int) -> str:
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
-    head = ("| run | scene | seen in training | bin | pairs | RR % | fine RR % | RR % (LGR only) | fine RR % (LGR only) "
-            "| FPFH+ICP RR % | FPFH+ICP fine RR % | RRE / RTE med (deg / m) | FPFH+ICP RRE / RTE med |")
+    head = (
+        "| run | scene | seen in training | bin | pairs | RR % | fine RR % | RR % (LGR only) | fine RR % (LGR only) "
+        "| FPFH+ICP RR % | FPFH+ICP fine RR % | RRE / RTE med (deg / m) | FPFH+ICP RRE / RTE med |"
+    )
     lines = [head, "|" + "---|" * 13]
     for r in rows:
         lines.append(
             f"| {r['run']} | {r['scene']} | {'yes' if r['seen'] else '**no**'} | {r['bin']} | {r['n']} | {_pct(r['RR_icp'])} "
             f"| {_pct(r['fine_icp'])} | {_pct(r['RR_lgr'])} | {_pct(r['fine_lgr'])} | {_pct(r['RR_fpfh_icp'])} "
             f"| {_pct(r['fine_fpfh_icp'])} | {_num(r['RRE_icp'], 2)} / {_num(r['RTE_icp'], 3)} "
-            f"| {_num(r['RRE_fpfh_icp'], 2)} / {_num(r['RTE_fpfh_icp'], 3)} |")
+            f"| {_num(r['RRE_fpfh_icp'], 2)} / {_num(r['RTE_fpfh_icp'], 3)} |"
+        )
     return "\n".join(lines)
 
 
@@ -120,10 +139,28 @@ def release_bar(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             continue
         n = r["n"]
         target = min(1.0, base_rr + 0.05) if r["bin"] == "3DMatch" else min(1.0, 2.0 * base_rr)
-        cells.append({"run": r["run"], "scene": r["scene"], "bin": r["bin"], "criterion": "RR",
-                      "value": r["RR_icp"], "target": target, "pass": _at_least(r["RR_icp"], target, n)})
-        cells.append({"run": r["run"], "scene": r["scene"], "bin": r["bin"], "criterion": "fine RR",
-                      "value": r["fine_icp"], "target": base_fine, "pass": _at_least(r["fine_icp"], base_fine, n)})
+        cells.append(
+            {
+                "run": r["run"],
+                "scene": r["scene"],
+                "bin": r["bin"],
+                "criterion": "RR",
+                "value": r["RR_icp"],
+                "target": target,
+                "pass": _at_least(r["RR_icp"], target, n),
+            }
+        )
+        cells.append(
+            {
+                "run": r["run"],
+                "scene": r["scene"],
+                "bin": r["bin"],
+                "criterion": "fine RR",
+                "value": r["fine_icp"],
+                "target": base_fine,
+                "pass": _at_least(r["fine_icp"], base_fine, n),
+            }
+        )
     return cells
 
 
@@ -134,9 +171,17 @@ def leave_one_out(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for r in rows:
         if not r.get("fold_unseen") or r["RR_fpfh_icp"] is None:
             continue
-        cells.append({"run": r["run"], "scene": r["scene"], "bin": r["bin"], "criterion": "unseen RR",
-                      "value": r["RR_icp"], "target": r["RR_fpfh_icp"],
-                      "pass": _at_least(r["RR_icp"], r["RR_fpfh_icp"], r["n"])})
+        cells.append(
+            {
+                "run": r["run"],
+                "scene": r["scene"],
+                "bin": r["bin"],
+                "criterion": "unseen RR",
+                "value": r["RR_icp"],
+                "target": r["RR_fpfh_icp"],
+                "pass": _at_least(r["RR_icp"], r["RR_fpfh_icp"], r["n"]),
+            }
+        )
     return cells
 
 
@@ -162,16 +207,21 @@ def main(argv: list[str] | None = None) -> None:
     print("|---|---|---|")
     for run in dict.fromkeys(c["run"] for c in cells):
         mine = [c for c in cells if c["run"] == run]
-        failed = ", ".join(f"{c['scene']} {c['bin']} {c['criterion']} {100 * c['value']:.1f} < {100 * c['target']:.1f}"
-                           for c in mine if not c["pass"])
+        failed = ", ".join(
+            f"{c['scene']} {c['bin']} {c['criterion']} {100 * c['value']:.1f} < {100 * c['target']:.1f}"
+            for c in mine
+            if not c["pass"]
+        )
         print(f"| {run} | {sum(c['pass'] for c in mine)} / {len(mine)} | {failed or 'none'} |")
     if unseen:
         print()
         print("| fold | unseen scene | bin | RR % | FPFH+ICP RR % | item 4 |")
         print("|---|---|---|---|---|---|")
         for c in unseen:
-            print(f"| {c['run']} | {c['scene']} | {c['bin']} | {100 * c['value']:.1f} | {100 * c['target']:.1f} "
-                  f"| {'met' if c['pass'] else '**not met**'} |")
+            print(
+                f"| {c['run']} | {c['scene']} | {c['bin']} | {100 * c['value']:.1f} | {100 * c['target']:.1f} "
+                f"| {'met' if c['pass'] else '**not met**'} |"
+            )
     if args.json_out is not None:
         args.json_out.write_text(json.dumps(doc, indent=1))
 

@@ -15,13 +15,15 @@ pixels added to the superpoints' mapped pixel positions) and extends it, one err
 Each (level, pair) is an independent task: they run in parallel local processes (one ONNX Runtime
 thread each) or on a Ray cluster (``ray_address``). Metrics are those of :mod:`core.metrics`.
 """
+
 from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any, Callable, Optional, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -79,7 +81,9 @@ def _registrar(bundle: str, threads: int):
     return _REGISTRARS[key]
 
 
-def evaluate_task(bundle: str, pair: dict[str, Any], level: dict[str, float], seed: int, threads: int) -> dict[str, Any]:
+def evaluate_task(
+    bundle: str, pair: dict[str, Any], level: dict[str, float], seed: int, threads: int
+) -> dict[str, Any]:
     """Register one pair under one noise level; returns the metrics row (plain data, picklable)."""
     import time
 
@@ -127,23 +131,40 @@ def evaluate_task(bundle: str, pair: dict[str, Any], level: dict[str, float], se
             frames.append(registrar.prepare_rgbd(color, depth, camera.K, pixel_noise=noise, T_color_depth=T_cd))
         result = registrar.register(frames[0], frames[1])
         T, corr, status, reason = result.T, (result.ref_points, result.src_points), result.status, result.reason
-        pir = (M.patch_inlier_ratio_from_geometry(frames[0].geometry, frames[1].geometry, result.superpoint_pairs, T_gt)
-               if len(result.superpoint_pairs) else None)
+        pir = (
+            M.patch_inlier_ratio_from_geometry(frames[0].geometry, frames[1].geometry, result.superpoint_pairs, T_gt)
+            if len(result.superpoint_pairs)
+            else None
+        )
     except GeometryError as exc:
         T, corr, pir, status, reason = np.eye(4), None, None, "failed", str(exc)
     ms = (time.perf_counter() - t0) * 1e3
-    m = M.pair_metrics(T, T_gt, src_cloud, corr, pir, ms, pair["name"], pair["scene"], pair["overlap"], pair["bin"],
-                       status, reason)
+    m = M.pair_metrics(
+        T, T_gt, src_cloud, corr, pir, ms, pair["name"], pair["scene"], pair["overlap"], pair["bin"], status, reason
+    )
     return {"level": level, **m.to_row()}
 
 
 def _tasks(pairs_path, root, bin, limit, seed) -> list[dict[str, Any]]:
     pf = load_pairs(pairs_path, root)
     chosen = select_pairs(pf.pairs, bin, limit, seed)
-    return [{"index": i, "name": p.name, "scene": p.scene, "overlap": p.overlap, "bin": p.bin, "K": p.K.tolist(),
-             "T": p.T.tolist(), "ref_color": str(p.ref_color), "ref_depth": str(p.ref_depth),
-             "src_color": str(p.src_color), "src_depth": str(p.src_depth), "depth_scale": p.depth_scale}
-            for i, p in enumerate(chosen)]
+    return [
+        {
+            "index": i,
+            "name": p.name,
+            "scene": p.scene,
+            "overlap": p.overlap,
+            "bin": p.bin,
+            "K": p.K.tolist(),
+            "T": p.T.tolist(),
+            "ref_color": str(p.ref_color),
+            "ref_depth": str(p.ref_depth),
+            "src_color": str(p.src_color),
+            "src_depth": str(p.src_depth),
+            "depth_scale": p.depth_scale,
+        }
+        for i, p in enumerate(chosen)
+    ]
 
 
 def run_stress(
@@ -157,7 +178,7 @@ def run_stress(
     workers: int = 2,
     threads_per_worker: int = 1,
     ray_address: str | None = None,
-    progress: Optional[Callable[[int, int], None]] = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
     """Run every (level, pair) and aggregate per level. Returns ``{"levels": [...], ...}``."""
     bundle = str(Path(bundle))
@@ -171,8 +192,12 @@ def run_stress(
         import ray
 
         if not ray.is_initialized():
-            ray.init(address=None if ray_address == "local" else ray_address, ignore_reinit_error=True,
-                     include_dashboard=False, log_to_driver=False)
+            ray.init(
+                address=None if ray_address == "local" else ray_address,
+                ignore_reinit_error=True,
+                include_dashboard=False,
+                log_to_driver=False,
+            )
         remote = ray.remote(num_cpus=threads_per_worker)(evaluate_task)
         pending = [remote.remote(*j) for j in jobs]
         while pending:
@@ -202,10 +227,25 @@ def run_stress(
         mine = [r for r in rows if r["level"] == lv]
         pm = [M.PairMetrics(**{k: v for k, v in r.items() if k != "level"}) for r in mine]
         agg = M.summarize(pm, by_scene=True)["scene_mean"]
-        out_levels.append({"noise": {a: lv.get(a, 0.0) for a in AXES}, "varied": next(iter(lv), None),
-                           "n": len(pm), **{k: agg.get(k) for k in (*METRICS, "ms_per_pair")}})
-    return {"bundle": bundle, "pairs_file": str(pairs_path), "bin": bin, "n_pairs": len(pairs), "seed": seed,
-            "backend": backend, "units": AXES, "levels": out_levels, "rows": rows}
+        out_levels.append(
+            {
+                "noise": {a: lv.get(a, 0.0) for a in AXES},
+                "varied": next(iter(lv), None),
+                "n": len(pm),
+                **{k: agg.get(k) for k in (*METRICS, "ms_per_pair")},
+            }
+        )
+    return {
+        "bundle": bundle,
+        "pairs_file": str(pairs_path),
+        "bin": bin,
+        "n_pairs": len(pairs),
+        "seed": seed,
+        "backend": backend,
+        "units": AXES,
+        "levels": out_levels,
+        "rows": rows,
+    }
 
 
 def format_table(result: dict[str, Any]):
@@ -219,8 +259,16 @@ def format_table(result: dict[str, Any]):
     for lv in result["levels"]:
         axis = lv["varied"]
         name = "clean" if axis is None else f"{axis}={lv['noise'][axis]:g} {AXES[axis]}"
-        table.add_row(name, pct(lv["PIR"]), pct(lv["FMR"]), pct(lv["IR"]), pct(lv["RR"]), num(lv["RRE"], ".2f"),
-                      num(lv["RTE"], ".3f"), num(lv["ms_per_pair"], ".0f"))
+        table.add_row(
+            name,
+            pct(lv["PIR"]),
+            pct(lv["FMR"]),
+            pct(lv["IR"]),
+            pct(lv["RR"]),
+            num(lv["RRE"], ".2f"),
+            num(lv["RTE"], ".3f"),
+            num(lv["ms_per_pair"], ".0f"),
+        )
     return table
 
 

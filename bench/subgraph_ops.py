@@ -9,6 +9,7 @@ subgraph (the runtime's session settings, ``enable_profiling``) runs them ``--ru
 kernel times are summed per operator type and per node. Milliseconds are per run (the profiler's
 own overhead included, so the total is a little above ``profile``'s stage time).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -18,8 +19,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from dinoreg_edge.core.threads import pin_process
 from dinoreg_edge.bench.common import exit_bad_input
+from dinoreg_edge.core.threads import pin_process
 from dinoreg_edge.errors import InputError
 
 
@@ -39,8 +40,10 @@ def capture_feeds(bundle: Path, threads: int) -> tuple[dict[str, dict[str, Any]]
         return run(name, inputs)
 
     registrar.bundle.run = capture
-    registrar.register(registrar.prepare_rgbd(pair.ref_color, pair.ref_depth, pair.K),
-                       registrar.prepare_rgbd(pair.src_color, pair.src_depth, pair.K))
+    registrar.register(
+        registrar.prepare_rgbd(pair.ref_color, pair.ref_depth, pair.K),
+        registrar.prepare_rgbd(pair.src_color, pair.src_depth, pair.K),
+    )
     return feeds, source
 
 
@@ -55,8 +58,9 @@ def profile_ops(bundle: Path, subgraph: str, runs: int = 5, threads: int = 2) ->
     manifest = Bundle(bundle, threads=threads).manifest
     sub = manifest.subgraph(subgraph)
     if sub is None:
-        raise InputError(f"bundle {bundle} has no '{subgraph}' subgraph; it has "
-                         f"{', '.join(s.name for s in manifest.subgraphs)}")
+        raise InputError(
+            f"bundle {bundle} has no '{subgraph}' subgraph; it has {', '.join(s.name for s in manifest.subgraphs)}"
+        )
     with pin_process(threads):
         feeds, source = capture_feeds(Path(bundle), threads)
         if subgraph not in feeds:
@@ -64,11 +68,13 @@ def profile_ops(bundle: Path, subgraph: str, runs: int = 5, threads: int = 2) ->
         with tempfile.TemporaryDirectory(prefix="dinoreg-ortprof-") as tmp:
             options = ort.SessionOptions()
             options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
-            options.add_session_config_entry("session.intra_op.allow_spinning", "0")   # as the runtime
+            options.add_session_config_entry("session.intra_op.allow_spinning", "0")  # as the runtime
             options.enable_profiling = True
             options.profile_file_prefix = str(Path(tmp) / subgraph)
-            session = ort.InferenceSession(read_subgraph(Path(bundle), sub), options, providers=["CPUExecutionProvider"])
-            session.run(None, feeds[subgraph])      # warm-up, in the profile too: subtracted below
+            session = ort.InferenceSession(
+                read_subgraph(Path(bundle), sub), options, providers=["CPUExecutionProvider"]
+            )
+            session.run(None, feeds[subgraph])  # warm-up, in the profile too: subtracted below
             for _ in range(runs):
                 session.run(None, feeds[subgraph])
             events = json.loads(Path(session.end_profiling()).read_text())
@@ -81,13 +87,22 @@ def profile_ops(bundle: Path, subgraph: str, runs: int = 5, threads: int = 2) ->
             by_op[e["args"]["op_name"]] += e["dur"]
             by_node[e["name"][: -len("_kernel_time")]] += e["dur"]
     total_runs = runs + 1
-    scale = 1.0 / (total_runs * 1e3)   # microseconds summed over the runs -> ms per run
+    scale = 1.0 / (total_runs * 1e3)  # microseconds summed over the runs -> ms per run
     total = sum(by_op.values()) * scale
-    return {"bundle": str(bundle), "subgraph": subgraph, "precision": sub.precision, "runs": runs, "threads": threads,
-            "data": source, "total_ms": round(total, 2),
-            "ops": [{"op": op, "ms": round(us * scale, 2), "share": round(us * scale / total, 4) if total else 0.0}
-                    for op, us in by_op.most_common()],
-            "nodes": [{"node": n, "ms": round(us * scale, 2)} for n, us in by_node.most_common(20)]}
+    return {
+        "bundle": str(bundle),
+        "subgraph": subgraph,
+        "precision": sub.precision,
+        "runs": runs,
+        "threads": threads,
+        "data": source,
+        "total_ms": round(total, 2),
+        "ops": [
+            {"op": op, "ms": round(us * scale, 2), "share": round(us * scale / total, 4) if total else 0.0}
+            for op, us in by_op.most_common()
+        ],
+        "nodes": [{"node": n, "ms": round(us * scale, 2)} for n, us in by_node.most_common(20)],
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -106,6 +121,7 @@ def main(argv: list[str] | None = None) -> None:
 
     rows = [(row["op"], f"{row['ms']:.1f}", f"{100 * row['share']:.1f} %") for row in report["ops"][:15]]
     emit(report, rows, ("operator", "ms per run", "share"), args.json_out)
+
 
 if __name__ == "__main__":
     main()

@@ -22,25 +22,27 @@ image conversions included), on ``threads`` pinned CPUs. Errors: :mod:`core.traj
 (ATE after rigid alignment, RPE over one frame); a frame without a ground-truth pose (a gap in
 TUM's motion capture) is tracked but left out of both. The JSON has every number; the table prints them.
 """
+
 from __future__ import annotations
 
 import argparse
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
+from dinoreg_edge.bench.common import exit_bad_input
 from dinoreg_edge.core.threads import pin_process
 from dinoreg_edge.core.trajectory_metrics import trajectory_error
-from dinoreg_edge.bench.common import exit_bad_input
 from dinoreg_edge.errors import InputError
 
 DEFAULT_BUNDLE = Path(__file__).resolve().parents[1] / "models" / "default-int8"
-RGBD_FORMATS = ("3dmatch", "tum")   # replay formats with colour, depth and ground-truth poses
-O3D_DEPTH_MAX_M = 4.0   # Open3D odometry's depth cut-off (its default is 3 m; the kitchen reaches 4)
+RGBD_FORMATS = ("3dmatch", "tum")  # replay formats with colour, depth and ground-truth poses
+O3D_DEPTH_MAX_M = 4.0  # Open3D odometry's depth cut-off (its default is 3 m; the kitchen reaches 4)
 
 
 @dataclass
@@ -62,8 +64,10 @@ def load_replay(scan: Path, fmt: str | None, start: int, frames: int) -> Replay:
 
     fmt = fmt or detect_format(scan)
     if fmt not in RGBD_FORMATS:
-        raise InputError(f"{scan} is a {fmt} recording; the trajectory benchmark needs an RGB-D replay with "
-                         f"ground-truth poses ({' or '.join(RGBD_FORMATS)})")
+        raise InputError(
+            f"{scan} is a {fmt} recording; the trajectory benchmark needs an RGB-D replay with "
+            f"ground-truth poses ({' or '.join(RGBD_FORMATS)})"
+        )
     source = get_source_type(fmt).create(scan, start=start, stop=start + frames)
     colors, depths, gt, stamps, K = [], [], [], [], None
     with source:
@@ -77,8 +81,14 @@ def load_replay(scan: Path, fmt: str | None, start: int, frames: int) -> Replay:
         raise InputError(f"{scan}: {len(colors)} frames from {start}; need at least 3")
     if sum(p is not None and np.isfinite(p).all() for p in gt) < 3:
         raise InputError(f"{scan}: fewer than 3 of the frames have a ground-truth pose")
-    return Replay(f"{scan.name} frames {start}-{start + len(colors) - 1}", colors, depths, np.asarray(K, np.float64),
-                  np.asarray(gt), np.asarray(stamps))
+    return Replay(
+        f"{scan.name} frames {start}-{start + len(colors) - 1}",
+        colors,
+        depths,
+        np.asarray(K, np.float64),
+        np.asarray(gt),
+        np.asarray(stamps),
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -93,7 +103,7 @@ def _dinoreg(replay: Replay, bundle: Path, threads: int, tracking: str) -> tuple
 
     registrar = Registrar(bundle, threads=threads, bounded_memory=True)
     stream = StreamRegistrar(registrar, capacity=3, tracking=tracking)
-    tracker = StreamTracker(stream, KeyframePolicy.from_config(KeyframeConfig()))   # deploy.yaml's defaults
+    tracker = StreamTracker(stream, KeyframePolicy.from_config(KeyframeConfig()))  # deploy.yaml's defaults
     poses, latency = [], []
     counts = {"tracked": 0, "model": 0, "failed": 0, "keyframes": 0, "rekeyed": 0}
     for i, (color, depth) in enumerate(zip(replay.colors, replay.depths)):
@@ -117,8 +127,12 @@ def _o3d_rgbd(o3d, color: np.ndarray, depth: np.ndarray, tensor: bool):
     if tensor:
         return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(rgb), o3d.t.geometry.Image(np.ascontiguousarray(depth)))
     return o3d.geometry.RGBDImage.create_from_color_and_depth(
-        o3d.geometry.Image(rgb), o3d.geometry.Image(np.ascontiguousarray(depth)), depth_scale=1.0,
-        depth_trunc=O3D_DEPTH_MAX_M, convert_rgb_to_intensity=True)
+        o3d.geometry.Image(rgb),
+        o3d.geometry.Image(np.ascontiguousarray(depth)),
+        depth_scale=1.0,
+        depth_trunc=O3D_DEPTH_MAX_M,
+        convert_rgb_to_intensity=True,
+    )
 
 
 def _open3d(replay: Replay, tensor: bool) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -143,17 +157,19 @@ def _open3d(replay: Replay, tensor: bool) -> tuple[np.ndarray, np.ndarray, dict]
         current = _o3d_rgbd(o3d, color, depth, tensor)
         if tensor:
             result = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
-                current, previous, intrinsics, o3d.core.Tensor(np.eye(4)), 1.0, O3D_DEPTH_MAX_M, method=method)
+                current, previous, intrinsics, o3d.core.Tensor(np.eye(4)), 1.0, O3D_DEPTH_MAX_M, method=method
+            )
             T = result.transformation.numpy()
             ok = result.fitness > 0 and np.isfinite(T).all()
         else:
-            ok, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(current, previous, pinhole, np.eye(4), jacobian,
-                                                                    option)
+            ok, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(
+                current, previous, pinhole, np.eye(4), jacobian, option
+            )
         latency.append((time.perf_counter() - t0) * 1e3)
         if not ok:  # hold the last pose, as run does
             failed += 1
             T = np.eye(4)
-        poses.append(poses[-1] @ np.asarray(T, np.float64))   # T maps the current frame into the previous
+        poses.append(poses[-1] @ np.asarray(T, np.float64))  # T maps the current frame into the previous
         previous = current
     return np.asarray(poses), np.asarray(latency), {"failed": failed}
 
@@ -166,8 +182,15 @@ TRACKERS: dict[str, Callable[[Replay, Path, int], tuple[np.ndarray, np.ndarray, 
 }
 
 
-def run_trajectory(scan: Path, trackers: list[str], bundle: Path = DEFAULT_BUNDLE, threads: int = 2,
-                   start: int = 0, frames: int = 200, fmt: str | None = None) -> dict[str, Any]:
+def run_trajectory(
+    scan: Path,
+    trackers: list[str],
+    bundle: Path = DEFAULT_BUNDLE,
+    threads: int = 2,
+    start: int = 0,
+    frames: int = 200,
+    fmt: str | None = None,
+) -> dict[str, Any]:
     """Each tracker over the same replay; returns the JSON report (one row per tracker)."""
     unknown = [t for t in trackers if t not in TRACKERS]
     if unknown:
@@ -178,14 +201,29 @@ def run_trajectory(scan: Path, trackers: list[str], bundle: Path = DEFAULT_BUNDL
         for name in trackers:
             poses, latency, extra = TRACKERS[name](replay, Path(bundle), threads)
             error = trajectory_error(poses, replay.gt)
-            timed = latency[1:]   # the first frame only starts the track
-            rows.append({"tracker": name, **error.to_json(),
-                         "latency_ms": {"p50": round(float(np.median(timed)), 2),
-                                        "p90": round(float(np.percentile(timed, 90)), 2),
-                                        "mean": round(float(timed.mean()), 2)},
-                         **extra, "poses": np.round(poses, 6).tolist()})
-    return {"data": replay.name, "frames": len(replay.colors), "threads": threads, "bundle": str(bundle),
-            "pinning": pinning, "rows": rows, "ground_truth": np.round(replay.gt, 6).tolist()}
+            timed = latency[1:]  # the first frame only starts the track
+            rows.append(
+                {
+                    "tracker": name,
+                    **error.to_json(),
+                    "latency_ms": {
+                        "p50": round(float(np.median(timed)), 2),
+                        "p90": round(float(np.percentile(timed, 90)), 2),
+                        "mean": round(float(timed.mean()), 2),
+                    },
+                    **extra,
+                    "poses": np.round(poses, 6).tolist(),
+                }
+            )
+    return {
+        "data": replay.name,
+        "frames": len(replay.colors),
+        "threads": threads,
+        "bundle": str(bundle),
+        "pinning": pinning,
+        "rows": rows,
+        "ground_truth": np.round(replay.gt, 6).tolist(),
+    }
 
 
 def print_table(report: dict[str, Any]) -> None:
@@ -197,15 +235,22 @@ def print_table(report: dict[str, Any]) -> None:
         table.add_column(col, justify="left" if col == "tracker" else "right")
     for r in report["rows"]:
         counts = f"{r.get('model', '-')} / {r.get('tracked', '-')} / {r.get('failed', 0)}"
-        table.add_row(r["tracker"], f"{100 * r['ate_rmse_m']:.2f}", f"{100 * r['rpe_translation_rmse_m']:.2f}",
-                      f"{r['rpe_rotation_rmse_deg']:.2f}", f"{r['latency_ms']['p50']:.0f}",
-                      f"{r['latency_ms']['p90']:.0f}", counts)
+        table.add_row(
+            r["tracker"],
+            f"{100 * r['ate_rmse_m']:.2f}",
+            f"{100 * r['rpe_translation_rmse_m']:.2f}",
+            f"{r['rpe_rotation_rmse_deg']:.2f}",
+            f"{r['latency_ms']['p50']:.0f}",
+            f"{r['latency_ms']['p90']:.0f}",
+            counts,
+        )
     Console().print(table)
 
 
 def plot_trajectories(report: dict[str, Any], path: Path) -> None:
     """Top view (x, z) of every tracker's aligned positions beside the ground truth."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -242,13 +287,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--plot", type=Path, default=None)
     args = parser.parse_args(argv)
     try:
-        report = run_trajectory(args.scan, args.tracker or list(TRACKERS), args.bundle, args.threads, args.start,
-                                args.frames, args.format)
+        report = run_trajectory(
+            args.scan, args.tracker or list(TRACKERS), args.bundle, args.threads, args.start, args.frames, args.format
+        )
     except InputError as exc:
         exit_bad_input("bench.trajectory", exc)
     print_table(report)
-    slim = {**{k: v for k, v in report.items() if k != "ground_truth"},
-            "rows": [{k: v for k, v in r.items() if k != "poses"} for r in report["rows"]]}
+    slim = {
+        **{k: v for k, v in report.items() if k != "ground_truth"},
+        "rows": [{k: v for k, v in r.items() if k != "poses"} for r in report["rows"]],
+    }
     print(json.dumps(slim, indent=2))
     if args.json_out is not None:
         args.json_out.parent.mkdir(parents=True, exist_ok=True)

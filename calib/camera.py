@@ -13,13 +13,15 @@ Distortion models (coefficients in OpenCV order, applied to normalised coordinat
 * ``equidistant`` (aliases ``fisheye``, ``kannala_brandt``): OpenCV's ``cv2.fisheye`` model
   (k1, k2, k3, k4) on the angle theta = atan(r).
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -155,8 +157,10 @@ class Camera:
                 f"K: focal lengths must be positive, got fx={float(K[0, 0])!r}, fy={float(K[1, 1])!r}"
             )
         if abs(K[0, 1]) > K[0, 0]:
-            raise CalibrationError(f"K: skew K[0, 1]={float(K[0, 1])!r} is larger than fx={float(K[0, 0])!r} "
-                                   "(more than a 45 degree shear); expected |skew| <= fx (usually 0)")
+            raise CalibrationError(
+                f"K: skew K[0, 1]={float(K[0, 1])!r} is larger than fx={float(K[0, 0])!r} "
+                "(more than a 45 degree shear); expected |skew| <= fx (usually 0)"
+            )
         if abs(K[1, 0]) > _K_ROW_TOL or np.abs(K[2] - [0.0, 0.0, 1.0]).max() > _K_ROW_TOL:
             raise CalibrationError(
                 f"K: expected K[1, 0] = 0 and last row [0, 0, 1], got K[1, 0]={float(K[1, 0])!r}, K[2]={K[2].tolist()}"
@@ -172,8 +176,10 @@ class Camera:
         if width <= 0 or height <= 0:
             raise CalibrationError(f"image_size: width and height must be positive, got ({width}, {height})")
         if width > MAX_IMAGE_SIDE or height > MAX_IMAGE_SIDE:
-            raise CalibrationError(f"image_size: ({width}, {height}) is not a camera image size; expected width "
-                                   f"and height <= {MAX_IMAGE_SIDE} pixels")
+            raise CalibrationError(
+                f"image_size: ({width}, {height}) is not a camera image size; expected width "
+                f"and height <= {MAX_IMAGE_SIDE} pixels"
+            )
         max_focal = MAX_FOCAL_PER_SIDE * max(width, height)
         if K[0, 0] > max_focal or K[1, 1] > max_focal:
             raise CalibrationError(
@@ -194,8 +200,10 @@ class Camera:
         if not np.isfinite(dist).all():
             raise CalibrationError(f"distortion: contains non-finite values: {dist.tolist()}")
         if dist.size and np.abs(dist).max() > MAX_DISTORTION_COEFF:
-            raise CalibrationError(f"distortion: implausible coefficients {dist.tolist()}; expected each within "
-                                   f"+-{MAX_DISTORTION_COEFF:g} (real lenses stay far below)")
+            raise CalibrationError(
+                f"distortion: implausible coefficients {dist.tolist()}; expected each within "
+                f"+-{MAX_DISTORTION_COEFF:g} (real lenses stay far below)"
+            )
         dist = _canonical_distortion(dist, model)
 
         for attr in ("name", "frame_id"):

@@ -3,11 +3,12 @@
 Convention (team-wide): a transform ``T_a_b`` is a (4, 4) float64 matrix mapping points from frame
 b into frame a: p_a = R @ p_b + t. ``T_cam_lidar`` maps LiDAR points into the camera frame.
 """
+
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Union
+from typing import Any
 
 import numpy as np
 
@@ -25,8 +26,9 @@ _LAST_ROW_TOL = 1e-9
 MAX_TRANSLATION_M = 1000.0
 
 
-def validate_transform(T: Any, name: str = "transform", tol: float = ORTHONORMAL_TOL,
-                       max_translation: float = MAX_TRANSLATION_M) -> np.ndarray:
+def validate_transform(
+    T: Any, name: str = "transform", tol: float = ORTHONORMAL_TOL, max_translation: float = MAX_TRANSLATION_M
+) -> np.ndarray:
     """Check a rigid transform and return it as a new (4, 4) float64 array.
 
     Args:
@@ -158,7 +160,7 @@ class RigidTransform:
     __hash__ = None  # type: ignore[assignment]
 
 
-TransformLike = Union[RigidTransform, np.ndarray]
+TransformLike = RigidTransform | np.ndarray
 
 
 def as_matrix(T: TransformLike, name: str = "transform") -> np.ndarray:

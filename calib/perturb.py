@@ -5,10 +5,12 @@ reproducible. Extrinsic errors are applied on the camera side: T' = dT @ T_cam_l
 error is a rotation about / a shift in the camera frame, which is what a mis-calibrated mount does
 to the projected points.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Sequence, TypeVar, Union
+from collections.abc import Sequence
+from typing import TypeVar
 
 import numpy as np
 
@@ -20,7 +22,7 @@ from dinoreg_edge.calib.extrinsics import (
     validate_transform,
 )
 
-RngLike = Union[np.random.Generator, int]
+RngLike = np.random.Generator | int
 Extrinsic = TypeVar("Extrinsic", np.ndarray, RigidTransform, CameraLidarCalibration)
 
 
@@ -55,9 +57,7 @@ def perturb_focal(camera: Camera, relative: float | Sequence[float]) -> Camera:
     return camera.replace(K=K)
 
 
-def perturb_principal_point(
-    camera: Camera, pixels: float | Sequence[float], rng: RngLike | None = None
-) -> Camera:
+def perturb_principal_point(camera: Camera, pixels: float | Sequence[float], rng: RngLike | None = None) -> Camera:
     """Camera with the principal point moved.
 
     Args:

@@ -1,4 +1,5 @@
 """Pinhole projection of 3D points to pixels."""
+
 from __future__ import annotations
 
 import numpy as np

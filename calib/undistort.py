@@ -11,6 +11,7 @@ Depth is a z value per pixel, and z does not change when a 3-D point's pixel mov
 resampled with the nearest neighbour (each output pixel takes one measured value). Interpolating
 it would average across depth edges and with the invalid zeros, making points that do not exist.
 """
+
 from __future__ import annotations
 
 import math
@@ -39,8 +40,10 @@ def undistortion_maps(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     import cv2
 
     if camera.skew != 0:
-        raise CalibrationError(f"cannot undistort a camera with skew K[0, 1]={camera.skew!r}: OpenCV's "
-                               "undistortion ignores skew; undistort the images first")
+        raise CalibrationError(
+            f"cannot undistort a camera with skew K[0, 1]={camera.skew!r}: OpenCV's "
+            "undistortion ignores skew; undistort the images first"
+        )
     K = np.array(camera.K)
     D = np.array(camera.distortion)
     size = camera.image_size
@@ -79,18 +82,27 @@ def undistort_rgbd(
 
     height, width = np.asarray(depth).shape[:2]
     if (width, height) != camera.image_size:
-        raise InputError(f"undistort: the depth image is {width}x{height} but the camera is "
-                         f"{camera.width}x{camera.height}")
+        raise InputError(
+            f"undistort: the depth image is {width}x{height} but the camera is {camera.width}x{camera.height}"
+        )
     if color is not None and np.asarray(color).shape[:2] != (height, width):
-        raise InputError(f"undistort: the colour image is {color.shape[1]}x{color.shape[0]} but the depth image "
-                         f"is {width}x{height}")
+        raise InputError(
+            f"undistort: the colour image is {color.shape[1]}x{color.shape[0]} but the depth image is {width}x{height}"
+        )
     if not camera.is_distorted:
         return color, depth, camera
     map_x, map_y = undistortion_maps(camera)
-    out_depth = cv2.remap(np.ascontiguousarray(depth, dtype=np.float32), map_x, map_y, cv2.INTER_NEAREST,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    out_depth = cv2.remap(
+        np.ascontiguousarray(depth, dtype=np.float32),
+        map_x,
+        map_y,
+        cv2.INTER_NEAREST,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
     out_color = None
     if color is not None:
-        out_color = cv2.remap(np.ascontiguousarray(color), map_x, map_y, cv2.INTER_LINEAR,
-                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        out_color = cv2.remap(
+            np.ascontiguousarray(color), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
     return out_color, out_depth, camera.replace(distortion=np.zeros(camera.distortion.size))

@@ -5,6 +5,7 @@ help), shared options in :mod:`cli.options`, and :data:`COMMANDS`, the registry:
 one new module plus one line there. Every command turns bad input (any
 :class:`~dinoreg_edge.errors.InputError`) into one line on stderr and exit code 2, never a traceback.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -27,8 +28,9 @@ COMMANDS: dict[str, str] = {
     "profile": "profile",
 }
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="DINOReg edge deployment toolkit.",
-                  pretty_exceptions_enable=False)
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, help="DINOReg edge deployment toolkit.", pretty_exceptions_enable=False
+)
 
 
 @app.callback()

@@ -1,33 +1,56 @@
 """``dinoreg-edge bench``: registration metrics of bundles, checkpoints and baselines on a pairs file."""
+
 from __future__ import annotations
 
 import json
 import sys
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any
 
 import typer
 
-from dinoreg_edge.core.paths import check_output_file
-from dinoreg_edge.cli.progress import progress
 from dinoreg_edge.cli.options import MODEL_SCALE_HELP, JsonOut, PairsRoot, RefineModes, Threads
+from dinoreg_edge.cli.progress import progress
+from dinoreg_edge.core.paths import check_output_file
 from dinoreg_edge.errors import InputError
 
 
 def command(
     pairs: Annotated[Path, typer.Argument(help="Pairs file (JSON, see `pairs`).")],
     root: PairsRoot = None,
-    bundle: Annotated[Optional[list[Path]], typer.Option("--bundle", help="Evaluate an exported bundle folder (repeatable).")] = None,
-    checkpoint: Annotated[Optional[list[Path]], typer.Option("--checkpoint", help="Evaluate a PyTorch checkpoint (needs torch; repeatable).")] = None,
-    baseline: Annotated[Optional[list[str]], typer.Option("--baseline", help="Evaluate a classical baseline: fpfh, fpfh_icp or sift (repeatable).")] = None,
+    bundle: Annotated[
+        list[Path] | None, typer.Option("--bundle", help="Evaluate an exported bundle folder (repeatable).")
+    ] = None,
+    checkpoint: Annotated[
+        list[Path] | None, typer.Option("--checkpoint", help="Evaluate a PyTorch checkpoint (needs torch; repeatable).")
+    ] = None,
+    baseline: Annotated[
+        list[str] | None,
+        typer.Option("--baseline", help="Evaluate a classical baseline: fpfh, fpfh_icp or sift (repeatable)."),
+    ] = None,
     refine: RefineModes = None,
-    acceptance: Annotated[str, typer.Option("--acceptance", help="off (default): every estimate counts, the "
-                          "registration itself; bundle: apply each bundle's acceptance rule as register / run do, "
-                          "a refused pair counting as not registered.")] = "off",
-    model_scale: Annotated[Optional[list[str]], typer.Option("--model-scale", help=MODEL_SCALE_HELP + " Repeatable: one row per "
-                           "scale (bundles only; default auto).")] = None,
-    bin: Annotated[Optional[list[str]], typer.Option("--bin", help="Only pairs of this overlap bin (3DMatch, 3DLoMatch); repeat for a row per bin.")] = None,
-    limit: Annotated[Optional[int], typer.Option("--limit", help="Evaluate a fixed-seed random sample of N pairs.")] = None,
+    acceptance: Annotated[
+        str,
+        typer.Option(
+            "--acceptance",
+            help="off (default): every estimate counts, the "
+            "registration itself; bundle: apply each bundle's acceptance rule as register / run do, "
+            "a refused pair counting as not registered.",
+        ),
+    ] = "off",
+    model_scale: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--model-scale", help=MODEL_SCALE_HELP + " Repeatable: one row per scale (bundles only; default auto)."
+        ),
+    ] = None,
+    bin: Annotated[
+        list[str] | None,
+        typer.Option("--bin", help="Only pairs of this overlap bin (3DMatch, 3DLoMatch); repeat for a row per bin."),
+    ] = None,
+    limit: Annotated[
+        int | None, typer.Option("--limit", help="Evaluate a fixed-seed random sample of N pairs.")
+    ] = None,
     json_out: JsonOut = None,
     threads: Threads = 2,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the --limit sample.")] = 0,
@@ -52,11 +75,13 @@ def command(
     if json_out is not None:
         check_output_file(json_out, "--json-out", ".json")  # before the pairs are registered
     modes = [check_refine_mode(m) for m in as_list(refine)] or ["icp"]
-    acceptance_for(acceptance)   # 'bundle' or 'off', checked before any pair is registered
+    acceptance_for(acceptance)  # 'bundle' or 'off', checked before any pair is registered
     scales = [ModelScaleRule.parse(x).label for x in as_list(model_scale)] or ["auto"]
-    chosen = ([("bundle", v, m, acceptance, x) for v in as_list(bundle) for m in modes for x in scales]
-              + [("checkpoint", v) for v in as_list(checkpoint)]
-              + [("baseline", v) for v in as_list(baseline)])
+    chosen = (
+        [("bundle", v, m, acceptance, x) for v in as_list(bundle) for m in modes for x in scales]
+        + [("checkpoint", v) for v in as_list(checkpoint)]
+        + [("baseline", v) for v in as_list(baseline)]
+    )
     if not chosen:
         raise InputError("bench: give at least one of --bundle, --checkpoint, --baseline")
     bins = as_list(bin) or [None]

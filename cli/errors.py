@@ -1,18 +1,19 @@
 """Bad input ends in one line on stderr and exit code 2, never a traceback (README "Exit codes")."""
+
 from __future__ import annotations
 
 import functools
 import json
 import sys
-from typing import Callable
+from collections.abc import Callable
 
 import typer
 
 from dinoreg_edge.errors import InputError
 
 EXIT_OK = 0
-EXIT_FAILED = 1       # the command ran, but its result failed (a registration, a demo pair, an export check)
-EXIT_BAD_INPUT = 2    # a file, field or value that is not what was expected
+EXIT_FAILED = 1  # the command ran, but its result failed (a registration, a demo pair, an export check)
+EXIT_BAD_INPUT = 2  # a file, field or value that is not what was expected
 
 
 def fail(message: str, code: int = EXIT_FAILED) -> typer.Exit:

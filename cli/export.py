@@ -1,8 +1,8 @@
 """``dinoreg-edge export``: a checkpoint (or an untrained preset) -> a bundle verified against PyTorch."""
+
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -11,17 +11,22 @@ from dinoreg_edge.cli.options import Threads
 
 
 def command(
-    checkpoint: Optional[Path] = typer.Argument(None, help="Checkpoint (.pt); omit with --random-init."),
+    checkpoint: Path | None = typer.Argument(None, help="Checkpoint (.pt); omit with --random-init."),
     out: Path = typer.Option(..., "--out", help="Bundle folder to write."),
-    preset: Optional[str] = typer.Option(None, help="Preset (for --random-init or a bare state dict)."),
-    image_size: Optional[tuple[int, int]] = typer.Option(None, help="ViT input size H W (multiples of 14)."),
+    preset: str | None = typer.Option(None, help="Preset (for --random-init or a bare state dict)."),
+    image_size: tuple[int, int] | None = typer.Option(None, help="ViT input size H W (multiples of 14)."),
     random_init: bool = typer.Option(False, "--random-init", help="Export an untrained model of --preset."),
     seed: int = typer.Option(0, help="Seed of --random-init weights."),
-    verify_scan: Optional[Path] = typer.Option(None, help="3DMatch scan folder for parity checks (default: shared redkitchen, else synthetic)."),
+    verify_scan: Path | None = typer.Option(
+        None, help="3DMatch scan folder for parity checks (default: shared redkitchen, else synthetic)."
+    ),
     verify_pairs: int = typer.Option(2, min=1, help="Pairs used for the parity check."),
-    override: Optional[list[str]] = typer.Option(
-        None, "--override", help="Architecture override key=value (angle_k, sinkhorn, voxel; kernel with "
-        "--random-init only), repeatable; e.g. --override sinkhorn=20. Recorded in the manifest."),
+    override: list[str] | None = typer.Option(
+        None,
+        "--override",
+        help="Architecture override key=value (angle_k, sinkhorn, voxel; kernel with "
+        "--random-init only), repeatable; e.g. --override sinkhorn=20. Recorded in the manifest.",
+    ),
     threads: Threads = 2,
 ) -> None:
     """Export a checkpoint to a bundle of ONNX subgraphs, verified against PyTorch."""
@@ -32,8 +37,18 @@ def command(
     from dinoreg_edge.export.exporter import ExportError
 
     try:
-        manifest = run_export(checkpoint, out, preset, image_size, random_init, seed, verify_scan, verify_pairs,
-                              progress=lambda msg: typer.echo(msg, err=True), overrides=override)
+        manifest = run_export(
+            checkpoint,
+            out,
+            preset,
+            image_size,
+            random_init,
+            seed,
+            verify_scan,
+            verify_pairs,
+            progress=lambda msg: typer.echo(msg, err=True),
+            overrides=override,
+        )
     except ExportError as exc:  # the graph was written but failed a check: a failed result, not bad input
         raise fail(str(exc), EXIT_FAILED) from None
     for sub in manifest["subgraphs"]:

@@ -8,27 +8,40 @@
 * ``--acceptance bundle|off``: the acceptance rule stored in the bundle (README "Acceptance"), or none.
 * ``--model-scale auto|S``: the network's unit of length (README "Model scale").
 """
+
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
 Threads = Annotated[int, typer.Option("--threads", min=1, help="CPU thread budget (default: 2).")]
 JsonStdout = Annotated[bool, typer.Option("--json", help="Print one JSON object to stdout (progress goes to stderr).")]
-JsonOut = Annotated[Optional[Path], typer.Option("--json-out", help="Write the results as JSON to this file.")]
-PairsRoot = Annotated[Optional[Path], typer.Option(
-    "--root", help="Folder the pairs file's image paths are relative to (default: the pairs file's folder).")]
-REFINE_HELP = ("After LGR: icp (point-to-plane ICP, kept when the learned correspondences verify it) or none.")
+JsonOut = Annotated[Path | None, typer.Option("--json-out", help="Write the results as JSON to this file.")]
+PairsRoot = Annotated[
+    Path | None,
+    typer.Option(
+        "--root", help="Folder the pairs file's image paths are relative to (default: the pairs file's folder)."
+    ),
+]
+REFINE_HELP = "After LGR: icp (point-to-plane ICP, kept when the learned correspondences verify it) or none."
 Refine = Annotated[str, typer.Option("--refine", help=REFINE_HELP)]
-ThreadsFromDeploy = Annotated[Optional[int], typer.Option(
-    "--threads", min=1, help="CPU thread budget (default: deploy.yaml runtime.threads, else 2).")]
-RefineModes = Annotated[Optional[list[str]], typer.Option(
-    "--refine", help=REFINE_HELP + " Repeatable: one row per mode (bundles only; default icp).")]
-ACCEPTANCE_HELP = ("bundle: return 'failed' for estimates the bundle's calibrated acceptance rule does not trust "
-                   "(frames of different places; none when the bundle has no rule); off: accept every estimate.")
+ThreadsFromDeploy = Annotated[
+    int | None,
+    typer.Option("--threads", min=1, help="CPU thread budget (default: deploy.yaml runtime.threads, else 2)."),
+]
+RefineModes = Annotated[
+    list[str] | None,
+    typer.Option("--refine", help=REFINE_HELP + " Repeatable: one row per mode (bundles only; default icp)."),
+]
+ACCEPTANCE_HELP = (
+    "bundle: return 'failed' for estimates the bundle's calibrated acceptance rule does not trust "
+    "(frames of different places; none when the bundle has no rule); off: accept every estimate."
+)
 Acceptance = Annotated[str, typer.Option("--acceptance", help=ACCEPTANCE_HELP)]
-MODEL_SCALE_HELP = ("The network's unit of length: auto (coarser for room-scale frames, chosen per pair from the "
-                    "depth) or a number >= 1 (the network sees lengths divided by it; 1: metres).")
+MODEL_SCALE_HELP = (
+    "The network's unit of length: auto (coarser for room-scale frames, chosen per pair from the "
+    "depth) or a number >= 1 (the network sees lengths divided by it; 1: metres)."
+)
 ModelScale = Annotated[str, typer.Option("--model-scale", help=MODEL_SCALE_HELP)]

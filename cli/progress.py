@@ -4,12 +4,13 @@ On a terminal: a rich progress bar (done / total, elapsed, remaining). Anywhere 
 a pipe) a bar draws nothing, so a long run would look dead: then a plain line goes to stderr at
 most every :data:`LOG_EVERY_S` seconds and at the end, with the count, the rate and the ETA.
 """
+
 from __future__ import annotations
 
 import contextlib
 import sys
 import time
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 LOG_EVERY_S = 30.0
 
@@ -54,13 +55,27 @@ def progress(label: str, unit: str = "items", console=None, every_s: float = LOG
     """
     from rich.console import Console
     from rich.markup import escape
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     console = console or Console(stderr=True)
     if not console.is_terminal:
         yield _LogLines(label, unit, sys.stderr, every_s)
         return
-    with Progress(TextColumn(escape(label)), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  TimeRemainingColumn(), console=console, transient=True) as bar:
+    with Progress(
+        TextColumn(escape(label)),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        transient=True,
+    ) as bar:
         task = bar.add_task(unit, total=None)
         yield lambda done, total=None: bar.update(task, completed=done, total=total)

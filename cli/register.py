@@ -1,4 +1,5 @@
 """``dinoreg-edge register``: one RGB-D pair -> the transform mapping source points into the reference frame."""
+
 from __future__ import annotations
 
 import json
@@ -38,24 +39,27 @@ def command(
     from dinoreg_edge.calib.undistort import undistort_rgbd
     from dinoreg_edge.data.pairs import read_rgbd
     from dinoreg_edge.errors import InputError
-    from dinoreg_edge.runtime.intrinsics import camera_for_images
     from dinoreg_edge.runtime.acceptance import acceptance_for
+    from dinoreg_edge.runtime.intrinsics import camera_for_images
     from dinoreg_edge.runtime.model_scale import ModelScaleRule
     from dinoreg_edge.runtime.pipeline import Registrar
 
     rule = acceptance_for(acceptance)
-    scale = ModelScaleRule.parse(model_scale)   # before the images are read
+    scale = ModelScaleRule.parse(model_scale)  # before the images are read
     if not intrinsics.is_file():
         raise InputError(f"intrinsics file not found: {intrinsics}")
     (rc, rd), (sc, sd) = read_rgbd(ref_color, ref_depth, depth_scale), read_rgbd(src_color, src_depth, depth_scale)
     if rd.shape != sd.shape:
-        raise InputError(f"{ref_depth} is {rd.shape[1]}x{rd.shape[0]} but {src_depth} is {sd.shape[1]}x{sd.shape[0]}: "
-                               "one calibration serves one image size; both frames must have it")
+        raise InputError(
+            f"{ref_depth} is {rd.shape[1]}x{rd.shape[0]} but {src_depth} is {sd.shape[1]}x{sd.shape[0]}: "
+            "one calibration serves one image size; both frames must have it"
+        )
     camera = camera_for_images(intrinsics, (rd.shape[1], rd.shape[0]))
     rc, rd, undistorted = undistort_rgbd(camera, rc, rd)
     sc, sd, _ = undistort_rgbd(camera, sc, sd)
-    result = Registrar(bundle, threads=threads, refine=refine, acceptance=rule,
-                       model_scale=scale).register_rgbd(rc, rd, sc, sd, undistorted.K)
+    result = Registrar(bundle, threads=threads, refine=refine, acceptance=rule, model_scale=scale).register_rgbd(
+        rc, rd, sc, sd, undistorted.K
+    )
     if json_out:
         sys.stdout.write(json.dumps(result.to_json()) + "\n")
         if not result.ok:
@@ -63,11 +67,15 @@ def command(
         return
     typer.echo(f"status: {result.status}" + (f" ({result.reason})" if result.reason else ""))
     typer.echo("T (src -> ref):\n" + np.array2string(result.T, precision=4, suppress_small=True))
-    typer.echo(f"inliers {result.inliers} / {result.num_correspondences} correspondences, confidence {result.confidence:.2f}")
+    typer.echo(
+        f"inliers {result.inliers} / {result.num_correspondences} correspondences, confidence {result.confidence:.2f}"
+    )
     if result.refinement is not None:
         r = result.refinement
-        typer.echo(f"ICP refinement {'kept' if r['accepted'] else 'rejected (LGR pose kept)'}: learned correspondences "
-                   f"within the verify radius {r['support_initial']} (LGR) -> {r['support_icp']} (ICP)")
+        typer.echo(
+            f"ICP refinement {'kept' if r['accepted'] else 'rejected (LGR pose kept)'}: learned correspondences "
+            f"within the verify radius {r['support_initial']} (LGR) -> {r['support_icp']} (ICP)"
+        )
     typer.echo("timings (ms): " + ", ".join(f"{k} {v:.0f}" for k, v in result.timings_ms.items()))
     if not result.ok:
         raise typer.Exit(code=EXIT_FAILED)

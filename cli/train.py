@@ -1,11 +1,12 @@
 """``dinoreg-edge train``: train a preset on scan pairs and/or synthetic scenes, resumably."""
+
 from __future__ import annotations
 
 import json
 import logging
 import time
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any
 
 import typer
 
@@ -17,10 +18,11 @@ def _validation_subset(pairs: list, count: int) -> list:
     """``count`` binned pairs spread evenly over the file, half 3DMatch and half 3DLoMatch when possible."""
     from dinoreg_edge.data.pairs import DEFAULT_BINS
 
-    binned = {b: [p for p in pairs if p.overlap is not None and lo <= p.overlap < hi]
-              for b, (lo, hi) in DEFAULT_BINS.items()}
+    binned = {
+        b: [p for p in pairs if p.overlap is not None and lo <= p.overlap < hi] for b, (lo, hi) in DEFAULT_BINS.items()
+    }
     out = []
-    for i, (b, group) in enumerate(binned.items()):
+    for i, (_b, group) in enumerate(binned.items()):
         want = count // 2 + (count % 2 if i == 0 else 0)
         if group:
             idx = sorted({int(round(k)) for k in [j * (len(group) - 1) / max(1, want - 1) for j in range(want)]})
@@ -30,37 +32,70 @@ def _validation_subset(pairs: list, count: int) -> list:
 
 def command(
     out: Annotated[Path, typer.Option("--out", help="Run folder (last.pt, best.pt, history.jsonl, loss.png).")],
-    pairs: Annotated[Optional[list[Path]], typer.Option(
-        "--pairs", help="Training pairs file (dinoreg-edge pairs), or a scene folder / folder of scenes (3DMatch "
-                        "scan, recorder folder, TUM sequence) built with the training construction; repeatable.")] = None,
+    pairs: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--pairs",
+            help="Training pairs file (dinoreg-edge pairs), or a scene folder / folder of scenes (3DMatch "
+            "scan, recorder folder, TUM sequence) built with the training construction; repeatable.",
+        ),
+    ] = None,
     root: PairsRoot = None,
     synthetic: Annotated[int, typer.Option("--synthetic", help="Number of rendered synthetic training pairs.")] = 0,
-    val_pairs: Annotated[Optional[list[Path]], typer.Option("--val-pairs", help="Validation pairs file; repeatable.")] = None,
-    val_count: Annotated[int, typer.Option("--val-count", help="Validation pairs used per --val-pairs file (spread over both bins).")] = 16,
+    val_pairs: Annotated[
+        list[Path] | None, typer.Option("--val-pairs", help="Validation pairs file; repeatable.")
+    ] = None,
+    val_count: Annotated[
+        int, typer.Option("--val-count", help="Validation pairs used per --val-pairs file (spread over both bins).")
+    ] = 16,
     preset: Annotated[str, typer.Option("--preset", help="Model preset to train.")] = "tiny",
     steps: Annotated[int, typer.Option("--steps", help="Total training steps (one pair per step).")] = 3000,
     lr: Annotated[float, typer.Option("--lr", help="Initial Adam learning rate.")] = 3e-4,
     lr_decay: Annotated[float, typer.Option("--lr-decay", help="Learning-rate factor per --decay-steps.")] = 0.95,
     decay_steps: Annotated[int, typer.Option("--decay-steps")] = 200,
-    synthetic_fraction: Annotated[float, typer.Option("--synthetic-fraction", help="Share of steps on synthetic pairs.")] = 0.3,
+    synthetic_fraction: Annotated[
+        float, typer.Option("--synthetic-fraction", help="Share of steps on synthetic pairs.")
+    ] = 0.3,
     validate_every: Annotated[int, typer.Option("--validate-every")] = 250,
     checkpoint_every: Annotated[int, typer.Option("--checkpoint-every")] = 50,
     rotation: Annotated[float, typer.Option("--rotation", help="Max random src rotation (degrees).")] = 20.0,
     point_noise: Annotated[float, typer.Option("--point-noise", help="Point jitter sigma (metres).")] = 0.005,
     colour: Annotated[float, typer.Option("--colour", help="Colour jitter strength.")] = 0.2,
-    views: Annotated[int, typer.Option("--views", help="Prepared views per real frame: 1 as recorded + sensor-augmented "
-                                                       "ones (crop / intrinsics, depth noise and holes, exposure).")] = 1,
-    balance_files: Annotated[bool, typer.Option("--balance-files/--no-balance-files",
-                                                help="Draw a --pairs file uniformly, then one of its pairs.")] = False,
-    vit_weights: Annotated[Optional[Path], typer.Option("--vit-weights", help="Pretrained DINOv2 weights (frozen when given).")] = None,
+    views: Annotated[
+        int,
+        typer.Option(
+            "--views",
+            help="Prepared views per real frame: 1 as recorded + sensor-augmented "
+            "ones (crop / intrinsics, depth noise and holes, exposure).",
+        ),
+    ] = 1,
+    balance_files: Annotated[
+        bool,
+        typer.Option(
+            "--balance-files/--no-balance-files", help="Draw a --pairs file uniformly, then one of its pairs."
+        ),
+    ] = False,
+    vit_weights: Annotated[
+        Path | None, typer.Option("--vit-weights", help="Pretrained DINOv2 weights (frozen when given).")
+    ] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from OUT/last.pt.")] = False,
-    init: Annotated[Optional[Path], typer.Option(
-        "--init", help="Fine-tune: start from this checkpoint's model (config and weights) with a new optimizer "
-                       "and learning-rate schedule.")] = None,
-    override: Annotated[Optional[list[str]], typer.Option(
-        "--override", help="Architecture override key=value of the preset's or --init checkpoint's config (angle_k, "
-                           "sinkhorn, voxel; kernel without --init), repeatable; e.g. --override voxel=0.05. A "
-                           "resumed run keeps the config it was started with.")] = None,
+    init: Annotated[
+        Path | None,
+        typer.Option(
+            "--init",
+            help="Fine-tune: start from this checkpoint's model (config and weights) with a new optimizer "
+            "and learning-rate schedule.",
+        ),
+    ] = None,
+    override: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--override",
+            help="Architecture override key=value of the preset's or --init checkpoint's config (angle_k, "
+            "sinkhorn, voxel; kernel without --init), repeatable; e.g. --override voxel=0.05. A "
+            "resumed run keeps the config it was started with.",
+        ),
+    ] = None,
     seed: Annotated[int, typer.Option("--seed")] = 0,
     threads: Threads = 2,
     device: Annotated[str, typer.Option("--device", help="auto (CUDA when present), cpu or cuda.")] = "auto",
@@ -68,26 +103,34 @@ def command(
     """Train DINOReg (the paper's losses, Adam with exponential decay), validating PIR / IR / RR."""
     import torch
 
-    from dinoreg_edge.model.trainer import Augmentation, TrainConfig, Trainer, plot_history
-
     from dinoreg_edge.model.sensor_augment import SensorAugmentation
+    from dinoreg_edge.model.trainer import Augmentation, TrainConfig, Trainer, plot_history
 
     if not pairs and synthetic <= 0:
         raise InputError("nothing to train on: give --pairs and/or --synthetic N")
     torch.set_num_threads(int(threads))
     last = _check_run_folder(out, resume, init)
-    logging.basicConfig(filename=out / "train.log", level=logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        filename=out / "train.log", level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     if resume and override:
         raise InputError("--override changes a new run's model; a resumed run keeps the config it was started with")
     model = _build_model(preset, seed, last if resume else None, init, vit_weights, override or []).to(device)
     train_config = TrainConfig(
-        steps=steps, lr=lr, lr_decay=lr_decay, decay_steps=decay_steps, synthetic_fraction=synthetic_fraction,
-        validate_every=validate_every if val_pairs else 0, checkpoint_every=checkpoint_every,
-        seed=seed, augmentation=Augmentation(rotation, point_noise, colour), freeze_vit=vit_weights is not None,
-        balance_files=balance_files, sensor=SensorAugmentation(views=views),
+        steps=steps,
+        lr=lr,
+        lr_decay=lr_decay,
+        decay_steps=decay_steps,
+        synthetic_fraction=synthetic_fraction,
+        validate_every=validate_every if val_pairs else 0,
+        checkpoint_every=checkpoint_every,
+        seed=seed,
+        augmentation=Augmentation(rotation, point_noise, colour),
+        freeze_vit=vit_weights is not None,
+        balance_files=balance_files,
+        sensor=SensorAugmentation(views=views),
     )
     if resume:
         from dinoreg_edge.model.checkpoint import read_checkpoint
@@ -95,10 +138,23 @@ def command(
         saved = read_checkpoint(last)["extra"]["train"]["train_config"]
         train_config = TrainConfig.from_dict({**saved, "steps": steps})
 
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-               TimeRemainingColumn(), TextColumn("{task.fields[info]}"))
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[info]}"),
+    )
     with Progress(*columns) as bar:
         files = _pairs_files(pairs or [], out)
         data = _training_data(model.config, files, root, synthetic, seed, train_config.sensor, bar)
@@ -109,8 +165,10 @@ def command(
         t0 = time.perf_counter()
         trainer.run(progress=_progress_printer(trainer, bar))
     plot = plot_history(trainer.history, trainer.validation, out / "loss.png")
-    typer.echo(f"trained to step {trainer.step} in {time.perf_counter() - t0:.0f} s; "
-               f"checkpoints {last} and {out / 'best.pt'}; curves {plot}")
+    typer.echo(
+        f"trained to step {trainer.step} in {time.perf_counter() - t0:.0f} s; "
+        f"checkpoints {last} and {out / 'best.pt'}; curves {plot}"
+    )
 
 
 def _check_run_folder(out: Path, resume: bool, init: Path | None) -> Path:
@@ -126,8 +184,14 @@ def _check_run_folder(out: Path, resume: bool, init: Path | None) -> Path:
     return last
 
 
-def _build_model(preset: str, seed: int, resume_from: Path | None, init: Path | None, vit_weights: Path | None,
-                 overrides: list[str] | None = None):
+def _build_model(
+    preset: str,
+    seed: int,
+    resume_from: Path | None,
+    init: Path | None,
+    vit_weights: Path | None,
+    overrides: list[str] | None = None,
+):
     """The model to train: a preset, the config of a run being resumed, or a checkpoint to fine-tune,
     with the architecture ``overrides`` (``model.overrides``) applied to a new run's config."""
     from dinoreg_edge.model.checkpoint import load_state_dict_checked, read_checkpoint
@@ -180,16 +244,16 @@ def _pairs_files(sources: list[Path], out: Path) -> list[Path]:
     return files
 
 
-def _training_data(config: Any, pairs: list[Path], root: Path | None, synthetic: int, seed: int, sensor: Any,
-                   bar: Any):
+def _training_data(config: Any, pairs: list[Path], root: Path | None, synthetic: int, seed: int, sensor: Any, bar: Any):
     """Scan pairs of the pairs files and rendered synthetic pairs, each frame prepared once per view."""
     from dinoreg_edge.model.train_data import TrainingSet, scan_training_pairs, synthetic_training_pairs
 
     data = TrainingSet()
     if pairs:
         task = bar.add_task("preparing scan frames", total=None, info="")
-        scan = scan_training_pairs(pairs, config, root, progress=lambda d, n: bar.update(task, completed=d, total=n),
-                                   sensor=sensor, seed=seed)
+        scan = scan_training_pairs(
+            pairs, config, root, progress=lambda d, n: bar.update(task, completed=d, total=n), sensor=sensor, seed=seed
+        )
         data.pairs += scan.pairs
         data.skipped += scan.skipped
     if synthetic > 0:
@@ -209,8 +273,14 @@ def _validation(config: Any, val_pairs: list[Path], root: Path | None, val_count
 
     chosen = [p for f in val_pairs for p in _validation_subset(load_pairs(f, root).pairs, val_count)]
     task = bar.add_task("preparing validation frames", total=None, info="")
-    val = scan_training_pairs(val_pairs, config, root, min_overlap=0.1, max_overlap=0.7,
-                              progress=lambda d, n: bar.update(task, completed=d, total=n))
+    val = scan_training_pairs(
+        val_pairs,
+        config,
+        root,
+        min_overlap=0.1,
+        max_overlap=0.7,
+        progress=lambda d, n: bar.update(task, completed=d, total=n),
+    )
     names = {p.name for p in chosen}
     val_set = [p for p in val.pairs if p.name in names]
     return lambda m: evaluate_pairs(m, val_set)

@@ -1,4 +1,5 @@
 """Depth map -> 3D points in the camera frame (pinhole back-projection)."""
+
 from __future__ import annotations
 
 import numpy as np

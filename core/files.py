@@ -4,6 +4,7 @@ One implementation for every reader that must not be fooled by what a path point
 bundle subgraphs). Problems come back as :class:`FileProblem` with a ``kind``, so each caller words
 its own one-line error (naming its option or bundle entry).
 """
+
 from __future__ import annotations
 
 import os
@@ -66,8 +67,9 @@ def read_regular_file(path: str | Path, follow_links: bool = True, max_bytes: in
     except FileNotFoundError:
         raise FileProblem("missing") from None
     except OSError as exc:
-        raise FileProblem("link" if not follow_links and os.path.islink(path) else "unreadable",
-                          exc.strerror or str(exc)) from None
+        raise FileProblem(
+            "link" if not follow_links and os.path.islink(path) else "unreadable", exc.strerror or str(exc)
+        ) from None
     with os.fdopen(fd, "rb") as f:
         mode = os.fstat(f.fileno()).st_mode
         if not stat.S_ISREG(mode):

@@ -16,6 +16,7 @@ would fill the memory, a small PNG can declare a 100 000 x 100 000 image):
 * at most :data:`MAX_IMAGE_PIXELS` (100 megapixels) per image, read from the PNG / JPEG / TIFF
   header before decoding (other formats: checked after decoding, the byte limit bounds them).
 """
+
 from __future__ import annotations
 
 import struct
@@ -58,8 +59,9 @@ def _read_bytes(path: Path, what: str) -> bytes:
         if problem.kind == "not_regular":
             raise ImageReadError(f"{path}: is {problem.detail}, not a regular image file") from None
         if problem.kind == "too_large":
-            raise ImageReadError(f"{path}: {problem.detail}, larger than the {MAX_IMAGE_BYTES // 2**20} MiB "
-                                 "an image file may have") from None
+            raise ImageReadError(
+                f"{path}: {problem.detail}, larger than the {MAX_IMAGE_BYTES // 2**20} MiB an image file may have"
+            ) from None
         raise ImageReadError(f"{path}: cannot read it ({problem.detail})") from None
     if not data:
         raise ImageReadError(f"{path}: file is empty")
@@ -94,7 +96,7 @@ def _jpeg_frame(data: bytes) -> tuple[int, int, int, int] | None:
             height, width, ncomp = struct.unpack_from(">HHB", data, pos + 5)
             if ncomp == 1:  # one component: the scan is not interleaved, an MCU is one 8x8 block
                 return width, height, 8, 8
-            factors = data[pos + 11:pos + 10 + 3 * ncomp:3]  # per component: id, (H << 4 | V), table
+            factors = data[pos + 11 : pos + 10 + 3 * ncomp : 3]  # per component: id, (H << 4 | V), table
             hmax = max((b >> 4 for b in factors), default=1) or 1
             vmax = max((b & 0x0F for b in factors), default=1) or 1
             return width, height, 8 * hmax, 8 * vmax
@@ -137,8 +139,10 @@ def _header_size(data: bytes) -> tuple[int, int, int, int] | None:
 
 def _check_pixels(path: Path, width: int, height: int) -> None:
     if width * height > MAX_IMAGE_PIXELS:
-        raise ImageReadError(f"{path}: a {width}x{height} image ({width * height / 1e6:.0f} megapixels) is larger than "
-                             f"the {MAX_IMAGE_PIXELS / 1e6:.0f} megapixels an image may have")
+        raise ImageReadError(
+            f"{path}: a {width}x{height} image ({width * height / 1e6:.0f} megapixels) is larger than "
+            f"the {MAX_IMAGE_PIXELS / 1e6:.0f} megapixels an image may have"
+        )
 
 
 def _decode(path: Path, data: bytes, flags: int) -> np.ndarray:
@@ -160,7 +164,7 @@ def _check_jpeg_tail(path: Path, data: bytes, image: np.ndarray) -> None:
     frame = _jpeg_frame(data)
     mcu_w, mcu_h = (frame[2], frame[3]) if frame is not None else (16, 16)
     height, width = image.shape[:2]
-    last = image[(height - 1) // mcu_h * mcu_h:, (width - 1) // mcu_w * mcu_w:]
+    last = image[(height - 1) // mcu_h * mcu_h :, (width - 1) // mcu_w * mcu_w :]
     if last.size and bool((last == _JPEG_FILL).all()):
         raise ImageReadError(
             f"{path}: truncated JPEG (its last {mcu_w}x{mcu_h} block decodes to the uniform grey 128 that "

@@ -1,4 +1,5 @@
 """Resident memory of this process (peak and current), MiB."""
+
 from __future__ import annotations
 
 import os

@@ -31,11 +31,13 @@ RR and pass are the only two recall definitions in the package (:func:`is_regist
 and reports the mean of the scene means; :func:`summarize` gives that (``scene_mean``) and the plain
 mean over pairs (``pair_mean``). With one scene they coincide.
 """
+
 from __future__ import annotations
 
 import statistics
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -44,14 +46,14 @@ from dinoreg_edge.core.transforms import relative_rotation_error_deg, relative_t
 from dinoreg_edge.core.voxel import voxel_subsample
 from dinoreg_edge.errors import InputError
 
-IR_RADIUS = 0.1          # m, inlier residual threshold (eval.acceptance_radius)
-FMR_THRESHOLD = 0.05     # IR at or above this counts as a matched pair
-RMSE_THRESHOLD = 0.2     # m, registration recall
-PATCH_RADIUS = 0.05      # m, GT patch overlap radius (model.ground_truth_matching_radius)
-RMSE_VOXEL = 0.025       # m, the source cloud the RMSE is computed on
+IR_RADIUS = 0.1  # m, inlier residual threshold (eval.acceptance_radius)
+FMR_THRESHOLD = 0.05  # IR at or above this counts as a matched pair
+RMSE_THRESHOLD = 0.2  # m, registration recall
+PATCH_RADIUS = 0.05  # m, GT patch overlap radius (model.ground_truth_matching_radius)
+RMSE_VOXEL = 0.025  # m, the source cloud the RMSE is computed on
 KITTI_RRE_DEG = 5.0
 KITTI_RTE_M = 2.0
-PASS_RRE_DEG = 2.0       # a fine registration: what a demo pair must reach (DINOReg's "fine RR" bar)
+PASS_RRE_DEG = 2.0  # a fine registration: what a demo pair must reach (DINOReg's "fine RR" bar)
 PASS_RTE_M = 0.05
 
 # The two recall definitions every command reports, named for what they are:
@@ -68,9 +70,17 @@ def passes(rre_deg: float, rte_m: float) -> bool:
     """pass: a fine registration, RRE < 2 degrees and RTE < 0.05 m."""
     return bool(rre_deg < PASS_RRE_DEG and rte_m < PASS_RTE_M)
 
+
 __all__ = [
-    "PairMetrics", "inlier_ratio", "registration_rmse", "rotation_translation_error", "gt_patch_correspondences",
-    "patch_inlier_ratio", "patch_inlier_ratio_from_geometry", "pair_metrics", "summarize",
+    "PairMetrics",
+    "inlier_ratio",
+    "registration_rmse",
+    "rotation_translation_error",
+    "gt_patch_correspondences",
+    "patch_inlier_ratio",
+    "patch_inlier_ratio_from_geometry",
+    "pair_metrics",
+    "summarize",
 ]
 
 
@@ -131,8 +141,10 @@ def rotation_translation_error(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[flo
     """(RRE degrees, RTE metres) of an estimate against the ground truth (both (4, 4) src -> ref)."""
     T_est = _transform(T_est, "T_est")
     T_gt = _transform(T_gt, "T_gt")
-    return (float(relative_rotation_error_deg(T_est[:3, :3], T_gt[:3, :3])),
-            float(relative_translation_error(T_est[:3, 3], T_gt[:3, 3])))
+    return (
+        float(relative_rotation_error_deg(T_est[:3, :3], T_gt[:3, :3])),
+        float(relative_translation_error(T_est[:3, 3], T_gt[:3, 3])),
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -171,11 +183,13 @@ def gt_patch_correspondences(
     sm = np.asarray(src_knn_masks, dtype=bool)
     M, N = ref_nodes.shape[0], src_nodes.shape[0]
     if ref_knn.ndim != 3 or ref_knn.shape[0] != M or ref_knn.shape[2] != 3 or rm.shape != ref_knn.shape[:2]:
-        raise InputError(f"ref patches: expected ({M}, K, 3) points and ({M}, K) masks, "
-                         f"got {ref_knn.shape} and {rm.shape}")
+        raise InputError(
+            f"ref patches: expected ({M}, K, 3) points and ({M}, K) masks, got {ref_knn.shape} and {rm.shape}"
+        )
     if src_knn.ndim != 3 or src_knn.shape[0] != N or src_knn.shape[2] != 3 or sm.shape != src_knn.shape[:2]:
-        raise InputError(f"src patches: expected ({N}, K, 3) points and ({N}, K) masks, "
-                         f"got {src_knn.shape} and {sm.shape}")
+        raise InputError(
+            f"src patches: expected ({N}, K, 3) points and ({N}, K) masks, got {src_knn.shape} and {sm.shape}"
+        )
     T = _transform(T_gt, "T_gt")
     src_nodes = transform_points(T, src_nodes)
     src_knn = transform_points(T, src_knn.reshape(-1, 3)).reshape(src_knn.shape)
@@ -207,7 +221,11 @@ def patch_inlier_ratio(superpoint_pairs: np.ndarray, gt_pairs: np.ndarray) -> fl
 
     Returns None when no pair was selected (PIR is undefined, not 0).
     """
-    sel = np.asarray(superpoint_pairs, dtype=np.int64).reshape(-1, 2) if np.size(superpoint_pairs) else np.zeros((0, 2), np.int64)
+    sel = (
+        np.asarray(superpoint_pairs, dtype=np.int64).reshape(-1, 2)
+        if np.size(superpoint_pairs)
+        else np.zeros((0, 2), np.int64)
+    )
     gt = np.asarray(gt_pairs, dtype=np.int64).reshape(-1, 2) if np.size(gt_pairs) else np.zeros((0, 2), np.int64)
     if sel.shape[0] == 0:
         return None
@@ -215,20 +233,23 @@ def patch_inlier_ratio(superpoint_pairs: np.ndarray, gt_pairs: np.ndarray) -> fl
     return float(np.mean([(int(i), int(j)) in gt_set for i, j in sel]))
 
 
-def patch_inlier_ratio_from_geometry(ref_geometry: Any, src_geometry: Any, superpoint_pairs: np.ndarray,
-                                     T_gt: np.ndarray, radius: float = PATCH_RADIUS) -> float | None:
+def patch_inlier_ratio_from_geometry(
+    ref_geometry: Any, src_geometry: Any, superpoint_pairs: np.ndarray, T_gt: np.ndarray, radius: float = PATCH_RADIUS
+) -> float | None:
     """PIR for two :class:`runtime.frame_geometry.FrameGeometry` objects (superpoints, fine points, patches).
 
     ``superpoint_pairs`` (P, 2) index ``ref_geometry.superpoints`` / ``src_geometry.superpoints``.
     """
+
     def patches(g):
         pad = np.concatenate([np.asarray(g.fine_points, np.float64), np.zeros((1, 3))])
         return pad[g.node_knn_indices], np.asarray(g.node_knn_masks, bool)
 
     rk, rmask = patches(ref_geometry)
     sk, smask = patches(src_geometry)
-    gt, _ = gt_patch_correspondences(ref_geometry.superpoints, src_geometry.superpoints, rk, sk, rmask, smask,
-                                     T_gt, radius)
+    gt, _ = gt_patch_correspondences(
+        ref_geometry.superpoints, src_geometry.superpoints, rk, sk, rmask, smask, T_gt, radius
+    )
     return patch_inlier_ratio(superpoint_pairs, gt)
 
 
@@ -299,9 +320,25 @@ def pair_metrics(
     # a 'failed' result is never a registration, even when its fallback pose (identity) happens to
     # lie near the truth (a small motion): RR, KITTI RR and pass count answers, not fallbacks
     answered = status == "ok"
-    return PairMetrics(name, scene, overlap, bin, status, pir, ir, fmr, ncorr, rmse, answered and is_registered(rmse),
-                       rre, rte, answered and bool(rre < KITTI_RRE_DEG and rte < KITTI_RTE_M), float(ms), reason,
-                       answered and passes(rre, rte))
+    return PairMetrics(
+        name,
+        scene,
+        overlap,
+        bin,
+        status,
+        pir,
+        ir,
+        fmr,
+        ncorr,
+        rmse,
+        answered and is_registered(rmse),
+        rre,
+        rte,
+        answered and bool(rre < KITTI_RRE_DEG and rte < KITTI_RTE_M),
+        float(ms),
+        reason,
+        answered and passes(rre, rte),
+    )
 
 
 def _mean(values: Iterable[Any]) -> float | None:
@@ -323,7 +360,7 @@ def _aggregate(rows: Sequence[PairMetrics]) -> dict[str, Any]:
         "FMR": _mean(None if r.FMR is None else float(r.FMR) for r in rows),
         "RR": _mean(float(r.RR) for r in rows),
         "pass": _mean(float(r.passed) for r in rows),
-        "RRE": _mean(r.RRE for r in reg),        # over registered pairs (GeoTransformer)
+        "RRE": _mean(r.RRE for r in reg),  # over registered pairs (GeoTransformer)
         "RTE": _mean(r.RTE for r in reg),
         "RRE_median_registered": _median(r.RRE for r in reg),
         "RTE_median_registered": _median(r.RTE for r in reg),
@@ -363,4 +400,3 @@ def summarize(rows: Sequence[PairMetrics], by_scene: bool = True) -> dict[str, A
         out["scene_mean"] = scene_mean
         out["per_scene"] = per
     return out
-

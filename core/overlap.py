@@ -1,4 +1,5 @@
 """Overlap of two point clouds under a rigid transform (Predator's definition, used by 3DMatch / 3DLoMatch)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -21,8 +22,14 @@ def directional_overlap(query: np.ndarray, tree, radius: float) -> float:
     return float(np.count_nonzero(dist <= radius)) / float(query.shape[0])
 
 
-def pair_overlap(ref_points: np.ndarray, src_points: np.ndarray, T: np.ndarray, radius: float = 0.0375,
-                 mode: str = "src", ref_tree=None) -> float:
+def pair_overlap(
+    ref_points: np.ndarray,
+    src_points: np.ndarray,
+    T: np.ndarray,
+    radius: float = 0.0375,
+    mode: str = "src",
+    ref_tree=None,
+) -> float:
     """Overlap ratio of a pair under its ground-truth transform.
 
     Predator's definition (``scripts/cal_overlap.py`` of prs-eth/OverlapPredator, used for 3DMatch /
@@ -61,4 +68,3 @@ def pair_overlap(ref_points: np.ndarray, src_points: np.ndarray, T: np.ndarray, 
     if mode == "mean":
         return 0.5 * (values[0] + values[1])
     return values[0]
-

@@ -1,4 +1,5 @@
 """Output paths checked before the work that fills them, so a long run never fails at its last step."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -21,8 +22,9 @@ def check_output_file(path: str | Path, what: str, suffix: str | None = None, cr
     """
     path = Path(path)
     if path.is_dir():
-        raise InputError(f"{what} {path}: is a folder; expected a file path"
-                         + (f" ending in {suffix}" if suffix else ""))
+        raise InputError(
+            f"{what} {path}: is a folder; expected a file path" + (f" ending in {suffix}" if suffix else "")
+        )
     if suffix is not None and path.suffix.lower() != suffix.lower():
         raise InputError(f"{what} {path}: expected a {suffix} file, got {path.suffix or 'no extension'!r}")
     for parent in path.parents:

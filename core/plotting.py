@@ -5,6 +5,7 @@ matplotlib writes a font cache (and reads a config folder) under ``~/.cache/matp
 own declared cache, :func:`project_cache_dir` ``/ "matplotlib"`` (README "Privacy": the one place
 outside an output folder the project writes to), unless the user set ``MPLCONFIGDIR`` already.
 """
+
 from __future__ import annotations
 
 import os

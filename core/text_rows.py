@@ -4,18 +4,20 @@ One reader for the line-oriented text formats recordings come with: blank lines 
 are skipped, commas count as separators, and every error names the file, the line and what was
 expected. Callers pass the error class their layer raises (all derive from :class:`InputError`).
 """
+
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
 from dinoreg_edge.errors import InputError
 
 
-def read_numeric_lines(path: Path, what: str, columns: int | Sequence[int] | None = None,
-                       error: type[InputError] = InputError) -> list[tuple[int, list[str]]]:
+def read_numeric_lines(
+    path: Path, what: str, columns: int | Sequence[int] | None = None, error: type[InputError] = InputError
+) -> list[tuple[int, list[str]]]:
     """Whitespace-split lines of a text file, skipping blank lines and ``#`` comments.
 
     Args:
@@ -44,8 +46,9 @@ def read_numeric_lines(path: Path, what: str, columns: int | Sequence[int] | Non
     return out
 
 
-def parse_floats(tokens: Sequence[str], path: Path, no: int, what: str,
-                 error: type[InputError] = InputError) -> np.ndarray:
+def parse_floats(
+    tokens: Sequence[str], path: Path, no: int, what: str, error: type[InputError] = InputError
+) -> np.ndarray:
     """Tokens of line ``no`` as a float64 array (``error`` naming the file and line otherwise)."""
     try:
         return np.array([float(t) for t in tokens], dtype=np.float64)

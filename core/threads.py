@@ -5,14 +5,16 @@ OpenCV, and PyTorch when it is already imported) and is what training, quantizat
 call first; :func:`pin_process` additionally restricts the CPU affinity and OpenBLAS's run-time thread
 count for a measurement, and undoes everything afterwards (``dinoreg-edge profile``).
 """
+
 from __future__ import annotations
 
 import contextlib
 import ctypes
 import os
 import sys
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 from dinoreg_edge.errors import InputError
 
@@ -74,9 +76,11 @@ def _openblas_handles() -> list[tuple[str, Callable[[int], None], Callable[[], i
             paths = sorted({line.split()[-1] for line in f if "openblas" in line.lower() and ".so" in line})
     except OSError:
         return []
-    names = (("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
-             ("scipy_openblas_set_num_threads", "scipy_openblas_get_num_threads"),
-             ("openblas_set_num_threads", "openblas_get_num_threads"))
+    names = (
+        ("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
+        ("scipy_openblas_set_num_threads", "scipy_openblas_get_num_threads"),
+        ("openblas_set_num_threads", "openblas_get_num_threads"),
+    )
     handles = []
     for path in paths:
         try:
@@ -100,8 +104,11 @@ def pin_process(threads: int) -> Iterator[dict[str, Any]]:
     """
     if threads < 1:
         raise InputError(f"threads must be >= 1, got {threads}")
-    info: dict[str, Any] = {"threads": threads, "onnxruntime": {"intra_op_threads": threads, "inter_op_threads": 1},
-                            "kdtree_workers": threads}
+    info: dict[str, Any] = {
+        "threads": threads,
+        "onnxruntime": {"intra_op_threads": threads, "inter_op_threads": 1},
+        "kdtree_workers": threads,
+    }
     old_env = {k: os.environ.get(k) for k in THREAD_ENV}
     os.environ.update({k: str(threads) for k in THREAD_ENV})
     info["env"] = {k: str(threads) for k in THREAD_ENV}

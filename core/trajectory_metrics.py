@@ -9,6 +9,7 @@
 
 Poses are camera-to-world (4, 4); frames without a ground-truth pose are left out of both.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -50,8 +51,9 @@ def trajectory_error(estimated: np.ndarray, ground_truth: np.ndarray, delta: int
     and frame by frame; a ground-truth pose that is not finite (NaN) leaves that frame out."""
     est, gt = np.asarray(estimated, np.float64), np.asarray(ground_truth, np.float64)
     if est.ndim != 3 or est.shape[1:] != (4, 4) or est.shape != gt.shape:
-        raise InputError(f"trajectory_error: expected two (N, 4, 4) pose arrays of one length, got {est.shape} "
-                         f"and {gt.shape}")
+        raise InputError(
+            f"trajectory_error: expected two (N, 4, 4) pose arrays of one length, got {est.shape} and {gt.shape}"
+        )
     if delta < 1:
         raise InputError(f"trajectory_error: delta must be >= 1 frame, got {delta}")
     known = np.isfinite(gt).all(axis=(1, 2)) & np.isfinite(est).all(axis=(1, 2))
@@ -68,5 +70,8 @@ def trajectory_error(estimated: np.ndarray, ground_truth: np.ndarray, delta: int
         err = np.linalg.solve(d_gt, d_est)
         trans.append(float(np.linalg.norm(err[:3, 3])))
         rot.append(float(relative_rotation_error_deg(d_est[:3, :3], d_gt[:3, :3])))
-    rms = (lambda v: float(np.sqrt(np.mean(np.square(v)))) if v else float("nan"))
+
+    def rms(v: list[float]) -> float:
+        return float(np.sqrt(np.mean(np.square(v)))) if v else float("nan")
+
     return TrajectoryError(int(known.sum()), ate, rms(trans), rms(rot))

@@ -3,6 +3,7 @@
 Convention (DESIGN.md): a transform T is (4, 4), float64, and maps source points into the reference
 frame, ``p_ref = R @ p_src + t`` with ``R = T[:3, :3]`` and ``t = T[:3, 3]`` (metres).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -69,8 +70,9 @@ def invert_transform(T: np.ndarray) -> np.ndarray:
     return np.linalg.inv(np.asarray(T, dtype=np.float64))
 
 
-def relative_rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray,
-                                error: type[InputError] = TransformError) -> np.ndarray | float:
+def relative_rotation_error_deg(
+    R_est: np.ndarray, R_gt: np.ndarray, error: type[InputError] = TransformError
+) -> np.ndarray | float:
     """Isotropic rotation error ``arccos((trace(R_gt^T R_est) - 1) / 2)`` in degrees.
 
     Args:
@@ -90,8 +92,9 @@ def relative_rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray,
     return float(err) if np.ndim(err) == 0 else err
 
 
-def relative_translation_error(t_est: np.ndarray, t_gt: np.ndarray,
-                               error: type[InputError] = TransformError) -> np.ndarray | float:
+def relative_translation_error(
+    t_est: np.ndarray, t_gt: np.ndarray, error: type[InputError] = TransformError
+) -> np.ndarray | float:
     """Translation error ``||t_est - t_gt||`` in metres; (..., 3) inputs -> (...) (float if single)."""
     t_est = real_array(t_est, "t_est", error)
     t_gt = real_array(t_gt, "t_gt", error)

@@ -1,4 +1,5 @@
 """Voxel-grid subsampling (one barycentre per occupied voxel)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -15,7 +16,7 @@ def check_points(points: np.ndarray, name: str = "points", dtype: type = np.floa
     if points.shape[0] == 0:
         raise GeometryError(f"{name}: the point cloud is empty")
     points = points.astype(check_float_dtype(dtype), copy=False)
-    if np.isfinite(points).all():   # one pass over the array; the rows are looked at only on failure
+    if np.isfinite(points).all():  # one pass over the array; the rows are looked at only on failure
         return points
     bad = ~np.isfinite(points).all(axis=1)
     if bad.any():
@@ -54,9 +55,13 @@ def occupied_voxels(points: np.ndarray, voxel_size: float) -> int:
     return int(np.unique(_voxel_keys(check_points(points), voxel_size)).shape[0])
 
 
-def voxel_subsample(points: np.ndarray, voxel_size: float, dtype: type = np.float32,
-                    weights: np.ndarray | None = None, return_weights: bool = False
-                    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+def voxel_subsample(
+    points: np.ndarray,
+    voxel_size: float,
+    dtype: type = np.float32,
+    weights: np.ndarray | None = None,
+    return_weights: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Barycentres of the points falling in each occupied voxel of a grid anchored at the origin.
 
     Args:

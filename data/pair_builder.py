@@ -19,12 +19,14 @@ RGBD-3DLoMatch"), which follows 3DMatch / 3DLoMatch (Predator) without the fusio
 
 It writes the pairs document of :mod:`dinoreg_edge.data.pairs`.
 """
+
 from __future__ import annotations
 
 import re
-from pathlib import Path
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator, Mapping, Optional, Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -54,8 +56,14 @@ def parse_frame_range(text: str | None) -> tuple[int, int] | None:
     return lo, hi
 
 
-def frame_cloud(depth_path: str | Path, K: np.ndarray, voxel: float, depth_scale: float = 1000.0,
-                min_depth: float = 0.1, max_depth: float = 6.0) -> np.ndarray:
+def frame_cloud(
+    depth_path: str | Path,
+    K: np.ndarray,
+    voxel: float,
+    depth_scale: float = 1000.0,
+    min_depth: float = 0.1,
+    max_depth: float = 6.0,
+) -> np.ndarray:
     """A depth image back-projected with K and voxelised (barycentres): (N, 3) float32 metres, camera frame."""
     depth = read_depth(depth_path, depth_scale)
     return voxel_subsample(depth_to_points(depth, K, min_depth, max_depth), voxel)
@@ -77,7 +85,7 @@ def build_pairs(
     voxel: float = 0.025,
     overlap_radius: float = 0.0375,
     frame_range: tuple[int, int] | None = None,
-    progress: Optional[ProgressFn] = None,
+    progress: ProgressFn | None = None,
     overlap_mode: str = "src",
     min_depth: float = 0.1,
     max_depth: float = 6.0,
@@ -107,8 +115,19 @@ def build_pairs(
         its own ``K`` / ``depth_scale`` where its scene's differ from the first scene's.
         Deterministic: the same inputs give the same document.
     """
-    settings = _BuildSettings.checked(sample_every, group_size, max_samples_per_scene, min_overlap, bins, voxel,
-                                      overlap_radius, frame_range, overlap_mode, min_depth, max_depth)
+    settings = _BuildSettings.checked(
+        sample_every,
+        group_size,
+        max_samples_per_scene,
+        min_overlap,
+        bins,
+        voxel,
+        overlap_radius,
+        frame_range,
+        overlap_mode,
+        min_depth,
+        max_depth,
+    )
     plan = [_plan_scene(scene, settings) for scene in find_scenes(scan_dir, scenes, exclude_scenes)]
     total = sum(scene.num_traversed for scene in plan)
     if total == 0:
@@ -134,8 +153,12 @@ def build_pairs(
             if scene.scene.depth_scale != top_scale:
                 entry["depth_scale"] = scene.scene.depth_scale
             pairs.append(entry)
-    counts = {"total": len(pairs), **{b: sum(p["bin"] == b for p in pairs) for b in settings.bins},
-              "none": sum(p["bin"] is None for p in pairs), "traversed": total}
+    counts = {
+        "total": len(pairs),
+        **{b: sum(p["bin"] == b for p in pairs) for b in settings.bins},
+        "none": sum(p["bin"] is None for p in pairs),
+        "traversed": total,
+    }
     params = settings.describe(scan_dir, plan, no_depth)
     return {"K": top_K.tolist(), "depth_scale": top_scale, "pairs": pairs, "params": params, "counts": counts}
 
@@ -157,9 +180,20 @@ class _BuildSettings:
     max_depth: float
 
     @classmethod
-    def checked(cls, sample_every: Any, group_size: Any, max_samples: Any, min_overlap: Any, bins: Any, voxel: Any,
-                overlap_radius: Any, frame_range: Any, overlap_mode: str, min_depth: float,
-                max_depth: float) -> _BuildSettings:
+    def checked(
+        cls,
+        sample_every: Any,
+        group_size: Any,
+        max_samples: Any,
+        min_overlap: Any,
+        bins: Any,
+        voxel: Any,
+        overlap_radius: Any,
+        frame_range: Any,
+        overlap_mode: str,
+        min_depth: float,
+        max_depth: float,
+    ) -> _BuildSettings:
         sample_every = _positive_int(sample_every, "sample_every (--every)")
         group_size = _positive_int(group_size, "group_size (--group-size)")
         if group_size < 2:
@@ -182,30 +216,54 @@ class _BuildSettings:
             if hi <= lo or lo < 0:
                 raise InputError(f"frame_range must be (A, B) with 0 <= A < B, got {tuple(frame_range)}")
             frame_range = (lo, hi)
-        return cls(sample_every, group_size, max_samples, min_overlap, bins, voxel, overlap_radius, frame_range,
-                   overlap_mode, min_depth, max_depth)
+        return cls(
+            sample_every,
+            group_size,
+            max_samples,
+            min_overlap,
+            bins,
+            voxel,
+            overlap_radius,
+            frame_range,
+            overlap_mode,
+            min_depth,
+            max_depth,
+        )
 
     def describe(self, scan_dir: str | Path, plan: list[_ScenePlan], no_depth: dict[str, list[int]]) -> dict[str, Any]:
         """The pairs document's ``params``: every construction parameter and what was skipped."""
         return {
-            "scan": _describe_paths(scan_dir), "scenes": [p.scene.name for p in plan],
-            "scene_info": {p.scene.name: {"layout": p.scene.layout, "folder": str(p.scene.folder.resolve()),
-                                          "K": p.scene.K.tolist(), "intrinsics": p.scene.intrinsics_source,
-                                          "depth_scale": p.scene.depth_scale,
-                                          "distortion_not_applied": p.scene.distortion.tolist()
-                                          if np.any(p.scene.distortion) else None} for p in plan},
-            "sample_every": self.sample_every, "group_size": self.group_size,
+            "scan": _describe_paths(scan_dir),
+            "scenes": [p.scene.name for p in plan],
+            "scene_info": {
+                p.scene.name: {
+                    "layout": p.scene.layout,
+                    "folder": str(p.scene.folder.resolve()),
+                    "K": p.scene.K.tolist(),
+                    "intrinsics": p.scene.intrinsics_source,
+                    "depth_scale": p.scene.depth_scale,
+                    "distortion_not_applied": p.scene.distortion.tolist() if np.any(p.scene.distortion) else None,
+                }
+                for p in plan
+            },
+            "sample_every": self.sample_every,
+            "group_size": self.group_size,
             "max_samples_per_scene": self.max_samples_per_scene,
-            "min_overlap": self.min_overlap, "bins": {k: list(v) for k, v in self.bins.items()}, "bin_ranges": "[lo, hi)",
-            "voxel": self.voxel, "overlap_radius": self.overlap_radius, "overlap_mode": self.overlap_mode,
+            "min_overlap": self.min_overlap,
+            "bins": {k: list(v) for k, v in self.bins.items()},
+            "bin_ranges": "[lo, hi)",
+            "voxel": self.voxel,
+            "overlap_radius": self.overlap_radius,
+            "overlap_mode": self.overlap_mode,
             "frame_range": None if self.frame_range is None else list(self.frame_range),
             "samples_per_scene": {p.scene.name: p.num_samples for p in plan},
-            "min_depth": self.min_depth, "max_depth": self.max_depth,
+            "min_depth": self.min_depth,
+            "max_depth": self.max_depth,
             "skipped_frames_invalid_pose": {p.scene.name: p.scene.skipped for p in plan if p.scene.skipped},
             "frames_without_valid_depth": no_depth,
             "definition": "single frames, every N-th frame, groups of group_size samples, all pairs within a group "
-                          "(ref = earlier frame); overlap (Predator's cal_overlap, as in the DINOReg appendix) = "
-                          + OVERLAP_MODE_TEXT[self.overlap_mode],
+            "(ref = earlier frame); overlap (Predator's cal_overlap, as in the DINOReg appendix) = "
+            + OVERLAP_MODE_TEXT[self.overlap_mode],
         }
 
 
@@ -234,16 +292,17 @@ def _plan_scene(scene: Scene, settings: _BuildSettings) -> _ScenePlan:
     if settings.frame_range is not None:
         lo, hi = settings.frame_range
         frames = [f for f in frames if lo <= f.index < hi]
-    samples = frames[::settings.sample_every]
+    samples = frames[:: settings.sample_every]
     if settings.max_samples_per_scene is not None:
-        samples = samples[:settings.max_samples_per_scene]
+        samples = samples[: settings.max_samples_per_scene]
     size = settings.group_size
-    groups = [samples[g:g + size] for g in range(0, len(samples), size)]
+    groups = [samples[g : g + size] for g in range(0, len(samples), size)]
     return _ScenePlan(scene, [g for g in groups if len(g) >= 2], len(samples))
 
 
-def _scene_pairs(scene: _ScenePlan, settings: _BuildSettings,
-                 no_depth: dict[str, list[int]]) -> Iterator[dict[str, Any] | None]:
+def _scene_pairs(
+    scene: _ScenePlan, settings: _BuildSettings, no_depth: dict[str, list[int]]
+) -> Iterator[dict[str, Any] | None]:
     """Step 5 for one scene: every pair of every group, as a pairs-file entry, or None below ``min_overlap``.
 
     Each frame's voxelised cloud (and its KD-tree) is computed once per scene; a frame without valid
@@ -257,8 +316,14 @@ def _scene_pairs(scene: _ScenePlan, settings: _BuildSettings,
     def cloud(frame: ScanFrame) -> np.ndarray | None:
         if frame.index not in clouds:
             try:
-                clouds[frame.index] = frame_cloud(frame.depth, scene.scene.K, settings.voxel,
-                                                  scene.scene.depth_scale, settings.min_depth, settings.max_depth)
+                clouds[frame.index] = frame_cloud(
+                    frame.depth,
+                    scene.scene.K,
+                    settings.voxel,
+                    scene.scene.depth_scale,
+                    settings.min_depth,
+                    settings.max_depth,
+                )
             except GeometryError:
                 clouds[frame.index] = None
                 no_depth.setdefault(scene.scene.name, []).append(frame.index)
@@ -277,8 +342,14 @@ def _scene_pairs(scene: _ScenePlan, settings: _BuildSettings,
                 if cloud(ref) is None or cloud(src) is None:
                     ov = 0.0
                 else:
-                    ov = pair_overlap(cloud(ref), cloud(src), T, settings.overlap_radius, settings.overlap_mode,
-                                      tree(ref) if settings.overlap_mode != "ref" else None)
+                    ov = pair_overlap(
+                        cloud(ref),
+                        cloud(src),
+                        T,
+                        settings.overlap_radius,
+                        settings.overlap_mode,
+                        tree(ref) if settings.overlap_mode != "ref" else None,
+                    )
                 if ov < settings.min_overlap:
                     yield None
                     continue

@@ -13,15 +13,17 @@ may carry its own ``"K"`` and ``"depth_scale"`` when its scene's intrinsics or d
 from the top-level ones (a file over several scenes and sensors). Overlap bins
 are half-open ranges ``[lo, hi)``: RGBD-3DMatch [0.3, 0.7), RGBD-3DLoMatch [0.1, 0.3).
 """
+
 from __future__ import annotations
 
 import json
 import math
 import os
 import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -159,7 +161,9 @@ class RGBDPair:
     overlap: float | None = None
 
 
-def read_rgbd(color_path: str | Path, depth_path: str | Path, depth_scale: float = 1000.0) -> tuple[np.ndarray, np.ndarray]:
+def read_rgbd(
+    color_path: str | Path, depth_path: str | Path, depth_scale: float = 1000.0
+) -> tuple[np.ndarray, np.ndarray]:
     """One RGB-D frame: colour (H, W, 3) uint8 BGR and depth (H, W) float32 metres (raw / ``depth_scale``).
 
     Raises:
@@ -167,8 +171,10 @@ def read_rgbd(color_path: str | Path, depth_path: str | Path, depth_scale: float
     """
     color, depth = read_color(color_path), read_depth(depth_path, depth_scale)
     if color.shape[:2] != depth.shape[:2]:
-        raise InputError(f"{depth_path} is {depth.shape[1]}x{depth.shape[0]} but {color_path} is "
-                         f"{color.shape[1]}x{color.shape[0]}: depth must be registered to the colour image (same size)")
+        raise InputError(
+            f"{depth_path} is {depth.shape[1]}x{depth.shape[0]} but {color_path} is "
+            f"{color.shape[1]}x{color.shape[0]}: depth must be registered to the colour image (same size)"
+        )
     return color, depth
 
 
@@ -197,8 +203,9 @@ def _check_rigid(T: np.ndarray, where: str) -> None:
     R = T[:3, :3]
     err = float(np.abs(R.T @ R - np.eye(3)).max())
     if err > 1e-3 or np.linalg.det(R) <= 0:
-        raise InputError(f"{where}: the 3x3 block is not a rotation (|R^T R - I| = {err:.2g}, "
-                         f"det = {np.linalg.det(R):.3g})")
+        raise InputError(
+            f"{where}: the 3x3 block is not a rotation (|R^T R - I| = {err:.2g}, det = {np.linalg.det(R):.3g})"
+        )
 
 
 def load_pairs(path: str | Path, root: str | Path | None = None, check_files: bool = True) -> PairsFile:
@@ -226,7 +233,7 @@ def load_pairs(path: str | Path, root: str | Path | None = None, check_files: bo
         raise InputError(f"{path}: expected a JSON object with keys 'K' and 'pairs', got a {type(doc).__name__}")
     for key in ("K", "pairs"):
         if key not in doc:
-            raise InputError(f"{path}: missing key '{key}' (a pairs file is {{\"K\": 3x3, \"pairs\": [...]}})")
+            raise InputError(f'{path}: missing key \'{key}\' (a pairs file is {{"K": 3x3, "pairs": [...]}})')
     base = Path(root) if root is not None else path.parent
     if not base.is_dir():
         raise InputError(f"pairs root folder not found: {base}")
@@ -249,7 +256,7 @@ def load_pairs(path: str | Path, root: str | Path | None = None, check_files: bo
         for side in ("ref", "src"):
             s = p[side]
             if not isinstance(s, dict):
-                raise InputError(f"{where}.{side}: expected {{\"color\": path, \"depth\": path}}, got {s!r:.80}")
+                raise InputError(f'{where}.{side}: expected {{"color": path, "depth": path}}, got {s!r:.80}')
             for kind in ("color", "depth"):
                 if kind not in s:
                     raise InputError(f"{where}.{side}: missing key '{kind}'")
@@ -277,14 +284,27 @@ def load_pairs(path: str | Path, root: str | Path | None = None, check_files: bo
             if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
                 raise InputError(f"{where}.{key}: expected an integer frame index or null, got {v!r}")
             idx[key] = v
-        specs.append(PairSpec(files["ref_color"], files["ref_depth"], files["src_color"], files["src_depth"], T, Kp,
-                              None if overlap is None else float(overlap), b, str(p.get("scene", "scene")),
-                              idx["ref_index"], idx["src_index"], scale))
+        specs.append(
+            PairSpec(
+                files["ref_color"],
+                files["ref_depth"],
+                files["src_color"],
+                files["src_depth"],
+                T,
+                Kp,
+                None if overlap is None else float(overlap),
+                b,
+                str(p.get("scene", "scene")),
+                idx["ref_index"],
+                idx["src_index"],
+                scale,
+            )
+        )
     if missing:
         shown = "; ".join(missing[:5]) + (f"; ... and {len(missing) - 5} more" if len(missing) > 5 else "")
-        raise InputError(f"{path}: {len(missing)} image file(s) not found (paths are relative to {base}; "
-                         f"pass the right root): {shown}")
+        raise InputError(
+            f"{path}: {len(missing)} image file(s) not found (paths are relative to {base}; "
+            f"pass the right root): {shown}"
+        )
     params = doc.get("params") if isinstance(doc.get("params"), dict) else {}
     return PairsFile(path, base, K, specs, depth_scale, params)
-
-

@@ -5,6 +5,7 @@ A scan folder holds ``camera-intrinsics.txt`` (3x3 K) and per frame ``frame-XXXX
 (4x4 camera -> world). This module is the one reader of that layout for pairs, training,
 quantization calibration and benchmarks; the replay source and the recorder use its names too.
 """
+
 from __future__ import annotations
 
 import re
@@ -19,7 +20,7 @@ from dinoreg_edge.errors import InputError
 
 # The layout's names, the one definition for every reader and writer of it (replay, recorder).
 INTRINSICS_FILE = "camera-intrinsics.txt"
-FRAME_PREFIX = "frame-"       # + the frame number: frame-000012 (six digits as written)
+FRAME_PREFIX = "frame-"  # + the frame number: frame-000012 (six digits as written)
 COLOR_EXTENSIONS = ("jpg", "png")
 DEPTH_SUFFIX = ".depth.png"
 POSE_SUFFIX = ".pose.txt"
@@ -174,8 +175,9 @@ def _frame_files(scene_dir: Path, index: int, stem: Path) -> ScanFrame:
     return ScanFrame(index, color, Path(f"{stem}{DEPTH_SUFFIX}"), _read_pose(pose_path))
 
 
-def read_scan_rgbd(scene_dir: str | Path, index: int, depth_scale: float = 1000.0
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def read_scan_rgbd(
+    scene_dir: str | Path, index: int, depth_scale: float = 1000.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Frame ``index`` of a scan, loaded: colour (H, W, 3) uint8 BGR, depth (H, W) float32 metres, pose (4, 4)."""
     frame = scan_frame(scene_dir, index)
     color, depth = read_rgbd(frame.color, frame.depth, depth_scale)

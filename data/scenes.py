@@ -9,15 +9,16 @@ scene carries its own intrinsics and depth units, so a folder of sequences from 
 Lens distortion: the pairs builder and the trainer back-project depth with the pinhole K only;
 a scene whose camera has distortion coefficients (TUM freiburg1 / 2) says so in ``distortion``.
 """
+
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 
-from dinoreg_edge.data.scans import is_scan, list_frames, read_scene_intrinsics, ScanFrame
+from dinoreg_edge.data.scans import ScanFrame, is_scan, list_frames, read_scene_intrinsics
 from dinoreg_edge.data.tum import TUM_DEPTH_FACTOR, is_tum, list_tum_frames, no_intrinsics_message, tum_camera
 from dinoreg_edge.errors import InputError
 
@@ -61,8 +62,16 @@ class SceneLayout:
 
 def _open_scan(name: str, folder: Path) -> Scene:
     frames, skipped = list_frames(folder)
-    return Scene(name, folder, "3dmatch", read_scene_intrinsics(folder), 1000.0,
-                 str(folder / "camera-intrinsics.txt"), frames, skipped)
+    return Scene(
+        name,
+        folder,
+        "3dmatch",
+        read_scene_intrinsics(folder),
+        1000.0,
+        str(folder / "camera-intrinsics.txt"),
+        frames,
+        skipped,
+    )
 
 
 def _open_tum(name: str, folder: Path) -> Scene:
@@ -71,8 +80,17 @@ def _open_tum(name: str, folder: Path) -> Scene:
     if found is None:
         raise InputError(no_intrinsics_message(folder))
     camera, source = found
-    return Scene(name, folder, "tum", np.array(camera.K, np.float64), TUM_DEPTH_FACTOR, source, frames, skipped,
-                 np.array(camera.distortion, np.float64))
+    return Scene(
+        name,
+        folder,
+        "tum",
+        np.array(camera.K, np.float64),
+        TUM_DEPTH_FACTOR,
+        source,
+        frames,
+        skipped,
+        np.array(camera.distortion, np.float64),
+    )
 
 
 # Most specific first: a TUM folder may carry a camera-intrinsics.txt (its calibration), which is
@@ -97,8 +115,9 @@ def _scene_folders(path: Path) -> list[Path]:
     return [p for p in sorted(path.iterdir()) if p.is_dir() and layout_of(p) is not None]
 
 
-def find_scenes(paths: str | Path | Sequence[str | Path], include: Sequence[str] | None = None,
-                exclude: Sequence[str] | None = None) -> list[Scene]:
+def find_scenes(
+    paths: str | Path | Sequence[str | Path], include: Sequence[str] | None = None, exclude: Sequence[str] | None = None
+) -> list[Scene]:
     """The scenes under ``paths``: each path is a scene folder of any layout or a folder of them.
 
     Args:
@@ -127,14 +146,19 @@ def find_scenes(paths: str | Path | Sequence[str | Path], include: Sequence[str]
     names = [f.resolve().name for f in folders]
     for n in set(names):
         if names.count(n) > 1:
-            raise InputError(f"two scenes are named {n!r} ({', '.join(str(f) for f, m in zip(folders, names) if m == n)}); "
-                             "build them into separate pairs files")
+            raise InputError(
+                f"two scenes are named {n!r} ({', '.join(str(f) for f, m in zip(folders, names) if m == n)}); "
+                "build them into separate pairs files"
+            )
     for option, wanted in (("--scenes", include), ("--exclude-scenes", exclude)):
         unknown = sorted(set(wanted or ()) - set(names))
         if unknown:
             raise InputError(f"{option}: no scene named {', '.join(unknown)} (scenes: {', '.join(names)})")
-    chosen = [(n, f) for n, f in zip(names, folders)
-              if (include is None or n in include) and (exclude is None or n not in exclude)]
+    chosen = [
+        (n, f)
+        for n, f in zip(names, folders)
+        if (include is None or n in include) and (exclude is None or n not in exclude)
+    ]
     if not chosen:
         raise InputError("--scenes / --exclude-scenes left no scene")
     return [SCENE_LAYOUTS[layout_of(f)].open(n, f) for n, f in chosen]

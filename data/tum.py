@@ -25,6 +25,7 @@ calibration is used (:data:`PUBLISHED_CAMERAS`, logged); otherwise the intrinsic
 the caller must be given them. This module is the one reader of the layout, for the pairs builder
 (training and benchmark pairs) and for the replay source.
 """
+
 from __future__ import annotations
 
 import logging
@@ -43,8 +44,8 @@ from dinoreg_edge.errors import InputError
 
 log = logging.getLogger(__name__)
 
-TUM_DEPTH_FACTOR = 5000.0   # raw depth units per metre
-TUM_MAX_DT = 0.02           # seconds: association tolerance (rgb <-> depth, image <-> ground truth)
+TUM_DEPTH_FACTOR = 5000.0  # raw depth units per metre
+TUM_MAX_DT = 0.02  # seconds: association tolerance (rgb <-> depth, image <-> ground truth)
 RGB_LIST, DEPTH_LIST, GROUNDTRUTH = "rgb.txt", "depth.txt", "groundtruth.txt"
 TUM_IMAGE_SIZE = (640, 480)
 
@@ -138,7 +139,7 @@ def interpolate_pose(t: float, gt_t: np.ndarray, gt_poses: np.ndarray, max_dt: f
         a = (t - t0) / (t1 - t0)
         P = np.eye(4)
         P[:3, 3] = (1 - a) * gt_poses[k - 1, :3, 3] + a * gt_poses[k, :3, 3]
-        slerp = Slerp([0.0, 1.0], Rotation.from_matrix(gt_poses[k - 1:k + 1, :3, :3]))
+        slerp = Slerp([0.0, 1.0], Rotation.from_matrix(gt_poses[k - 1 : k + 1, :3, :3]))
         P[:3, :3] = slerp([a]).as_matrix()[0]
         return P
     near = [j for j in (k - 1, k) if 0 <= j < n]
@@ -170,9 +171,9 @@ class TUMSequence:
 
     folder: Path
     entries: list[TUMEntry]
-    gt_times: np.ndarray           # (M,) seconds
-    gt_poses: np.ndarray           # (M, 4, 4) camera-to-world
-    unmatched: tuple[int, int]     # (rgb, depth) images left without a partner
+    gt_times: np.ndarray  # (M,) seconds
+    gt_poses: np.ndarray  # (M, 4, 4) camera-to-world
+    unmatched: tuple[int, int]  # (rgb, depth) images left without a partner
     max_dt: float
 
     def image_size(self) -> tuple[int, int] | None:
@@ -211,10 +212,12 @@ def read_tum_sequence(folder: str | Path, max_dt: float = TUM_MAX_DT) -> TUMSequ
     if (folder / GROUNDTRUTH).is_file():
         gt_times, gt_poses = read_tum_trajectory(folder / GROUNDTRUTH)
     pairs = associate(rgb_t, depth_t, max_dt)
-    entries = [TUMEntry(float(rgb_t[i]), folder / rgb_names[i], float(depth_t[j]), folder / depth_names[j])
-               for i, j in pairs]
-    return TUMSequence(folder, entries, gt_times, gt_poses, (rgb_t.size - len(pairs), depth_t.size - len(pairs)),
-                       float(max_dt))
+    entries = [
+        TUMEntry(float(rgb_t[i]), folder / rgb_names[i], float(depth_t[j]), folder / depth_names[j]) for i, j in pairs
+    ]
+    return TUMSequence(
+        folder, entries, gt_times, gt_poses, (rgb_t.size - len(pairs), depth_t.size - len(pairs)), float(max_dt)
+    )
 
 
 def published_sensor(folder: str | Path) -> str | None:
@@ -249,20 +252,29 @@ def tum_camera(folder: str | Path, image_size: tuple[int, int] | None) -> tuple[
     if sensor is None:
         return None
     if image_size is not None and tuple(image_size) != TUM_IMAGE_SIZE:
-        raise InputError(f"TUM sequence {folder}: the name says {sensor}, whose published calibration is for "
-                         f"640x480 images, but the images are {image_size[0]}x{image_size[1]}; put a "
-                         "calibration.yaml in the folder")
-    log.info("TUM sequence %s: no calibration file, using the published %s colour-camera intrinsics "
-             "(the folder name says %s)", folder, sensor, sensor)
+        raise InputError(
+            f"TUM sequence {folder}: the name says {sensor}, whose published calibration is for "
+            f"640x480 images, but the images are {image_size[0]}x{image_size[1]}; put a "
+            "calibration.yaml in the folder"
+        )
+    log.info(
+        "TUM sequence %s: no calibration file, using the published %s colour-camera intrinsics "
+        "(the folder name says %s)",
+        folder,
+        sensor,
+        sensor,
+    )
     return published_camera(sensor), f"published TUM {sensor} calibration (from the folder name)"
 
 
 def no_intrinsics_message(folder: Path) -> str:
     """The error text for a TUM folder whose camera is unknown."""
-    return (f"TUM sequence {folder}: no intrinsics. There is no calibration file in it and its name does not "
-            "say which benchmark sensor recorded it (freiburg1 / fr1, freiburg2 / fr2, freiburg3 / fr3); give "
-            "the calibration (deploy.yaml 'calibration:', K=<file | (3, 3) matrix>) or put calibration.yaml "
-            "or camera-intrinsics.txt in the folder")
+    return (
+        f"TUM sequence {folder}: no intrinsics. There is no calibration file in it and its name does not "
+        "say which benchmark sensor recorded it (freiburg1 / fr1, freiburg2 / fr2, freiburg3 / fr3); give "
+        "the calibration (deploy.yaml 'calibration:', K=<file | (3, 3) matrix>) or put calibration.yaml "
+        "or camera-intrinsics.txt in the folder"
+    )
 
 
 def list_tum_frames(folder: str | Path, max_dt: float = TUM_MAX_DT) -> tuple[TUMSequence, list[ScanFrame], list[int]]:

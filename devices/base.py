@@ -4,13 +4,15 @@ A source is a context manager and an iterator of :class:`Frame`. It never raises
 it logs it, counts it in ``bad_frames`` and goes on; frames the device itself lost (timestamps
 skipping, queue overflow) are counted in ``dropped_frames``.
 """
+
 from __future__ import annotations
 
 import abc
 import logging
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -66,11 +68,11 @@ class FrameSource(abc.ABC):
 
     def __init__(self) -> None:
         self.dropped_frames = 0  # frames the device / recording lost
-        self.bad_frames = 0      # frames that arrived but could not be decoded (logged and skipped)
+        self.bad_frames = 0  # frames that arrived but could not be decoded (logged and skipped)
         self._opened = False
 
     # -- lifecycle
-    def open(self) -> "FrameSource":
+    def open(self) -> FrameSource:
         if not self._opened:
             self._open()
             self._opened = True
@@ -83,7 +85,7 @@ class FrameSource(abc.ABC):
             finally:
                 self._opened = False
 
-    def __enter__(self) -> "FrameSource":
+    def __enter__(self) -> FrameSource:
         return self.open()
 
     def __exit__(self, *exc: object) -> None:
@@ -94,10 +96,10 @@ class FrameSource(abc.ABC):
         return self._frames()
 
     # -- for subclasses
-    def _open(self) -> None:
+    def _open(self) -> None:  # noqa: B027 (optional hook)
         """Acquire the device / check the recording (raise InputError with a clear message)."""
 
-    def _close(self) -> None:
+    def _close(self) -> None:  # noqa: B027 (optional hook)
         """Release the device."""
 
     @abc.abstractmethod

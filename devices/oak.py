@@ -23,19 +23,21 @@ Testable without a device: ``_convert`` and ``_intrinsics`` take duck-typed mess
 handlers, and ``device_factory(source) -> OakSession`` can hand in a host-only
 ``dai.Pipeline(False)`` or any object with ``get(timeout_s)`` and ``close()``.
 """
+
 from __future__ import annotations
 
 import logging
 import math
 import time
+from collections.abc import Callable, Iterator
 from datetime import timedelta
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 
 from dinoreg_edge.calib.camera import Camera
-from dinoreg_edge.errors import InputError
 from dinoreg_edge.devices.base import Frame, FrameSource, reconnect_with_backoff
+from dinoreg_edge.errors import InputError
 
 __all__ = [
     "OakError",
@@ -61,7 +63,9 @@ def _import_depthai() -> Any:
         raise OakError(f"depthai is not installed: {_INSTALL_HINT}") from exc
     major = str(getattr(dai, "__version__", "0")).split(".")[0]
     if not major.isdigit() or int(major) < 3:
-        raise OakError(f"depthai {getattr(dai, '__version__', '?')} is too old: the OAK source needs depthai 3.x ({_INSTALL_HINT})")
+        raise OakError(
+            f"depthai {getattr(dai, '__version__', '?')} is too old: the OAK source needs depthai 3.x ({_INSTALL_HINT})"
+        )
     return dai
 
 
@@ -95,7 +99,9 @@ def _socket(name: Any) -> Any:
 def _matrix(value: Any, what: str) -> np.ndarray:
     K = np.asarray(value, dtype=np.float64)
     if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise OakError(f"{what}: expected a 3x3 intrinsic matrix with positive focal lengths, got {np.asarray(value).tolist()}")
+        raise OakError(
+            f"{what}: expected a 3x3 intrinsic matrix with positive focal lengths, got {np.asarray(value).tolist()}"
+        )
     return K
 
 
@@ -117,8 +123,9 @@ def _distortion(calib: Any, socket: Any) -> tuple[np.ndarray, str]:
     name = str(getattr(model, "name", model)).split(".")[-1].lower()
     if name == "perspective":
         if coeffs.size > 8 and np.any(coeffs[8:] != 0):
-            log.warning("oak: ignoring thin-prism / tilt distortion terms %s (not supported by Camera)",
-                        coeffs[8:].tolist())
+            log.warning(
+                "oak: ignoring thin-prism / tilt distortion terms %s (not supported by Camera)", coeffs[8:].tolist()
+            )
         return coeffs[:8], "plumb_bob"
     if name == "fisheye":
         return coeffs[:4], "equidistant"
@@ -156,8 +163,10 @@ def _intrinsics(
     w, h = int(size[0]), int(size[1])
     try:
         K_native = _matrix(calib.getCameraIntrinsics(socket), "calibration intrinsics (native)")
-        K_out = _matrix(calib.getCameraIntrinsics(socket, w, h, keepAspectRatio=keep_aspect_ratio),
-                        f"calibration intrinsics ({w}x{h})")
+        K_out = _matrix(
+            calib.getCameraIntrinsics(socket, w, h, keepAspectRatio=keep_aspect_ratio),
+            f"calibration intrinsics ({w}x{h})",
+        )
     except RuntimeError as exc:  # depthai: "no Intrinsic matrix available for the requested cameraID"
         raise OakError(f"calibration: no intrinsics for camera {socket}: {exc}") from exc
     K = _to_pixel_centre_convention(K_out, K_native)
@@ -196,8 +205,12 @@ def _intrinsics_from_transformation(transformation: Any, name: str = "oak_color"
 def _cameras_differ(a: Camera, b: Camera, rel_f: float = 0.01, px: float = 2.0) -> bool:
     if a.image_size != b.image_size:
         return True
-    return (abs(a.fx - b.fx) > rel_f * a.fx or abs(a.fy - b.fy) > rel_f * a.fy
-            or abs(a.cx - b.cx) > px or abs(a.cy - b.cy) > px)
+    return (
+        abs(a.fx - b.fx) > rel_f * a.fx
+        or abs(a.fy - b.fy) > rel_f * a.fy
+        or abs(a.cx - b.cx) > px
+        or abs(a.cy - b.cy) > px
+    )
 
 
 # ---------------------------------------------------------------------------------------------- conversion
@@ -205,8 +218,9 @@ def _seconds(td: Any) -> float:
     return float(td.total_seconds()) if hasattr(td, "total_seconds") else float(td)
 
 
-def _convert(color_msg: Any, depth_msg: Any, camera: Camera | None = None, *, index: int = 0,
-             source: str = "oak") -> Frame:
+def _convert(
+    color_msg: Any, depth_msg: Any, camera: Camera | None = None, *, index: int = 0, source: str = "oak"
+) -> Frame:
     """One synced colour / depth ``dai.ImgFrame`` pair -> :class:`Frame`.
 
     Colour: ``getCvFrame()`` (depthai converts NV12 / planar / RGB to interleaved BGR; grey is
@@ -230,7 +244,9 @@ def _convert(color_msg: Any, depth_msg: Any, camera: Camera | None = None, *, in
             "image (StereoDepth must be aligned to the colour output)"
         )
     if camera is not None and camera.image_hw != color.shape[:2]:
-        raise OakError(f"color: {color.shape[1]}x{color.shape[0]} image but the camera is {camera.width}x{camera.height}")
+        raise OakError(
+            f"color: {color.shape[1]}x{color.shape[0]} image but the camera is {camera.width}x{camera.height}"
+        )
     depth = raw.astype(np.float32) / np.float32(1000.0)
     t_color = _seconds(color_msg.getTimestamp())
     t_depth = _seconds(depth_msg.getTimestamp())
@@ -242,8 +258,15 @@ def _convert(color_msg: Any, depth_msg: Any, camera: Camera | None = None, *, in
     }
     if hasattr(color_msg, "getTimestampDevice"):
         meta["device_timestamp"] = _seconds(color_msg.getTimestampDevice())
-    return Frame(index=index, timestamp=t_color, color=np.ascontiguousarray(color), depth=depth,
-                 camera=camera, source=source, meta=meta)
+    return Frame(
+        index=index,
+        timestamp=t_color,
+        color=np.ascontiguousarray(color),
+        depth=depth,
+        camera=camera,
+        source=source,
+        meta=meta,
+    )
 
 
 # ---------------------------------------------------------------------------------------------- sessions
@@ -253,8 +276,15 @@ class OakSession:
     ``queue.get(timedelta)`` returns a ``dai.MessageGroup`` or None on timeout (depthai 3.x).
     """
 
-    def __init__(self, queue: Any, calibration: Any, device_id: str = "", close: Callable[[], None] | None = None,
-                 color_name: str = "color", depth_name: str = "depth") -> None:
+    def __init__(
+        self,
+        queue: Any,
+        calibration: Any,
+        device_id: str = "",
+        close: Callable[[], None] | None = None,
+        color_name: str = "color",
+        depth_name: str = "depth",
+    ) -> None:
         self.queue = queue
         self.calibration = calibration
         self.device_id = device_id
@@ -291,8 +321,9 @@ def build_rgbd_pipeline(
 ) -> Any:
     """Add colour + aligned stereo depth + Sync to ``pipeline``; return the host output queue."""
     color = pipeline.create(dai.node.Camera).build(socket)
-    color_out = color.requestOutput((int(width), int(height)), dai.ImgFrame.Type.BGR888i,
-                                    dai.ImgResizeMode.CROP, float(fps), bool(undistort))
+    color_out = color.requestOutput(
+        (int(width), int(height)), dai.ImgFrame.Type.BGR888i, dai.ImgResizeMode.CROP, float(fps), bool(undistort)
+    )
     left = pipeline.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_B)
     right = pipeline.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_C)
     try:
@@ -325,7 +356,7 @@ def build_rgbd_pipeline(
     return sync.out.createOutputQueue(int(queue_size), False)
 
 
-def open_oak_session(source: "OakSource") -> OakSession:
+def open_oak_session(source: OakSource) -> OakSession:
     """The default device factory: open the device (``device_id`` or the first one) and start the pipeline."""
     dai = _import_depthai()
     device = dai.Device(source.device_id) if source.device_id else dai.Device()
@@ -333,9 +364,17 @@ def open_oak_session(source: "OakSource") -> OakSession:
     try:
         pipeline = dai.Pipeline(device)
         queue = build_rgbd_pipeline(
-            dai, pipeline, source.width, source.height, source.fps, _socket(source.socket),
-            mono_size=source.mono_size, preset=source.stereo_preset, undistort=source.undistort,
-            sync_threshold_s=source.sync_threshold_s, queue_size=source.queue_size,
+            dai,
+            pipeline,
+            source.width,
+            source.height,
+            source.fps,
+            _socket(source.socket),
+            mono_size=source.mono_size,
+            preset=source.stereo_preset,
+            undistort=source.undistort,
+            sync_threshold_s=source.sync_threshold_s,
+            queue_size=source.queue_size,
             platform=device.getPlatform(),
         )
         calibration = device.readCalibration()
@@ -405,7 +444,7 @@ class OakSource(FrameSource):
         intrinsics: str = "calibration",
         sync_threshold_s: float | None = None,
         queue_size: int = 4,
-        device_factory: Callable[["OakSource"], OakSession] | None = None,
+        device_factory: Callable[[OakSource], OakSession] | None = None,
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         super().__init__()
@@ -445,8 +484,9 @@ class OakSource(FrameSource):
     def _connect(self) -> None:
         session = self._factory(self)
         try:
-            self.camera = _intrinsics(session.calibration, _socket(self.socket), (self.width, self.height),
-                                      undistorted=self.undistort)
+            self.camera = _intrinsics(
+                session.calibration, _socket(self.socket), (self.width, self.height), undistorted=self.undistort
+            )
         except BaseException:
             session.close()
             raise
@@ -483,9 +523,15 @@ class OakSource(FrameSource):
         if not self.reconnect:
             raise OakError(f"oak: device lost ({why}) and reconnect is disabled")
         reconnect_with_backoff(
-            self._connect, _disconnect_errors(),
+            self._connect,
+            _disconnect_errors(),
             lambda n, exc: OakError(f"oak: the device did not come back after {n} attempts (last error: {exc})"),
-            self.initial_backoff_s, self.max_backoff_s, self.max_reconnect_attempts, self._sleep, "oak")
+            self.initial_backoff_s,
+            self.max_backoff_s,
+            self.max_reconnect_attempts,
+            self._sleep,
+            "oak",
+        )
         self.reconnects += 1
 
     # ------------------------------------------------------------------ frames
@@ -511,8 +557,13 @@ class OakSource(FrameSource):
                 self._check_frame_camera = False
                 self._compare_frame_camera(color_msg)
             try:
-                frame = _convert(color_msg, depth_msg, self.camera, index=self._index,
-                                 source=f"oak:{self._session.device_id}" if self._session.device_id else "oak")
+                frame = _convert(
+                    color_msg,
+                    depth_msg,
+                    self.camera,
+                    index=self._index,
+                    source=f"oak:{self._session.device_id}" if self._session.device_id else "oak",
+                )
             except (OakError, ValueError) as exc:
                 self.skip_bad(f"frame {self._index}", str(exc))
                 continue
@@ -534,7 +585,11 @@ class OakSource(FrameSource):
         if frame_cam is None or self.camera is None:
             return
         if _cameras_differ(self.camera, frame_cam):
-            log.warning("oak: calibration intrinsics %r differ from the frame's own %r%s", self.camera, frame_cam,
-                        "; using the frame's" if self.intrinsics == "frame" else "")
+            log.warning(
+                "oak: calibration intrinsics %r differ from the frame's own %r%s",
+                self.camera,
+                frame_cam,
+                "; using the frame's" if self.intrinsics == "frame" else "",
+            )
         if self.intrinsics == "frame":
             self.camera = frame_cam if not self.undistort else frame_cam.replace(distortion=np.zeros(5))

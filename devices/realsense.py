@@ -19,17 +19,19 @@ ones are mapped to plumb_bob with a logged warning (an approximation). ``ftheta`
 pyrealsense2 is optional: without it, constructing the source raises :class:`RealSenseError`
 (an :class:`~dinoreg_edge.errors.InputError`) saying how to install it.
 """
+
 from __future__ import annotations
 
 import logging
 import time
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 
 from dinoreg_edge.calib.camera import Camera
-from dinoreg_edge.errors import InputError
 from dinoreg_edge.devices.base import Frame, FrameSource, reconnect_with_backoff
+from dinoreg_edge.errors import InputError
 
 __all__ = ["RealSenseError", "RealSenseSource", "camera_from_rs_intrinsics"]
 
@@ -66,7 +68,9 @@ def camera_from_rs_intrinsics(intr: Any, name: str = "realsense_color") -> Camer
         size = (int(intr.width), int(intr.height))
         coeffs = np.asarray(list(intr.coeffs), dtype=np.float64)
     except (AttributeError, TypeError, ValueError) as exc:
-        raise RealSenseError(f"intrinsics: expected rs.intrinsics with fx, fy, ppx, ppy, width, height, coeffs ({exc})") from None
+        raise RealSenseError(
+            f"intrinsics: expected rs.intrinsics with fx, fy, ppx, ppy, width, height, coeffs ({exc})"
+        ) from None
     model = _enum_name(intr.model)
     if model == "none" or not np.any(coeffs):
         return Camera(K, size, name=name)
@@ -80,8 +84,15 @@ def camera_from_rs_intrinsics(intr: Any, name: str = "realsense_color") -> Camer
     raise RealSenseError(f"intrinsics: distortion model {model!r} is not supported")
 
 
-def _convert(color_frame: Any, depth_frame: Any, depth_scale: float, camera: Camera | None = None, *,
-             index: int = 0, source: str = "realsense") -> Frame:
+def _convert(
+    color_frame: Any,
+    depth_frame: Any,
+    depth_scale: float,
+    camera: Camera | None = None,
+    *,
+    index: int = 0,
+    source: str = "realsense",
+) -> Frame:
     """Aligned librealsense colour / depth frames (duck-typed: ``get_data()``, ``get_timestamp()`` in
     ms, ``get_frame_number()``) -> :class:`Frame` with depth in metres."""
     color = np.asanyarray(color_frame.get_data())
@@ -93,17 +104,29 @@ def _convert(color_frame: Any, depth_frame: Any, depth_scale: float, camera: Cam
     if depth_raw.shape != color.shape[:2]:
         raise RealSenseError(f"depth: {depth_raw.shape} is not aligned to the colour image {color.shape[:2]}")
     if camera is not None and camera.image_hw != color.shape[:2]:
-        raise RealSenseError(f"color: {color.shape[1]}x{color.shape[0]} image but the camera is {camera.width}x{camera.height}")
+        raise RealSenseError(
+            f"color: {color.shape[1]}x{color.shape[0]} image but the camera is {camera.width}x{camera.height}"
+        )
     if not (depth_scale > 0):
         raise RealSenseError(f"depth_scale: expected a positive number of metres per unit, got {depth_scale!r}")
     depth = (depth_raw.astype(np.float64) * float(depth_scale)).astype(np.float32)
-    meta: dict[str, Any] = {"frame_number": int(color_frame.get_frame_number()), "depth_scale": float(depth_scale),
-                            "depth_timestamp": float(depth_frame.get_timestamp()) / 1000.0}
+    meta: dict[str, Any] = {
+        "frame_number": int(color_frame.get_frame_number()),
+        "depth_scale": float(depth_scale),
+        "depth_timestamp": float(depth_frame.get_timestamp()) / 1000.0,
+    }
     domain = getattr(color_frame, "get_frame_timestamp_domain", None)
     if domain is not None:
         meta["timestamp_domain"] = _enum_name(domain())
-    return Frame(index=index, timestamp=float(color_frame.get_timestamp()) / 1000.0, color=np.array(color),
-                 depth=depth, camera=camera, source=source, meta=meta)
+    return Frame(
+        index=index,
+        timestamp=float(color_frame.get_timestamp()) / 1000.0,
+        color=np.array(color),
+        depth=depth,
+        camera=camera,
+        source=source,
+        meta=meta,
+    )
 
 
 class RealSenseSource(FrameSource):
@@ -119,10 +142,21 @@ class RealSenseSource(FrameSource):
 
     name = "realsense"
 
-    def __init__(self, width: int = 640, height: int = 480, fps: int = 30, serial: str | None = None, *,
-                 timeout_ms: int = 5000, reconnect: bool = True, initial_backoff_s: float = 0.5,
-                 max_backoff_s: float = 8.0, max_reconnect_attempts: int | None = None,
-                 rs_module: Any = None, sleep: Callable[[float], None] = time.sleep) -> None:
+    def __init__(
+        self,
+        width: int = 640,
+        height: int = 480,
+        fps: int = 30,
+        serial: str | None = None,
+        *,
+        timeout_ms: int = 5000,
+        reconnect: bool = True,
+        initial_backoff_s: float = 0.5,
+        max_backoff_s: float = 8.0,
+        max_reconnect_attempts: int | None = None,
+        rs_module: Any = None,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
         super().__init__()
         for what, v in (("width", width), ("height", height), ("fps", fps)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
@@ -195,9 +229,15 @@ class RealSenseSource(FrameSource):
         if not self.reconnect:
             raise RealSenseError(f"realsense: camera lost ({why}) and reconnect is disabled")
         reconnect_with_backoff(
-            self._start, (RuntimeError,),
+            self._start,
+            (RuntimeError,),
             lambda n, exc: RealSenseError(f"realsense: camera did not come back after {n} attempts ({exc})"),
-            self.initial_backoff_s, self.max_backoff_s, self.max_reconnect_attempts, self._sleep, "realsense")
+            self.initial_backoff_s,
+            self.max_backoff_s,
+            self.max_reconnect_attempts,
+            self._sleep,
+            "realsense",
+        )
         self.reconnects += 1
 
     def _frames(self) -> Iterator[Frame]:
@@ -219,8 +259,14 @@ class RealSenseSource(FrameSource):
                 self.dropped_frames += number - self._last_number - 1
             self._last_number = number
             try:
-                frame = _convert(color, depth, self.depth_scale, self.camera, index=self._index,
-                                 source=f"realsense:{self.serial}" if self.serial else "realsense")
+                frame = _convert(
+                    color,
+                    depth,
+                    self.depth_scale,
+                    self.camera,
+                    index=self._index,
+                    source=f"realsense:{self.serial}" if self.serial else "realsense",
+                )
             except RealSenseError as exc:
                 self.skip_bad(f"frame {self._index}", str(exc))
                 continue

@@ -29,12 +29,14 @@ LiDAR frames are not supported (the 3DMatch layout has no place for scans): a fr
 raises :class:`RecorderError`; a frame with both depth and points records the RGB-D part only
 (logged once).
 """
+
 from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import cv2
 import numpy as np
@@ -42,11 +44,17 @@ import numpy as np
 from dinoreg_edge.calib.camera import Camera
 from dinoreg_edge.calib.formats import read_ros_camera_info, write_ros_camera_info
 from dinoreg_edge.calib.formats._common import num_str
-from dinoreg_edge.data.scans import (COLOR_EXTENSIONS, DEPTH_SUFFIX, INTRINSICS_FILE, POSE_SUFFIX, color_suffix,
-                                     frame_stem)
-from dinoreg_edge.errors import InputError
+from dinoreg_edge.data.scans import (
+    COLOR_EXTENSIONS,
+    DEPTH_SUFFIX,
+    INTRINSICS_FILE,
+    POSE_SUFFIX,
+    color_suffix,
+    frame_stem,
+)
 from dinoreg_edge.devices.base import Frame, FrameSource
 from dinoreg_edge.devices.replay.threedmatch import FRAME_FILE, TIMESTAMPS_FILE, read_timestamps_file
+from dinoreg_edge.errors import InputError
 
 try:  # POSIX only; elsewhere the single-writer rule is the user's job
     import fcntl
@@ -111,8 +119,15 @@ class Recorder:
     Use as a context manager, or call :meth:`open` / :meth:`close`.
     """
 
-    def __init__(self, folder: str | os.PathLike[str], camera: Camera | None = None, resume: bool = True,
-                 color_format: str = "png", jpg_quality: int = 95, fsync: bool = True) -> None:
+    def __init__(
+        self,
+        folder: str | os.PathLike[str],
+        camera: Camera | None = None,
+        resume: bool = True,
+        color_format: str = "png",
+        jpg_quality: int = 95,
+        fsync: bool = True,
+    ) -> None:
         if color_format not in COLOR_EXTENSIONS:
             raise RecorderError(f"color_format must be 'png' or 'jpg', got {color_format!r}")
         if not (isinstance(jpg_quality, int) and 0 <= jpg_quality <= 100):
@@ -127,14 +142,14 @@ class Recorder:
         self.fsync = bool(fsync)
         self.next_index = 0
         self.committed: list[int] = []  # frame numbers listed in timestamps.txt
-        self.cleaned: list[str] = []    # names removed on open (interrupted frames, temp files)
+        self.cleaned: list[str] = []  # names removed on open (interrupted frames, temp files)
         self._ts_file: Any = None
         self._lock_fd: int | None = None
         self._calib_written = False
         self._warned_points = False
 
     # ------------------------------------------------------------------ lifecycle
-    def open(self) -> "Recorder":
+    def open(self) -> Recorder:
         if self._ts_file is not None:
             return self
         folder = self.folder
@@ -164,7 +179,7 @@ class Recorder:
                 self._ts_file = None
                 self._unlock()
 
-    def __enter__(self) -> "Recorder":
+    def __enter__(self) -> Recorder:
         return self.open()
 
     def __exit__(self, *exc: object) -> None:
@@ -206,8 +221,10 @@ class Recorder:
             raise RecorderError(f"write: expected a devices.base.Frame, got {type(frame).__name__}")
         if frame.depth is None:
             what = "a LiDAR frame" if frame.points is not None else "a frame without depth"
-            raise RecorderError(f"write: {what} ({frame.source or 'frame ' + str(frame.index)}): the 3DMatch "
-                                "layout stores RGB-D frames only; LiDAR recording is not supported")
+            raise RecorderError(
+                f"write: {what} ({frame.source or 'frame ' + str(frame.index)}): the 3DMatch "
+                "layout stores RGB-D frames only; LiDAR recording is not supported"
+            )
         if frame.points is not None and not self._warned_points:
             log.warning("recorder %s: frames carry LiDAR points; only colour / depth / pose are recorded", self.folder)
             self._warned_points = True
@@ -220,17 +237,27 @@ class Recorder:
         if self.camera is None:
             self.camera = cam
         elif cam != self.camera:
-            raise RecorderError(f"write: frame {frame.index} has camera {cam}, but this recording's camera is "
-                                f"{self.camera} (one calibration per folder)")
+            raise RecorderError(
+                f"write: frame {frame.index} has camera {cam}, but this recording's camera is "
+                f"{self.camera} (one calibration per folder)"
+            )
         if depth.shape != self.camera.image_hw:
-            raise RecorderError(f"write: depth is {depth.shape[1]}x{depth.shape[0]}, the camera is "
-                                f"{self.camera.width}x{self.camera.height}")
+            raise RecorderError(
+                f"write: depth is {depth.shape[1]}x{depth.shape[0]}, the camera is "
+                f"{self.camera.width}x{self.camera.height}"
+            )
         color = None if frame.color is None else np.asarray(frame.color)
         if color is not None:
-            if color.dtype != np.uint8 or color.shape[:2] != depth.shape or color.ndim not in (2, 3) or (
-                    color.ndim == 3 and color.shape[2] != 3):
-                raise RecorderError(f"write: colour must be uint8 (H, W, 3) BGR on the depth grid {depth.shape}, "
-                                    f"got {color.dtype} {color.shape}")
+            if (
+                color.dtype != np.uint8
+                or color.shape[:2] != depth.shape
+                or color.ndim not in (2, 3)
+                or (color.ndim == 3 and color.shape[2] != 3)
+            ):
+                raise RecorderError(
+                    f"write: colour must be uint8 (H, W, 3) BGR on the depth grid {depth.shape}, "
+                    f"got {color.dtype} {color.shape}"
+                )
         pose = None
         if frame.pose is not None:
             pose = np.asarray(frame.pose, dtype=np.float64)
@@ -320,8 +347,10 @@ class Recorder:
         if (self.folder / TIMESTAMPS_FILE).is_file():
             return
         if any(FRAME_FILE.match(n) for n in os.listdir(self.folder)):
-            raise RecorderError(f"recorder folder {self.folder} holds frame-XXXXXX files but no {TIMESTAMPS_FILE}: "
-                                "it is not a recording of this recorder; refusing to touch it (use another folder)")
+            raise RecorderError(
+                f"recorder folder {self.folder} holds frame-XXXXXX files but no {TIMESTAMPS_FILE}: "
+                "it is not a recording of this recorder; refusing to touch it (use another folder)"
+            )
 
     def _recover(self) -> None:
         """Repair the commit log, drop interrupted frames / temp files, find the next frame number."""
@@ -342,8 +371,10 @@ class Recorder:
             self._refuse_foreign_folder()  # (checked again under the lock)
             committed = []
         if committed and not self.resume:
-            raise RecorderError(f"recorder folder {folder} already holds {len(committed)} recorded frames; "
-                                "pass resume=True to append to it, or choose another folder")
+            raise RecorderError(
+                f"recorder folder {folder} already holds {len(committed)} recorded frames; "
+                "pass resume=True to append to it, or choose another folder"
+            )
         keep = set(committed)
         for name in names:
             m = FRAME_FILE.match(name)
@@ -367,11 +398,15 @@ class Recorder:
             return  # nothing depends on an old calibration yet: (re)write it with the first frame
         if not yaml_path.is_file():
             # Never write a new calibration next to frames recorded with an unknown one.
-            raise RecorderError(f"recorder folder {self.folder}: holds recorded frames but {yaml_path} is missing; "
-                                "cannot resume it safely (restore the file or use another folder)")
+            raise RecorderError(
+                f"recorder folder {self.folder}: holds recorded frames but {yaml_path} is missing; "
+                "cannot resume it safely (restore the file or use another folder)"
+            )
         existing = read_ros_camera_info(yaml_path)
         if self.camera is not None and self.camera != existing:
-            raise RecorderError(f"recorder folder {self.folder}: it was recorded with camera {existing}, "
-                                f"cannot resume it with camera {self.camera}")
+            raise RecorderError(
+                f"recorder folder {self.folder}: it was recorded with camera {existing}, "
+                f"cannot resume it with camera {self.camera}"
+            )
         self.camera = existing
         self._calib_written = True

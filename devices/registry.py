@@ -10,14 +10,16 @@ Replay types also declare the replay formats they read (the names
 
 Adding a source is one new module plus one line in :data:`SOURCES`.
 """
+
 from __future__ import annotations
 
 import importlib
 import inspect
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Callable, Mapping
+from typing import Any
 
 from dinoreg_edge.errors import InputError
 
@@ -29,16 +31,16 @@ class UnknownSourceError(InputError):
 @dataclass(frozen=True)
 class SourceType:
     name: str
-    factory: str            # "module:attribute" of the FrameSource class (or function), imported on first use
+    factory: str  # "module:attribute" of the FrameSource class (or function), imported on first use
     description: str
-    live: bool = False      # a live device: stale frames are dropped when processing falls behind
+    live: bool = False  # a live device: stale frames are dropped when processing falls behind
     needs_path: bool = False  # reads a recording folder: built as factory(path, **options)
     # replay formats this reader reads -> the keyword arguments that select the format
     # (default for a path source: one format under its own name, no arguments)
     formats: Mapping[str, Mapping[str, Any]] | None = None
     aliases: Mapping[str, str] = field(default_factory=dict)  # extra replay prefix -> one of its formats
-    color: bool = True      # frames carry a colour image (a bundle with a visual branch needs one)
-    camera: bool = True     # frames carry their camera calibration (otherwise deploy.yaml must give one)
+    color: bool = True  # frames carry a colour image (a bundle with a visual branch needs one)
+    camera: bool = True  # frames carry their camera calibration (otherwise deploy.yaml must give one)
     # the factory keyword that takes a calibration (a file or a Camera): deploy.yaml's `calibration:`
     # is passed through it, so a recording without its own intrinsics opens with the given ones
     camera_option: str | None = None
@@ -84,8 +86,9 @@ class SourceType:
             return
         for key in options:
             if key not in accepted:
-                raise InputError(f"{where}.{key}: not an option of source type '{self.name}'; "
-                                 f"accepted: {', '.join(accepted)}")
+                raise InputError(
+                    f"{where}.{key}: not an option of source type '{self.name}'; accepted: {', '.join(accepted)}"
+                )
 
     def replay_formats(self) -> Mapping[str, Mapping[str, Any]]:
         if self.formats is not None:
@@ -95,27 +98,68 @@ class SourceType:
 
 _REPLAY = "dinoreg_edge.devices.replay"
 
-SOURCES: Mapping[str, SourceType] = MappingProxyType({s.name: s for s in (
-    SourceType("synthetic", "dinoreg_edge.devices.synthetic:SyntheticSource",
-               "ray-cast textured rooms with exact depth and ground-truth poses"),
-    SourceType("3dmatch", f"{_REPLAY}.threedmatch:ThreeDMatchSource",
-               "replay of a 3DMatch / 7-Scenes scan folder (also the recorder's output)",
-               needs_path=True, aliases={"7scenes": "3dmatch"}, camera_option="camera"),
-    SourceType("tum", f"{_REPLAY}.tum:TUMSource", "replay of a TUM RGB-D sequence (rgb.txt + depth.txt)",
-               needs_path=True, camera_option="K"),
-    SourceType("kitti", f"{_REPLAY}.kitti:KittiSource",
-               "replay of KITTI camera + Velodyne (object split, or odometry with split=odometry)", needs_path=True,
-               formats={"kitti-object": {"split": "object"}, "kitti-odometry": {"split": "odometry"}},
-               aliases={"kitti": "kitti-object"}),
-    SourceType("redwood", f"{_REPLAY}.redwood:RedwoodSource", "replay of a Redwood / Open3D RGB-D folder",
-               needs_path=True, camera_option="camera"),
-    SourceType("oak", "dinoreg_edge.devices.oak:OakSource", "live Luxonis OAK stereo RGB-D camera (depthai v3)",
-               live=True),
-    SourceType("realsense", "dinoreg_edge.devices.realsense:RealSenseSource", "live Intel RealSense RGB-D camera",
-               live=True),
-    SourceType("serial_lidar", "dinoreg_edge.devices.lidar:SerialLidarSource",
-               "live serial LiDAR (LD06 / LD19, Unitree L2) with a camera", live=True, color=False, camera=False),
-)})
+SOURCES: Mapping[str, SourceType] = MappingProxyType(
+    {
+        s.name: s
+        for s in (
+            SourceType(
+                "synthetic",
+                "dinoreg_edge.devices.synthetic:SyntheticSource",
+                "ray-cast textured rooms with exact depth and ground-truth poses",
+            ),
+            SourceType(
+                "3dmatch",
+                f"{_REPLAY}.threedmatch:ThreeDMatchSource",
+                "replay of a 3DMatch / 7-Scenes scan folder (also the recorder's output)",
+                needs_path=True,
+                aliases={"7scenes": "3dmatch"},
+                camera_option="camera",
+            ),
+            SourceType(
+                "tum",
+                f"{_REPLAY}.tum:TUMSource",
+                "replay of a TUM RGB-D sequence (rgb.txt + depth.txt)",
+                needs_path=True,
+                camera_option="K",
+            ),
+            SourceType(
+                "kitti",
+                f"{_REPLAY}.kitti:KittiSource",
+                "replay of KITTI camera + Velodyne (object split, or odometry with split=odometry)",
+                needs_path=True,
+                formats={"kitti-object": {"split": "object"}, "kitti-odometry": {"split": "odometry"}},
+                aliases={"kitti": "kitti-object"},
+            ),
+            SourceType(
+                "redwood",
+                f"{_REPLAY}.redwood:RedwoodSource",
+                "replay of a Redwood / Open3D RGB-D folder",
+                needs_path=True,
+                camera_option="camera",
+            ),
+            SourceType(
+                "oak",
+                "dinoreg_edge.devices.oak:OakSource",
+                "live Luxonis OAK stereo RGB-D camera (depthai v3)",
+                live=True,
+            ),
+            SourceType(
+                "realsense",
+                "dinoreg_edge.devices.realsense:RealSenseSource",
+                "live Intel RealSense RGB-D camera",
+                live=True,
+            ),
+            SourceType(
+                "serial_lidar",
+                "dinoreg_edge.devices.lidar:SerialLidarSource",
+                "live serial LiDAR (LD06 / LD19, Unitree L2) with a camera",
+                live=True,
+                color=False,
+                camera=False,
+            ),
+        )
+    }
+)
 
 
 def source_names() -> tuple[str, ...]:

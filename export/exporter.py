@@ -1,29 +1,38 @@
 """Checkpoint -> bundle: ONNX export of the four subgraphs, ``onnx.checker``, parity verification
 against PyTorch with ONNX Runtime on real inputs, and ``manifest.json``.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
 import json
 import platform
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import onnx
 import torch
 
-from dinoreg_edge.version import __version__
+from dinoreg_edge.export.subgraphs import WRAPPERS, FineGraph, FusionGraph, GeometricGraph, TensorSpec, model_layout
+from dinoreg_edge.export.tabulate import tabulated_transformer
 from dinoreg_edge.model.dinoreg import DINOReg
 from dinoreg_edge.model.inputs import ModelFrame
 from dinoreg_edge.runtime.bundle import BUNDLE_FORMAT, BUNDLE_FORMAT_VERSION, Bundle, sha256_file
-from dinoreg_edge.runtime.feeds import (Feeds, fine_feeds, frame_windows, fusion_feeds, geometric_feeds,
-                                        split_geometric, visual_feeds)
+from dinoreg_edge.runtime.feeds import (
+    Feeds,
+    fine_feeds,
+    frame_windows,
+    fusion_feeds,
+    geometric_feeds,
+    split_geometric,
+    visual_feeds,
+)
 from dinoreg_edge.runtime.matching import MASKED_LOG_PROB, superpoint_matching
 from dinoreg_edge.runtime.subgraphs import SUBGRAPHS, subgraphs_for
-from dinoreg_edge.export.subgraphs import WRAPPERS, FineGraph, FusionGraph, GeometricGraph, TensorSpec, model_layout
-from dinoreg_edge.export.tabulate import tabulated_transformer
+from dinoreg_edge.version import __version__
 
 OPSET = 17
 
@@ -70,29 +79,39 @@ def collect_inputs(model: DINOReg, ref: ModelFrame, src: ModelFrame) -> PairInpu
         windows = None
         if model.vit is not None:
             vis = WRAPPERS["visual"](model)
-            windows = tuple(frame_windows(run("visual", vis, visual_feeds(f.image[None]))[0], f.geometry)
-                            for f in (ref, src))
+            windows = tuple(
+                frame_windows(run("visual", vis, visual_feeds(f.image[None]))[0], f.geometry) for f in (ref, src)
+            )
         geo = GeometricGraph(model)
         if model.config.backbone.norm_mode == "frame":
-            (rc, rf), = split_geometric(*run("geometric", geo, geometric_feeds([rg])), [rg])
-            (sc, sf), = split_geometric(*run("geometric", geo, geometric_feeds([sg])), [sg])
+            ((rc, rf),) = split_geometric(*run("geometric", geo, geometric_feeds([rg])), [rg])
+            ((sc, sf),) = split_geometric(*run("geometric", geo, geometric_feeds([sg])), [sg])
         else:
             (rc, rf), (sc, sf) = split_geometric(*run("geometric", geo, geometric_feeds([rg, sg])), [rg, sg])
         ref_c, src_c = run("fusion", FusionGraph(model), fusion_feeds(rc, sc, rg, sg, windows))
         m = model.config.matching
-        ri, si, _ = superpoint_matching(ref_c, src_c, m.num_correspondences, m.dual_normalization,
-                                        rg.node_masks, sg.node_masks)
+        ri, si, _ = superpoint_matching(
+            ref_c, src_c, m.num_correspondences, m.dual_normalization, rg.node_masks, sg.node_masks
+        )
         feeds["fine"].append(fine_feeds(rf, sf, rg, sg, ri, si))
     return PairInputs(feeds)
 
 
 def _dynamic_axes(specs: list[TensorSpec]) -> dict[str, dict[int, str]]:
-    return {s.name: {i: d for i, d in enumerate(s.shape) if isinstance(d, str)}
-            for s in specs if any(isinstance(d, str) for d in s.shape)}
+    return {
+        s.name: {i: d for i, d in enumerate(s.shape) if isinstance(d, str)}
+        for s in specs
+        if any(isinstance(d, str) for d in s.shape)
+    }
 
 
-def export_subgraph(module: torch.nn.Module, args: list[torch.Tensor], specs: tuple[list[TensorSpec], list[TensorSpec]],
-                    path: Path, opset: int = OPSET) -> None:
+def export_subgraph(
+    module: torch.nn.Module,
+    args: list[torch.Tensor],
+    specs: tuple[list[TensorSpec], list[TensorSpec]],
+    path: Path,
+    opset: int = OPSET,
+) -> None:
     """Trace-export one subgraph with dynamic axes and check it with ``onnx.checker``."""
     ins, outs = specs
     module.eval()
@@ -100,9 +119,17 @@ def export_subgraph(module: torch.nn.Module, args: list[torch.Tensor], specs: tu
 
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # tracer warnings about shape asserts are expected and harmless
-        torch.onnx.export(module, tuple(args), str(path), input_names=[s.name for s in ins],
-                          output_names=[s.name for s in outs], dynamic_axes=_dynamic_axes(ins + outs),
-                          opset_version=opset, dynamo=False, do_constant_folding=True)
+        torch.onnx.export(
+            module,
+            tuple(args),
+            str(path),
+            input_names=[s.name for s in ins],
+            output_names=[s.name for s in outs],
+            dynamic_axes=_dynamic_axes(ins + outs),
+            opset_version=opset,
+            dynamo=False,
+            do_constant_folding=True,
+        )
     try:
         onnx.checker.check_model(str(path), full_check=True)
     except onnx.checker.ValidationError as exc:
@@ -168,16 +195,35 @@ def export_bundle(
         specs = type(module).specs(model)
         path = out / SUBGRAPHS[name].file
         export_subgraph(module, inputs[0].args(name), specs, path, opset)
-        entries.append({"name": name, "file": path.name, "inputs": [s.to_dict() for s in specs[0]],
-                        "outputs": [s.to_dict() for s in specs[1]], "precision": "fp32", "sha256": sha256_file(path)})
+        entries.append(
+            {
+                "name": name,
+                "file": path.name,
+                "inputs": [s.to_dict() for s in specs[0]],
+                "outputs": [s.to_dict() for s in specs[1]],
+                "precision": "fp32",
+                "sha256": sha256_file(path),
+            }
+        )
     manifest = {
-        "format": BUNDLE_FORMAT, "format_version": BUNDLE_FORMAT_VERSION,
-        "model": {"preset": model.config.name, "config": model.config.to_dict(),
-                  "max_superpoint_distance_m": float(max_distance_m), "tabulated_embedding": table_info or None},
+        "format": BUNDLE_FORMAT,
+        "format_version": BUNDLE_FORMAT_VERSION,
+        "model": {
+            "preset": model.config.name,
+            "config": model.config.to_dict(),
+            "max_superpoint_distance_m": float(max_distance_m),
+            "tabulated_embedding": table_info or None,
+        },
         "subgraphs": entries,
-        "provenance": {"exporter": f"dinoreg-edge {__version__}", "torch": torch.__version__, "onnx": onnx.__version__,
-                       "opset": opset, "python": platform.python_version(),
-                       "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), **(provenance or {})},
+        "provenance": {
+            "exporter": f"dinoreg-edge {__version__}",
+            "torch": torch.__version__,
+            "onnx": onnx.__version__,
+            "opset": opset,
+            "python": platform.python_version(),
+            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            **(provenance or {}),
+        },
         "quantization": None,
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
@@ -186,8 +232,12 @@ def export_bundle(
     # parity is measured against the exact reference graphs, so it includes the tables' effect
     errors = verify_parity(model, Bundle(out, threads=2), reference, inputs)
     for entry in entries:
-        entry["verification"] = {"max_relative_error": errors[entry["name"]], "pairs": len(verify_pairs),
-                                 "tolerance": tolerance, "inputs": "real frames (see provenance.verification_data)"}
+        entry["verification"] = {
+            "max_relative_error": errors[entry["name"]],
+            "pairs": len(verify_pairs),
+            "tolerance": tolerance,
+            "inputs": "real frames (see provenance.verification_data)",
+        }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     worst = {k: max(v.values()) for k, v in errors.items()}
     bad = {k: v for k, v in worst.items() if not v <= tolerance}
@@ -196,8 +246,9 @@ def export_bundle(
     return manifest
 
 
-def verify_parity(model: DINOReg, bundle: Bundle, graphs: dict[str, torch.nn.Module],
-                  inputs: list[PairInputs]) -> dict[str, dict[str, float]]:
+def verify_parity(
+    model: DINOReg, bundle: Bundle, graphs: dict[str, torch.nn.Module], inputs: list[PairInputs]
+) -> dict[str, dict[str, float]]:
     """Max relative error of every output of every subgraph over all pairs, FP32 ORT vs PyTorch."""
     errors: dict[str, dict[str, float]] = {}
 

@@ -13,10 +13,11 @@ inputs and outputs so it exports to ONNX with dynamic point / superpoint / patch
   superpoint coordinates and normalised pixel positions -> L2-normalised superpoint features
 - ``fine``: per selected patch pair, fine features of both patches + masks -> Sinkhorn log-probs
 """
+
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -46,16 +47,21 @@ def model_layout(model: DINOReg) -> Layout:
     return Layout(model.config.pyramid.num_stages, model.vit is not None)
 
 
-def named_specs(name: str, model: DINOReg, inputs: Sequence[Shape],
-                outputs: Sequence[Shape]) -> tuple[list[TensorSpec], list[TensorSpec]]:
+def named_specs(
+    name: str, model: DINOReg, inputs: Sequence[Shape], outputs: Sequence[Shape]
+) -> tuple[list[TensorSpec], list[TensorSpec]]:
     """The registry's input / output names of subgraph ``name`` with the wrapper's dtypes and shapes, in order."""
     entry = SUBGRAPHS[name]
     in_names, out_names = entry.input_names(model_layout(model)), entry.outputs
     if len(in_names) != len(inputs) or len(out_names) != len(outputs):
-        raise ValueError(f"{name}: the wrapper describes {len(inputs)} inputs / {len(outputs)} outputs, the registry "
-                         f"names {len(in_names)} / {len(out_names)}")
-    return ([TensorSpec(n, d, tuple(sh)) for n, (d, sh) in zip(in_names, inputs)],
-            [TensorSpec(n, d, tuple(sh)) for n, (d, sh) in zip(out_names, outputs)])
+        raise ValueError(
+            f"{name}: the wrapper describes {len(inputs)} inputs / {len(outputs)} outputs, the registry "
+            f"names {len(in_names)} / {len(out_names)}"
+        )
+    return (
+        [TensorSpec(n, d, tuple(sh)) for n, (d, sh) in zip(in_names, inputs)],
+        [TensorSpec(n, d, tuple(sh)) for n, (d, sh) in zip(out_names, outputs)],
+    )
 
 
 class VisualGraph(nn.Module):
@@ -73,8 +79,9 @@ class VisualGraph(nn.Module):
     def specs(model: DINOReg) -> tuple[list[TensorSpec], list[TensorSpec]]:
         H, W = model.config.vit.input_size
         Hg, Wg = model.config.vit.grid_size
-        return named_specs("visual", model, [("float32", (1, 3, H, W))],
-                           [("float32", (1, model.config.vit.embed_dim, Hg, Wg))])
+        return named_specs(
+            "visual", model, [("float32", (1, 3, H, W))], [("float32", (1, model.config.vit.embed_dim, Hg, Wg))]
+        )
 
 
 class GeometricGraph(nn.Module):
@@ -93,9 +100,9 @@ class GeometricGraph(nn.Module):
     def forward(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         S = self.num_stages
         points = list(tensors[:S])
-        neighbors = list(tensors[S:2 * S])
-        subsampling = list(tensors[2 * S:3 * S - 1])
-        upsampling = [points[0].new_zeros((0, 1), dtype=torch.long)] + list(tensors[3 * S - 1:4 * S - 3])
+        neighbors = list(tensors[S : 2 * S])
+        subsampling = list(tensors[2 * S : 3 * S - 1])
+        upsampling = [points[0].new_zeros((0, 1), dtype=torch.long)] + list(tensors[3 * S - 1 : 4 * S - 3])
         feats = torch.ones_like(points[0][:, :1])  # GeoTransformer feeds a constant 1 per point
         return self.backbone(feats, points, neighbors, subsampling, upsampling, None)
 
@@ -138,7 +145,7 @@ class FusionGraph(nn.Module):
         cc = model.backbone.coarse_dim
         ins = [("float32", ("n", cc)), ("float32", ("m", cc)), ("float32", ("n", 3)), ("float32", ("m", 3))]
         if model.fusion is not None:
-            w = model.config.fusion.window ** 2 * model.config.vit.embed_dim
+            w = model.config.fusion.window**2 * model.config.vit.embed_dim
             ins += [("float32", ("n", w)), ("float32", ("m", w)), ("float32", ("n", 2)), ("float32", ("m", 2))]
         d = model.config.transformer.output_dim
         return named_specs("fusion", model, ins, [("float32", ("n", d)), ("float32", ("m", d))])
@@ -169,9 +176,15 @@ class FineGraph(nn.Module):
     @staticmethod
     def specs(model: DINOReg) -> tuple[list[TensorSpec], list[TensorSpec]]:
         k, c = model.config.matching.point_limit, model.backbone.fine_dim
-        return named_specs("fine", model, [("float32", ("p", k, c)), ("float32", ("p", k, c)), ("bool", ("p", k)),
-                                           ("bool", ("p", k))], [("float32", ("p", k + 1, k + 1))])
+        return named_specs(
+            "fine",
+            model,
+            [("float32", ("p", k, c)), ("float32", ("p", k, c)), ("bool", ("p", k)), ("bool", ("p", k))],
+            [("float32", ("p", k + 1, k + 1))],
+        )
 
 
 # registry name -> torch wrapper (one per entry of runtime.subgraphs.SUBGRAPHS)
-WRAPPERS: dict[str, type[nn.Module]] = {cls.subgraph: cls for cls in (VisualGraph, GeometricGraph, FusionGraph, FineGraph)}
+WRAPPERS: dict[str, type[nn.Module]] = {
+    cls.subgraph: cls for cls in (VisualGraph, GeometricGraph, FusionGraph, FineGraph)
+}

@@ -7,6 +7,7 @@ sampled over the scalar's range, with linear interpolation between rows. The sin
 frequency is 1 rad per index unit, so with step h the interpolation error is below h^2 / 8 per
 sinusoid component; the export's parity check measures the effect end to end.
 """
+
 from __future__ import annotations
 
 import copy
@@ -85,8 +86,12 @@ class TabulatedGeometricStructureEmbedding(GeometricStructureEmbedding):
         return r + (acc if self.reduction == "max" else acc / k)
 
 
-def tabulated_transformer(transformer: VisualGeometricTransformer, max_distance_m: float,
-                          distance_step: float = 0.02, angle_step: float = 0.01) -> tuple[VisualGeometricTransformer, dict]:
+def tabulated_transformer(
+    transformer: VisualGeometricTransformer,
+    max_distance_m: float,
+    distance_step: float = 0.02,
+    angle_step: float = 0.01,
+) -> tuple[VisualGeometricTransformer, dict]:
     """A copy of ``transformer`` with tabulated embeddings, and the table description for the manifest.
 
     Args:
@@ -103,6 +108,11 @@ def tabulated_transformer(transformer: VisualGeometricTransformer, max_distance_
     d_spec = TableSpec(max_distance_m / emb.sigma_d, distance_step)
     a_spec = TableSpec(180.0 / emb.sigma_a, angle_step)
     out.embedding = TabulatedGeometricStructureEmbedding.from_module(emb, d_spec, a_spec)
-    info = {"max_distance_m": float(max_distance_m), "distance_step": distance_step, "angle_step": angle_step,
-            "distance_rows": d_spec.rows, "angle_rows": a_spec.rows}
+    info = {
+        "max_distance_m": float(max_distance_m),
+        "distance_step": distance_step,
+        "angle_step": angle_step,
+        "distance_rows": d_spec.rows,
+        "angle_rows": a_spec.rows,
+    }
     return out, info

@@ -10,6 +10,7 @@ prepared :class:`~dinoreg_edge.model.inputs.ModelFrame`:
 * point jitter moves only the finest stage's points (the KPConv input), a few millimetres;
 * colour jitter scales and shifts each channel of the normalised image.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -44,7 +45,9 @@ def move_geometry(geometry: FrameGeometry, R: np.ndarray, t: np.ndarray) -> Fram
     points = [p @ R32.T + t32 for p in geometry.pyramid.points]
     pyramid = dataclasses.replace(geometry.pyramid, points=points)
     return dataclasses.replace(
-        geometry, pyramid=pyramid, superpoints=points[-1][geometry.superpoint_index],
+        geometry,
+        pyramid=pyramid,
+        superpoints=points[-1][geometry.superpoint_index],
         fine_points=points[FINE_STAGE],
     )
 
@@ -77,13 +80,14 @@ def jitter_colour(image: np.ndarray, rng: np.random.Generator, strength: float) 
 class Augmentation:
     """Augmentation strengths (0 switches one off)."""
 
-    rotation_degrees: float = 20.0   # random-axis rotation of the src cloud
-    point_noise: float = 0.005       # metres, finest stage only
-    colour: float = 0.2              # colour jitter strength
+    rotation_degrees: float = 20.0  # random-axis rotation of the src cloud
+    point_noise: float = 0.005  # metres, finest stage only
+    colour: float = 0.2  # colour jitter strength
 
 
-def augment_pair(ref: ModelFrame, src: ModelFrame, T: np.ndarray, rng: np.random.Generator,
-                 aug: Augmentation) -> tuple[ModelFrame, ModelFrame, np.ndarray]:
+def augment_pair(
+    ref: ModelFrame, src: ModelFrame, T: np.ndarray, rng: np.random.Generator, aug: Augmentation
+) -> tuple[ModelFrame, ModelFrame, np.ndarray]:
     """Augment one training pair; returns (ref, src, T') with T' (4, 4) the new src -> ref transform.
 
     The src cloud is rotated about its centroid by a random rotation R_a; with ``x' = R_a x + t_a``

@@ -8,6 +8,7 @@ level). Outputs: coarse (superpoint) features at the last stage, fine point feat
 
 Module names (``encoder{s}_{j}``, ``decoder{s}``) match GeoTransformer's so its checkpoints load.
 """
+
 from __future__ import annotations
 
 import math
@@ -111,7 +112,7 @@ class BackboneConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "BackboneConfig":
+    def from_dict(cls, d: dict[str, Any]) -> BackboneConfig:
         known = {f: d[f] for f in cls.__dataclass_fields__ if f in d}
         unknown = sorted(set(d) - set(known))
         if unknown:
@@ -233,8 +234,12 @@ class KPConvFPN(nn.Module):
         lengths: list[torch.Tensor] | None,
     ) -> None:
         S = self.num_stages
-        counts = {"points": (points, S), "neighbors": (neighbors, S), "subsampling": (subsampling, S - 1),
-                  "upsampling": (upsampling, S - 1)}
+        counts = {
+            "points": (points, S),
+            "neighbors": (neighbors, S),
+            "subsampling": (subsampling, S - 1),
+            "upsampling": (upsampling, S - 1),
+        }
         if lengths is not None:
             counts["lengths"] = (lengths, S)
         for name, (seq, expected) in counts.items():
@@ -263,8 +268,13 @@ def pyramid_to_tensors(pyramid: Any, device: torch.device | str = "cpu") -> dict
         (int64), each a list of tensors per stage — pass as ``backbone(feats, **tensors)``.
     """
     out: dict[str, list[torch.Tensor]] = {}
-    for key, dtype in (("points", np.float32), ("lengths", np.int64), ("neighbors", np.int64),
-                       ("subsampling", np.int64), ("upsampling", np.int64)):
+    for key, dtype in (
+        ("points", np.float32),
+        ("lengths", np.int64),
+        ("neighbors", np.int64),
+        ("subsampling", np.int64),
+        ("upsampling", np.int64),
+    ):
         arrays = getattr(pyramid, key, None)
         if arrays is None:
             raise ConfigError(f"pyramid_to_tensors: the pyramid has no '{key}' attribute (expected a Pyramid)")

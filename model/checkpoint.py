@@ -1,4 +1,5 @@
 """Checkpoint save/load (``torch.load(weights_only=True)`` only) with a readable key report."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -6,9 +7,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch import nn
 
 from dinoreg_edge.errors import InputError
-from torch import nn
 
 CHECKPOINT_FORMAT = "dinoreg-edge-checkpoint/1"
 
@@ -29,9 +30,17 @@ class KeyReport:
     def __str__(self) -> str:
         lines = [f"loaded {self.loaded} tensors"]
         if self.missing:
-            lines.append(f"missing ({len(self.missing)}): " + ", ".join(self.missing[:20]) + (" ..." if len(self.missing) > 20 else ""))
+            lines.append(
+                f"missing ({len(self.missing)}): "
+                + ", ".join(self.missing[:20])
+                + (" ..." if len(self.missing) > 20 else "")
+            )
         if self.unexpected:
-            lines.append(f"unexpected ({len(self.unexpected)}): " + ", ".join(self.unexpected[:20]) + (" ..." if len(self.unexpected) > 20 else ""))
+            lines.append(
+                f"unexpected ({len(self.unexpected)}): "
+                + ", ".join(self.unexpected[:20])
+                + (" ..." if len(self.unexpected) > 20 else "")
+            )
         for key, want, got in self.mis_shaped[:20]:
             lines.append(f"mis-shaped: {key}: model expects {list(want)}, checkpoint has {list(got)}")
         return "\n".join(lines)
@@ -61,7 +70,9 @@ def load_state_dict_checked(module: nn.Module, state_dict: dict[str, torch.Tenso
     return report
 
 
-def save_checkpoint(path: str | Path, model: nn.Module, config: dict[str, Any], extra: dict[str, Any] | None = None) -> None:
+def save_checkpoint(
+    path: str | Path, model: nn.Module, config: dict[str, Any], extra: dict[str, Any] | None = None
+) -> None:
     """Write ``{format, config, state_dict, extra}``; ``config`` must be plain JSON-like data."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -6,6 +6,7 @@ Numbers come from the paper's appendix ("Details of Model Architecture") and Geo
 A config round-trips through plain dicts (``to_dict`` / ``from_dict``) so it can live in a
 checkpoint read with ``weights_only=True`` and in a bundle manifest.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -32,10 +33,10 @@ class TransformerConfig:
     output_dim: int = 256
     num_heads: int = 4
     blocks: tuple[str, ...] = ("self", "cross") * 3
-    sigma_d: float = 0.2      # metres (GeoTransformer 3DMatch: 0.2, KITTI: 4.8)
-    sigma_a: float = 15.0     # degrees
+    sigma_d: float = 0.2  # metres (GeoTransformer 3DMatch: 0.2, KITTI: 4.8)
+    sigma_a: float = 15.0  # degrees
     angle_k: int = 3
-    pe: str = "mixed"         # 'mixed' (DINOReg) | 'geometric' (GeoTransformer) | 'none'
+    pe: str = "mixed"  # 'mixed' (DINOReg) | 'geometric' (GeoTransformer) | 'none'
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "blocks", tuple(self.blocks))
@@ -45,25 +46,25 @@ class TransformerConfig:
 class MatchingConfig:
     """Coarse-to-fine matching and LGR (GeoTransformer 3DMatch values)."""
 
-    num_correspondences: int = 256     # superpoint pairs kept by global top-k
+    num_correspondences: int = 256  # superpoint pairs kept by global top-k
     dual_normalization: bool = True
-    point_limit: int = 64              # points per patch (KITTI: 128)
+    point_limit: int = 64  # points per patch (KITTI: 128)
     sinkhorn_iterations: int = 100
-    topk: int = 3                      # fine mutual top-k
+    topk: int = 3  # fine mutual top-k
     confidence_threshold: float = 0.05
     mutual: bool = True
-    acceptance_radius: float = 0.1     # LGR inlier radius, metres (KITTI: 1.0)
+    acceptance_radius: float = 0.1  # LGR inlier radius, metres (KITTI: 1.0)
     correspondence_threshold: int = 3  # correspondences a patch needs to give a hypothesis
     refinement_steps: int = 5
-    min_superpoints: int = 8           # a cloud leaving fewer superpoints cannot be registered
+    min_superpoints: int = 8  # a cloud leaving fewer superpoints cannot be registered
 
 
 @dataclass(frozen=True)
 class LossConfig:
     """Training targets and losses (GeoTransformer 3DMatch values)."""
 
-    matching_radius: float = 0.05      # GT point-pair radius for patch overlaps, metres (KITTI 0.6)
-    num_targets: int = 128             # GT patch pairs supervising fine matching
+    matching_radius: float = 0.05  # GT point-pair radius for patch overlaps, metres (KITTI 0.6)
+    num_targets: int = 128  # GT patch pairs supervising fine matching
     overlap_threshold: float = 0.1
     positive_margin: float = 0.1
     negative_margin: float = 1.4
@@ -71,7 +72,7 @@ class LossConfig:
     negative_optimal: float = 1.4
     log_scale: float = 24.0
     positive_overlap: float = 0.1
-    positive_radius: float = 0.05      # fine NLL positive radius, metres (KITTI 0.6)
+    positive_radius: float = 0.05  # fine NLL positive radius, metres (KITTI 0.6)
     weight_coarse: float = 1.0
     weight_fine: float = 1.0
 
@@ -117,7 +118,7 @@ class DINORegConfig:
         return _lists(d)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "DINORegConfig":
+    def from_dict(cls, d: dict[str, Any]) -> DINORegConfig:
         try:
             vit = None if d.get("vit") is None else ViTConfig(**_tuples(d["vit"], ("input_size",)))
             return cls(
@@ -146,11 +147,20 @@ def _tuples(d: dict[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:
     return {k: (tuple(v) if k in keys and v is not None else v) for k, v in d.items()}
 
 
-def _indoor_backbone(init_dim: int = 64, group_norm: int = 32, output_dim: int = 256,
-                     pyramid: PyramidConfig = INDOOR_PYRAMID) -> BackboneConfig:
-    return BackboneConfig(num_stages=4, input_dim=1, init_dim=init_dim, output_dim=output_dim, kernel_size=15,
-                          init_radius=pyramid.init_radius, init_sigma=2.0 * pyramid.voxel_size,
-                          group_norm=group_norm, norm_mode="frame")
+def _indoor_backbone(
+    init_dim: int = 64, group_norm: int = 32, output_dim: int = 256, pyramid: PyramidConfig = INDOOR_PYRAMID
+) -> BackboneConfig:
+    return BackboneConfig(
+        num_stages=4,
+        input_dim=1,
+        init_dim=init_dim,
+        output_dim=output_dim,
+        kernel_size=15,
+        init_radius=pyramid.init_radius,
+        init_sigma=2.0 * pyramid.voxel_size,
+        group_norm=group_norm,
+        norm_mode="frame",
+    )
 
 
 def build_preset(name: str, **overrides: Any) -> DINORegConfig:
@@ -163,13 +173,19 @@ def build_preset(name: str, **overrides: Any) -> DINORegConfig:
     # Model input 336 x 448 keeps the 4:3 aspect of 640 x 480 RGB-D frames (24 x 32 patches).
     if name == "standard":
         cfg = DINORegConfig(
-            name, dataclasses.replace(VIT_SMALL, input_size=(336, 448)), INDOOR_PYRAMID, _indoor_backbone(),
+            name,
+            dataclasses.replace(VIT_SMALL, input_size=(336, 448)),
+            INDOOR_PYRAMID,
+            _indoor_backbone(),
             FusionConfig(window=3, reduced_dim=256, ffn_hidden=1024, output_dim=512),
             TransformerConfig(hidden_dim=256, output_dim=256, num_heads=4),
         )
     elif name == "super":
         cfg = DINORegConfig(
-            name, dataclasses.replace(VIT_BASE, input_size=(336, 448)), INDOOR_PYRAMID, _indoor_backbone(),
+            name,
+            dataclasses.replace(VIT_BASE, input_size=(336, 448)),
+            INDOOR_PYRAMID,
+            _indoor_backbone(),
             FusionConfig(window=3, reduced_dim=512, ffn_hidden=2048, output_dim=1024),
             TransformerConfig(hidden_dim=512, output_dim=512, num_heads=8),
         )
@@ -178,7 +194,9 @@ def build_preset(name: str, **overrides: Any) -> DINORegConfig:
         # 3 cm voxels instead of 2.5 cm: a training step costs ~2.4 s instead of ~4.5 s on 2 cores; the
         # 3-block ViT keeps checkpoint + bundle under the 30 MB the repo can carry).
         cfg = DINORegConfig(
-            name, dataclasses.replace(VIT_TINY_CPU, input_size=(168, 224), depth=3), TINY_INDOOR_PYRAMID,
+            name,
+            dataclasses.replace(VIT_TINY_CPU, input_size=(168, 224), depth=3),
+            TINY_INDOOR_PYRAMID,
             _indoor_backbone(init_dim=32, group_norm=8, output_dim=128, pyramid=TINY_INDOOR_PYRAMID),
             FusionConfig(window=3, reduced_dim=128, ffn_hidden=256, output_dim=256),
             TransformerConfig(hidden_dim=128, output_dim=128, num_heads=4),
@@ -186,11 +204,22 @@ def build_preset(name: str, **overrides: Any) -> DINORegConfig:
     elif name == "kitti":
         # 5-stage KPConv-FPN (2048-d patches) and GeoTransformer's KITTI matching radii.
         # KITTI colour images are 1242 x 375; 224 x 742 keeps the aspect (16 x 53 patches).
-        backbone = BackboneConfig(num_stages=5, input_dim=1, init_dim=64, output_dim=256, kernel_size=15,
-                                  init_radius=OUTDOOR_PYRAMID.init_radius, init_sigma=2.0 * OUTDOOR_PYRAMID.voxel_size,
-                                  group_norm=32, norm_mode="frame")
+        backbone = BackboneConfig(
+            num_stages=5,
+            input_dim=1,
+            init_dim=64,
+            output_dim=256,
+            kernel_size=15,
+            init_radius=OUTDOOR_PYRAMID.init_radius,
+            init_sigma=2.0 * OUTDOOR_PYRAMID.voxel_size,
+            group_norm=32,
+            norm_mode="frame",
+        )
         cfg = DINORegConfig(
-            name, dataclasses.replace(VIT_SMALL, input_size=(224, 742)), OUTDOOR_PYRAMID, backbone,
+            name,
+            dataclasses.replace(VIT_SMALL, input_size=(224, 742)),
+            OUTDOOR_PYRAMID,
+            backbone,
             FusionConfig(window=3, reduced_dim=256, ffn_hidden=1024, output_dim=512),
             TransformerConfig(hidden_dim=256, output_dim=256, num_heads=4, sigma_d=4.8),
             MatchingConfig(point_limit=128, acceptance_radius=1.0),
@@ -198,8 +227,13 @@ def build_preset(name: str, **overrides: Any) -> DINORegConfig:
         )
     elif name == "geometric":
         # Geometry only (GeoTransformer-style: no visual branch, geometric structure embedding only).
-        cfg = DINORegConfig(name, None, INDOOR_PYRAMID, _indoor_backbone(),
-                            transformer=TransformerConfig(hidden_dim=256, output_dim=256, num_heads=4, pe="geometric"))
+        cfg = DINORegConfig(
+            name,
+            None,
+            INDOOR_PYRAMID,
+            _indoor_backbone(),
+            transformer=TransformerConfig(hidden_dim=256, output_dim=256, num_heads=4, pe="geometric"),
+        )
     else:
         raise InputError(f"unknown preset {name!r}; expected one of {sorted(PRESET_NAMES)}")
     return dataclasses.replace(cfg, **overrides) if overrides else cfg

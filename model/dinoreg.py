@@ -10,6 +10,7 @@ learnable Sinkhorn; correspondences and LGR (numpy, from ``runtime``) give the t
 Training (``forward(..., transform=T, train=True)``) replaces predicted patch pairs by sampled
 ground-truth ones for the fine stage, as GeoTransformer does, and returns the loss inputs.
 """
+
 from __future__ import annotations
 
 import time
@@ -19,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.model.backbone import KPConvFPN, pyramid_to_tensors
@@ -40,7 +42,6 @@ from dinoreg_edge.runtime.matching import (
     extract_correspondences,
     superpoint_matching,
 )
-from torch import nn
 
 
 def patch_pair_scores(ref_knn_feats: torch.Tensor, src_knn_feats: torch.Tensor) -> torch.Tensor:
@@ -59,19 +60,19 @@ class DINORegOutput:
     Shapes: N / M kept superpoints of ref / src, P selected patch pairs, K = point_limit.
     """
 
-    ref_feats_c: torch.Tensor            # (N, D) L2-normalised
-    src_feats_c: torch.Tensor            # (M, D)
-    ref_node_corr: np.ndarray            # (P,) superpoint pairs used by the fine stage
-    src_node_corr: np.ndarray            # (P,)
+    ref_feats_c: torch.Tensor  # (N, D) L2-normalised
+    src_feats_c: torch.Tensor  # (M, D)
+    ref_node_corr: np.ndarray  # (P,) superpoint pairs used by the fine stage
+    src_node_corr: np.ndarray  # (P,)
     node_corr_scores: np.ndarray | None  # (P,) coarse scores (None when GT pairs were used)
-    matching_log_probs: torch.Tensor     # (P, K+1, K+1) Sinkhorn output incl. dustbins
-    ref_knn_points: torch.Tensor         # (P, K, 3)
-    src_knn_points: torch.Tensor         # (P, K, 3)
-    ref_knn_masks: torch.Tensor          # (P, K)
-    src_knn_masks: torch.Tensor          # (P, K)
+    matching_log_probs: torch.Tensor  # (P, K+1, K+1) Sinkhorn output incl. dustbins
+    ref_knn_points: torch.Tensor  # (P, K, 3)
+    src_knn_points: torch.Tensor  # (P, K, 3)
+    ref_knn_masks: torch.Tensor  # (P, K)
+    src_knn_masks: torch.Tensor  # (P, K)
     correspondences: Correspondences | None = None
     registration: LGRResult | None = None
-    gt_node_corr_indices: torch.Tensor | None = None   # (C, 2)
+    gt_node_corr_indices: torch.Tensor | None = None  # (C, 2)
     gt_node_corr_overlaps: torch.Tensor | None = None  # (C,)
     timings_ms: dict[str, float] = field(default_factory=dict)
 
@@ -112,9 +113,17 @@ class DINOReg(nn.Module):
         )
         self.optimal_transport = LearnableLogOptimalTransport(config.matching.sinkhorn_iterations)
         lc = config.loss
-        self.criterion = DINORegLoss(lc.weight_coarse, lc.weight_fine, lc.positive_margin, lc.negative_margin,
-                                     lc.positive_optimal, lc.negative_optimal, lc.log_scale, lc.positive_overlap,
-                                     lc.positive_radius)
+        self.criterion = DINORegLoss(
+            lc.weight_coarse,
+            lc.weight_fine,
+            lc.positive_margin,
+            lc.negative_margin,
+            lc.positive_optimal,
+            lc.negative_optimal,
+            lc.log_scale,
+            lc.positive_overlap,
+            lc.positive_radius,
+        )
 
     @property
     def device(self) -> torch.device:
@@ -151,7 +160,9 @@ class DINOReg(nn.Module):
         coarse = coarse_all.index_select(0, keep)
         if self.fusion is None:
             return coarse
-        windows = gather_windows_torch(feature_map, torch.from_numpy(frame.geometry.mapping.window_index).to(self.device))
+        windows = gather_windows_torch(
+            feature_map, torch.from_numpy(frame.geometry.mapping.window_index).to(self.device)
+        )
         return self.fusion(coarse, windows)
 
     # ------------------------------------------------------------------ pair
@@ -210,8 +221,16 @@ class DINOReg(nn.Module):
         if transform is not None:
             T = torch.as_tensor(transform, dtype=torch.float32, device=dev)
             gt_idx, gt_ovl = get_node_correspondences(
-                ref_pts, src_pts, ref_knn_pts, src_knn_pts, T, self.config.loss.matching_radius,
-                ref_node_masks, src_node_masks, ref_knn_masks, src_knn_masks,
+                ref_pts,
+                src_pts,
+                ref_knn_pts,
+                src_knn_pts,
+                T,
+                self.config.loss.matching_radius,
+                ref_node_masks,
+                src_node_masks,
+                ref_knn_masks,
+                src_knn_masks,
             )
         if train:
             ref_sel, src_sel, _ = sample_node_correspondences(
@@ -221,28 +240,48 @@ class DINOReg(nn.Module):
         else:
             with torch.no_grad():
                 ref_sel, src_sel, node_scores = superpoint_matching(
-                    ref_c.detach().cpu().numpy(), src_c.detach().cpu().numpy(),
-                    self.config.matching.num_correspondences, self.config.matching.dual_normalization,
-                    rg.node_masks, sg.node_masks,
+                    ref_c.detach().cpu().numpy(),
+                    src_c.detach().cpu().numpy(),
+                    self.config.matching.num_correspondences,
+                    self.config.matching.dual_normalization,
+                    rg.node_masks,
+                    sg.node_masks,
                 )
         timer.lap("coarse_matching")
 
         log_probs, sel = self.fine_matching(ref_fine, src_fine, rg, sg, ref_sel, src_sel)
         timer.lap("fine_matching")
         out = DINORegOutput(
-            ref_c, src_c, ref_sel, src_sel, node_scores, log_probs,
-            ref_knn_pts[sel[0]], src_knn_pts[sel[1]], ref_knn_masks[sel[0]], src_knn_masks[sel[1]],
-            gt_node_corr_indices=gt_idx, gt_node_corr_overlaps=gt_ovl,
+            ref_c,
+            src_c,
+            ref_sel,
+            src_sel,
+            node_scores,
+            log_probs,
+            ref_knn_pts[sel[0]],
+            src_knn_pts[sel[1]],
+            ref_knn_masks[sel[0]],
+            src_knn_masks[sel[1]],
+            gt_node_corr_indices=gt_idx,
+            gt_node_corr_overlaps=gt_ovl,
         )
         if estimate and not train and len(ref_sel) > 0:
             m = self.config.matching
             out.correspondences = extract_correspondences(
-                log_probs.detach().cpu().numpy(), out.ref_knn_points.cpu().numpy(), out.src_knn_points.cpu().numpy(),
-                out.ref_knn_masks.cpu().numpy(), out.src_knn_masks.cpu().numpy(), topk=m.topk,
-                threshold=m.confidence_threshold, mutual=m.mutual,
+                log_probs.detach().cpu().numpy(),
+                out.ref_knn_points.cpu().numpy(),
+                out.src_knn_points.cpu().numpy(),
+                out.ref_knn_masks.cpu().numpy(),
+                out.src_knn_masks.cpu().numpy(),
+                topk=m.topk,
+                threshold=m.confidence_threshold,
+                mutual=m.mutual,
             )
             out.registration = local_to_global_registration(
-                out.correspondences, m.acceptance_radius, m.correspondence_threshold, m.refinement_steps,
+                out.correspondences,
+                m.acceptance_radius,
+                m.correspondence_threshold,
+                m.refinement_steps,
                 raise_on_failure=False,
             )
             timer.lap("registration")
@@ -267,8 +306,16 @@ class DINOReg(nn.Module):
         """Coarse circle loss + fine NLL of a training forward pass."""
         T = torch.as_tensor(transform, dtype=torch.float32, device=self.device)
         return self.criterion(
-            out.ref_feats_c, out.src_feats_c, out.gt_node_corr_indices, out.gt_node_corr_overlaps,
-            out.matching_log_probs, out.ref_knn_points, out.src_knn_points, out.ref_knn_masks, out.src_knn_masks, T,
+            out.ref_feats_c,
+            out.src_feats_c,
+            out.gt_node_corr_indices,
+            out.gt_node_corr_overlaps,
+            out.matching_log_probs,
+            out.ref_knn_points,
+            out.src_knn_points,
+            out.ref_knn_masks,
+            out.src_knn_masks,
+            T,
         )
 
 
@@ -286,6 +333,11 @@ def build_model(config: DINORegConfig, seed: int | None = 0) -> DINOReg:
 
 def describe(model: DINOReg) -> dict[str, Any]:
     """Parameter counts per component."""
-    parts = {"vit": model.vit, "backbone": model.backbone, "fusion": model.fusion,
-             "transformer": model.transformer, "optimal_transport": model.optimal_transport}
+    parts = {
+        "vit": model.vit,
+        "backbone": model.backbone,
+        "fusion": model.fusion,
+        "transformer": model.transformer,
+        "optimal_transport": model.optimal_transport,
+    }
     return {k: (0 if m is None else sum(p.numel() for p in m.parameters())) for k, m in parts.items()}

@@ -4,14 +4,15 @@ The K x K window aggregation (eq. window_conv) is a K x K convolution evaluated 
 superpoint's cell, i.e. one linear map of the gathered window (K*K*C_vis -> C_red); the geometric
 feature is reduced to the same width; both are concatenated and fused by a feed-forward network.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import torch
+from torch import nn
 
 from dinoreg_edge.errors import ConfigError
-from torch import nn
 
 
 @dataclass(frozen=True)

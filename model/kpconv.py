@@ -9,6 +9,7 @@ The module and parameter names (``KPConv.weights``, ``norm.norm.weight``, ``unar
 ``unary_shortcut``, ``norm_conv``, ``mlp``) mirror GeoTransformer's so that its backbone state dicts
 load unchanged.
 """
+
 from __future__ import annotations
 
 import functools
@@ -235,9 +236,7 @@ class KPConv(nn.Module):
         if s_feats.dim() != 2 or s_feats.shape[1] != self.in_channels:
             raise ConfigError(f"KPConv: s_feats must be (Ns, {self.in_channels}), got {tuple(s_feats.shape)}")
         if s_points.dim() != 2 or s_points.shape[0] != s_feats.shape[0]:
-            raise ConfigError(
-                f"KPConv: s_points must be (Ns={s_feats.shape[0]}, 3), got {tuple(s_points.shape)}"
-            )
+            raise ConfigError(f"KPConv: s_points must be (Ns={s_feats.shape[0]}, 3), got {tuple(s_points.shape)}")
         if neighbor_indices.dim() != 2 or neighbor_indices.shape[0] != q_points.shape[0]:
             raise ConfigError(
                 f"KPConv: neighbor_indices must be (Nq={q_points.shape[0]}, H), got {tuple(neighbor_indices.shape)}"

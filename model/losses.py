@@ -10,14 +10,15 @@
 Hyper-parameter defaults are GeoTransformer's 3DMatch configuration (coarse margins 0.1 / 1.4,
 optima 0.1 / 1.4, log scale 24, positive overlap 0.1; fine positive radius 0.05 m; weights 1 / 1).
 """
+
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from dinoreg_edge.errors import ConfigError, InputError
 from dinoreg_edge.model.targets import apply_transform, pairwise_sq_distance
-from torch import nn
 
 
 class LossInputError(InputError):

@@ -1,4 +1,5 @@
 """A PyTorch model's forward output as the outcome the metrics read (benchmarks and training validation)."""
+
 from __future__ import annotations
 
 from typing import Any
@@ -20,5 +21,10 @@ def model_outcome(out: Any, ref: Any, src: Any, T_gt: np.ndarray) -> dict[str, A
     sp = np.stack([np.asarray(out.ref_node_corr), np.asarray(out.src_node_corr)], axis=1)
     pir = M.patch_inlier_ratio_from_geometry(ref.geometry, src.geometry, sp, T_gt) if len(sp) else None
     reason = "" if ok else (out.registration.message if out.registration is not None else "no registration")
-    return {"T": np.asarray(T, np.float64), "corr": corr, "PIR": pir, "status": "ok" if ok else "failed",
-            "reason": reason}
+    return {
+        "T": np.asarray(T, np.float64),
+        "corr": corr,
+        "PIR": pir,
+        "status": "ok" if ok else "failed",
+        "reason": reason,
+    }

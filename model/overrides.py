@@ -6,11 +6,12 @@ scale with it) change no weight's shape, so a trained checkpoint loads into the 
 unchanged (whether it still works is for a benchmark to say). ``kernel`` (KPConv kernel points)
 changes the kernel weights' shape: it is for latency studies with random weights only.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Iterable
+from collections.abc import Iterable
 
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.model.config import DINORegConfig
@@ -46,7 +47,9 @@ def apply_overrides(config: DINORegConfig, spec: str | Iterable[str]) -> DINOReg
         except ValueError:
             raise InputError(f"override {key}={value!r}: {key} needs a number") from None
         if not math.isfinite(number) or number <= 0 or (key != "voxel" and number != int(number)):
-            raise InputError(f"override {key}={value!r}: expected a positive {'number' if key == 'voxel' else 'integer'}")
+            raise InputError(
+                f"override {key}={value!r}: expected a positive {'number' if key == 'voxel' else 'integer'}"
+            )
         if key == "angle_k":
             cfg = dataclasses.replace(cfg, transformer=dataclasses.replace(cfg.transformer, angle_k=int(number)))
         elif key == "sinkhorn":
@@ -56,8 +59,9 @@ def apply_overrides(config: DINORegConfig, spec: str | Iterable[str]) -> DINOReg
         elif key == "voxel":
             scale = number / cfg.pyramid.voxel_size
             pyramid = dataclasses.replace(cfg.pyramid, voxel_size=number, init_radius=cfg.pyramid.init_radius * scale)
-            backbone = dataclasses.replace(cfg.backbone, init_radius=cfg.backbone.init_radius * scale,
-                                           init_sigma=cfg.backbone.init_sigma * scale)
+            backbone = dataclasses.replace(
+                cfg.backbone, init_radius=cfg.backbone.init_radius * scale, init_sigma=cfg.backbone.init_sigma * scale
+            )
             cfg = dataclasses.replace(cfg, pyramid=pyramid, backbone=backbone)
     return cfg
 
@@ -71,5 +75,7 @@ def check_loadable(spec: str | Iterable[str], checkpoint: object) -> None:
     """Raise InputError when ``spec`` changes a weight's shape, so ``checkpoint``'s weights cannot load."""
     shaped = changes_weight_shapes(spec)
     if shaped:
-        raise InputError(f"override {', '.join(shaped)} changes weight shapes, so the checkpoint {checkpoint} cannot "
-                         "load into it (use it with random weights only)")
+        raise InputError(
+            f"override {', '.join(shaped)} changes weight shapes, so the checkpoint {checkpoint} cannot "
+            "load into it (use it with random weights only)"
+        )

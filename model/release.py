@@ -8,6 +8,7 @@ them back to float32, and the bundle is exported *from the release file*, so che
 hold the same rounded weights) and a summary: the training settings, the number of steps, the
 validation results over time and the final losses.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -46,8 +47,12 @@ def write_release(src: str | Path, dst: str | Path, extra: dict[str, Any] | None
         raise InputError(f"{src}: checkpoint carries no model config")
     train = (payload.get("extra") or {}).get("train") or {}
     state = {k: (v.half() if v.is_floating_point() else v) for k, v in payload["state_dict"].items()}
-    out = {"format": CHECKPOINT_FORMAT, "config": payload["config"], "state_dict": state,
-           "extra": {"weights_dtype": "float16", "training": training_summary(train), **(extra or {})}}
+    out = {
+        "format": CHECKPOINT_FORMAT,
+        "config": payload["config"],
+        "state_dict": state,
+        "extra": {"weights_dtype": "float16", "training": training_summary(train), **(extra or {})},
+    }
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = dst.with_suffix(dst.suffix + ".tmp")

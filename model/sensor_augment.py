@@ -18,6 +18,7 @@ Every operation keeps the frame's camera coordinates, so a pair's ground truth T
   invalid (depth 0);
 * **exposure**: gamma in ``gamma`` and a global gain on the colour image.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -30,13 +31,13 @@ import numpy as np
 class SensorAugmentation:
     """Strengths of :func:`augment_rgbd` (``views`` = 1 switches it off)."""
 
-    views: int = 1                                # prepared views per real frame, view 0 unaugmented
-    crop_min: float = 0.75                        # smallest crop side, fraction of the image side
+    views: int = 1  # prepared views per real frame, view 0 unaugmented
+    crop_min: float = 0.75  # smallest crop side, fraction of the image side
     noise_scale: tuple[float, float] = (0.5, 2.5)
-    dropout: float = 0.25                         # max share of pixels dropped
-    holes: int = 4                                # max elliptical holes
+    dropout: float = 0.25  # max share of pixels dropped
+    holes: int = 4  # max elliptical holes
     gamma: tuple[float, float] = (0.7, 1.4)
-    gain: float = 0.25                            # exposure gain in [1 - gain, 1 + gain]
+    gain: float = 0.25  # exposure gain in [1 - gain, 1 + gain]
 
     def __post_init__(self) -> None:
         if isinstance(self.views, bool) or not isinstance(self.views, int) or self.views < 1:
@@ -45,8 +46,9 @@ class SensorAugmentation:
             raise ValueError(f"crop_min must be in [0.2, 1], got {self.crop_min!r}")
 
 
-def augment_rgbd(color: np.ndarray | None, depth: np.ndarray, K: np.ndarray, rng: np.random.Generator,
-                 aug: SensorAugmentation) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+def augment_rgbd(
+    color: np.ndarray | None, depth: np.ndarray, K: np.ndarray, rng: np.random.Generator, aug: SensorAugmentation
+) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
     """One augmented view of a frame.
 
     Args:
@@ -60,7 +62,7 @@ def augment_rgbd(color: np.ndarray | None, depth: np.ndarray, K: np.ndarray, rng
     s = rng.uniform(aug.crop_min, 1.0)
     h, w = max(8, int(round(H * s))), max(8, int(round(W * s)))
     y0, x0 = int(rng.integers(0, H - h + 1)), int(rng.integers(0, W - w + 1))
-    depth = depth[y0:y0 + h, x0:x0 + w].astype(np.float32, copy=True)
+    depth = depth[y0 : y0 + h, x0 : x0 + w].astype(np.float32, copy=True)
     K = np.array(K, np.float64, copy=True)
     K[0, 2] -= x0
     K[1, 2] -= y0
@@ -76,7 +78,7 @@ def augment_rgbd(color: np.ndarray | None, depth: np.ndarray, K: np.ndarray, rng
         cv2.ellipse(mask, centre, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
     depth[drop | (mask > 0)] = 0.0
     if color is not None:
-        c = color[y0:y0 + h, x0:x0 + w].astype(np.float32) / 255.0
+        c = color[y0 : y0 + h, x0 : x0 + w].astype(np.float32) / 255.0
         c = np.clip(c ** rng.uniform(*aug.gamma) * rng.uniform(1.0 - aug.gain, 1.0 + aug.gain), 0.0, 1.0)
         color = np.ascontiguousarray((c * 255.0 + 0.5).astype(np.uint8))
     return color, depth, K

@@ -19,12 +19,13 @@ Export notes: the iteration count is a fixed Python loop (unrolled by the export
 ``torch.where`` rather than in-place ``masked_fill_`` on views, and every helper tensor is derived
 from the inputs so the module runs on whatever device/dtype the scores have.
 """
+
 from __future__ import annotations
 
 import torch
+from torch import nn
 
 from dinoreg_edge.errors import ConfigError, InputError
-from torch import nn
 
 
 class SinkhornInputError(InputError):
@@ -56,13 +57,9 @@ class LearnableLogOptimalTransport(nn.Module):
         return f"num_iterations={self.num_iterations}, inf={self.inf:g}"
 
     @staticmethod
-    def _check_inputs(
-        scores: torch.Tensor, row_masks: torch.Tensor, col_masks: torch.Tensor
-    ) -> None:
+    def _check_inputs(scores: torch.Tensor, row_masks: torch.Tensor, col_masks: torch.Tensor) -> None:
         if scores.dim() != 3:
-            raise SinkhornInputError(
-                f"scores must be (B, K, L), got a tensor of shape {tuple(scores.shape)}"
-            )
+            raise SinkhornInputError(f"scores must be (B, K, L), got a tensor of shape {tuple(scores.shape)}")
         if not scores.is_floating_point():
             raise SinkhornInputError(f"scores must be a floating tensor, got dtype {scores.dtype}")
         b, k, l = scores.shape
@@ -109,8 +106,9 @@ class LearnableLogOptimalTransport(nn.Module):
 
         return padded, log_mu, log_nu, norm
 
-    def forward_scaling(self, scores: torch.Tensor, row_masks: torch.Tensor, col_masks: torch.Tensor,
-                        absorb_every: int = 20) -> torch.Tensor:
+    def forward_scaling(
+        self, scores: torch.Tensor, row_masks: torch.Tensor, col_masks: torch.Tensor, absorb_every: int = 20
+    ) -> torch.Tensor:
         """The same iterations as :meth:`forward` in the exp ("scaling") domain, for inference graphs.
 
         Log-domain Sinkhorn costs two ``logsumexp`` passes over the (B, K+1, L+1) matrix per
@@ -131,7 +129,7 @@ class LearnableLogOptimalTransport(nn.Module):
         padded, log_mu, log_nu, norm = self._augment(scores, row_masks, col_masks)
         mu, nu = torch.exp(log_mu).unsqueeze(2), torch.exp(log_nu).unsqueeze(2)  # (B, K+1, 1), (B, L+1, 1)
         tiny = torch.finfo(scores.dtype).tiny
-        u = torch.zeros_like(mu)                  # (B, K+1, 1) absorbed row log potential
+        u = torch.zeros_like(mu)  # (B, K+1, 1) absorbed row log potential
         v = torch.zeros_like(nu).transpose(1, 2)  # (B, 1, L+1) absorbed column log potential
         done = 0
         while done < self.num_iterations:  # fixed count: unrolled identically by the exporter
@@ -171,9 +169,7 @@ class LearnableLogOptimalTransport(nn.Module):
         # Shape checks are static under tracing; skip them there to keep the trace warning-free.
         checking = not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export())
         if checking and scores.dim() != 3:
-            raise SinkhornInputError(
-                f"scores must be (B, K, L), got a tensor of shape {tuple(scores.shape)}"
-            )
+            raise SinkhornInputError(f"scores must be (B, K, L), got a tensor of shape {tuple(scores.shape)}")
         if row_masks is None:
             row_masks = torch.ones_like(scores[:, :, 0], dtype=torch.bool)
         if col_masks is None:

@@ -10,6 +10,7 @@ overlap (GeoTransformer's definition) is the mean of the two fractions
 Only pairs with overlap > 0 are returned. Transforms follow the project convention: T is (4, 4)
 and maps src points into the ref frame, p_ref = R @ p_src + t.
 """
+
 from __future__ import annotations
 
 import torch
@@ -129,8 +130,9 @@ def get_node_correspondences(
     ref_radii = torch.where(ref_knn_masks, torch.linalg.norm(ref_knn_points - ref_nodes.unsqueeze(1), dim=-1), zero)
     src_radii = torch.where(src_knn_masks, torch.linalg.norm(src_knn_points - src_nodes.unsqueeze(1), dim=-1), zero)
     node_dists = torch.sqrt(pairwise_sq_distance(ref_nodes, src_nodes))  # (N, M)
-    intersect = (ref_radii.max(dim=1).values.unsqueeze(1) + src_radii.max(dim=1).values.unsqueeze(0)
-                 + pos_radius - node_dists) > 0
+    intersect = (
+        ref_radii.max(dim=1).values.unsqueeze(1) + src_radii.max(dim=1).values.unsqueeze(0) + pos_radius - node_dists
+    ) > 0
     intersect &= ref_valid.unsqueeze(1) & src_valid.unsqueeze(0)
     sel_ref, sel_src = torch.nonzero(intersect, as_tuple=True)
 

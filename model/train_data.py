@@ -5,12 +5,13 @@ Each frame is read, preprocessed and turned into a :class:`~dinoreg_edge.model.i
 steps then only augment (:mod:`model.augment`) and run the network. A frame that cannot be prepared
 (unreadable file, too few superpoints) is counted, named in the log and skipped with its pairs.
 """
+
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional, Sequence
 
 import numpy as np
 
@@ -39,10 +40,10 @@ class TrainingPair:
     src: ModelFrame
     T: np.ndarray
     name: str
-    source: str                 # 'scan' | 'synthetic'
+    source: str  # 'scan' | 'synthetic'
     overlap: float | None = None
     scene: str = "synthetic"
-    group: str = "synthetic"    # the pairs file it came from (the trainer can draw files equally often)
+    group: str = "synthetic"  # the pairs file it came from (the trainer can draw files equally often)
     ref_views: list[ModelFrame] = field(default_factory=list)
     src_views: list[ModelFrame] = field(default_factory=list)
 
@@ -52,7 +53,7 @@ class TrainingSet:
     """Pairs of every source plus what was skipped while preparing them."""
 
     pairs: list[TrainingPair] = field(default_factory=list)
-    skipped: list[str] = field(default_factory=list)   # "name: reason"
+    skipped: list[str] = field(default_factory=list)  # "name: reason"
 
     def by_source(self, source: str) -> list[TrainingPair]:
         return [p for p in self.pairs if p.source == source]
@@ -72,7 +73,7 @@ def scan_training_pairs(
     min_overlap: float = 0.1,
     max_overlap: float = 0.95,
     limit: int | None = None,
-    progress: Optional[ProgressFn] = None,
+    progress: ProgressFn | None = None,
     sensor: SensorAugmentation = SensorAugmentation(),
     seed: int = 0,
 ) -> TrainingSet:
@@ -110,8 +111,11 @@ def scan_training_pairs(
             views = [frame_from_rgbd(color, depth, K, config)]
             for v in range(1, sensor.views):
                 try:
-                    views.append(frame_from_rgbd(
-                        *augment_rgbd(color, depth, K, np.random.default_rng([seed, i, v]), sensor), config))
+                    views.append(
+                        frame_from_rgbd(
+                            *augment_rgbd(color, depth, K, np.random.default_rng([seed, i, v]), sensor), config
+                        )
+                    )
                 except GeometryError as exc:  # e.g. a small crop of a sparse frame: that view only
                     log.info("training frame %s: augmented view %d dropped: %s", depth_path, v, exc)
             frames[depth_path] = views
@@ -126,8 +130,20 @@ def scan_training_pairs(
         if isinstance(ref, str) or isinstance(src, str):
             out.skipped.append(f"{p.name}: {ref if isinstance(ref, str) else src}")
             continue
-        out.pairs.append(TrainingPair(ref[0], src[0], np.asarray(p.T, np.float64), p.name, "scan", p.overlap,
-                                      p.scene, group, ref if len(ref) > 1 else [], src if len(src) > 1 else []))
+        out.pairs.append(
+            TrainingPair(
+                ref[0],
+                src[0],
+                np.asarray(p.T, np.float64),
+                p.name,
+                "scan",
+                p.overlap,
+                p.scene,
+                group,
+                ref if len(ref) > 1 else [],
+                src if len(src) > 1 else [],
+            )
+        )
     return out
 
 
@@ -136,7 +152,7 @@ def synthetic_training_pairs(
     config: DINORegConfig,
     seed: int = 0,
     overlap_range: tuple[float, float] = (0.15, 0.8),
-    progress: Optional[ProgressFn] = None,
+    progress: ProgressFn | None = None,
 ) -> TrainingSet:
     """``count`` rendered pairs (:class:`devices.synthetic.SyntheticScene`), overlaps uniform in range.
 
@@ -153,11 +169,16 @@ def synthetic_training_pairs(
             scene = SyntheticScene(seed=base + i)
             target = float(rng.uniform(*overlap_range))
             ref, src, T, measured = scene.sample_pair(overlap=target, rng=np.random.default_rng([base + i, 5]))
-            out.pairs.append(TrainingPair(
-                frame_from_rgbd(ref.color if config.has_visual else None, ref.depth, ref.K, config),
-                frame_from_rgbd(src.color if config.has_visual else None, src.depth, src.K, config),
-                np.asarray(T, np.float64), name, "synthetic", float(measured),
-            ))
+            out.pairs.append(
+                TrainingPair(
+                    frame_from_rgbd(ref.color if config.has_visual else None, ref.depth, ref.K, config),
+                    frame_from_rgbd(src.color if config.has_visual else None, src.depth, src.K, config),
+                    np.asarray(T, np.float64),
+                    name,
+                    "synthetic",
+                    float(measured),
+                )
+            )
         except (SyntheticError, GeometryError, InputError) as exc:
             out.skipped.append(f"{name}: {exc}")
             log.warning("synthetic training pair %s skipped: %s", name, exc)

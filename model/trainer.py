@@ -13,15 +13,17 @@ Files written into the run folder:
     ``best.pt``      model of the best validation so far (RR, then IR)
     ``history.jsonl``  one JSON line per training step, per validation and per resume
 """
+
 from __future__ import annotations
 
 import dataclasses
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Any
 
 import numpy as np
 import torch
@@ -35,8 +37,8 @@ from dinoreg_edge.model.checkpoint import (
 )
 from dinoreg_edge.model.config import DINORegConfig
 from dinoreg_edge.model.dinoreg import DINOReg
-from dinoreg_edge.model.sensor_augment import SensorAugmentation
 from dinoreg_edge.model.inputs import ModelFrame
+from dinoreg_edge.model.sensor_augment import SensorAugmentation
 from dinoreg_edge.model.train_data import TrainingPair
 
 log = logging.getLogger(__name__)
@@ -50,15 +52,15 @@ class TrainConfig:
     steps: int = 3000
     lr: float = 3e-4
     weight_decay: float = 1e-6
-    lr_decay: float = 0.95            # multiplied into the learning rate every ``decay_steps``
-    decay_steps: int = 200            # (continuously: lr = lr0 * decay ** (step / decay_steps))
-    grad_clip: float = 10.0           # max gradient norm; steps with a non-finite loss are skipped
-    synthetic_fraction: float = 0.3   # probability a step draws a synthetic pair (when there are any)
+    lr_decay: float = 0.95  # multiplied into the learning rate every ``decay_steps``
+    decay_steps: int = 200  # (continuously: lr = lr0 * decay ** (step / decay_steps))
+    grad_clip: float = 10.0  # max gradient norm; steps with a non-finite loss are skipped
+    synthetic_fraction: float = 0.3  # probability a step draws a synthetic pair (when there are any)
     validate_every: int = 250
     checkpoint_every: int = 50
     seed: int = 0
     augmentation: Augmentation = field(default_factory=Augmentation)
-    freeze_vit: bool = False          # True when pretrained DINOv2 weights were loaded
+    freeze_vit: bool = False  # True when pretrained DINOv2 weights were loaded
     # Draw a pairs file uniformly first, then one of its pairs, so a scene (a file) with many pairs
     # does not crowd out the others (False: one pair uniformly of all, the single-scene recipe).
     balance_files: bool = False
@@ -68,7 +70,7 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         d = dict(d)
         d["augmentation"] = Augmentation(**d.get("augmentation", {}))
         sensor = dict(d.get("sensor", {}))
@@ -88,8 +90,14 @@ ValidateFn = Callable[[DINOReg], dict[str, Any]]
 class Trainer:
     """Trains ``model`` on ``train_pairs``; ``validate(model)`` returns metrics (e.g. PIR, IR, RR)."""
 
-    def __init__(self, model: DINOReg, train_pairs: list[TrainingPair], config: TrainConfig,
-                 out_dir: str | Path, validate: Optional[ValidateFn] = None) -> None:
+    def __init__(
+        self,
+        model: DINOReg,
+        train_pairs: list[TrainingPair],
+        config: TrainConfig,
+        out_dir: str | Path,
+        validate: ValidateFn | None = None,
+    ) -> None:
         if not train_pairs:
             raise InputError("training needs at least one training pair")
         self.model = model
@@ -163,13 +171,16 @@ class Trainer:
         return row
 
     # ------------------------------------------------------------------ loop
-    def run(self, steps: int | None = None, progress: Optional[Callable[[dict[str, Any]], None]] = None) -> None:
+    def run(self, steps: int | None = None, progress: Callable[[dict[str, Any]], None] | None = None) -> None:
         """Train until ``steps`` (default ``config.steps``) steps are done, validating and saving on schedule."""
         target = self.config.steps if steps is None else int(steps)
         while self.step < target:
             row = self.train_step()
-            if self.validate_fn is not None and self.config.validate_every > 0 and (
-                    self.step % self.config.validate_every == 0 or self.step == target):
+            if (
+                self.validate_fn is not None
+                and self.config.validate_every > 0
+                and (self.step % self.config.validate_every == 0 or self.step == target)
+            ):
                 row = dict(row, validation=self.run_validation())
             if self.step % self.config.checkpoint_every == 0 or self.step == target:
                 self.save(self.out_dir / "last.pt")
@@ -196,13 +207,22 @@ class Trainer:
 
     # ------------------------------------------------------------------ checkpoints
     def state(self, with_optimizer: bool = True) -> dict[str, Any]:
-        train = {"format": TRAIN_STATE_FORMAT, "train_config": self.config.to_dict(), "step": self.step,
-                 "history": self.history, "validation": self.validation,
-                 "best": None if self.best is None else list(self.best)}
+        train = {
+            "format": TRAIN_STATE_FORMAT,
+            "train_config": self.config.to_dict(),
+            "step": self.step,
+            "history": self.history,
+            "validation": self.validation,
+            "best": None if self.best is None else list(self.best),
+        }
         if with_optimizer:
             train["optimizer"] = self.optimizer.state_dict()
-        return {"format": CHECKPOINT_FORMAT, "config": self.model.config.to_dict(),
-                "state_dict": self.model.state_dict(), "extra": {"train": train}}
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "config": self.model.config.to_dict(),
+            "state_dict": self.model.state_dict(),
+            "extra": {"train": train},
+        }
 
     def save(self, path: str | Path, with_optimizer: bool = True) -> Path:
         path = Path(path)
@@ -216,8 +236,10 @@ class Trainer:
         payload = read_checkpoint(path)
         train = (payload.get("extra") or {}).get("train")
         if not train or train.get("format") != TRAIN_STATE_FORMAT or "optimizer" not in train:
-            raise InputError(f"{path}: not a resumable training checkpoint (no optimizer state); "
-                             "resume from the run folder's last.pt")
+            raise InputError(
+                f"{path}: not a resumable training checkpoint (no optimizer state); "
+                "resume from the run folder's last.pt"
+            )
         if payload.get("config") != self.model.config.to_dict():
             raise InputError(f"{path}: the checkpoint's model config differs from the model being trained")
         load_state_dict_checked(self.model, payload["state_dict"], strict=True)
@@ -300,15 +322,28 @@ def evaluate_pairs(model: DINOReg, pairs: list[TrainingPair]) -> dict[str, Any]:
         o = model_outcome(model(p.ref, p.src), p.ref, p.src, p.T)
         ms = (time.perf_counter() - t0) * 1e3
         bin_name = None if p.overlap is None else assign_bin(p.overlap, DEFAULT_BINS)
-        rows.append(M.pair_metrics(o["T"], p.T, p.src.geometry.pyramid.points[0], o["corr"], o["PIR"], ms,
-                                   p.name, overlap=p.overlap, bin=bin_name, status=o["status"], reason=o["reason"]))
+        rows.append(
+            M.pair_metrics(
+                o["T"],
+                p.T,
+                p.src.geometry.pyramid.points[0],
+                o["corr"],
+                o["PIR"],
+                ms,
+                p.name,
+                overlap=p.overlap,
+                bin=bin_name,
+                status=o["status"],
+                reason=o["reason"],
+            )
+        )
     summary = M.summarize(rows, by_scene=False)["pair_mean"]
-    out: dict[str, Any] = {k: summary[k] for k in ("PIR", "IR", "FMR", "RR", "RRE_median_registered",
-                                                   "RTE_median_registered", "n")}
+    out: dict[str, Any] = {
+        k: summary[k] for k in ("PIR", "IR", "FMR", "RR", "RRE_median_registered", "RTE_median_registered", "n")
+    }
     for b in DEFAULT_BINS:
         sub = [r for r in rows if r.bin == b]
         if sub:
             s = M.summarize(sub, by_scene=False)["pair_mean"]
             out[b] = {k: s[k] for k in ("PIR", "IR", "RR", "n")}
     return out
-

@@ -17,11 +17,12 @@ Everything that depends on one cloud only (``r_hat`` and the rotary tables) is c
 Shapes are batch-free: one cloud is ``(N, C)``. ``D`` = hidden_dim, ``H`` = num_heads,
 ``hd = D / H`` (head_dim, must be even for the rotary pairs).
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Optional, Sequence
 
 import torch
 import torch.nn as nn
@@ -50,14 +51,13 @@ class TransformerInputError(InputError):
 # ----------------------------------------------------------------------------------------------
 
 
-def _check_cloud(name: str, x: torch.Tensor, width: Optional[int] = None, rows: Optional[int] = None) -> None:
+def _check_cloud(name: str, x: torch.Tensor, width: int | None = None, rows: int | None = None) -> None:
     """Raise TransformerInputError unless ``x`` is a finite floating (rows, width) tensor."""
     if not isinstance(x, torch.Tensor):
         raise TransformerInputError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
     if x.dim() != 2:
         raise TransformerInputError(
-            f"{name} must have shape (N, {width if width is not None else 'C'}) (batch-free), "
-            f"got {tuple(x.shape)}"
+            f"{name} must have shape (N, {width if width is not None else 'C'}) (batch-free), got {tuple(x.shape)}"
         )
     if width is not None and x.shape[1] != width:
         raise TransformerInputError(f"{name} must have {width} columns, got shape {tuple(x.shape)}")
@@ -71,7 +71,7 @@ def _check_cloud(name: str, x: torch.Tensor, width: Optional[int] = None, rows: 
         raise TransformerInputError(f"{name} contains NaN or Inf values")
 
 
-def _check_mask(name: str, mask: Optional[torch.Tensor], rows: int) -> None:
+def _check_mask(name: str, mask: torch.Tensor | None, rows: int) -> None:
     if mask is None:
         return
     if mask.dtype != torch.bool or mask.shape != (rows,):
@@ -248,8 +248,9 @@ class GeometricStructureEmbedding(nn.Module):
         """points (N, 3) metres -> shared r_hat (N, N, D)."""
         return self.shared_projection(self.structure_embedding(points))
 
-    def rotated_projection(self, points: torch.Tensor, cos_pp: torch.Tensor, sin_pp: torch.Tensor,
-                           num_heads: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def rotated_projection(
+        self, points: torch.Tensor, cos_pp: torch.Tensor, sin_pp: torch.Tensor, num_heads: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``R(p'_j) r_hat_ij`` per head, with the rotation folded into ``W^R``.
 
         ``R(p'_j) (W^R a + b) = (R(p'_j) W^R) a + R(p'_j) b``: the key's rotation is applied to the
@@ -323,7 +324,7 @@ class MixedPositionalEmbedding(nn.Module):
     angles equals rotating every head separately).
     """
 
-    def __init__(self, hidden_dim: int, num_heads: int, mlp_hidden: Optional[int] = None) -> None:
+    def __init__(self, hidden_dim: int, num_heads: int, mlp_hidden: int | None = None) -> None:
         super().__init__()
         if hidden_dim % num_heads != 0 or (hidden_dim // num_heads) % 2 != 0:
             raise TransformerInputError(
@@ -356,8 +357,11 @@ class MixedPositionalEmbedding(nn.Module):
 
 
 def _combine_scores(
-    q_a: torch.Tensor, k_a: torch.Tensor, q_b: Optional[torch.Tensor], r_b: Optional[torch.Tensor],
-    r_bias: Optional[torch.Tensor] = None,
+    q_a: torch.Tensor,
+    k_a: torch.Tensor,
+    q_b: torch.Tensor | None,
+    r_b: torch.Tensor | None,
+    r_bias: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """(q_a.k_a + q_b.(r_b + r_bias)) / sqrt(hd).
 
@@ -385,11 +389,11 @@ def rotate_geometric_embedding(r_hat: torch.Tensor, cos_pp: torch.Tensor, sin_pp
 def self_attention_scores(
     q: torch.Tensor,
     k: torch.Tensor,
-    r_hat: Optional[torch.Tensor],
-    cos_p: Optional[torch.Tensor] = None,
-    sin_p: Optional[torch.Tensor] = None,
-    cos_pp: Optional[torch.Tensor] = None,
-    sin_pp: Optional[torch.Tensor] = None,
+    r_hat: torch.Tensor | None,
+    cos_p: torch.Tensor | None = None,
+    sin_p: torch.Tensor | None = None,
+    cos_pp: torch.Tensor | None = None,
+    sin_pp: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Pre-softmax self-attention scores of eq. mixed_attn, per head.
 
@@ -436,12 +440,12 @@ class CloudPositions:
 
     mode: str
     num_points: int
-    geo: Optional[torch.Tensor] = None
-    cos_p: Optional[torch.Tensor] = None
-    sin_p: Optional[torch.Tensor] = None
-    cos_pp: Optional[torch.Tensor] = None
-    sin_pp: Optional[torch.Tensor] = None
-    geo_bias: Optional[torch.Tensor] = None
+    geo: torch.Tensor | None = None
+    cos_p: torch.Tensor | None = None
+    sin_p: torch.Tensor | None = None
+    cos_pp: torch.Tensor | None = None
+    sin_pp: torch.Tensor | None = None
+    geo_bias: torch.Tensor | None = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -483,7 +487,7 @@ class _AttentionBase(nn.Module):
         self.output = AttentionOutput(d_model, dropout)
 
     def _finish(
-        self, x: torch.Tensor, scores: torch.Tensor, v: torch.Tensor, key_mask: Optional[torch.Tensor]
+        self, x: torch.Tensor, scores: torch.Tensor, v: torch.Tensor, key_mask: torch.Tensor | None
     ) -> torch.Tensor:
         """Softmax over keys, weighted sum of v, output Linear, residual + LayerNorm, feed-forward."""
         if key_mask is not None:
@@ -534,9 +538,7 @@ class MixedSelfAttention(_AttentionBase):
             scores = _combine_scores(q, k, None, None)
         return scores, v
 
-    def forward(
-        self, x: torch.Tensor, pos: CloudPositions, key_mask: Optional[torch.Tensor] = None
-    ) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, pos: CloudPositions, key_mask: torch.Tensor | None = None) -> torch.Tensor:
         """x (N, D) features, pos from encode_positions, key_mask (N,) bool True = ignore -> (N, D)."""
         scores, v = self.attention_logits(x, pos)
         return self._finish(x, scores, v, key_mask)
@@ -545,9 +547,7 @@ class MixedSelfAttention(_AttentionBase):
 class CrossAttention(_AttentionBase):
     """Plain multi-head attention of x over memory (other cloud), residual + LayerNorm, feed-forward."""
 
-    def forward(
-        self, x: torch.Tensor, memory: torch.Tensor, memory_mask: Optional[torch.Tensor] = None
-    ) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, memory: torch.Tensor, memory_mask: torch.Tensor | None = None) -> torch.Tensor:
         """x (N, D) queries, memory (M, D) keys/values, memory_mask (M,) bool True = ignore -> (N, D)."""
         h = self.num_heads
         q = _split_heads(self.proj_q(x), h)
@@ -580,7 +580,7 @@ class VisualGeometricTransformer(nn.Module):
         sigma_a: float = 15.0,
         angle_k: int = 3,
         pe: str = "mixed",
-        mlp_hidden: Optional[int] = None,
+        mlp_hidden: int | None = None,
         reduction: str = "max",
         dropout: float = 0.0,
         negative_slope: float = 0.1,
@@ -617,13 +617,13 @@ class VisualGeometricTransformer(nn.Module):
         self.out_proj = nn.Linear(hidden_dim, output_dim)
 
     @classmethod
-    def from_preset(cls, name: str, **overrides: object) -> "VisualGeometricTransformer":
+    def from_preset(cls, name: str, **overrides: object) -> VisualGeometricTransformer:
         """Build 'standard' (hidden 256, 4 heads) or 'super' (hidden 512, 8 heads); overrides win."""
         if name not in PRESETS:
             raise TransformerInputError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}")
         return cls(**{**PRESETS[name], **overrides})  # type: ignore[arg-type]
 
-    def encode_positions(self, points: torch.Tensor, uv: Optional[torch.Tensor] = None) -> CloudPositions:
+    def encode_positions(self, points: torch.Tensor, uv: torch.Tensor | None = None) -> CloudPositions:
         """Per-cloud positional work (cache it per frame in a stream).
 
         Args:
@@ -650,8 +650,9 @@ class VisualGeometricTransformer(nn.Module):
         cos_pp_full, sin_pp_full = rotary_cos_sin(pp)  # (N, D/2)
         geo, geo_bias = self.embedding.rotated_projection(points, cos_pp_full, sin_pp_full, h)
         cos_pp, sin_pp = _split_heads(cos_pp_full, h), _split_heads(sin_pp_full, h)
-        return CloudPositions("mixed", n, geo=geo, cos_p=cos_p, sin_p=sin_p, cos_pp=cos_pp, sin_pp=sin_pp,
-                              geo_bias=geo_bias)
+        return CloudPositions(
+            "mixed", n, geo=geo, cos_p=cos_p, sin_p=sin_p, cos_pp=cos_pp, sin_pp=sin_pp, geo_bias=geo_bias
+        )
 
     def forward_encoded(
         self,
@@ -659,8 +660,8 @@ class VisualGeometricTransformer(nn.Module):
         src_feats: torch.Tensor,
         ref_pos: CloudPositions,
         src_pos: CloudPositions,
-        ref_masks: Optional[torch.Tensor] = None,
-        src_masks: Optional[torch.Tensor] = None,
+        ref_masks: torch.Tensor | None = None,
+        src_masks: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-pair work. feats (N, Cin) / (M, Cin), positions from encode_positions -> (N, Dout), (M, Dout)."""
         _check_cloud("ref_feats", ref_feats, self.input_dim, rows=ref_pos.num_points)
@@ -688,10 +689,10 @@ class VisualGeometricTransformer(nn.Module):
         src_points: torch.Tensor,
         ref_feats: torch.Tensor,
         src_feats: torch.Tensor,
-        ref_uv: Optional[torch.Tensor] = None,
-        src_uv: Optional[torch.Tensor] = None,
-        ref_masks: Optional[torch.Tensor] = None,
-        src_masks: Optional[torch.Tensor] = None,
+        ref_uv: torch.Tensor | None = None,
+        src_uv: torch.Tensor | None = None,
+        ref_masks: torch.Tensor | None = None,
+        src_masks: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Refine superpoint features of a pair.
 

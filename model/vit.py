@@ -52,9 +52,9 @@ from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from dinoreg_edge.errors import InputError
-from torch import nn
 
 __all__ = [
     "ViTConfig",
@@ -135,13 +135,10 @@ class ViTConfig:
                 raise ViTConfigError(f"ViTConfig.{name} must be a positive int, got {value!r}")
         if self.embed_dim % self.num_heads != 0:
             raise ViTConfigError(
-                f"ViTConfig.embed_dim ({self.embed_dim}) must be divisible by num_heads "
-                f"({self.num_heads})"
+                f"ViTConfig.embed_dim ({self.embed_dim}) must be divisible by num_heads ({self.num_heads})"
             )
         if not _is_int(self.num_register_tokens) or self.num_register_tokens < 0:
-            raise ViTConfigError(
-                f"ViTConfig.num_register_tokens must be an int >= 0, got {self.num_register_tokens!r}"
-            )
+            raise ViTConfigError(f"ViTConfig.num_register_tokens must be an int >= 0, got {self.num_register_tokens!r}")
         if not (isinstance(self.mlp_ratio, (int, float)) and self.mlp_ratio > 0):
             raise ViTConfigError(f"ViTConfig.mlp_ratio must be > 0, got {self.mlp_ratio!r}")
         if int(self.embed_dim * self.mlp_ratio) < 1:
@@ -152,13 +149,10 @@ class ViTConfig:
             raise ViTConfigError(f"ViTConfig.layer_norm_eps must be > 0, got {self.layer_norm_eps!r}")
         if self.interpolate_antialias not in (None, True, False):
             raise ViTConfigError(
-                f"ViTConfig.interpolate_antialias must be None, True or False, "
-                f"got {self.interpolate_antialias!r}"
+                f"ViTConfig.interpolate_antialias must be None, True or False, got {self.interpolate_antialias!r}"
             )
         p = self.patch_size
-        if not _is_int(self.pretrain_image_size) or self.pretrain_image_size < p or (
-            self.pretrain_image_size % p != 0
-        ):
+        if not _is_int(self.pretrain_image_size) or self.pretrain_image_size < p or (self.pretrain_image_size % p != 0):
             raise ViTConfigError(
                 f"ViTConfig.pretrain_image_size must be a positive multiple of patch_size={p} "
                 f"(at least one patch), got {self.pretrain_image_size!r}"
@@ -457,13 +451,10 @@ class DinoV2ViT(nn.Module):
         shape = tuple(images.shape)
         if images.dim() != 4 or shape[1] != 3 or shape[2:] != (h, w):
             raise ViTInputError(
-                f"images must have shape {expected} (ImageNet-normalised RGB at the model's "
-                f"input_size), got {shape}"
+                f"images must have shape {expected} (ImageNet-normalised RGB at the model's input_size), got {shape}"
             )
         if not images.is_floating_point():
-            raise ViTInputError(
-                f"images must be a floating-point tensor (ImageNet-normalised), got {images.dtype}"
-            )
+            raise ViTInputError(f"images must be a floating-point tensor (ImageNet-normalised), got {images.dtype}")
 
     def forward_tokens(self, images: torch.Tensor) -> torch.Tensor:
         """Full normalised token sequence.
@@ -719,9 +710,7 @@ def _square_grid(shape: Shape, embed_dim: int) -> int | None:
     return g if g * g == shape[1] - 1 else None
 
 
-def load_dinov2_weights(
-    model: DinoV2ViT, state_dict: Mapping[str, object], strict: bool = True
-) -> LoadReport:
+def load_dinov2_weights(model: DinoV2ViT, state_dict: Mapping[str, object], strict: bool = True) -> LoadReport:
     """Load DINOv2 weights in the official or Hugging Face layout into ``model``.
 
     The layout is detected from the keys (see the module docstring); Hugging Face q/k/v

@@ -2,13 +2,15 @@
 sensitivity fallback, and a manifest that records the policy, the nodes kept float and the errors
 measured against FP32 on held-back frames.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
 import json
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.quantize.calibration import CalibrationSet, record_calibration
@@ -61,8 +63,10 @@ def quantize_bundle(
     src, out = Path(bundle_dir), Path(out_dir)
     manifest = verify_bundle(src)
     if manifest.quantization:
-        raise InputError(f"{src} is already quantized ({manifest.quantization.get('format', 'int8')}); "
-                         "quantize the FP32 bundle it came from")
+        raise InputError(
+            f"{src} is already quantized ({manifest.quantization.get('format', 'int8')}); "
+            "quantize the FP32 bundle it came from"
+        )
     if out.resolve() == src.resolve():
         raise InputError("--out must differ from the FP32 bundle folder")
     if out.exists() and any(out.iterdir()):
@@ -83,9 +87,20 @@ def quantize_bundle(
             if pol is None:
                 raise BundleError(f"no quantization policy for subgraph {sub.name!r}")
             results[sub.name] = quantize_subgraph(
-                sub.name, src / sub.file, out / sub.file, pol, calib_set.feeds.get(sub.name, []),
-                held_set.feeds.get(sub.name, []), [o.name for o in sub.outputs], Path(tmp), tolerance, method,
-                threads, min_speedup=min_speedup, say=say)
+                sub.name,
+                src / sub.file,
+                out / sub.file,
+                pol,
+                calib_set.feeds.get(sub.name, []),
+                held_set.feeds.get(sub.name, []),
+                [o.name for o in sub.outputs],
+                Path(tmp),
+                tolerance,
+                method,
+                threads,
+                min_speedup=min_speedup,
+                say=say,
+            )
     doc = json.loads((src / "manifest.json").read_text())
     # an acceptance rule is calibrated on one bundle's outputs: the INT8 bundle needs its own
     # (python -m dinoreg_edge.bench.acceptance --bundle OUT --write-bundle)
@@ -95,8 +110,11 @@ def quantize_bundle(
         entry["precision"] = r.precision
         entry["sha256"] = sha256_file(out / entry["file"])
         if r.precision != "fp32":
-            entry["verification"] = {"vs_fp32": r.errors, "tolerance_cosine": tolerance,
-                                     "inputs": "held-back calibration frames (see quantization.calibration)"}
+            entry["verification"] = {
+                "vs_fp32": r.errors,
+                "tolerance_cosine": tolerance,
+                "inputs": "held-back calibration frames (see quantization.calibration)",
+            }
     import onnxruntime
 
     doc["quantization"] = {
@@ -116,9 +134,17 @@ def quantize_bundle(
     return doc
 
 
-def calibration_summary(recorded: CalibrationSet, calib_set: CalibrationSet, held_set: CalibrationSet,
-                        method: str) -> dict[str, Any]:
+def calibration_summary(
+    recorded: CalibrationSet, calib_set: CalibrationSet, held_set: CalibrationSet, method: str
+) -> dict[str, Any]:
     """The manifest's calibration record: where the frames came from and how many samples each side had."""
-    return {"source": recorded.source, "method": method, "pairs": calib_set.pairs, "held_back_pairs": held_set.pairs,
-            "samples": calib_set.counts(), "held_back_samples": held_set.counts(), "skipped": recorded.skipped,
-            "preprocessing": "the FP32 bundle's runtime (Registrar): the same inputs the deployed runtime feeds"}
+    return {
+        "source": recorded.source,
+        "method": method,
+        "pairs": calib_set.pairs,
+        "held_back_pairs": held_set.pairs,
+        "samples": calib_set.counts(),
+        "held_back_samples": held_set.counts(),
+        "skipped": recorded.skipped,
+        "preprocessing": "the FP32 bundle's runtime (Registrar): the same inputs the deployed runtime feeds",
+    }

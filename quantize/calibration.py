@@ -8,11 +8,13 @@ recorded feed is checked to carry the registry's input names. One registered pai
 and two geometric samples (one per frame, per-frame-normalised models) and one fusion and one fine
 sample.
 """
+
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -40,7 +42,9 @@ class RecordingBundle(Bundle):
     def run(self, name: str, feeds: dict[str, Any]) -> list[Any]:
         expected = SUBGRAPHS[name].input_names(self.layout)
         if tuple(feeds) != expected:
-            raise BundleError(f"calibration: the {name} feeds {list(feeds)} are not the registry's inputs {list(expected)}")
+            raise BundleError(
+                f"calibration: the {name} feeds {list(feeds)} are not the registry's inputs {list(expected)}"
+            )
         self.recorded.setdefault(name, []).append({k: np.array(v, copy=True) for k, v in feeds.items()})
         return super().run(name, feeds)
 
@@ -63,7 +67,7 @@ class CalibrationSet:
     source: str
     skipped: list[str] = field(default_factory=list)
 
-    def split(self, held_out: int) -> tuple["CalibrationSet", "CalibrationSet"]:
+    def split(self, held_out: int) -> tuple[CalibrationSet, CalibrationSet]:
         """(calibration, held-back) split by pair: the last ``held_out`` pairs are held back.
 
         Splitting by pair (not by sample) keeps the two frames of a pair on one side, so the
@@ -141,8 +145,14 @@ def calibration_pairs(source: Path, count: int, root: Path | None = None) -> tup
     raise InputError(f"--calib {source}: expected a 3DMatch-layout scan folder or a pairs file (.json)")
 
 
-def record_calibration(bundle_dir: str | Path, source: Path, count: int, root: Path | None = None,
-                       threads: int = 2, progress: ProgressFn | None = None) -> CalibrationSet:
+def record_calibration(
+    bundle_dir: str | Path,
+    source: Path,
+    count: int,
+    root: Path | None = None,
+    threads: int = 2,
+    progress: ProgressFn | None = None,
+) -> CalibrationSet:
     """Register ``count`` real pairs with the FP32 bundle and record every subgraph's inputs."""
     from dinoreg_edge.runtime.pipeline import Registrar
 
@@ -163,7 +173,7 @@ def record_calibration(bundle_dir: str | Path, source: Path, count: int, root: P
         except GeometryError as exc:
             # a pair the runtime cannot prepare (too few points) is not calibration data; drop what it recorded
             for k, v in bundle.recorded.items():
-                del v[before.get(k, 0):]
+                del v[before.get(k, 0) :]
             skipped.append(f"{pair.name}: {exc}")
         else:
             for k, v in bundle.recorded.items():
@@ -172,6 +182,8 @@ def record_calibration(bundle_dir: str | Path, source: Path, count: int, root: P
         if progress is not None:
             progress(i + 1, len(names))
     if len(used) < 2:
-        raise InputError(f"--calib {source}: only {len(used)} pair(s) could be registered "
-                         f"(need 2 or more); skipped: {'; '.join(skipped[:3])}")
+        raise InputError(
+            f"--calib {source}: only {len(used)} pair(s) could be registered "
+            f"(need 2 or more); skipped: {'; '.join(skipped[:3])}"
+        )
     return CalibrationSet(bundle.recorded, owner, used, str(source), skipped)

@@ -9,9 +9,11 @@ Per output tensor:
 
 Entries the fine subgraph masks (log-probability -1e12) are left out.
 """
+
 from __future__ import annotations
 
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -45,8 +47,9 @@ def _row_cosine(ref: np.ndarray, got: np.ndarray) -> float:
     return float(cos.mean())
 
 
-def output_errors(reference: Sequence[Sequence[np.ndarray]], quantized: Sequence[Sequence[np.ndarray]],
-                  names: Sequence[str]) -> dict[str, dict[str, float]]:
+def output_errors(
+    reference: Sequence[Sequence[np.ndarray]], quantized: Sequence[Sequence[np.ndarray]], names: Sequence[str]
+) -> dict[str, dict[str, float]]:
     """Error metrics per output name over samples: ``reference[s][k]`` vs ``quantized[s][k]``."""
     out: dict[str, dict[str, float]] = {}
     for k, name in enumerate(names):
@@ -65,8 +68,12 @@ def output_errors(reference: Sequence[Sequence[np.ndarray]], quantized: Sequence
             if valid.any():
                 max_abs = max(max_abs, float(np.abs(r[valid] - g[valid]).max()))
                 max_ref = max(max_ref, float(np.abs(r[valid]).max()))
-        out[name] = {"cosine": min(cos), "row_cosine": min(row), "max_abs_error": max_abs,
-                     "max_rel_error": max_abs / max(max_ref, 1e-12)}
+        out[name] = {
+            "cosine": min(cos),
+            "row_cosine": min(row),
+            "max_abs_error": max_abs,
+            "max_rel_error": max_abs / max(max_ref, 1e-12),
+        }
     return out
 
 
@@ -75,8 +82,12 @@ def worst_cosine(errors: dict[str, dict[str, float]]) -> float:
     return min(min(e["cosine"], e["row_cosine"]) for e in errors.values())
 
 
-def subgraph_errors(reference_outputs: Sequence[Sequence[np.ndarray]], run_quantized: RunFn,
-                    feeds: Sequence[dict[str, np.ndarray]], names: Sequence[str]) -> dict[str, Any]:
+def subgraph_errors(
+    reference_outputs: Sequence[Sequence[np.ndarray]],
+    run_quantized: RunFn,
+    feeds: Sequence[dict[str, np.ndarray]],
+    names: Sequence[str],
+) -> dict[str, Any]:
     """Run the quantized subgraph on ``feeds`` and compare every output with the FP32 outputs on the
     same feeds (``reference_outputs[s]``, computed once by the caller; see the module docstring)."""
     got = [run_quantized(f) for f in feeds]

@@ -15,6 +15,7 @@ iterations are tiny matrix-vector products that integer kernels would not speed 
 A quantizable subgraph that INT8 does not make faster stays float as well (the speed check of
 :mod:`quantize.quantizer`, ``--min-speedup``).
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
@@ -70,14 +71,24 @@ class SubgraphPolicy:
 
 
 _POLICIES: dict[str, SubgraphPolicy] = {
-    "visual": SubgraphPolicy(True, reason="ViT linear layers (qkv, proj, MLP) in INT8; attention products, "
-                                          "LayerNorm, Softmax and GELU float"),
-    "geometric": SubgraphPolicy(True, reason="KPConv and unary linear layers in INT8; neighbour gathers, kernel "
-                                             "correlations and instance norms float"),
-    "fusion": SubgraphPolicy(True, reason="fusion MLPs and attention projections in INT8; attention products, "
-                                          "tabulated embedding lookups, LayerNorm and Softmax float"),
-    "fine": SubgraphPolicy(False, reason="score product + Sinkhorn kept float (the correspondence threshold reads "
-                                         "its log-probabilities directly)"),
+    "visual": SubgraphPolicy(
+        True, reason="ViT linear layers (qkv, proj, MLP) in INT8; attention products, LayerNorm, Softmax and GELU float"
+    ),
+    "geometric": SubgraphPolicy(
+        True,
+        reason="KPConv and unary linear layers in INT8; neighbour gathers, kernel "
+        "correlations and instance norms float",
+    ),
+    "fusion": SubgraphPolicy(
+        True,
+        reason="fusion MLPs and attention projections in INT8; attention products, "
+        "tabulated embedding lookups, LayerNorm and Softmax float",
+    ),
+    "fine": SubgraphPolicy(
+        False,
+        reason="score product + Sinkhorn kept float (the correspondence threshold reads "
+        "its log-probabilities directly)",
+    ),
 }
 _unknown = sorted(set(_POLICIES) - set(SUBGRAPH_NAMES))
 if _unknown:
@@ -85,11 +96,13 @@ if _unknown:
 # keyed by the registry, in its order; a subgraph without a policy of its own stays float
 DEFAULT_POLICY: dict[str, SubgraphPolicy] = {
     name: _POLICIES.get(name, SubgraphPolicy(False, reason="no INT8 policy for this subgraph yet: kept float"))
-    for name in SUBGRAPH_NAMES}
+    for name in SUBGRAPH_NAMES
+}
 
 
-def make_policy(visual_activations: str = "uint8", float_subgraphs: tuple[str, ...] = (),
-                quantize_outputs: bool = False) -> dict[str, SubgraphPolicy]:
+def make_policy(
+    visual_activations: str = "uint8", float_subgraphs: tuple[str, ...] = (), quantize_outputs: bool = False
+) -> dict[str, SubgraphPolicy]:
     """The default policy with the ViT's activation type, the output setting and any subgraphs forced to float."""
     policy = {k: replace(v, quantize_outputs=quantize_outputs) for k, v in DEFAULT_POLICY.items()}
     policy["visual"] = replace(policy["visual"], activations=visual_activations)

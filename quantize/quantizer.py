@@ -9,13 +9,15 @@
    quantized nodes (:mod:`quantize.sensitivity`) go back to float — 1, 1, 2, 4, ... more each
    round — and the subgraph is quantized again. Every round is recorded.
 """
+
 from __future__ import annotations
 
 import logging
 import shutil
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -37,7 +39,7 @@ class SubgraphResult:
     """What happened to one subgraph (recorded in the INT8 manifest)."""
 
     name: str
-    precision: str                       # 'int8' (QDQ) or 'fp32'
+    precision: str  # 'int8' (QDQ) or 'fp32'
     policy: dict[str, Any]
     excluded_nodes: list[str] = field(default_factory=list)
     quantized_nodes: int = 0
@@ -45,19 +47,30 @@ class SubgraphResult:
     rounds: list[dict[str, Any]] = field(default_factory=list)
     tolerance_met: bool = True
     timing: dict[str, Any] | None = None  # speed check: FP32 / INT8 medians (ms) and speedup
-    kept_float: str = ""                  # why a quantizable subgraph stayed float
+    kept_float: str = ""  # why a quantizable subgraph stayed float
 
     def to_dict(self) -> dict[str, Any]:
-        return {"precision": self.precision, "policy": self.policy, "quantized_nodes": self.quantized_nodes,
-                "excluded_nodes": self.excluded_nodes, "errors": self.errors, "rounds": self.rounds,
-                "tolerance_met": self.tolerance_met, "timing": self.timing, "kept_float": self.kept_float}
+        return {
+            "precision": self.precision,
+            "policy": self.policy,
+            "quantized_nodes": self.quantized_nodes,
+            "excluded_nodes": self.excluded_nodes,
+            "errors": self.errors,
+            "rounds": self.rounds,
+            "tolerance_met": self.tolerance_met,
+            "timing": self.timing,
+            "kept_float": self.kept_float,
+        }
 
 
 def _calibration_method(name: str):
     from onnxruntime.quantization import CalibrationMethod
 
-    return {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
-            "entropy": CalibrationMethod.Entropy}[name]
+    return {
+        "minmax": CalibrationMethod.MinMax,
+        "percentile": CalibrationMethod.Percentile,
+        "entropy": CalibrationMethod.Entropy,
+    }[name]
 
 
 def preprocess(float_path: Path, out_path: Path) -> Path:
@@ -100,26 +113,45 @@ def coordinate_matmuls(model_path: Path) -> list[str]:
     return names
 
 
-def quantize_qdq(model_path: Path, out_path: Path, policy: SubgraphPolicy, calib_feeds: Sequence[dict[str, np.ndarray]],
-                 excluded: Sequence[str], cache: Path, method: str = "minmax") -> None:
+def quantize_qdq(
+    model_path: Path,
+    out_path: Path,
+    policy: SubgraphPolicy,
+    calib_feeds: Sequence[dict[str, np.ndarray]],
+    excluded: Sequence[str],
+    cache: Path,
+    method: str = "minmax",
+) -> None:
     """One ``quantize_static`` call (QDQ, INT8 per-channel symmetric weights)."""
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
 
     int16 = policy.activations == "int16"
     quantize_static(
-        str(model_path), str(out_path), FeedReader(calib_feeds), quant_format=QuantFormat.QDQ,
-        op_types_to_quantize=list(policy.op_types), per_channel=policy.per_channel, reduce_range=False,
-        activation_type=QuantType.QInt16 if int16 else QuantType.QUInt8, weight_type=QuantType.QInt8,
-        nodes_to_exclude=list(excluded), calibrate_method=_calibration_method(method),
-        extra_options={"WeightSymmetric": True, "ActivationSymmetric": int16, "UseQDQContribOps": int16,
-                       "MatMulConstBOnly": policy.const_weight_matmuls_only,
-                       "OpTypesToExcludeOutputQuantization": [] if policy.quantize_outputs else list(policy.op_types)},
+        str(model_path),
+        str(out_path),
+        FeedReader(calib_feeds),
+        quant_format=QuantFormat.QDQ,
+        op_types_to_quantize=list(policy.op_types),
+        per_channel=policy.per_channel,
+        reduce_range=False,
+        activation_type=QuantType.QInt16 if int16 else QuantType.QUInt8,
+        weight_type=QuantType.QInt8,
+        nodes_to_exclude=list(excluded),
+        calibrate_method=_calibration_method(method),
+        extra_options={
+            "WeightSymmetric": True,
+            "ActivationSymmetric": int16,
+            "UseQDQContribOps": int16,
+            "MatMulConstBOnly": policy.const_weight_matmuls_only,
+            "OpTypesToExcludeOutputQuantization": [] if policy.quantize_outputs else list(policy.op_types),
+        },
         calibration_cache_path=str(cache),
     )
 
 
-def time_alternately(sessions: Sequence[Any], feeds: dict[str, np.ndarray], runs: int = 9,
-                     warmup: int = 2) -> list[float]:
+def time_alternately(
+    sessions: Sequence[Any], feeds: dict[str, np.ndarray], runs: int = 9, warmup: int = 2
+) -> list[float]:
     """Median wall time (ms) of each session on ``feeds``, run A, B, A, B, ... so noise hits all alike."""
     import time
 
@@ -137,6 +169,7 @@ def time_alternately(sessions: Sequence[Any], feeds: dict[str, np.ndarray], runs
 
 def count_quantized(path: Path, op_types: Sequence[str]) -> int:
     import onnx
+
     from dinoreg_edge.quantize.sensitivity import quantized_nodes
 
     return len(quantized_nodes(onnx.load(str(path)), op_types))
@@ -167,8 +200,9 @@ def quantize_subgraph(
         shutil.copyfile(float_path, out_path)
         return result
     if not calib_feeds or not held_feeds:
-        raise ConfigError(f"{name}: quantization needs calibration and held-back feeds "
-                         f"({len(calib_feeds)} / {len(held_feeds)} given)")
+        raise ConfigError(
+            f"{name}: quantization needs calibration and held-back feeds ({len(calib_feeds)} / {len(held_feeds)} given)"
+        )
     pre = preprocess(float_path, workdir / f"{name}.pre.onnx")
     reference = make_session(float_path, threads)
     reference_outputs = [reference.run(None, f) for f in held_feeds]  # the same in every round
@@ -180,9 +214,10 @@ def quantize_subgraph(
         say(f"{name}: quantizing ({len(excluded)} node(s) kept float)")
         quantize_qdq(pre, out_path, policy, calib_feeds, always_float + excluded, cache, method)
         quantized = make_session(out_path, threads)
-        errors = subgraph_errors(reference_outputs, lambda f: quantized.run(None, f), held_feeds, output_names)
-        result.rounds.append({"excluded": len(excluded), "worst_cosine": errors["worst_cosine"],
-                              "outputs": errors["outputs"]})
+        errors = subgraph_errors(reference_outputs, lambda f: quantized.run(None, f), held_feeds, output_names)  # noqa: B023 (called within this iteration)
+        result.rounds.append(
+            {"excluded": len(excluded), "worst_cosine": errors["worst_cosine"], "outputs": errors["outputs"]}
+        )
         say(f"{name}: worst cosine {errors['worst_cosine']:.5f} on {len(held_feeds)} held-back sample(s)")
         if errors["worst_cosine"] >= tolerance or round_no == max_rounds:
             break
@@ -207,9 +242,14 @@ def quantize_subgraph(
         sample = max([*calib_feeds, *held_feeds], key=lambda f: sum(np.asarray(v).size for v in f.values()))
         fp32_ms, int8_ms = time_alternately([reference, quantized], sample)
         speedup = fp32_ms / max(int8_ms, 1e-9)
-        result.timing = {"fp32_ms": round(fp32_ms, 3), "int8_ms": round(int8_ms, 3), "speedup": round(speedup, 3),
-                         "threads": threads, "min_speedup": min_speedup,
-                         "sample_elements": int(sum(np.asarray(v).size for v in sample.values()))}
+        result.timing = {
+            "fp32_ms": round(fp32_ms, 3),
+            "int8_ms": round(int8_ms, 3),
+            "speedup": round(speedup, 3),
+            "threads": threads,
+            "min_speedup": min_speedup,
+            "sample_elements": int(sum(np.asarray(v).size for v in sample.values())),
+        }
         say(f"{name}: INT8 {int8_ms:.1f} ms vs FP32 {fp32_ms:.1f} ms ({speedup:.2f}x)")
         if speedup < min_speedup:
             del quantized
@@ -217,8 +257,10 @@ def quantize_subgraph(
             result.precision = "fp32"
             result.timing["int8_worst_cosine"] = errors["worst_cosine"]
             result.errors, result.quantized_nodes, result.excluded_nodes = None, 0, []
-            result.kept_float = (f"INT8 measured {speedup:.2f}x FP32 ({int8_ms:.1f} vs {fp32_ms:.1f} ms, {threads} "
-                                 f"thread(s)), under the {min_speedup:g}x minimum: the Quantize/Dequantize overhead "
-                                 "outweighs the integer GEMMs here")
+            result.kept_float = (
+                f"INT8 measured {speedup:.2f}x FP32 ({int8_ms:.1f} vs {fp32_ms:.1f} ms, {threads} "
+                f"thread(s)), under the {min_speedup:g}x minimum: the Quantize/Dequantize overhead "
+                "outweighs the integer GEMMs here"
+            )
             say(f"{name}: kept float ({speedup:.2f}x < {min_speedup:g}x)")
     return result

@@ -7,11 +7,13 @@ before vs after its QuantizeLinear -> DequantizeLinear pair; for each weight, th
 its dequantized INT8 copy. A node's score is its worst (lowest) input SQNR; the fallback pass in
 :mod:`quantize.quantizer` returns the lowest-scoring nodes to float first.
 """
+
 from __future__ import annotations
 
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -65,8 +67,9 @@ def quantized_nodes(qdq_model: onnx.ModelProto, op_types: Sequence[str]) -> dict
     return out
 
 
-def node_sqnr(float_path: str | Path, qdq_path: str | Path, feeds: Sequence[dict[str, np.ndarray]],
-              op_types: Sequence[str]) -> dict[str, float]:
+def node_sqnr(
+    float_path: str | Path, qdq_path: str | Path, feeds: Sequence[dict[str, np.ndarray]], op_types: Sequence[str]
+) -> dict[str, float]:
     """Worst input SQNR (dB) of every quantized node on ``feeds`` (lower = more sensitive)."""
     import onnx
     from onnxruntime.quantization import qdq_loss_debug as dbg
@@ -76,11 +79,14 @@ def node_sqnr(float_path: str | Path, qdq_path: str | Path, feeds: Sequence[dict
     with tempfile.TemporaryDirectory(prefix="dinoreg-qdq-") as tmp:
         augmented = str(Path(tmp) / "augmented.onnx")
         # save the float tensors around every Q/DQ pair: pre-quantization and dequantized values
-        dbg.modify_model_output_intermediate_tensors(str(qdq_path), augmented,
-                                                     op_types_for_saving=["QuantizeLinear", "DequantizeLinear"])
+        dbg.modify_model_output_intermediate_tensors(
+            str(qdq_path), augmented, op_types_for_saving=["QuantizeLinear", "DequantizeLinear"]
+        )
         activations = dbg.collect_activations(augmented, FeedReader(feeds))
     sqnr = dbg.compute_signal_to_quantization_noice_ratio
-    act_err = {name: sqnr(m["pre_qdq"], m["post_qdq"]) for name, m in dbg.create_activation_matching(activations).items()}
+    act_err = {
+        name: sqnr(m["pre_qdq"], m["post_qdq"]) for name, m in dbg.create_activation_matching(activations).items()
+    }
     weight_err = dbg.compute_weight_error(dbg.create_weight_matching(str(float_path), str(qdq_path)))
     scores: dict[str, float] = {}
     for name, inputs in nodes.items():

@@ -20,10 +20,12 @@ mirrored frames), measures their false-accept and false-reject rates on held-out
 ``Registrar(acceptance="bundle")`` - the default of ``register``, ``run`` and ``demo`` - reads it
 (README, "Acceptance").
 """
+
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -57,8 +59,11 @@ class ViewRule:
     def rejection(self, inliers: int, correspondences: int, agreement: ViewAgreement) -> str | None:
         """Why the estimate is not accepted, or None when it is."""
         ratio = inliers / correspondences if correspondences else 0.0
-        failed = [] if ratio >= self.min_inlier_ratio else [
-            f"inlier ratio {ratio:.3f} ({inliers} of {correspondences}) below {self.min_inlier_ratio:g}"]
+        failed = (
+            []
+            if ratio >= self.min_inlier_ratio
+            else [f"inlier ratio {ratio:.3f} ({inliers} of {correspondences}) below {self.min_inlier_ratio:g}"]
+        )
         return _not_accepted(failed + self.view_failures(agreement))
 
     def view_rejection(self, agreement: ViewAgreement) -> str | None:
@@ -69,15 +74,26 @@ class ViewRule:
         """Each failed dense view test, said in words (empty when all pass)."""
         a = agreement
         checks = [
-            (a.free_space <= self.max_free_space, f"under the pose {a.free_space:.1%} of the pixels land in space the "
-                                                  f"other camera saw empty (at most {self.max_free_space:.0%})"),
-            (a.consistent >= self.min_consistent, f"only {a.consistent:.1%} of the pixels land on the other view's "
-                                                  f"surface (at least {self.min_consistent:.0%})"),
-            (a.correlation >= self.min_correlation, f"the images disagree where the surfaces meet (intensity "
-                                                    f"correlation {a.correlation:.2f}, at least {self.min_correlation:g})"),
-            (a.detail_correlation >= self.min_detail_correlation,
-             f"the image detail disagrees where the surfaces meet (detail correlation {a.detail_correlation:.2f}, "
-             f"at least {self.min_detail_correlation:g})"),
+            (
+                a.free_space <= self.max_free_space,
+                f"under the pose {a.free_space:.1%} of the pixels land in space the "
+                f"other camera saw empty (at most {self.max_free_space:.0%})",
+            ),
+            (
+                a.consistent >= self.min_consistent,
+                f"only {a.consistent:.1%} of the pixels land on the other view's "
+                f"surface (at least {self.min_consistent:.0%})",
+            ),
+            (
+                a.correlation >= self.min_correlation,
+                f"the images disagree where the surfaces meet (intensity "
+                f"correlation {a.correlation:.2f}, at least {self.min_correlation:g})",
+            ),
+            (
+                a.detail_correlation >= self.min_detail_correlation,
+                f"the image detail disagrees where the surfaces meet (detail correlation {a.detail_correlation:.2f}, "
+                f"at least {self.min_detail_correlation:g})",
+            ),
         ]
         return [why for passed, why in checks if not passed]
 
@@ -112,11 +128,12 @@ class AcceptanceRule:
         for name in ("min_inlier_ratio", "max_free_space"):
             _check_range(self, name, 0.0, 1.0)
         if self.min_verified_ratio is not None and not 0.0 <= self.min_verified_ratio <= self.min_inlier_ratio:
-            raise ConfigError(f"acceptance min_verified_ratio must be in [0, min_inlier_ratio], got "
-                              f"{self.min_verified_ratio!r}")
+            raise ConfigError(
+                f"acceptance min_verified_ratio must be in [0, min_inlier_ratio], got {self.min_verified_ratio!r}"
+            )
 
     @classmethod
-    def from_json(cls, data: Any, where: str = "acceptance") -> "AcceptanceRule":
+    def from_json(cls, data: Any, where: str = "acceptance") -> AcceptanceRule:
         """The rule from its :meth:`to_json` form (a bundle manifest's ``acceptance``); ConfigError
         naming ``where`` and the field for anything else."""
         if not isinstance(data, dict):
@@ -133,11 +150,13 @@ class AcceptanceRule:
                     raise ConfigError(f"field 'view': expected a mapping of thresholds, got {type(view).__name__}")
                 view_known = {f.name for f in fields(ViewRule)}
                 if set(view) != view_known:
-                    raise ConfigError(f"field 'view': expected exactly the fields {', '.join(sorted(view_known))}, "
-                                      f"got {', '.join(sorted(view)) or 'none'}")
+                    raise ConfigError(
+                        f"field 'view': expected exactly the fields {', '.join(sorted(view_known))}, "
+                        f"got {', '.join(sorted(view)) or 'none'}"
+                    )
                 view = ViewRule(**view)
             return cls(**values, view=view)
-        except TypeError as exc:   # a missing required field
+        except TypeError as exc:  # a missing required field
             raise ConfigError(f"{where}: {exc}") from None
         except ConfigError as exc:
             raise ConfigError(f"{where}: {exc}") from None
@@ -145,9 +164,13 @@ class AcceptanceRule:
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
-    def rejection(self, inliers: int, correspondences: int,
-                  free_space: Callable[[], float] | None = None,
-                  view: Callable[[], ViewAgreement | None] | None = None) -> str | None:
+    def rejection(
+        self,
+        inliers: int,
+        correspondences: int,
+        free_space: Callable[[], float] | None = None,
+        view: Callable[[], ViewAgreement | None] | None = None,
+    ) -> str | None:
         """Why an estimate with ``inliers`` of ``correspondences`` is not accepted, or None when it is.
 
         ``view()`` gives the dense view agreement of the pair (None when a frame has no depth
@@ -156,21 +179,27 @@ class AcceptanceRule:
         """
         ratio = inliers / correspondences if correspondences else 0.0
         if inliers < self.min_inliers:
-            return (f"not accepted: {inliers} inliers of {correspondences} correspondences, fewer than the "
-                    f"{self.min_inliers} a trusted registration has (the frames may not overlap)")
+            return (
+                f"not accepted: {inliers} inliers of {correspondences} correspondences, fewer than the "
+                f"{self.min_inliers} a trusted registration has (the frames may not overlap)"
+            )
         agreement = view() if self.view is not None and view is not None else None
         if agreement is not None:
             return self.view.rejection(inliers, correspondences, agreement)
         if ratio >= self.min_inlier_ratio:
             return None
         if self.min_verified_ratio is None or ratio < self.min_verified_ratio or free_space is None:
-            return (f"not accepted: inlier ratio {ratio:.3f} ({inliers} of {correspondences}) below "
-                    f"{self.min_inlier_ratio:g} (the frames may not overlap)")
+            return (
+                f"not accepted: inlier ratio {ratio:.3f} ({inliers} of {correspondences}) below "
+                f"{self.min_inlier_ratio:g} (the frames may not overlap)"
+            )
         violation = float(free_space())
         if violation > self.max_free_space:
-            return (f"not accepted: inlier ratio {ratio:.3f} below {self.min_inlier_ratio:g}, and under the pose "
-                    f"{violation:.1%} of the points land in space the other view saw empty (more than "
-                    f"{self.max_free_space:.0%}; the frames may not overlap)")
+            return (
+                f"not accepted: inlier ratio {ratio:.3f} below {self.min_inlier_ratio:g}, and under the pose "
+                f"{violation:.1%} of the points land in space the other view saw empty (more than "
+                f"{self.max_free_space:.0%}; the frames may not overlap)"
+            )
         return None
 
 
@@ -188,8 +217,8 @@ def acceptance_for(mode: str) -> str | None:
 # free-space consistency
 
 
-FREE_SPACE_BIN_DEG = 1.0     # angular cell of the range images (fine points are ~1.4 deg apart at 2 m)
-FREE_SPACE_MARGIN_M = 0.1    # a point counts as in free space when this much in front of the surface
+FREE_SPACE_BIN_DEG = 1.0  # angular cell of the range images (fine points are ~1.4 deg apart at 2 m)
+FREE_SPACE_MARGIN_M = 0.1  # a point counts as in free space when this much in front of the surface
 
 
 def _cells(points: np.ndarray, bin_rad: float) -> tuple[np.ndarray, np.ndarray]:
@@ -208,7 +237,7 @@ def _one_way_violation(seen: np.ndarray, moved: np.ndarray, margin_m: float, bin
     order = np.lexsort((ranges, keys))
     keys, ranges = keys[order], ranges[order]
     first = np.r_[True, keys[1:] != keys[:-1]]
-    cell_keys, surface = keys[first], ranges[first]           # nearest range per seen cell, sorted by key
+    cell_keys, surface = keys[first], ranges[first]  # nearest range per seen cell, sorted by key
     moved_keys, moved_ranges = _cells(moved, bin_rad)
     at = np.clip(np.searchsorted(cell_keys, moved_keys), 0, len(cell_keys) - 1)
     looked = cell_keys[at] == moved_keys
@@ -217,8 +246,13 @@ def _one_way_violation(seen: np.ndarray, moved: np.ndarray, margin_m: float, bin
     return float(np.mean(moved_ranges[looked] < surface[at[looked]] - margin_m))
 
 
-def free_space_violation(ref_points: np.ndarray, src_points: np.ndarray, T: np.ndarray,
-                         margin_m: float = FREE_SPACE_MARGIN_M, bin_deg: float = FREE_SPACE_BIN_DEG) -> float:
+def free_space_violation(
+    ref_points: np.ndarray,
+    src_points: np.ndarray,
+    T: np.ndarray,
+    margin_m: float = FREE_SPACE_MARGIN_M,
+    bin_deg: float = FREE_SPACE_BIN_DEG,
+) -> float:
     """Fraction of moved points that land in space the other frame saw as empty, both ways (the max).
 
     Each cloud (N, 3) is in its own sensor frame (the sensor at the origin, as depth back-projection
@@ -233,6 +267,7 @@ def free_space_violation(ref_points: np.ndarray, src_points: np.ndarray, T: np.n
     from dinoreg_edge.core.transforms import invert_transform, transform_points
 
     bin_rad = np.radians(bin_deg)
-    return max(_one_way_violation(ref_points, transform_points(T, src_points), margin_m, bin_rad),
-               _one_way_violation(src_points, transform_points(invert_transform(T), ref_points), margin_m, bin_rad))
-
+    return max(
+        _one_way_violation(ref_points, transform_points(T, src_points), margin_m, bin_rad),
+        _one_way_violation(src_points, transform_points(invert_transform(T), ref_points), margin_m, bin_rad),
+    )

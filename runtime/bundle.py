@@ -15,6 +15,7 @@ sessions are created from the very bytes that were hashed. At load every session
 output names, dtypes and ranks are checked against the manifest (whose names are the registry's),
 so a swapped subgraph is named before the first pair instead of failing inside it.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -27,11 +28,11 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from dinoreg_edge.telemetry import disable_onnxruntime_telemetry
 from dinoreg_edge.core.files import FileProblem, read_regular_file
 from dinoreg_edge.errors import ConfigError, InputError
 from dinoreg_edge.runtime.acceptance import AcceptanceRule
 from dinoreg_edge.runtime.subgraphs import SUBGRAPH_NAMES, SUBGRAPHS, Layout, subgraphs_for
+from dinoreg_edge.telemetry import disable_onnxruntime_telemetry
 
 BUNDLE_FORMAT = "dinoreg-edge-bundle"
 BUNDLE_FORMAT_VERSION = 1
@@ -73,8 +74,10 @@ class SubgraphInfo(BaseModel):
     @classmethod
     def _inside(cls, file: str) -> str:
         if not re.fullmatch(SUBGRAPH_FILE_PATTERN, file):
-            raise ValueError(f"{file!r} is not a file name inside the bundle folder (expected a bare name "
-                             "like 'fusion.onnx': no folders, '..' or absolute paths)")
+            raise ValueError(
+                f"{file!r} is not a file name inside the bundle folder (expected a bare name "
+                "like 'fusion.onnx': no folders, '..' or absolute paths)"
+            )
         return file
 
 
@@ -103,7 +106,7 @@ class Manifest(BaseModel):
     subgraphs: list[SubgraphInfo]
     provenance: dict[str, Any] = Field(default_factory=dict)
     quantization: dict[str, Any] | None = None
-    acceptance: dict[str, Any] | None = None   # the calibrated acceptance rule (runtime.acceptance)
+    acceptance: dict[str, Any] | None = None  # the calibrated acceptance rule (runtime.acceptance)
 
     def subgraph(self, name: str) -> SubgraphInfo | None:
         return next((s for s in self.subgraphs if s.name == name), None)
@@ -137,6 +140,7 @@ def read_manifest(bundle_dir: str | Path) -> Manifest:
     as one :class:`BundleError` naming the manifest and the field.
     """
     from dinoreg_edge.runtime.model_spec import RuntimeModelSpec  # it imports this module
+
     bundle_dir = Path(bundle_dir)
     path = bundle_dir / "manifest.json"
     if not bundle_dir.is_dir():
@@ -152,11 +156,15 @@ def read_manifest(bundle_dir: str | Path) -> Manifest:
     except ValidationError as exc:
         raise BundleError(f"{path}: {_validation_message(exc)}") from None
     if manifest.format_version < 1:
-        raise BundleError(f"{path}: field 'format_version': must be a version from 1 to {BUNDLE_FORMAT_VERSION}, "
-                          f"got {manifest.format_version}")
+        raise BundleError(
+            f"{path}: field 'format_version': must be a version from 1 to {BUNDLE_FORMAT_VERSION}, "
+            f"got {manifest.format_version}"
+        )
     if manifest.format_version > BUNDLE_FORMAT_VERSION:
-        raise BundleError(f"{path}: bundle format version {manifest.format_version} is newer than this runtime "
-                          f"supports ({BUNDLE_FORMAT_VERSION}); upgrade dinoreg-edge")
+        raise BundleError(
+            f"{path}: bundle format version {manifest.format_version} is newer than this runtime "
+            f"supports ({BUNDLE_FORMAT_VERSION}); upgrade dinoreg-edge"
+        )
     try:
         ModelSection.model_validate(manifest.model)
     except ValidationError as exc:
@@ -176,8 +184,9 @@ def check_subgraphs(manifest: Manifest, path: Path | str = "manifest.json") -> N
     names = [s.name for s in manifest.subgraphs]
     twice = sorted(n for n, k in Counter(names).items() if k > 1)
     if twice:
-        raise BundleError(f"{path}: subgraph '{twice[0]}' is listed {names.count(twice[0])} times; "
-                          "a bundle lists each subgraph once")
+        raise BundleError(
+            f"{path}: subgraph '{twice[0]}' is listed {names.count(twice[0])} times; a bundle lists each subgraph once"
+        )
     files = [s.file for s in manifest.subgraphs]
     shared = sorted(f for f, k in Counter(files).items() if k > 1)
     if shared:
@@ -189,16 +198,22 @@ def check_subgraphs(manifest: Manifest, path: Path | str = "manifest.json") -> N
         raise BundleError(f"{path}: subgraphs {missing} are not listed")
     extra = [n for n in names if n not in wanted]
     if extra:
-        raise BundleError(f"{path}: subgraphs {extra} are listed, but a {layout.num_stages}-stage"
-                          f"{'' if layout.has_visual else ' geometry-only'} model has none")
+        raise BundleError(
+            f"{path}: subgraphs {extra} are listed, but a {layout.num_stages}-stage"
+            f"{'' if layout.has_visual else ' geometry-only'} model has none"
+        )
     for sub in manifest.subgraphs:
         entry = SUBGRAPHS[sub.name]
-        for kind, got, want in (("inputs", [t.name for t in sub.inputs], list(entry.input_names(layout))),
-                                ("outputs", [t.name for t in sub.outputs], list(entry.outputs))):
+        for kind, got, want in (
+            ("inputs", [t.name for t in sub.inputs], list(entry.input_names(layout))),
+            ("outputs", [t.name for t in sub.outputs], list(entry.outputs)),
+        ):
             if got != want:
-                raise BundleError(f"{path}: subgraph '{sub.name}' {kind} {got} are not the {want} this runtime "
-                                  f"expects (a {layout.num_stages}-stage{'' if layout.has_visual else ' geometry-only'} "
-                                  "model)")
+                raise BundleError(
+                    f"{path}: subgraph '{sub.name}' {kind} {got} are not the {want} this runtime "
+                    f"expects (a {layout.num_stages}-stage{'' if layout.has_visual else ' geometry-only'} "
+                    "model)"
+                )
 
 
 def read_subgraph(bundle_dir: str | Path, sub: SubgraphInfo) -> bytes:
@@ -214,9 +229,11 @@ def read_subgraph(bundle_dir: str | Path, sub: SubgraphInfo) -> bytes:
     try:
         data = read_regular_file(path, follow_links=False)
     except FileProblem as problem:
-        message = {"missing": "is missing",
-                   "link": "is a symbolic link; a bundle holds its subgraph files themselves",
-                   "not_regular": "is not a regular file"}.get(problem.kind, f"cannot be read ({problem.detail})")
+        message = {
+            "missing": "is missing",
+            "link": "is a symbolic link; a bundle holds its subgraph files themselves",
+            "not_regular": "is not a regular file",
+        }.get(problem.kind, f"cannot be read ({problem.detail})")
         raise BundleError(f"{where} {message}") from None
     digest = hashlib.sha256(data).hexdigest()
     if digest != sub.sha256:
@@ -233,7 +250,8 @@ def read_subgraph(bundle_dir: str | Path, sub: SubgraphInfo) -> bytes:
         raise BundleError(
             f"bundle {bundle_dir}: {sub.file} keeps tensor '{name}' in external data ({location!r}"
             f"{f' and {len(external) - 1} more' if len(external) > 1 else ''}), which the manifest's sha256 does "
-            "not cover; export the subgraph as one self-contained .onnx file")
+            "not cover; export the subgraph as one self-contained .onnx file"
+        )
     return data
 
 
@@ -335,7 +353,7 @@ _ORT_DTYPES = {"float": "float32", "double": "float64"}
 
 
 def _ort_dtype(ort_type: str) -> str:
-    inner = ort_type[len("tensor("):-1] if ort_type.startswith("tensor(") and ort_type.endswith(")") else ort_type
+    inner = ort_type[len("tensor(") : -1] if ort_type.startswith("tensor(") and ort_type.endswith(")") else ort_type
     return _ORT_DTYPES.get(inner, inner)
 
 
@@ -350,21 +368,34 @@ def check_signature(session: Any, sub: SubgraphInfo, where: str) -> None:
     graph_out = list(session.get_outputs())
     want_in = [t.name for t in sub.inputs]
     if set(graph_in) != set(want_in):
-        raise BundleError(f"{where}: the graph's inputs {list(graph_in)} are not the manifest's {want_in} "
-                          f"(missing {[n for n in want_in if n not in graph_in]}, "
-                          f"unexpected {[n for n in graph_in if n not in want_in]})")
+        raise BundleError(
+            f"{where}: the graph's inputs {list(graph_in)} are not the manifest's {want_in} "
+            f"(missing {[n for n in want_in if n not in graph_in]}, "
+            f"unexpected {[n for n in graph_in if n not in want_in]})"
+        )
     if [a.name for a in graph_out] != [t.name for t in sub.outputs]:
-        raise BundleError(f"{where}: the graph's outputs {[a.name for a in graph_out]} are not the manifest's "
-                          f"{[t.name for t in sub.outputs]} (in this order)")
-    for kind, pairs in (("input", [(t, graph_in[t.name]) for t in sub.inputs]),
-                        ("output", list(zip(sub.outputs, graph_out)))):
+        raise BundleError(
+            f"{where}: the graph's outputs {[a.name for a in graph_out]} are not the manifest's "
+            f"{[t.name for t in sub.outputs]} (in this order)"
+        )
+    for kind, pairs in (
+        ("input", [(t, graph_in[t.name]) for t in sub.inputs]),
+        ("output", list(zip(sub.outputs, graph_out))),
+    ):
         for want, got in pairs:
             dtype, shape = _ort_dtype(got.type), list(got.shape or [])
-            bad = dtype != want.dtype or len(shape) != len(want.shape) or any(
-                isinstance(g, int) and (g != w if isinstance(w, int) else True) for w, g in zip(want.shape, shape))
+            bad = (
+                dtype != want.dtype
+                or len(shape) != len(want.shape)
+                or any(
+                    isinstance(g, int) and (g != w if isinstance(w, int) else True) for w, g in zip(want.shape, shape)
+                )
+            )
             if bad:
-                raise BundleError(f"{where}: {kind} '{want.name}' is {dtype} {shape} in the graph, the manifest says "
-                                  f"{want.dtype} {want.shape} (dtype, rank and fixed sizes must agree)")
+                raise BundleError(
+                    f"{where}: {kind} '{want.name}' is {dtype} {shape} in the graph, the manifest says "
+                    f"{want.dtype} {want.shape} (dtype, rank and fixed sizes must agree)"
+                )
 
 
 def make_session(path: str | Path | bytes, threads: int = 2, bounded_memory: bool = False):
@@ -433,7 +464,9 @@ class Bundle:
         if self.manifest.acceptance is None:
             return None
         try:
-            return AcceptanceRule.from_json(self.manifest.acceptance, f"{self.dir / 'manifest.json'}: field 'acceptance'")
+            return AcceptanceRule.from_json(
+                self.manifest.acceptance, f"{self.dir / 'manifest.json'}: field 'acceptance'"
+            )
         except ConfigError as exc:
             raise BundleError(str(exc)) from None
 

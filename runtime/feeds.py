@@ -7,6 +7,7 @@ exporter turns its values into the torch wrappers' positional arguments
 (``[torch.from_numpy(a) for a in feeds.values()]``), so PyTorch, the parity check, calibration
 and the deployed runtime all see the same inputs.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -57,21 +58,27 @@ def geometric_feeds(geometries: Sequence[FrameGeometry]) -> Feeds:
     return _named(geometric_inputs(p.num_stages), pyramid_arrays(p))
 
 
-def split_geometric(coarse: np.ndarray, fine: np.ndarray,
-                    geometries: Sequence[FrameGeometry]) -> list[tuple[np.ndarray, np.ndarray]]:
+def split_geometric(
+    coarse: np.ndarray, fine: np.ndarray, geometries: Sequence[FrameGeometry]
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """The geometric outputs of :func:`geometric_feeds` -> per frame (coarse features of its kept
     superpoints (M, C_c), fine point features (N_1, C_f))."""
     out, c0, f0 = [], 0, 0
     for g in geometries:
         nc, nf = g.pyramid.points[-1].shape[0], g.pyramid.points[1].shape[0]
-        out.append((coarse[c0:c0 + nc][g.superpoint_index], fine[f0:f0 + nf]))
+        out.append((coarse[c0 : c0 + nc][g.superpoint_index], fine[f0 : f0 + nf]))
         c0, f0 = c0 + nc, f0 + nf
     return out
 
 
 # ------------------------------------------------------------------ fusion
-def fusion_feeds(ref_coarse: np.ndarray, src_coarse: np.ndarray, ref: FrameGeometry, src: FrameGeometry,
-                 windows: tuple[np.ndarray, np.ndarray] | None = None) -> Feeds:
+def fusion_feeds(
+    ref_coarse: np.ndarray,
+    src_coarse: np.ndarray,
+    ref: FrameGeometry,
+    src: FrameGeometry,
+    windows: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Feeds:
     """Kept-superpoint coarse features and superpoints of both frames (+ their visual ``windows`` and
     normalised pixel positions for a model with a visual branch) -> fusion feeds."""
     arrays = [ref_coarse, src_coarse, ref.superpoints, src.superpoints]
@@ -81,13 +88,25 @@ def fusion_feeds(ref_coarse: np.ndarray, src_coarse: np.ndarray, ref: FrameGeome
 
 
 # ------------------------------------------------------------------ fine
-def fine_feeds(ref_fine: np.ndarray, src_fine: np.ndarray, ref: FrameGeometry, src: FrameGeometry,
-               ref_nodes: np.ndarray, src_nodes: np.ndarray) -> Feeds:
+def fine_feeds(
+    ref_fine: np.ndarray,
+    src_fine: np.ndarray,
+    ref: FrameGeometry,
+    src: FrameGeometry,
+    ref_nodes: np.ndarray,
+    src_nodes: np.ndarray,
+) -> Feeds:
     """Fine point features of both frames and the matched superpoint pairs (``ref_nodes[k]``,
     ``src_nodes[k]``) -> fine feeds: each patch's point features (zero at the shadow index) and masks."""
-    return _named(SUBGRAPHS["fine"].input_names(), [
-        gather_padded(ref_fine, ref.node_knn_indices[ref_nodes]), gather_padded(src_fine, src.node_knn_indices[src_nodes]),
-        ref.node_knn_masks[ref_nodes], src.node_knn_masks[src_nodes]])
+    return _named(
+        SUBGRAPHS["fine"].input_names(),
+        [
+            gather_padded(ref_fine, ref.node_knn_indices[ref_nodes]),
+            gather_padded(src_fine, src.node_knn_indices[src_nodes]),
+            ref.node_knn_masks[ref_nodes],
+            src.node_knn_masks[src_nodes],
+        ],
+    )
 
 
 def patch_points(geometry: FrameGeometry, nodes: np.ndarray) -> np.ndarray:

@@ -4,6 +4,7 @@ For one cloud: the KPConv pyramid, the spatial mapping of its superpoints into t
 superpoints that fall outside it), and the partition of the fine points into patches around the
 kept superpoints. All of it depends on this frame alone, so a stream computes it once per frame.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -93,8 +94,11 @@ def prepare_frame_geometry(
                 f"image (need >= {min_superpoints}): check the calibration / extrinsics"
             )
         mapping = SpatialMapping(
-            valid=full.valid[keep], uv=full.uv[keep], uv_norm=full.uv_norm[keep],
-            cells=full.cells[keep], window_index=full.window_index[keep],
+            valid=full.valid[keep],
+            uv=full.uv[keep],
+            uv_norm=full.uv_norm[keep],
+            cells=full.cells[keep],
+            window_index=full.window_index[keep],
         )
     superpoints = nodes_all[keep]
     fine = pyramid.points[FINE_STAGE]

@@ -27,12 +27,13 @@ neighbours within the max distance, stopped when fitness and inlier RMSE change 
 scipy's ``cKDTree``, which the runtime already uses: importing Open3D would load all of it into the
 edge process, in memory, for one small step. The tests check it against Open3D.
 """
+
 from __future__ import annotations
 
 import functools
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -43,9 +44,9 @@ from dinoreg_edge.errors import InputError
 from dinoreg_edge.runtime.lgr import inlier_mask
 
 REFINE_MODES = ("icp", "none")
-ICP_ITERATIONS = 30       # per distance; stops earlier once the fit changes < CONVERGENCE
-NORMAL_NEIGHBOURS = 30    # max neighbours of the normal estimate (radius = the first ICP distance)
-CONVERGENCE = 1e-6        # on fitness and on inlier RMSE (m), as Open3D's ICPConvergenceCriteria
+ICP_ITERATIONS = 30  # per distance; stops earlier once the fit changes < CONVERGENCE
+NORMAL_NEIGHBOURS = 30  # max neighbours of the normal estimate (radius = the first ICP distance)
+CONVERGENCE = 1e-6  # on fitness and on inlier RMSE (m), as Open3D's ICPConvergenceCriteria
 
 
 @dataclass(frozen=True)
@@ -84,7 +85,11 @@ class IcpSettings:
             raise InputError(f"ICP distances: expected positive distances in metres, got {self.distances_m!r}")
         if not (np.isfinite(self.verify_radius_m) and self.verify_radius_m > 0):
             raise InputError(f"ICP verify radius: expected a positive distance in metres, got {self.verify_radius_m!r}")
-        if isinstance(self.iterations, bool) or not isinstance(self.iterations, (int, np.integer)) or self.iterations < 1:
+        if (
+            isinstance(self.iterations, bool)
+            or not isinstance(self.iterations, (int, np.integer))
+            or self.iterations < 1
+        ):
             raise InputError(f"ICP iterations: expected an integer >= 1, got {self.iterations!r}")
         if self.cloud_voxel_m is not None and not (np.isfinite(self.cloud_voxel_m) and self.cloud_voxel_m > 0):
             raise InputError(f"ICP cloud voxel: expected a positive size in metres or None, got {self.cloud_voxel_m!r}")
@@ -92,8 +97,9 @@ class IcpSettings:
             raise InputError(f"ICP min support ratio: expected a share in [0, 1], got {self.min_support_ratio!r}")
 
     @classmethod
-    def for_model(cls, acceptance_radius: float, positive_radius: float, voxel_size: float | None = None
-                  ) -> "IcpSettings":
+    def for_model(
+        cls, acceptance_radius: float, positive_radius: float, voxel_size: float | None = None
+    ) -> IcpSettings:
         """The runtime's schedule from the model's radii and input voxel (metres).
 
         With ``voxel_size``: dense clouds at half of it, rounds (acceptance, positive, positive / 2,
@@ -101,12 +107,18 @@ class IcpSettings:
         (acceptance, positive) and ICP kept only with at least LGR's support (the first rule).
         """
         if voxel_size is None:
-            return cls(distances_m=(float(acceptance_radius), float(positive_radius)),
-                       verify_radius_m=float(positive_radius))
+            return cls(
+                distances_m=(float(acceptance_radius), float(positive_radius)), verify_radius_m=float(positive_radius)
+            )
         dense = 0.5 * float(voxel_size)
-        return cls(distances_m=(float(acceptance_radius), float(positive_radius), 0.5 * float(positive_radius), dense),
-                   verify_radius_m=float(positive_radius), cloud_voxel_m=dense, min_support_ratio=0.5,
-                   max_rotation_deg=30.0, max_translation_m=3.0 * float(acceptance_radius))
+        return cls(
+            distances_m=(float(acceptance_radius), float(positive_radius), 0.5 * float(positive_radius), dense),
+            verify_radius_m=float(positive_radius),
+            cloud_voxel_m=dense,
+            min_support_ratio=0.5,
+            max_rotation_deg=30.0,
+            max_translation_m=3.0 * float(acceptance_radius),
+        )
 
 
 @dataclass(frozen=True)
@@ -135,10 +147,16 @@ class IcpOutcome:
     ms: float
 
     def to_json(self) -> dict[str, object]:
-        return {"method": "icp", "accepted": bool(self.accepted), "reason": self.reason,
-                "support_initial": int(self.support_initial),
-                "support_icp": int(self.support_icp), "fitness": round(float(self.fitness), 4),
-                "inlier_rmse_m": round(float(self.inlier_rmse), 5), "ms": round(float(self.ms), 3)}
+        return {
+            "method": "icp",
+            "accepted": bool(self.accepted),
+            "reason": self.reason,
+            "support_initial": int(self.support_initial),
+            "support_icp": int(self.support_icp),
+            "fitness": round(float(self.fitness), 4),
+            "inlier_rmse_m": round(float(self.inlier_rmse), 5),
+            "ms": round(float(self.ms), 3),
+        }
 
 
 def check_refine_mode(mode: str) -> str:
@@ -148,8 +166,14 @@ def check_refine_mode(mode: str) -> str:
     return mode
 
 
-def estimate_normals(points: np.ndarray, radius: float, max_nn: int = NORMAL_NEIGHBOURS,
-                     tree: cKDTree | None = None, workers: int = 2, rows: slice = slice(None)) -> np.ndarray:
+def estimate_normals(
+    points: np.ndarray,
+    radius: float,
+    max_nn: int = NORMAL_NEIGHBOURS,
+    tree: cKDTree | None = None,
+    workers: int = 2,
+    rows: slice = slice(None),
+) -> np.ndarray:
     """(N, 3) metres -> (N, 3) unit normals (sign arbitrary): smallest principal axis of each point's
     ``max_nn`` nearest neighbours within ``radius`` (itself included); zero where fewer than 3.
 
@@ -159,8 +183,7 @@ def estimate_normals(points: np.ndarray, radius: float, max_nn: int = NORMAL_NEI
     tree = cKDTree(points) if tree is None else tree
     k = min(int(max_nn), len(points))
     query = points[rows]
-    dist, idx = tree.query(query, k=k, distance_upper_bound=radius,
-                           workers=kdtree_workers(len(query), k, workers))
+    dist, idx = tree.query(query, k=k, distance_upper_bound=radius, workers=kdtree_workers(len(query), k, workers))
     dist, idx = dist.reshape(len(query), k), idx.reshape(len(query), k)
     valid = np.isfinite(dist)
     count = valid.sum(axis=1)
@@ -175,7 +198,7 @@ def estimate_normals(points: np.ndarray, radius: float, max_nn: int = NORMAL_NEI
     for a in range(3):
         for b in range(a, 3):
             cov[:, a, b] = cov[:, b, a] = np.einsum("nk,nk->n", offsets[a], offsets[b]) / n - mean[a] * mean[b]
-    _, vectors = np.linalg.eigh(cov)            # ascending eigenvalues
+    _, vectors = np.linalg.eigh(cov)  # ascending eigenvalues
     normals = vectors[:, :, 0]
     normals[count < 3] = 0.0
     return normals
@@ -193,25 +216,33 @@ def _rotation_from_vector(w: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Fit:
-    src_index: np.ndarray   # (P,) source rows with a partner within the max distance
-    ref_index: np.ndarray   # (P,) their nearest ref rows
-    fitness: float          # P / N_src
-    rmse: float             # RMSE of the partner distances, metres (0 when P = 0)
+    src_index: np.ndarray  # (P,) source rows with a partner within the max distance
+    ref_index: np.ndarray  # (P,) their nearest ref rows
+    fitness: float  # P / N_src
+    rmse: float  # RMSE of the partner distances, metres (0 when P = 0)
 
 
 def nearest_partners(tree: cKDTree, moved: np.ndarray, max_distance: float, workers: int) -> _Fit:
     """Each row of ``moved`` (N, 3) paired with its nearest tree point within ``max_distance`` (metres)."""
-    dist, idx = tree.query(moved, k=1, distance_upper_bound=max_distance,
-                           workers=kdtree_workers(len(moved), 1, workers))
+    dist, idx = tree.query(
+        moved, k=1, distance_upper_bound=max_distance, workers=kdtree_workers(len(moved), 1, workers)
+    )
     ok = np.isfinite(dist)
     n = int(ok.sum())
     return _Fit(np.flatnonzero(ok), idx[ok], n / len(moved), float(np.sqrt(np.mean(dist[ok] ** 2))) if n else 0.0)
 
 
-def point_to_plane_icp(ref: np.ndarray, src: np.ndarray, T_init: np.ndarray, max_distance: float,
-                       iterations: int = ICP_ITERATIONS, ref_normals: np.ndarray | None = None,
-                       tree: cKDTree | None = None, workers: int = 2,
-                       min_step: float | None = None) -> tuple[np.ndarray, float, float]:
+def point_to_plane_icp(
+    ref: np.ndarray,
+    src: np.ndarray,
+    T_init: np.ndarray,
+    max_distance: float,
+    iterations: int = ICP_ITERATIONS,
+    ref_normals: np.ndarray | None = None,
+    tree: cKDTree | None = None,
+    workers: int = 2,
+    min_step: float | None = None,
+) -> tuple[np.ndarray, float, float]:
     """Point-to-plane ICP of src onto ref from ``T_init`` (the algorithm of Open3D's ``registration_icp``).
 
     Each iteration pairs every moved src point with its nearest ref point within ``max_distance``,
@@ -239,8 +270,8 @@ def point_to_plane_icp(ref: np.ndarray, src: np.ndarray, T_init: np.ndarray, max
         if np.count_nonzero(keep) < 6:
             break  # 6 unknowns: too few pairs with a normal to take a step
         p, q, n = p[keep], q[keep], n[keep]
-        J = np.concatenate([np.cross(p, n), n], axis=1)          # (P, 6): d residual / d (w, t)
-        r = np.einsum("ij,ij->i", p - q, n)                      # (P,) point-to-plane residuals
+        J = np.concatenate([np.cross(p, n), n], axis=1)  # (P, 6): d residual / d (w, t)
+        r = np.einsum("ij,ij->i", p - q, n)  # (P,) point-to-plane residuals
         try:
             step = np.linalg.solve(J.T @ J, -J.T @ r)
         except np.linalg.LinAlgError:
@@ -270,9 +301,14 @@ class IcpTarget:
     normals: np.ndarray
 
     @classmethod
-    def build(cls, cloud: np.ndarray, normal_radius: float, workers: int = 2,
-              parts: int = 1, run: Callable[[list[Callable[[], np.ndarray]]], list[np.ndarray]] | None = None
-              ) -> "IcpTarget":
+    def build(
+        cls,
+        cloud: np.ndarray,
+        normal_radius: float,
+        workers: int = 2,
+        parts: int = 1,
+        run: Callable[[list[Callable[[], np.ndarray]]], list[np.ndarray]] | None = None,
+    ) -> IcpTarget:
         """The target of ``cloud`` (N, 3) m, its normals from the neighbours within ``normal_radius``.
 
         ``parts`` > 1 with ``run`` (a function that runs a list of jobs, e.g. on a thread pool, and
@@ -287,8 +323,10 @@ class IcpTarget:
         if parts <= 1 or run is None:
             return cls(points, tree, estimate_normals(points, normal_radius, tree=tree, workers=workers))
         bounds = np.linspace(0, len(points), int(parts) + 1).astype(int)
-        jobs = [functools.partial(estimate_normals, points, normal_radius, tree=tree, workers=1, rows=slice(a, b))
-                for a, b in zip(bounds[:-1], bounds[1:])]
+        jobs = [
+            functools.partial(estimate_normals, points, normal_radius, tree=tree, workers=1, rows=slice(a, b))
+            for a, b in zip(bounds[:-1], bounds[1:])
+        ]
         return cls(points, tree, np.concatenate(run(jobs), axis=0))
 
 
@@ -299,9 +337,15 @@ def cap_points(points: np.ndarray, limit: int, seed: int = 0) -> np.ndarray:
     return points[np.sort(np.random.default_rng(seed).choice(len(points), int(limit), replace=False))]
 
 
-def refine_with_icp(ref_cloud: np.ndarray | IcpTarget, src_cloud: np.ndarray, T_init: np.ndarray,
-                    ref_points: np.ndarray, src_points: np.ndarray, settings: IcpSettings,
-                    threads: int = 2) -> IcpOutcome:
+def refine_with_icp(
+    ref_cloud: np.ndarray | IcpTarget,
+    src_cloud: np.ndarray,
+    T_init: np.ndarray,
+    ref_points: np.ndarray,
+    src_points: np.ndarray,
+    settings: IcpSettings,
+    threads: int = 2,
+) -> IcpOutcome:
     """Point-to-plane ICP of ``src_cloud`` onto ``ref_cloud`` from ``T_init``, vetoed by the correspondences.
 
     Args:
@@ -319,22 +363,44 @@ def refine_with_icp(ref_cloud: np.ndarray | IcpTarget, src_cloud: np.ndarray, T_
     t0 = time.perf_counter()
     if src_cloud.ndim != 2 or src_cloud.shape[1] != 3 or len(src_cloud) < 3:
         raise InputError(f"ICP src_cloud: expected an (N >= 3, 3) array of points, got shape {src_cloud.shape}")
-    target = ref_cloud if isinstance(ref_cloud, IcpTarget) else IcpTarget.build(
-        cap_points(np.asarray(ref_cloud), settings.max_target_points), settings.distances_m[0], threads)
+    target = (
+        ref_cloud
+        if isinstance(ref_cloud, IcpTarget)
+        else IcpTarget.build(
+            cap_points(np.asarray(ref_cloud), settings.max_target_points), settings.distances_m[0], threads
+        )
+    )
     src = cap_points(np.asarray(src_cloud, dtype=np.float64), settings.max_source_points)
     T_init = np.asarray(T_init, dtype=np.float64)
     T = T_init
     fitness, rmse = 0.0, 0.0
     for dist in settings.distances_m:
-        T, fitness, rmse = point_to_plane_icp(target.points, src, T, float(dist), settings.iterations,
-                                              target.normals, target.tree, threads, settings.min_step)
+        T, fitness, rmse = point_to_plane_icp(
+            target.points,
+            src,
+            T,
+            float(dist),
+            settings.iterations,
+            target.normals,
+            target.tree,
+            threads,
+            settings.min_step,
+        )
     before = int(inlier_mask(T_init, ref_points, src_points, settings.verify_radius_m).sum())
     after = int(inlier_mask(T, ref_points, src_points, settings.verify_radius_m).sum())
     reason = _veto(T_init, T, before, after, settings)
     accepted = reason == ""
-    return IcpOutcome(T=T if accepted else T_init.copy(), T_icp=T, accepted=accepted, reason=reason,
-                      support_initial=before, support_icp=after, fitness=float(fitness),
-                      inlier_rmse=float(rmse), ms=(time.perf_counter() - t0) * 1e3)
+    return IcpOutcome(
+        T=T if accepted else T_init.copy(),
+        T_icp=T,
+        accepted=accepted,
+        reason=reason,
+        support_initial=before,
+        support_icp=after,
+        fitness=float(fitness),
+        inlier_rmse=float(rmse),
+        ms=(time.perf_counter() - t0) * 1e3,
+    )
 
 
 def _veto(T_init: np.ndarray, T: np.ndarray, before: int, after: int, settings: IcpSettings) -> str:
@@ -347,6 +413,8 @@ def _veto(T_init: np.ndarray, T: np.ndarray, before: int, after: int, settings: 
     angle = float(np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
     shift = float(np.linalg.norm(T[:3, 3] - T_init[:3, 3]))
     if angle > settings.max_rotation_deg or shift > settings.max_translation_m:
-        return f"ICP moved {angle:.1f} deg / {shift:.3f} m from the LGR pose (limits {settings.max_rotation_deg:g} deg / " \
-               f"{settings.max_translation_m:g} m)"
+        return (
+            f"ICP moved {angle:.1f} deg / {shift:.3f} m from the LGR pose (limits {settings.max_rotation_deg:g} deg / "
+            f"{settings.max_translation_m:g} m)"
+        )
     return ""

@@ -10,6 +10,7 @@
   :data:`CENTRE_TOLERANCE` of the width / height): a K of 640x480 images used for 4000x3000 ones
   puts it at (320, 240), far from (1999.5, 1499.5), and is refused instead of silently used.
 """
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -8,10 +8,11 @@ weighted Kabsch on its inliers. No RANSAC, so the result is deterministic.
 Transform convention: T is 4x4 and maps source points into the reference frame,
 ``p_ref = R @ p_src + t``.
 """
+
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -44,7 +45,6 @@ def _float_array(arr: np.ndarray, name: str) -> np.ndarray:
 
 def _check_transform(T: np.ndarray, name: str = "T") -> np.ndarray:
     return check_transform(T, name, RegistrationError)
-
 
 
 # --------------------------------------------------------------------------------------------------
@@ -96,8 +96,7 @@ def weighted_kabsch(
     valid = num_support >= 3
     if src.ndim == 2 and not return_valid and not valid:
         raise RegistrationError(
-            f"weighted_kabsch: needs at least 3 points with non-zero weight, got {int(num_support)} "
-            f"(of {src.shape[0]})"
+            f"weighted_kabsch: needs at least 3 points with non-zero weight, got {int(num_support)} (of {src.shape[0]})"
         )
 
     # Normalise the weights per problem (better conditioned, and a zero total stays harmless).
@@ -211,7 +210,9 @@ def _unpack_correspondences(
     else:
         patch = np.asarray(patch)
         if patch.shape != (c,) or not np.issubdtype(patch.dtype, np.integer):
-            raise RegistrationError(f"patch_index: expected an integer array of shape ({c},), got {patch.dtype} {patch.shape}")
+            raise RegistrationError(
+                f"patch_index: expected an integer array of shape ({c},), got {patch.dtype} {patch.shape}"
+            )
         patch = patch.astype(np.int64, copy=False)
     return ref, src, scores, patch
 
@@ -244,8 +245,13 @@ def _inlier_masks(R: np.ndarray, t: np.ndarray, src: np.ndarray, ref: np.ndarray
 def inlier_mask(T: np.ndarray, ref_points: np.ndarray, src_points: np.ndarray, radius: float) -> np.ndarray:
     """(C,) bool: ||R src + t - ref|| < ``radius`` (metres) under T (4, 4), for ref / src (C, 3) correspondences."""
     T = np.asarray(T, dtype=np.float64)
-    return _inlier_masks(T[None, :3, :3], T[None, :3, 3], np.asarray(src_points, dtype=np.float64),
-                         np.asarray(ref_points, dtype=np.float64), float(radius))[0]
+    return _inlier_masks(
+        T[None, :3, :3],
+        T[None, :3, 3],
+        np.asarray(src_points, dtype=np.float64),
+        np.asarray(ref_points, dtype=np.float64),
+        float(radius),
+    )[0]
 
 
 def _patch_hypotheses(
@@ -318,19 +324,36 @@ def local_to_global_registration(
     c = ref.shape[0]
     num_support = int(np.count_nonzero(scores > 0))
     if num_support < 3:
-        message = (f"local_to_global_registration: needs at least 3 correspondences with a positive score, "
-                   f"got {num_support} (of {c})")
+        message = (
+            f"local_to_global_registration: needs at least 3 correspondences with a positive score, "
+            f"got {num_support} (of {c})"
+        )
         if raise_on_failure:
             raise RegistrationError(message)
-        return LGRResult(T=np.eye(4), success=False, inlier_count=0, inlier_mask=np.zeros(c, dtype=bool),
-                         inlier_ratio=0.0, num_correspondences=c, num_hypotheses=0, message=message)
+        return LGRResult(
+            T=np.eye(4),
+            success=False,
+            inlier_count=0,
+            inlier_mask=np.zeros(c, dtype=bool),
+            inlier_ratio=0.0,
+            num_correspondences=c,
+            num_hypotheses=0,
+            message=message,
+        )
 
     verif = _verification_set(scores, correspondence_limit)
     v_ref, v_src, v_scores = ref[verif], src[verif], scores[verif]
     R_h, t_h, hyp_patch, used_fallback = _hypotheses(ref, src, scores, patch, int(correspondence_threshold))
     best, hyp_counts, inliers = _best_hypothesis(R_h, t_h, v_src, v_ref, acceptance_radius)
-    T, inliers, steps_run, degenerate = _refine(to_transform(R_h[best], t_h[best]), inliers, v_src, v_ref, v_scores,
-                                                acceptance_radius, int(num_refinement_steps))
+    T, inliers, steps_run, degenerate = _refine(
+        to_transform(R_h[best], t_h[best]),
+        inliers,
+        v_src,
+        v_ref,
+        v_scores,
+        acceptance_radius,
+        int(num_refinement_steps),
+    )
 
     final_mask = _inlier_masks(T[None, :3, :3], T[None, :3, 3], src, ref, acceptance_radius)[0]
     count = int(final_mask.sum())
@@ -350,8 +373,9 @@ def local_to_global_registration(
     )
 
 
-def _check_lgr_settings(acceptance_radius: float, correspondence_threshold: int, num_refinement_steps: int,
-                        correspondence_limit: int | None) -> None:
+def _check_lgr_settings(
+    acceptance_radius: float, correspondence_threshold: int, num_refinement_steps: int, correspondence_limit: int | None
+) -> None:
     """:class:`RegistrationError` for a setting of :func:`local_to_global_registration` out of range."""
     if not (np.isfinite(acceptance_radius) and acceptance_radius > 0):
         raise RegistrationError(f"acceptance_radius: expected a positive distance in metres, got {acceptance_radius!r}")
@@ -378,8 +402,9 @@ def _verification_set(scores: np.ndarray, correspondence_limit: int | None) -> n
     return np.arange(c)
 
 
-def _hypotheses(ref: np.ndarray, src: np.ndarray, scores: np.ndarray, patch: np.ndarray,
-                min_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+def _hypotheses(
+    ref: np.ndarray, src: np.ndarray, scores: np.ndarray, patch: np.ndarray, min_count: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
     """Hypothesis generation: one per patch pair with >= ``min_count`` correspondences
     (:func:`_patch_hypotheses`), or, when there is none, all correspondences as one (patch id -1).
 
@@ -392,8 +417,9 @@ def _hypotheses(ref: np.ndarray, src: np.ndarray, scores: np.ndarray, patch: np.
     return R0[None], t0[None], np.array([-1], dtype=np.int64), True
 
 
-def _best_hypothesis(R_h: np.ndarray, t_h: np.ndarray, v_src: np.ndarray, v_ref: np.ndarray,
-                     radius: float) -> tuple[int, np.ndarray, np.ndarray]:
+def _best_hypothesis(
+    R_h: np.ndarray, t_h: np.ndarray, v_src: np.ndarray, v_ref: np.ndarray, radius: float
+) -> tuple[int, np.ndarray, np.ndarray]:
     """Scoring: (index of the first hypothesis with the most inliers on the verification set,
     inlier count of every hypothesis (H,), the winner's inlier mask)."""
     hyp_inliers = _inlier_masks(R_h, t_h, v_src, v_ref, radius)
@@ -402,8 +428,15 @@ def _best_hypothesis(R_h: np.ndarray, t_h: np.ndarray, v_src: np.ndarray, v_ref:
     return best, hyp_counts, hyp_inliers[best]
 
 
-def _refine(T: np.ndarray, inliers: np.ndarray, v_src: np.ndarray, v_ref: np.ndarray, v_scores: np.ndarray,
-            radius: float, max_steps: int) -> tuple[np.ndarray, np.ndarray, int, bool]:
+def _refine(
+    T: np.ndarray,
+    inliers: np.ndarray,
+    v_src: np.ndarray,
+    v_ref: np.ndarray,
+    v_scores: np.ndarray,
+    radius: float,
+    max_steps: int,
+) -> tuple[np.ndarray, np.ndarray, int, bool]:
     """Refinement: up to ``max_steps`` weighted-Kabsch fits on the current inliers (weights = scores).
 
     Returns (T, the inliers the last fit used, steps run, degenerate). Stops early at a fixed point
@@ -430,6 +463,8 @@ def _status_message(count: int, c: int, degenerate: bool, weighted_inliers: int,
     if count >= 3 and not degenerate:
         return f"ok: {count} of {c} correspondences are inliers"
     if degenerate:
-        return (f"best hypothesis has only {weighted_inliers} weighted inliers "
-                f"(< 3) within {radius} m; the transform is unreliable")
+        return (
+            f"best hypothesis has only {weighted_inliers} weighted inliers "
+            f"(< 3) within {radius} m; the transform is unreliable"
+        )
     return f"only {count} inliers within {radius} m; the transform is unreliable"

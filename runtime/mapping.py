@@ -6,6 +6,7 @@ the paper's floor of the scaled position (appendix, eq. 2dscale), written for co
 with pixel centres at integers (pixel u covers [u - 1/2, u + 1/2)); for integer pixels both agree. Its visual feature is the K x K window of cells centred there, zero-padded
 outside the grid; the fusion network aggregates the window with one linear map (a K x K conv).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -74,8 +75,8 @@ def window_indices(cells: np.ndarray, grid_hw: tuple[int, int], window: int) -> 
     Hg, Wg = grid_hw
     r = window // 2
     offsets = np.arange(-r, r + 1)
-    rows = cells[:, 0:1, None] + offsets[None, :, None]          # (N, K, 1)
-    cols = cells[:, 1:2, None] + offsets[None, None, :]          # (N, 1, K)
+    rows = cells[:, 0:1, None] + offsets[None, :, None]  # (N, K, 1)
+    cols = cells[:, 1:2, None] + offsets[None, None, :]  # (N, 1, K)
     inside = (rows >= 0) & (rows < Hg) & (cols >= 0) & (cols < Wg)
     flat = np.where(inside, rows * Wg + cols, Hg * Wg)
     return flat.reshape(cells.shape[0], window * window).astype(np.int64)
@@ -127,6 +128,6 @@ def gather_windows(feature_map: np.ndarray, window_index: np.ndarray) -> np.ndar
         (N, K*K*C) float32, window-position-major: element [n, w*C + c] is channel c of window cell w.
     """
     C = feature_map.shape[0]
-    flat = feature_map.reshape(C, -1).T                               # (H'*W', C)
+    flat = feature_map.reshape(C, -1).T  # (H'*W', C)
     padded = np.concatenate([flat, np.zeros((1, C), dtype=flat.dtype)], axis=0)
     return padded[window_index].reshape(window_index.shape[0], -1).astype(np.float32, copy=False)

@@ -11,6 +11,7 @@ ONNX runtime, so both produce the same correspondences:
 
 Conventions follow GeoTransformer (point sets are batch-free ``(N, C)`` arrays).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -249,7 +250,7 @@ class Correspondences:
     def __len__(self) -> int:
         return int(self.scores.shape[0])
 
-    def scaled(self, factor: float) -> "Correspondences":
+    def scaled(self, factor: float) -> Correspondences:
         """The same correspondences with both point sets multiplied by ``factor`` (a change of unit)."""
         if factor == 1.0:
             return self

@@ -25,11 +25,12 @@ this is 3 of 140 kitchen pairs, all at 10-30 % overlap; the pairs ICP verifies (
 Without ICP (``refine='none'``) nothing can verify a coarse estimate, so ``auto`` keeps every pair at
 scale 1 (:meth:`ModelScaleRule.unverified`). A fixed scale is never changed.
 """
+
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -59,7 +60,7 @@ class ModelScaleRule:
     steps: tuple[float, ...] = SCALE_STEPS
 
     @classmethod
-    def parse(cls, value: "str | float | int | ModelScaleRule") -> "ModelScaleRule":
+    def parse(cls, value: str | float | int | ModelScaleRule) -> ModelScaleRule:
         """'auto', a number >= 1 (or its string), or a rule -> a rule; anything else is a ConfigError."""
         if isinstance(value, ModelScaleRule):
             return value
@@ -89,7 +90,7 @@ class ModelScaleRule:
             best = step
         return best
 
-    def unverified(self) -> "ModelScaleRule":
+    def unverified(self) -> ModelScaleRule:
         """The rule for registrations no ICP verifies (LGR alone): ``auto`` keeps the finest step
         (scale 1: LGR at a coarse scale alone measured coarser poses, models/README.md); a fixed
         scale stays as it is."""

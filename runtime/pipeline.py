@@ -9,6 +9,7 @@ frames are prepared lazily (the dense ICP cloud and the depth view only) and a p
 verified by ICP first (``Registrar.track``, :mod:`runtime.tracking`); the model's per-frame stages
 run (``Registrar.complete``) only for a frame that needs them.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -21,24 +22,41 @@ from typing import Any
 
 import numpy as np
 
-from dinoreg_edge.runtime.acceptance import AcceptanceRule, free_space_violation
-from dinoreg_edge.runtime.view_check import DepthView, view_agreement
-from dinoreg_edge.runtime.bundle import Bundle
-from dinoreg_edge.errors import ConfigError, GeometryError, InputError
-from dinoreg_edge.runtime.frame_geometry import FrameGeometry, prepare_frame_geometry
 from dinoreg_edge.core.depth import check_intrinsics
 from dinoreg_edge.core.voxel import voxel_subsample
-from dinoreg_edge.runtime.feeds import (fine_feeds, frame_windows, fusion_feeds, geometric_feeds, patch_points,
-                                        split_geometric, visual_feeds)
+from dinoreg_edge.errors import ConfigError, GeometryError, InputError
+from dinoreg_edge.runtime.acceptance import AcceptanceRule, free_space_violation
+from dinoreg_edge.runtime.bundle import Bundle
+from dinoreg_edge.runtime.feeds import (
+    fine_feeds,
+    frame_windows,
+    fusion_feeds,
+    geometric_feeds,
+    patch_points,
+    split_geometric,
+    visual_feeds,
+)
+from dinoreg_edge.runtime.frame_geometry import FrameGeometry, prepare_frame_geometry
 from dinoreg_edge.runtime.icp import IcpSettings, IcpTarget, cap_points, check_refine_mode, refine_with_icp
 from dinoreg_edge.runtime.lgr import inlier_mask, local_to_global_registration
 from dinoreg_edge.runtime.matching import extract_correspondences, superpoint_matching
-from dinoreg_edge.runtime.model_scale import (ModelScaleRule, pose_to_metres, pose_to_model_units, to_metres,
-                                               to_model_units)
+from dinoreg_edge.runtime.model_scale import (
+    ModelScaleRule,
+    pose_to_metres,
+    pose_to_model_units,
+    to_metres,
+    to_model_units,
+)
 from dinoreg_edge.runtime.model_spec import RuntimeModelSpec
-from dinoreg_edge.runtime.tracking import TrackOutcome, TrackingSettings, check_tracking_mode, track_with_icp
-from dinoreg_edge.runtime.preprocess import (DenseCloud, check_same_grid, dense_cloud, prepare_rgbd_frame,
-                                              preprocess_image)
+from dinoreg_edge.runtime.preprocess import (
+    DenseCloud,
+    check_same_grid,
+    dense_cloud,
+    prepare_rgbd_frame,
+    preprocess_image,
+)
+from dinoreg_edge.runtime.tracking import TrackingSettings, TrackOutcome, check_tracking_mode, track_with_icp
+from dinoreg_edge.runtime.view_check import DepthView, view_agreement
 
 MIN_INLIERS = 3
 
@@ -119,7 +137,7 @@ class RgbdInput:
     depth_m: np.ndarray
     K: np.ndarray
     options: dict[str, Any]
-    dense: DenseCloud | None = None   # the frame's dense cloud, reused by the model's stages
+    dense: DenseCloud | None = None  # the frame's dense cloud, reused by the model's stages
 
 
 @dataclass
@@ -176,30 +194,66 @@ class RegistrationResult:
         return bool(self.tracking is not None and self.tracking.get("accepted"))
 
     def to_json(self) -> dict[str, Any]:
-        return {"status": self.status, "reason": self.reason, "T": self.T.tolist(), "inliers": int(self.inliers),
-                "num_correspondences": int(self.num_correspondences), "confidence": float(self.confidence),
-                "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()},
-                "T_lgr": None if self.T_lgr is None else self.T_lgr.tolist(), "refinement": self.refinement,
-                "model_scale": float(self.model_scale),
-                **({} if self.first_model_scale is None else {"first_model_scale": float(self.first_model_scale)}),
-                **({} if self.tracking is None else {"tracking": self.tracking})}  # streams only
+        return {
+            "status": self.status,
+            "reason": self.reason,
+            "T": self.T.tolist(),
+            "inliers": int(self.inliers),
+            "num_correspondences": int(self.num_correspondences),
+            "confidence": float(self.confidence),
+            "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()},
+            "T_lgr": None if self.T_lgr is None else self.T_lgr.tolist(),
+            "refinement": self.refinement,
+            "model_scale": float(self.model_scale),
+            **({} if self.first_model_scale is None else {"first_model_scale": float(self.first_model_scale)}),
+            **({} if self.tracking is None else {"tracking": self.tracking}),
+        }  # streams only
 
     @classmethod
-    def from_tracking(cls, outcome: TrackOutcome, ms: float | None = None) -> "RegistrationResult":
+    def from_tracking(cls, outcome: TrackOutcome, ms: float | None = None) -> RegistrationResult:
         """An accepted tracking outcome as a result: ``inliers`` = overlapping src points, ``confidence``
         = their share; no learned correspondences. ``ms``: the stage's wall time (default: the ICP's)."""
         z3 = np.zeros((0, 3))
-        return cls("ok", "", outcome.T, z3, z3, np.zeros(0), np.zeros(0, bool), outcome.paired, 0, outcome.fitness,
-                   np.zeros((0, 2), np.int64), {"tracking": outcome.ms if ms is None else ms},
-                   tracking=outcome.to_json())
+        return cls(
+            "ok",
+            "",
+            outcome.T,
+            z3,
+            z3,
+            np.zeros(0),
+            np.zeros(0, bool),
+            outcome.paired,
+            0,
+            outcome.fitness,
+            np.zeros((0, 2), np.int64),
+            {"tracking": outcome.ms if ms is None else ms},
+            tracking=outcome.to_json(),
+        )
 
     @classmethod
-    def failed(cls, reason: str, timings_ms: dict[str, float] | None = None,
-               superpoint_pairs: np.ndarray | None = None, model_scale: float = 1.0) -> "RegistrationResult":
+    def failed(
+        cls,
+        reason: str,
+        timings_ms: dict[str, float] | None = None,
+        superpoint_pairs: np.ndarray | None = None,
+        model_scale: float = 1.0,
+    ) -> RegistrationResult:
         z3 = np.zeros((0, 3))
-        return cls("failed", reason, np.eye(4), z3, z3, np.zeros(0), np.zeros(0, bool), 0, 0, 0.0,
-                   np.zeros((0, 2), np.int64) if superpoint_pairs is None else superpoint_pairs, timings_ms or {},
-                   model_scale=model_scale)
+        return cls(
+            "failed",
+            reason,
+            np.eye(4),
+            z3,
+            z3,
+            np.zeros(0),
+            np.zeros(0, bool),
+            0,
+            0,
+            0.0,
+            np.zeros((0, 2), np.int64) if superpoint_pairs is None else superpoint_pairs,
+            timings_ms or {},
+            model_scale=model_scale,
+        )
 
 
 class Registrar:
@@ -222,23 +276,31 @@ class Registrar:
             none; None: accept every estimate LGR finds (benchmarks that measure the raw registration).
     """
 
-    def __init__(self, bundle: Bundle | str | Path, threads: int = 2, max_points: int | None = 30000,
-                 bounded_memory: bool = False, refine: str = "icp",
-                 acceptance: AcceptanceRule | None | str = "bundle",
-                 model_scale: str | float | ModelScaleRule = "auto") -> None:
+    def __init__(
+        self,
+        bundle: Bundle | str | Path,
+        threads: int = 2,
+        max_points: int | None = 30000,
+        bounded_memory: bool = False,
+        refine: str = "icp",
+        acceptance: AcceptanceRule | None | str = "bundle",
+        model_scale: str | float | ModelScaleRule = "auto",
+    ) -> None:
         self.refine = check_refine_mode(refine)
         self.model_scale = ModelScaleRule.parse(model_scale)
         if self.refine == "none":  # a coarse scale only where ICP can verify its estimate
             self.model_scale = self.model_scale.unverified()
-        self.bundle = bundle if isinstance(bundle, Bundle) else Bundle(bundle, threads=threads,
-                                                                       bounded_memory=bounded_memory)
+        self.bundle = (
+            bundle if isinstance(bundle, Bundle) else Bundle(bundle, threads=threads, bounded_memory=bounded_memory)
+        )
         self.acceptance = self.bundle.acceptance if acceptance == "bundle" else acceptance
         if self.acceptance is not None and not isinstance(self.acceptance, AcceptanceRule):
             raise ConfigError(f"acceptance must be 'bundle', None or an AcceptanceRule, got {acceptance!r}")
         self.threads = int(threads)
         self.spec = RuntimeModelSpec.from_config(self.bundle.config)
-        self.icp = IcpSettings.for_model(self.spec.acceptance_radius, self.spec.positive_radius,
-                                         self.spec.pyramid.voxel_size)
+        self.icp = IcpSettings.for_model(
+            self.spec.acceptance_radius, self.spec.positive_radius, self.spec.pyramid.voxel_size
+        )
         self.max_points = max_points
         # every RGB-D frame gets a dense cloud (the ICP's and tracking's, and the model scale's count)
         self._dense_voxel = self.icp.cloud_voxel_m or self.spec.pyramid.voxel_size
@@ -249,11 +311,19 @@ class Registrar:
         self._pair_pool: ThreadPoolExecutor | None = None  # prepare_rgbd_pair's two workers, made on first use
 
     # ------------------------------------------------------------------ per frame
-    def prepare_rgbd(self, color_bgr: np.ndarray | None, depth_m: np.ndarray, K: np.ndarray,
-                     pixel_noise: np.ndarray | None = None, seed: int = 0,
-                     min_depth: float = 0.1, max_depth: float = 6.0,
-                     T_color_depth: np.ndarray | None = None, lazy: bool = False,
-                     scale: float | None = None) -> PreparedFrame:
+    def prepare_rgbd(
+        self,
+        color_bgr: np.ndarray | None,
+        depth_m: np.ndarray,
+        K: np.ndarray,
+        pixel_noise: np.ndarray | None = None,
+        seed: int = 0,
+        min_depth: float = 0.1,
+        max_depth: float = 6.0,
+        T_color_depth: np.ndarray | None = None,
+        lazy: bool = False,
+        scale: float | None = None,
+    ) -> PreparedFrame:
         """Colour (H, W, 3) uint8 BGR + depth (H, W) m + K (3, 3) -> :class:`PreparedFrame`.
 
         ``T_color_depth`` (4, 4): depth-camera -> colour-camera extrinsics for sensors whose depth is
@@ -266,10 +336,12 @@ class Registrar:
         """
         if self.spec.has_visual and color_bgr is None:
             raise InputError("this bundle has a visual branch: a colour image is needed")
-        options = dict(pixel_noise=pixel_noise, seed=seed, min_depth=min_depth, max_depth=max_depth,
-                       T_color_depth=T_color_depth)
-        frame = self._prepare_base(RgbdInput(color_bgr, check_same_grid(color_bgr, depth_m), check_intrinsics(K),
-                                             options))
+        options = dict(
+            pixel_noise=pixel_noise, seed=seed, min_depth=min_depth, max_depth=max_depth, T_color_depth=T_color_depth
+        )
+        frame = self._prepare_base(
+            RgbdInput(color_bgr, check_same_grid(color_bgr, depth_m), check_intrinsics(K), options)
+        )
         return frame if lazy else self.complete(frame, scale)
 
     def _prepare_base(self, inputs: RgbdInput) -> PreparedFrame:
@@ -280,17 +352,24 @@ class Registrar:
         o = inputs.options
         dense = dense_cloud(inputs.depth_m, inputs.K, self._dense_voxel, o["min_depth"], o["max_depth"])
         if len(dense.points) < 3:
-            raise GeometryError(f"the depth image has {len(dense.points)} valid voxels in "
-                                f"[{o['min_depth']}, {o['max_depth']}] m")
-        frame = PreparedFrame(None, None, timings_ms=timings, icp_cloud=self._icp_cloud(dense.points, o["seed"]),
-                              inputs=dataclasses.replace(inputs, dense=dense))
+            raise GeometryError(
+                f"the depth image has {len(dense.points)} valid voxels in [{o['min_depth']}, {o['max_depth']}] m"
+            )
+        frame = PreparedFrame(
+            None,
+            None,
+            timings_ms=timings,
+            icp_cloud=self._icp_cloud(dense.points, o["seed"]),
+            inputs=dataclasses.replace(inputs, dense=dense),
+        )
         clock.lap("dense_cloud")
         frame.scale_limit = frame.scale = self.model_scale.frame_limit(dense.points, self._superpoint_voxel)
         clock.lap("model_scale")
         if o["T_color_depth"] is None and self._wants_view:
             # the view needs depth on the colour image's pixel grid
-            frame.view = DepthView.from_rgbd(inputs.color_bgr, inputs.depth_m, inputs.K, o["min_depth"], o["max_depth"],
-                                             detail=self._reads_detail)
+            frame.view = DepthView.from_rgbd(
+                inputs.color_bgr, inputs.depth_m, inputs.K, o["min_depth"], o["max_depth"], detail=self._reads_detail
+            )
             clock.lap("view")
         return frame
 
@@ -308,13 +387,21 @@ class Registrar:
         inputs = frame.inputs
         if inputs is None:
             if frame.complete:
-                raise InputError(f"a frame prepared from a ready-made cloud at model scale {frame.scale:g} cannot be "
-                                 f"prepared again at {scale:g} (give the Registrar a fixed model_scale)")
+                raise InputError(
+                    f"a frame prepared from a ready-made cloud at model scale {frame.scale:g} cannot be "
+                    f"prepared again at {scale:g} (give the Registrar a fixed model_scale)"
+                )
             raise InputError("a prepared frame without geometry must keep its inputs (prepare_rgbd(lazy=True))")
-        full = self._prepare_rgbd(inputs.color_bgr, inputs.depth_m, inputs.K, dense=inputs.dense, scale=scale,
-                                  **inputs.options)
+        full = self._prepare_rgbd(
+            inputs.color_bgr, inputs.depth_m, inputs.K, dense=inputs.dense, scale=scale, **inputs.options
+        )
         frame.geometry, frame.image, frame.coarse, frame.fine, frame.windows = (
-            full.geometry, full.image, full.coarse, full.fine, full.windows)
+            full.geometry,
+            full.image,
+            full.coarse,
+            full.fine,
+            full.windows,
+        )
         frame.scale = scale
         for key, value in full.timings_ms.items():
             frame.timings_ms[key] = frame.timings_ms.get(key, 0.0) + value
@@ -330,24 +417,54 @@ class Registrar:
         """Whether the view rule reads the band-pass detail correlation (-1 switches that test off)."""
         return self._wants_view and self.acceptance.view.min_detail_correlation > -1.0
 
-    def _prepare_rgbd(self, color_bgr: np.ndarray | None, depth_m: np.ndarray, K: np.ndarray,
-                      pixel_noise: np.ndarray | None, seed: int, min_depth: float, max_depth: float,
-                      T_color_depth: np.ndarray | None, dense: DenseCloud, scale: float) -> PreparedFrame:
+    def _prepare_rgbd(
+        self,
+        color_bgr: np.ndarray | None,
+        depth_m: np.ndarray,
+        K: np.ndarray,
+        pixel_noise: np.ndarray | None,
+        seed: int,
+        min_depth: float,
+        max_depth: float,
+        T_color_depth: np.ndarray | None,
+        dense: DenseCloud,
+        scale: float,
+    ) -> PreparedFrame:
         """The model's per-frame stages at model ``scale``: the cloud voxelised at the model voxel times
         ``scale`` (metres) from the dense cloud, then divided by ``scale`` (the network's units)."""
         timings: dict[str, float] = {}
         clock = _Clock(timings)
-        rgbd = prepare_rgbd_frame(color_bgr if self.spec.has_visual else None, depth_m, K,
-                                  self.spec.pyramid.voxel_size * scale, self.spec.input_hw, min_depth, max_depth,
-                                  self.max_points, seed, dense_voxel=dense.voxel, dense=dense)
-        geometry = self._geometry(to_model_units(rgbd.points, scale), rgbd.K, rgbd.image_hw,
-                                  None if T_color_depth is None else pose_to_model_units(T_color_depth, scale),
-                                  pixel_noise)
+        rgbd = prepare_rgbd_frame(
+            color_bgr if self.spec.has_visual else None,
+            depth_m,
+            K,
+            self.spec.pyramid.voxel_size * scale,
+            self.spec.input_hw,
+            min_depth,
+            max_depth,
+            self.max_points,
+            seed,
+            dense_voxel=dense.voxel,
+            dense=dense,
+        )
+        geometry = self._geometry(
+            to_model_units(rgbd.points, scale),
+            rgbd.K,
+            rgbd.image_hw,
+            None if T_color_depth is None else pose_to_model_units(T_color_depth, scale),
+            pixel_noise,
+        )
         clock.lap("geometry")
         return self._finish(geometry, None if rgbd.image is None else rgbd.image[None], timings, clock)
 
-    def prepare_cloud(self, points_cam: np.ndarray, color_bgr: np.ndarray | None, K: np.ndarray,
-                      image_hw: tuple[int, int], pixel_noise: np.ndarray | None = None) -> PreparedFrame:
+    def prepare_cloud(
+        self,
+        points_cam: np.ndarray,
+        color_bgr: np.ndarray | None,
+        K: np.ndarray,
+        image_hw: tuple[int, int],
+        pixel_noise: np.ndarray | None = None,
+    ) -> PreparedFrame:
         """A ready-made camera-frame cloud (N, 3) metres (used as stage 0 as given) + its colour image.
 
         It is prepared at the Registrar's fixed model scale, or at 1 with 'auto' (no depth to choose from).
@@ -361,9 +478,16 @@ class Registrar:
         clock.lap("geometry")
         return self._finish(geometry, image, timings, clock, self._icp_cloud(self._dense(points)), scale)
 
-    def prepare_lidar(self, color_bgr: np.ndarray | None, points_lidar: np.ndarray, K: np.ndarray,
-                      T_cam_lidar: np.ndarray, image_hw: tuple[int, int] | None = None,
-                      pixel_noise: np.ndarray | None = None, seed: int = 0) -> PreparedFrame:
+    def prepare_lidar(
+        self,
+        color_bgr: np.ndarray | None,
+        points_lidar: np.ndarray,
+        K: np.ndarray,
+        T_cam_lidar: np.ndarray,
+        image_hw: tuple[int, int] | None = None,
+        pixel_noise: np.ndarray | None = None,
+        seed: int = 0,
+    ) -> PreparedFrame:
         """Camera + LiDAR frame: points (N, 3) in the LiDAR frame, cropped to the camera's field of view.
 
         The registration then runs in the LiDAR frame; superpoints are mapped into the image through
@@ -392,8 +516,13 @@ class Registrar:
         if self.max_points is not None and cloud.shape[0] > self.max_points:
             keep = np.sort(np.random.default_rng(seed).choice(cloud.shape[0], self.max_points, replace=False))
             cloud = cloud[keep]
-        geometry = self._geometry(to_model_units(cloud, scale), np.asarray(K, np.float64), (int(H), int(W)),
-                                  pose_to_model_units(T_cam_lidar, scale), pixel_noise)
+        geometry = self._geometry(
+            to_model_units(cloud, scale),
+            np.asarray(K, np.float64),
+            (int(H), int(W)),
+            pose_to_model_units(T_cam_lidar, scale),
+            pixel_noise,
+        )
         image = self._model_image(color_bgr)
         clock.lap("geometry")
         return self._finish(geometry, image, timings, clock, self._icp_cloud(self._dense(pts[fov]), seed), scale)
@@ -415,8 +544,16 @@ class Registrar:
         s = self.spec
         K = check_intrinsics(K)
         return prepare_frame_geometry(
-            points, s.pyramid, s.point_limit, s.min_superpoints, K=K if s.has_visual else None,
-            image_hw=image_hw, grid_hw=s.grid_hw, window=s.window, T_cam_points=T_cam_points, pixel_noise=pixel_noise,
+            points,
+            s.pyramid,
+            s.point_limit,
+            s.min_superpoints,
+            K=K if s.has_visual else None,
+            image_hw=image_hw,
+            grid_hw=s.grid_hw,
+            window=s.window,
+            T_cam_points=T_cam_points,
+            pixel_noise=pixel_noise,
             workers=self.bundle.threads,
         )
 
@@ -434,8 +571,9 @@ class Registrar:
         """The dense cloud capped at the ICP target size (a frame may be a reference later)."""
         return None if dense is None else cap_points(dense, self.icp.max_target_points, seed)
 
-    def _finish(self, geometry: FrameGeometry, image, timings, clock, icp_cloud: np.ndarray | None = None,
-                scale: float = 1.0) -> PreparedFrame:
+    def _finish(
+        self, geometry: FrameGeometry, image, timings, clock, icp_cloud: np.ndarray | None = None, scale: float = 1.0
+    ) -> PreparedFrame:
         frame = PreparedFrame(geometry, image, timings_ms=timings, icp_cloud=icp_cloud, scale=scale, scale_limit=scale)
         if image is not None:
             fmap = self.bundle.run("visual", visual_feeds(image))[0]
@@ -497,12 +635,16 @@ class Registrar:
                 return RegistrationResult.failed(
                     f"the {which} cloud spans {extent * scale:.1f} m, more than the {self.max_extent_m * scale:.0f} m "
                     f"this bundle's embedding tables cover at model scale {scale:g} (crop the cloud or re-export "
-                    "with a larger max distance)", timings, model_scale=scale)
+                    "with a larger max distance)",
+                    timings,
+                    model_scale=scale,
+                )
         windows = (ref.windows, src.windows) if s.has_visual else None
         ref_c, src_c = self.bundle.run("fusion", fusion_feeds(rc, sc, rg, sg, windows))
         clock.lap("fusion")
-        ri, si, _ = superpoint_matching(ref_c, src_c, s.num_correspondences, s.dual_normalization,
-                                        rg.node_masks, sg.node_masks)
+        ri, si, _ = superpoint_matching(
+            ref_c, src_c, s.num_correspondences, s.dual_normalization, rg.node_masks, sg.node_masks
+        )
         pairs = np.stack([ri, si], axis=1).astype(np.int64)
         clock.lap("coarse_matching")
         if len(ri) == 0:
@@ -512,26 +654,58 @@ class Registrar:
         clock.lap("fine_matching")
         ref_pts, src_pts = to_metres(patch_points(rg, ri), scale), to_metres(patch_points(sg, si), scale)
         ref_masks, src_masks = feeds["ref_knn_masks"], feeds["src_knn_masks"]
-        corr = extract_correspondences(log_probs, ref_pts, src_pts, ref_masks, src_masks, topk=s.topk,
-                                       threshold=s.confidence_threshold, mutual=s.mutual)
+        corr = extract_correspondences(
+            log_probs,
+            ref_pts,
+            src_pts,
+            ref_masks,
+            src_masks,
+            topk=s.topk,
+            threshold=s.confidence_threshold,
+            mutual=s.mutual,
+        )
         clock.lap("correspondences")
         if len(corr) < MIN_INLIERS:
-            return RegistrationResult.failed(f"only {len(corr)} point correspondences passed the confidence threshold "
-                                             f"{s.confidence_threshold} (need {MIN_INLIERS})", timings, pairs, scale)
+            return RegistrationResult.failed(
+                f"only {len(corr)} point correspondences passed the confidence threshold "
+                f"{s.confidence_threshold} (need {MIN_INLIERS})",
+                timings,
+                pairs,
+                scale,
+            )
         # LGR's radii are the network's, in its units: it runs on the correspondences seen at the model scale
-        lgr = local_to_global_registration(corr.scaled(1.0 / scale), s.acceptance_radius, s.correspondence_threshold,
-                                           s.refinement_steps, raise_on_failure=False)
+        lgr = local_to_global_registration(
+            corr.scaled(1.0 / scale),
+            s.acceptance_radius,
+            s.correspondence_threshold,
+            s.refinement_steps,
+            raise_on_failure=False,
+        )
         T_lgr = pose_to_metres(lgr.T, scale)
         clock.lap("lgr")
         if not lgr.success:
-            return RegistrationResult("failed", lgr.message, T_lgr, corr.ref_points, corr.src_points, corr.scores,
-                                      lgr.inlier_mask, int(lgr.inlier_count), len(corr), 0.0, pairs, timings, T_lgr,
-                                      model_scale=scale)
+            return RegistrationResult(
+                "failed",
+                lgr.message,
+                T_lgr,
+                corr.ref_points,
+                corr.src_points,
+                corr.scores,
+                lgr.inlier_mask,
+                int(lgr.inlier_count),
+                len(corr),
+                0.0,
+                pairs,
+                timings,
+                T_lgr,
+                model_scale=scale,
+            )
         T, refinement = T_lgr, None
         if self.refine == "icp":
             src_cloud = src.fine_points_m if src.icp_cloud is None else src.icp_cloud
-            outcome = refine_with_icp(self._icp_target(ref), src_cloud, T_lgr, corr.ref_points, corr.src_points,
-                                      self.icp, self.threads)
+            outcome = refine_with_icp(
+                self._icp_target(ref), src_cloud, T_lgr, corr.ref_points, corr.src_points, self.icp, self.threads
+            )
             refinement = outcome.to_json()
             if outcome.accepted:
                 T = outcome.T
@@ -540,17 +714,54 @@ class Registrar:
         # was calibrated on (LGR's own mask counts them at its radius in the network's units)
         mask = inlier_mask(T, corr.ref_points, corr.src_points, s.acceptance_radius)
         count = int(mask.sum())
-        rejected = None if self.acceptance is None else self.acceptance.rejection(
-            count, len(corr), lambda: free_space_violation(ref.fine_points_m, src.fine_points_m, T),
-            lambda: None if ref.view is None or src.view is None else view_agreement(ref.view, src.view, T))
+        rejected = (
+            None
+            if self.acceptance is None
+            else self.acceptance.rejection(
+                count,
+                len(corr),
+                lambda: free_space_violation(ref.fine_points_m, src.fine_points_m, T),
+                lambda: None if ref.view is None or src.view is None else view_agreement(ref.view, src.view, T),
+            )
+        )
         clock.lap("acceptance")
         if rejected is not None:  # the estimate is kept in T_lgr / refinement for diagnosis, not returned as T
-            return RegistrationResult("failed", rejected, np.eye(4), corr.ref_points, corr.src_points, corr.scores,
-                                      mask, count, len(corr), count / len(corr), pairs, timings, T_lgr, refinement,
-                                      corr.patch_index, model_scale=scale)
-        return RegistrationResult("ok", "", T, corr.ref_points, corr.src_points, corr.scores, mask, count, len(corr),
-                                  count / len(corr), pairs, timings, T_lgr, refinement, corr.patch_index,
-                                  model_scale=scale)
+            return RegistrationResult(
+                "failed",
+                rejected,
+                np.eye(4),
+                corr.ref_points,
+                corr.src_points,
+                corr.scores,
+                mask,
+                count,
+                len(corr),
+                count / len(corr),
+                pairs,
+                timings,
+                T_lgr,
+                refinement,
+                corr.patch_index,
+                model_scale=scale,
+            )
+        return RegistrationResult(
+            "ok",
+            "",
+            T,
+            corr.ref_points,
+            corr.src_points,
+            corr.scores,
+            mask,
+            count,
+            len(corr),
+            count / len(corr),
+            pairs,
+            timings,
+            T_lgr,
+            refinement,
+            corr.patch_index,
+            model_scale=scale,
+        )
 
     def pair_scale(self, ref: PreparedFrame, src: PreparedFrame) -> float:
         """The model scale a pair registers at: the finer of its frames' limits (a frame that cannot be
@@ -562,19 +773,31 @@ class Registrar:
         asked for; with ``run`` (:meth:`_side_by_side`) its normals in two halves side by side."""
         if frame.icp_target is None:
             cloud = frame.fine_points_m if frame.icp_cloud is None else frame.icp_cloud
-            frame.icp_target = IcpTarget.build(cloud, self.icp.distances_m[0], self.threads,
-                                               parts=1 if run is None else 2, run=run)
+            frame.icp_target = IcpTarget.build(
+                cloud, self.icp.distances_m[0], self.threads, parts=1 if run is None else 2, run=run
+            )
         return frame.icp_target
 
     def track(self, ref: PreparedFrame, src: PreparedFrame, T_prior: np.ndarray) -> TrackOutcome:
         """Refine and verify a predicted pose ``T_prior`` (4, 4, src -> ref) by ICP alone
         (:mod:`runtime.tracking`); no model stage runs. The ref's ICP target is built once and kept."""
         if ref.icp_cloud is None or src.icp_cloud is None:
-            raise InputError("tracking needs both frames' dense clouds (prepare the frames with lazy=True or refine='icp')")
-        return track_with_icp(self._icp_target(ref), src.icp_cloud, T_prior, self.tracking, ref.view, src.view, self.threads)
+            raise InputError(
+                "tracking needs both frames' dense clouds (prepare the frames with lazy=True or refine='icp')"
+            )
+        return track_with_icp(
+            self._icp_target(ref), src.icp_cloud, T_prior, self.tracking, ref.view, src.view, self.threads
+        )
 
-    def prepare_rgbd_pair(self, ref_color: np.ndarray | None, ref_depth: np.ndarray, src_color: np.ndarray | None,
-                          src_depth: np.ndarray, K: np.ndarray, **options: Any) -> tuple[PreparedFrame, PreparedFrame]:
+    def prepare_rgbd_pair(
+        self,
+        ref_color: np.ndarray | None,
+        ref_depth: np.ndarray,
+        src_color: np.ndarray | None,
+        src_depth: np.ndarray,
+        K: np.ndarray,
+        **options: Any,
+    ) -> tuple[PreparedFrame, PreparedFrame]:
         """Both frames of a pair prepared from scratch (:meth:`prepare_rgbd`, ``options`` passed to both)
         at the pair's model scale, side by side on a budget of two threads or more, with the
         reference's ICP target built in its worker.
@@ -586,6 +809,7 @@ class Registrar:
         Raises:
             GeometryError: naming the frame ('reference frame: ...') that has too little geometry.
         """
+
         def base(color, depth) -> PreparedFrame:
             return self.prepare_rgbd(color, depth, K, lazy=True, **options)
 
@@ -604,14 +828,16 @@ class Registrar:
     def _both_frames(self, step, ref_args: tuple, src_args: tuple) -> tuple[Any, Any]:
         """``step(*ref_args)`` and ``step(*src_args)`` side by side (:meth:`_side_by_side`); a
         GeometryError names its frame ('reference frame: ...')."""
+
         def run(which: str, args: tuple) -> Any:
             try:
                 return step(*args)
             except GeometryError as exc:
                 raise GeometryError(f"{which} frame: {exc}") from None
 
-        ref, src = self._side_by_side([functools.partial(run, "reference", ref_args),
-                                       functools.partial(run, "source", src_args)])
+        ref, src = self._side_by_side(
+            [functools.partial(run, "reference", ref_args), functools.partial(run, "source", src_args)]
+        )
         return ref, src
 
     def _side_by_side(self, jobs: list[Any]) -> list[Any]:
@@ -675,8 +901,9 @@ class StreamRegistrar:
             victim = next(k for k in self.frames if k not in self.pinned and k != key)
             del self.frames[victim]
 
-    def register(self, ref_key: Any, src_key: Any, T_prior: np.ndarray | None = None,
-                 model: bool = True) -> RegistrationResult:
+    def register(
+        self, ref_key: Any, src_key: Any, T_prior: np.ndarray | None = None, model: bool = True
+    ) -> RegistrationResult:
         """``src`` against ``ref``: by tracking from ``T_prior`` (4, 4, src -> ref) when tracking is on
         and a prior is given, else (or when tracking refuses the prediction) by the model; with
         ``model=False`` a refused prediction comes back ``failed`` (its reason says why) instead.
@@ -692,20 +919,24 @@ class StreamRegistrar:
         if self.tracking != "off" and T_prior is not None and ref.icp_cloud is not None and src.icp_cloud is not None:
             t0 = time.perf_counter()
             outcome = self.registrar.track(ref, src, T_prior)
-            tracking_ms = (time.perf_counter() - t0) * 1e3   # with the keyframe's ICP target, built once
+            tracking_ms = (time.perf_counter() - t0) * 1e3  # with the keyframe's ICP target, built once
             if outcome.accepted:
                 return RegistrationResult.from_tracking(outcome, tracking_ms)
             if not model:
-                refused = RegistrationResult.failed(f"tracking refused the predicted pose: {outcome.reason}",
-                                                    {"tracking": tracking_ms})
+                refused = RegistrationResult.failed(
+                    f"tracking refused the predicted pose: {outcome.reason}", {"tracking": tracking_ms}
+                )
                 refused.tracking = outcome.to_json()
                 return refused
         before = {f"ref_{k}": v for k, v in ref.timings_ms.items()}
         before.update({f"src_{k}": v for k, v in src.timings_ms.items()})
         result = self.registrar.register(ref, src)
         # per-frame work paid when the frame was added is not this call's: keep only what ran now
-        result.timings_ms = {k: v - before.get(k, 0.0) for k, v in result.timings_ms.items()
-                             if not k.startswith(("ref_", "src_")) or v - before.get(k, 0.0) > 0.0}
+        result.timings_ms = {
+            k: v - before.get(k, 0.0)
+            for k, v in result.timings_ms.items()
+            if not k.startswith(("ref_", "src_")) or v - before.get(k, 0.0) > 0.0
+        }
         if outcome is not None:
             result.tracking = outcome.to_json()
             result.timings_ms["tracking"] = tracking_ms

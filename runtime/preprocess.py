@@ -4,6 +4,7 @@ Image: BGR uint8 -> RGB, resized to the model's input size (a multiple of the 14
 ImageNet-normalised, CHW float32 (DESIGN step 3). Depth: metres -> voxelised camera-frame points
 (step 2).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -11,9 +12,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dinoreg_edge.errors import GeometryError, InputError
 from dinoreg_edge.core.depth import check_intrinsics, depth_to_points
 from dinoreg_edge.core.voxel import voxel_subsample
+from dinoreg_edge.errors import GeometryError, InputError
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
@@ -31,7 +32,9 @@ def preprocess_image(image_bgr: np.ndarray, input_hw: tuple[int, int], patch_siz
     """
     image = np.asarray(image_bgr)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise InputError(f"colour image: expected an (H, W, 3) uint8 image, got shape {image.shape} dtype {image.dtype}")
+        raise InputError(
+            f"colour image: expected an (H, W, 3) uint8 image, got shape {image.shape} dtype {image.dtype}"
+        )
     H_in, W_in = input_hw
     if H_in < patch_size or W_in < patch_size or H_in % patch_size or W_in % patch_size:
         raise InputError(f"model input size {input_hw} must be positive multiples of the {patch_size}-pixel patch")
@@ -89,8 +92,9 @@ class DenseCloud:
     voxel: float
 
 
-def dense_cloud(depth_m: np.ndarray, K: np.ndarray, voxel: float, min_depth: float = 0.1,
-                max_depth: float = 6.0) -> DenseCloud:
+def dense_cloud(
+    depth_m: np.ndarray, K: np.ndarray, voxel: float, min_depth: float = 0.1, max_depth: float = 6.0
+) -> DenseCloud:
     """Depth (H, W) metres + K (3, 3) -> its :class:`DenseCloud` at ``voxel`` metres.
 
     Raises:
@@ -140,13 +144,21 @@ def prepare_rgbd_frame(
         # the model's grid nests the dense one: voxelise the dense barycentres, weighted by their
         # point counts (the same barycentres, an eighth of the points to bin)
         nested = abs(ratio - round(ratio)) < 1e-9 and round(ratio) >= 1
-        points = (voxel_subsample(dense.points, voxel_size, weights=dense.counts) if nested
-                  else voxel_subsample(depth_to_points(depth_m, K, min_depth, max_depth), voxel_size))
+        points = (
+            voxel_subsample(dense.points, voxel_size, weights=dense.counts)
+            if nested
+            else voxel_subsample(depth_to_points(depth_m, K, min_depth, max_depth), voxel_size)
+        )
     if max_points is not None and points.shape[0] > max_points:
         keep = np.sort(np.random.default_rng(seed).choice(points.shape[0], max_points, replace=False))
         points = points[keep]
     image = None
     if color_bgr is not None and input_hw is not None:
         image = preprocess_image(color_bgr, input_hw)
-    return PreprocessedFrame(points=points, image=image, K=K, image_hw=(int(depth_m.shape[0]), int(depth_m.shape[1])),
-                             dense_points=None if dense is None else dense.points)
+    return PreprocessedFrame(
+        points=points,
+        image=image,
+        K=K,
+        image_hw=(int(depth_m.shape[0]), int(depth_m.shape[1])),
+        dense_points=None if dense is None else dense.points,
+    )

@@ -14,6 +14,7 @@ keyframe (it is still in the stream cache, and its pose is known) and the frame 
 it; only when that fails too does the model register it. A keyframe is thus kept as long as frames
 track against it, and each hop is as short as tracking needs (fewer hops: less drift).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -30,24 +31,28 @@ class KeyframePolicy:
     """When a registered frame becomes the new keyframe (``deploy.yaml``'s ``keyframe`` section,
     :meth:`from_config`; the defaults live there)."""
 
-    min_inliers: int         # fewer inliers against the keyframe -> new keyframe
-    min_confidence: float    # inlier ratio (an overlap proxy)
-    max_interval: int        # frames after which a new keyframe is taken anyway
-    min_tracked_overlap: float = 0.7   # a tracked frame overlapping the keyframe less -> new keyframe
+    min_inliers: int  # fewer inliers against the keyframe -> new keyframe
+    min_confidence: float  # inlier ratio (an overlap proxy)
+    max_interval: int  # frames after which a new keyframe is taken anyway
+    min_tracked_overlap: float = 0.7  # a tracked frame overlapping the keyframe less -> new keyframe
 
     @classmethod
-    def from_config(cls, config: Any) -> "KeyframePolicy":
+    def from_config(cls, config: Any) -> KeyframePolicy:
         """From an object with the four fields (``app.deploy_config.KeyframeConfig``)."""
         return cls(config.min_inliers, config.min_confidence, config.max_interval, config.min_tracked_overlap)
 
-    def new_keyframe(self, ok: bool, inliers: int, confidence: float, since_keyframe: int,
-                     tracked: bool = False) -> bool:
+    def new_keyframe(
+        self, ok: bool, inliers: int, confidence: float, since_keyframe: int, tracked: bool = False
+    ) -> bool:
         """Whether the frame just registered against the keyframe becomes the next keyframe: when the
         registration failed, is weak (too few inliers, too low an inlier ratio; for a tracked frame,
         ``confidence`` is its overlap with the keyframe, against ``min_tracked_overlap``), or the
         keyframe is ``max_interval`` frames old (``since_keyframe`` counts this frame)."""
-        weak = confidence < self.min_tracked_overlap if tracked else (inliers < self.min_inliers
-                                                                       or confidence < self.min_confidence)
+        weak = (
+            confidence < self.min_tracked_overlap
+            if tracked
+            else (inliers < self.min_inliers or confidence < self.min_confidence)
+        )
         return not ok or weak or since_keyframe >= self.max_interval
 
 
@@ -72,8 +77,8 @@ class StreamTracker:
         self.key_id: Any = None
         self.T_world_key = np.eye(4)
         self.since_key = 0
-        self._registered: list[np.ndarray] = []   # world poses of the last two registered frames
-        self._last_id: Any = None                  # the last registered frame (or the keyframe)
+        self._registered: list[np.ndarray] = []  # world poses of the last two registered frames
+        self._last_id: Any = None  # the last registered frame (or the keyframe)
 
     def _take_keyframe(self, key_id: Any, T_world: np.ndarray) -> None:
         self.key_id, self.T_world_key, self.since_key = key_id, T_world, 0
@@ -95,8 +100,12 @@ class StreamTracker:
             self._registered, self._last_id = [np.eye(4)], key_id
             return TrackStep(np.eye(4), None, key_id, True)
         prior = self.prior()
-        hop = (prior is not None and self.stream.tracking != "off" and self._last_id != self.key_id
-               and self._last_id in self.stream.frames)
+        hop = (
+            prior is not None
+            and self.stream.tracking != "off"
+            and self._last_id != self.key_id
+            and self._last_id in self.stream.frames
+        )
         result = self.stream.register(self.key_id, key_id, prior, model=not hop)
         rekeyed = False
         if hop and not result.ok:  # re-anchor at the last registered frame and track against it

@@ -10,6 +10,7 @@ What the interface depends on is a :class:`Layout`: the number of KPConv pyramid
 geometric subgraph takes one tensor per stage and index kind) and whether the model has a visual
 branch (without one, ``visual`` is absent and ``fusion`` takes no windows or pixel positions).
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
@@ -53,8 +54,12 @@ def geometric_inputs(num_stages: int) -> tuple[str, ...]:
     features live, so ``upsampling_0`` is not an input).
     """
     S = int(num_stages)
-    return (*(f"points_{i}" for i in range(S)), *(f"neighbors_{i}" for i in range(S)),
-            *(f"subsampling_{i}" for i in range(S - 1)), *(f"upsampling_{i}" for i in range(1, S - 1)))
+    return (
+        *(f"points_{i}" for i in range(S)),
+        *(f"neighbors_{i}" for i in range(S)),
+        *(f"subsampling_{i}" for i in range(S - 1)),
+        *(f"upsampling_{i}" for i in range(1, S - 1)),
+    )
 
 
 FUSION_GEOMETRIC_INPUTS = ("ref_coarse", "src_coarse", "ref_points", "src_points")
@@ -102,16 +107,36 @@ class Subgraph:
         return layout.has_visual or not self.optional
 
 
-SUBGRAPHS: dict[str, Subgraph] = {s.name: s for s in (
-    Subgraph("visual", ("image",), ("feature_map",), optional=True,
-             summary="image (1, 3, H, W) -> DINOv2 feature map (1, C, H', W')"),
-    Subgraph("geometric", lambda layout: geometric_inputs(layout.num_stages), ("coarse_feats", "fine_feats"),
-             summary="KPConv pyramid of one cloud (or a stacked pair) -> coarse and fine features"),
-    Subgraph("fusion", lambda layout: fusion_inputs(layout.has_visual), ("ref_feats", "src_feats"),
-             summary="coarse features, superpoints (+ visual windows, uv) of a pair -> superpoint features"),
-    Subgraph("fine", ("ref_knn_feats", "src_knn_feats", "ref_knn_masks", "src_knn_masks"), ("log_probs",),
-             summary="fine features + masks of the selected patch pairs -> Sinkhorn log-probs"),
-)}
+SUBGRAPHS: dict[str, Subgraph] = {
+    s.name: s
+    for s in (
+        Subgraph(
+            "visual",
+            ("image",),
+            ("feature_map",),
+            optional=True,
+            summary="image (1, 3, H, W) -> DINOv2 feature map (1, C, H', W')",
+        ),
+        Subgraph(
+            "geometric",
+            lambda layout: geometric_inputs(layout.num_stages),
+            ("coarse_feats", "fine_feats"),
+            summary="KPConv pyramid of one cloud (or a stacked pair) -> coarse and fine features",
+        ),
+        Subgraph(
+            "fusion",
+            lambda layout: fusion_inputs(layout.has_visual),
+            ("ref_feats", "src_feats"),
+            summary="coarse features, superpoints (+ visual windows, uv) of a pair -> superpoint features",
+        ),
+        Subgraph(
+            "fine",
+            ("ref_knn_feats", "src_knn_feats", "ref_knn_masks", "src_knn_masks"),
+            ("log_probs",),
+            summary="fine features + masks of the selected patch pairs -> Sinkhorn log-probs",
+        ),
+    )
+}
 SUBGRAPH_NAMES: tuple[str, ...] = tuple(SUBGRAPHS)
 
 

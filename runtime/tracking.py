@@ -19,6 +19,7 @@ A prediction that passes costs one ICP (tens of milliseconds) instead of the mod
 per-pair stages; one that fails falls back to the full learned registration, so a lost track or a
 jump to another place is handled as before.
 """
+
 from __future__ import annotations
 
 import time
@@ -27,11 +28,11 @@ from typing import Any
 
 import numpy as np
 
+from dinoreg_edge.core.transforms import relative_rotation_error_deg
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.runtime.acceptance import ViewRule
 from dinoreg_edge.runtime.icp import IcpSettings, IcpTarget, cap_points, nearest_partners, point_to_plane_icp
 from dinoreg_edge.runtime.view_check import DepthView, ViewAgreement, view_agreement
-from dinoreg_edge.core.transforms import relative_rotation_error_deg
 
 TRACKING_MODES = ("icp", "off")
 
@@ -68,12 +69,16 @@ class TrackingSettings:
             raise InputError(f"tracking min_fitness: expected a share in (0, 1], got {self.min_fitness!r}")
 
     @classmethod
-    def for_model(cls, icp: IcpSettings, view: ViewRule | None) -> "TrackingSettings":
+    def for_model(cls, icp: IcpSettings, view: ViewRule | None) -> TrackingSettings:
         """The refinement's ICP rounds without its widest one (a prediction is closer than LGR's
         estimate), overlap measured at the positive radius (the second round's distance)."""
         rounds = icp.distances_m[1:] if len(icp.distances_m) > 1 else icp.distances_m
-        return cls(distances_m=tuple(rounds), fitness_radius_m=float(rounds[0]),
-                   max_source_points=icp.max_source_points, view=view)
+        return cls(
+            distances_m=tuple(rounds),
+            fitness_radius_m=float(rounds[0]),
+            max_source_points=icp.max_source_points,
+            view=view,
+        )
 
 
 @dataclass(frozen=True)
@@ -103,10 +108,18 @@ class TrackOutcome:
     ms: float
 
     def to_json(self) -> dict[str, Any]:
-        return {"method": "tracked", "accepted": bool(self.accepted), "reason": self.reason,
-                "fitness": round(self.fitness, 4), "paired": int(self.paired), "inlier_rmse_m": round(self.rmse, 5),
-                "correction_deg": round(self.correction_deg, 3), "correction_m": round(self.correction_m, 4),
-                "view": None if self.agreement is None else self.agreement.to_json(), "ms": round(self.ms, 3)}
+        return {
+            "method": "tracked",
+            "accepted": bool(self.accepted),
+            "reason": self.reason,
+            "fitness": round(self.fitness, 4),
+            "paired": int(self.paired),
+            "inlier_rmse_m": round(self.rmse, 5),
+            "correction_deg": round(self.correction_deg, 3),
+            "correction_m": round(self.correction_m, 4),
+            "view": None if self.agreement is None else self.agreement.to_json(),
+            "ms": round(self.ms, 3),
+        }
 
 
 def check_tracking_mode(mode: str) -> str:
@@ -116,9 +129,15 @@ def check_tracking_mode(mode: str) -> str:
     return mode
 
 
-def track_with_icp(target: IcpTarget, src_cloud: np.ndarray, T_prior: np.ndarray, settings: TrackingSettings,
-                   ref_view: DepthView | None = None, src_view: DepthView | None = None,
-                   threads: int = 2) -> TrackOutcome:
+def track_with_icp(
+    target: IcpTarget,
+    src_cloud: np.ndarray,
+    T_prior: np.ndarray,
+    settings: TrackingSettings,
+    ref_view: DepthView | None = None,
+    src_view: DepthView | None = None,
+    threads: int = 2,
+) -> TrackOutcome:
     """Refine the predicted pose ``T_prior`` (4, 4, src -> ref) by ICP of ``src_cloud`` (N, 3) metres
     onto ``target`` and verify it (module docstring)."""
     t0 = time.perf_counter()
@@ -128,8 +147,17 @@ def track_with_icp(target: IcpTarget, src_cloud: np.ndarray, T_prior: np.ndarray
     T_prior = np.asarray(T_prior, dtype=np.float64)
     T = T_prior
     for dist in settings.distances_m:
-        T, _, _ = point_to_plane_icp(target.points, src, T, float(dist), settings.iterations, target.normals,
-                                     target.tree, threads, settings.min_step)
+        T, _, _ = point_to_plane_icp(
+            target.points,
+            src,
+            T,
+            float(dist),
+            settings.iterations,
+            target.normals,
+            target.tree,
+            threads,
+            settings.min_step,
+        )
     fit = nearest_partners(target.tree, src @ T[:3, :3].T + T[:3, 3], settings.fitness_radius_m, threads)
     correction_deg = relative_rotation_error_deg(T[:3, :3], T_prior[:3, :3])
     correction_m = float(np.linalg.norm(T[:3, 3] - T_prior[:3, 3]))
@@ -138,14 +166,27 @@ def track_with_icp(target: IcpTarget, src_cloud: np.ndarray, T_prior: np.ndarray
     if not np.isfinite(T).all():
         reason = "ICP diverged (non-finite pose)"
     elif fit.fitness < settings.min_fitness:
-        reason = (f"only {fit.fitness:.0%} of the frame overlaps the keyframe under the tracked pose "
-                  f"(at least {settings.min_fitness:.0%})")
+        reason = (
+            f"only {fit.fitness:.0%} of the frame overlaps the keyframe under the tracked pose "
+            f"(at least {settings.min_fitness:.0%})"
+        )
     elif correction_deg > settings.max_correction_deg or correction_m > settings.max_correction_m:
-        reason = (f"ICP moved the predicted pose by {correction_deg:.1f} deg / {correction_m:.3f} m (at most "
-                  f"{settings.max_correction_deg:g} deg / {settings.max_correction_m:g} m)")
+        reason = (
+            f"ICP moved the predicted pose by {correction_deg:.1f} deg / {correction_m:.3f} m (at most "
+            f"{settings.max_correction_deg:g} deg / {settings.max_correction_m:g} m)"
+        )
     elif settings.view is not None and ref_view is not None and src_view is not None:
         agreement = view_agreement(ref_view, src_view, T)
         reason = settings.view.view_rejection(agreement) or ""
-    return TrackOutcome(T=T, accepted=reason == "", reason=reason, fitness=float(fit.fitness),
-                        paired=len(fit.src_index), rmse=float(fit.rmse), correction_deg=correction_deg,
-                        correction_m=correction_m, agreement=agreement, ms=(time.perf_counter() - t0) * 1e3)
+    return TrackOutcome(
+        T=T,
+        accepted=reason == "",
+        reason=reason,
+        fitness=float(fit.fitness),
+        paired=len(fit.src_index),
+        rmse=float(fit.rmse),
+        correction_deg=correction_deg,
+        correction_m=correction_m,
+        agreement=agreement,
+        ms=(time.perf_counter() - t0) * 1e3,
+    )

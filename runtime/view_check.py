@@ -16,6 +16,7 @@ mirror image, whose geometry a rigid motion can nearly match - gives many, or un
 The acceptance rule (:mod:`runtime.acceptance`) reads these numbers. Frames without a depth image
 (LiDAR, ready-made clouds) have no view and fall back to the sparse free-space check there.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -27,10 +28,10 @@ from dinoreg_edge.calib.projection import project_points
 from dinoreg_edge.core.depth import check_intrinsics, depth_to_points
 from dinoreg_edge.core.transforms import invert_transform
 
-VIEW_STRIDE = 4                # pixels: 640x480 -> a 160x120 view (19 200 samples)
-DEPTH_MARGIN_M = 0.03          # consistent within max(3 cm, 3 % of the depth): Kinect / RealSense noise
-DEPTH_MARGIN_REL = 0.03        # plus a pixel's footprint at a slanted surface
-MIN_CONSISTENT_PIXELS = 50     # fewer shared pixels: the correlation is not measured (0)
+VIEW_STRIDE = 4  # pixels: 640x480 -> a 160x120 view (19 200 samples)
+DEPTH_MARGIN_M = 0.03  # consistent within max(3 cm, 3 % of the depth): Kinect / RealSense noise
+DEPTH_MARGIN_REL = 0.03  # plus a pixel's footprint at a slanted surface
+MIN_CONSISTENT_PIXELS = 50  # fewer shared pixels: the correlation is not measured (0)
 
 
 @dataclass(frozen=True)
@@ -60,17 +61,26 @@ class DepthView:
     far: np.ndarray
 
     @classmethod
-    def from_rgbd(cls, color_bgr: np.ndarray | None, depth_m: np.ndarray, K: np.ndarray,
-                  min_depth: float = 0.1, max_depth: float = 6.0, stride: int = VIEW_STRIDE,
-                  detail: bool = True) -> "DepthView | None":
+    def from_rgbd(
+        cls,
+        color_bgr: np.ndarray | None,
+        depth_m: np.ndarray,
+        K: np.ndarray,
+        min_depth: float = 0.1,
+        max_depth: float = 6.0,
+        stride: int = VIEW_STRIDE,
+        detail: bool = True,
+    ) -> DepthView | None:
         """A view of a (H, W) depth map in metres (and its registered (H, W, 3) uint8 BGR colour image,
         or None) with intrinsics K (3, 3); None when no pixel has a valid depth. ``detail=False``
         leaves the band-pass channel at 0 (a rule that does not read it saves its two blurs)."""
         K = check_intrinsics(K)
         depth = np.asarray(depth_m, dtype=np.float32)[::stride, ::stride]
-        depth = np.where(np.isfinite(depth) & (depth >= min_depth) & (depth <= max_depth), depth, 0.0).astype(np.float32)
+        depth = np.where(np.isfinite(depth) & (depth >= min_depth) & (depth <= max_depth), depth, 0.0).astype(
+            np.float32
+        )
         Kv = K.copy()
-        Kv[:2] /= stride      # pixel (stride*i, stride*j) of the image is pixel (i, j) of the view
+        Kv[:2] /= stride  # pixel (stride*i, stride*j) of the image is pixel (i, j) of the view
         if not (depth > 0).any():
             return None
         points, pixels = depth_to_points(depth, Kv, min_depth, max_depth, return_pixels=True)
@@ -80,8 +90,9 @@ class DepthView:
             # blurred over the stride so that a sample stands for its cell, not one pixel of texture
             smooth = cv2.GaussianBlur(full, (0, 0), stride / 2.0)
             band = smooth - cv2.GaussianBlur(full, (0, 0), stride * 2.0) if detail else np.zeros_like(smooth)
-            grey = np.ascontiguousarray(np.stack([smooth, band], axis=2)[::stride, ::stride][: depth.shape[0],
-                                                                                             : depth.shape[1]])
+            grey = np.ascontiguousarray(
+                np.stack([smooth, band], axis=2)[::stride, ::stride][: depth.shape[0], : depth.shape[1]]
+            )
             intensity = grey[pixels[:, 1].astype(np.intp), pixels[:, 0].astype(np.intp)]
         cell = np.ones((3, 3), np.uint8)
         near = cv2.erode(np.where(depth > 0, depth, np.inf).astype(np.float32), cell, borderValue=np.inf)
@@ -152,5 +163,9 @@ def view_agreement(ref: DepthView, src: DepthView, T: np.ndarray) -> ViewAgreeme
     T = np.asarray(T, dtype=np.float64)
     a = _one_way(ref, src, T)
     b = _one_way(src, ref, invert_transform(T))
-    return ViewAgreement(free_space=max(a[0], b[0]), consistent=min(a[1], b[1]), correlation=min(a[2], b[2]),
-                         detail_correlation=min(a[3], b[3]))
+    return ViewAgreement(
+        free_space=max(a[0], b[0]),
+        consistent=min(a[1], b[1]),
+        correlation=min(a[2], b[2]),
+        detail_correlation=min(a[3], b[3]),
+    )

@@ -1,4 +1,5 @@
 """Shared fixtures: the real data folders (tests skip with a reason when they are absent)."""
+
 from __future__ import annotations
 
 from pathlib import Path

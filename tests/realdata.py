@@ -1,4 +1,5 @@
 """Helpers for tests on the real shared data (importable from tests: pytest adds tests/ to sys.path)."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -4,6 +4,7 @@ Item 4 of M8: closed-form cases for the free-space check, the rule's decisions a
 rule on real frames (a frame against its mirror image and against another scene is refused, a true
 pair is kept), a refused frame does not move a stream's trajectory, and the calibration's choice.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -40,10 +41,10 @@ def test_free_space_closed_form() -> None:
 
 
 def test_rule_decisions_and_reasons() -> None:
-    assert RULE.rejection(400, 1000) is None                                  # ratio 0.4 >= 0.39
+    assert RULE.rejection(400, 1000) is None  # ratio 0.4 >= 0.39
     assert "fewer than the 3" in RULE.rejection(2, 10)
-    assert "below 0.39" in RULE.rejection(100, 1000)                          # 0.1 < 0.19: no verification
-    assert RULE.rejection(200, 1000, lambda: 0.05) is None                    # 0.2, verified
+    assert "below 0.39" in RULE.rejection(100, 1000)  # 0.1 < 0.19: no verification
+    assert RULE.rejection(200, 1000, lambda: 0.05) is None  # 0.2, verified
     reason = RULE.rejection(200, 1000, lambda: 0.5)
     assert "50.0% of the points land in space the other view saw empty" in reason
     calls = []
@@ -56,19 +57,28 @@ def test_rule_decisions_and_reasons() -> None:
 
 
 def test_view_rule_decisions_and_reasons() -> None:
-    view = ViewRule(min_inlier_ratio=0.15, max_free_space=0.07, min_consistent=0.16, min_correlation=0.6,
-                    min_detail_correlation=-1.0)
+    view = ViewRule(
+        min_inlier_ratio=0.15,
+        max_free_space=0.07,
+        min_consistent=0.16,
+        min_correlation=0.6,
+        min_detail_correlation=-1.0,
+    )
     rule = AcceptanceRule(3, 0.37, 0.15, 0.05, view=view)
     right = ViewAgreement(free_space=0.02, consistent=0.4, correlation=0.9, detail_correlation=0.5)
-    assert rule.rejection(200, 1000, view=lambda: right) is None                        # 0.2 >= 0.15, views agree
+    assert rule.rejection(200, 1000, view=lambda: right) is None  # 0.2 >= 0.15, views agree
     # a high inlier ratio no longer accepts on its own when the views say otherwise
     mirror = ViewAgreement(free_space=0.01, consistent=0.5, correlation=0.2, detail_correlation=0.1)
     reason = rule.rejection(500, 1000, view=lambda: mirror)
     assert reason.startswith("not accepted: the images disagree where the surfaces meet (intensity correlation 0.20")
     elsewhere = ViewAgreement(free_space=0.6, consistent=0.01, correlation=0.1, detail_correlation=0.0)
     reason = rule.rejection(100, 1000, view=lambda: elsewhere)
-    for part in ("inlier ratio 0.100", "60.0% of the pixels land in space the other camera saw empty",
-                 "only 1.0% of the pixels land on the other view's surface", "intensity correlation 0.10"):
+    for part in (
+        "inlier ratio 0.100",
+        "60.0% of the pixels land in space the other camera saw empty",
+        "only 1.0% of the pixels land on the other view's surface",
+        "intensity correlation 0.10",
+    ):
         assert part in reason
     # without a view (a LiDAR frame) the sparse thresholds decide
     assert rule.rejection(400, 1000, lambda: 1.0, lambda: None) is None
@@ -84,13 +94,26 @@ def test_calibration_of_the_view_rule() -> None:
     from dinoreg_edge.bench.acceptance import choose_rule, rates
 
     def row(kind, ratio, free, consistent, corr, correct=True):
-        return {"kind": kind, "status": "ok", "inliers": int(ratio * 1000), "correspondences": 1000,
-                "inlier_ratio": ratio, "free_space": 0.0, "correct": correct,
-                "view": {"free_space": free, "consistent": consistent, "correlation": corr, "detail_correlation": 0.0}}
+        return {
+            "kind": kind,
+            "status": "ok",
+            "inliers": int(ratio * 1000),
+            "correspondences": 1000,
+            "inlier_ratio": ratio,
+            "free_space": 0.0,
+            "correct": correct,
+            "view": {"free_space": free, "consistent": consistent, "correlation": corr, "detail_correlation": 0.0},
+        }
 
-    rows = [row("true", 0.5, 0.01, 0.5, 0.95), row("true", 0.2, 0.05, 0.3, 0.8), row("true", 0.18, 0.03, 0.25, 0.7),
-            row("mirror", 0.4, 0.01, 0.5, 0.3), row("different_scenes", 0.1, 0.5, 0.01, 0.1),
-            row("different_shelf_bins", 0.2, 0.2, 0.2, 0.6), row("true", 0.3, 0.4, 0.1, 0.2, correct=False)]
+    rows = [
+        row("true", 0.5, 0.01, 0.5, 0.95),
+        row("true", 0.2, 0.05, 0.3, 0.8),
+        row("true", 0.18, 0.03, 0.25, 0.7),
+        row("mirror", 0.4, 0.01, 0.5, 0.3),
+        row("different_scenes", 0.1, 0.5, 0.01, 0.1),
+        row("different_shelf_bins", 0.2, 0.2, 0.2, 0.6),
+        row("true", 0.3, 0.4, 0.1, 0.2, correct=False),
+    ]
     rule = choose_rule(rows)
     r = rates(rows, rule)
     assert r["false_accepts"] == 0 and r["wrong_accepts"] == 0 and r["false_rejects"] == 0
@@ -104,8 +127,9 @@ def registrar():
     from dinoreg_edge.runtime.pipeline import Registrar
 
     registrar = Registrar(MODELS_DIR / "default-int8", threads=2)
-    assert registrar.acceptance is not None and registrar.acceptance.view is not None, \
+    assert registrar.acceptance is not None and registrar.acceptance.view is not None, (
         "models/default-int8/manifest.json has no calibrated acceptance rule"
+    )
     return registrar
 
 
@@ -123,9 +147,11 @@ def test_item4_unrelated_frames_come_back_failed_and_a_true_pair_ok(registrar) -
     assert true.ok
     T_gt = np.linalg.solve(pose, pose1)
     assert np.linalg.norm(true.T[:3, 3] - T_gt[:3, 3]) < 0.05
-    mirrored = registrar.register(registrar.prepare_rgbd(color, depth, K), registrar.prepare_rgbd(*_mirror(color, depth, K)))
+    mirrored = registrar.register(
+        registrar.prepare_rgbd(color, depth, K), registrar.prepare_rgbd(*_mirror(color, depth, K))
+    )
     assert mirrored.status == "failed" and mirrored.reason.startswith("not accepted")
-    assert np.array_equal(mirrored.T, np.eye(4)) and mirrored.T_lgr is not None   # the estimate kept for diagnosis
+    assert np.array_equal(mirrored.T, np.eye(4)) and mirrored.T_lgr is not None  # the estimate kept for diagnosis
     from dinoreg_edge.runtime.pipeline import Registrar
 
     # the view is built only for a rule that reads it: not on the hot path of an unchecked registrar
@@ -142,43 +168,59 @@ def test_item4_unrelated_frames_come_back_failed_and_a_true_pair_ok(registrar) -
 def test_item4_a_refused_frame_does_not_move_the_trajectory(registrar, tracking) -> None:
     from types import SimpleNamespace
 
-    from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
     from dinoreg_edge.app.run_stats import RunStats
     from dinoreg_edge.app.stream_session import StreamSession
     from dinoreg_edge.calib.camera import Camera
     from dinoreg_edge.runtime.pipeline import StreamRegistrar
+    from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
 
     scan = require(REDKITCHEN)
     color, depth, K, _ = load_rgbd(scan, 0)
     camera = Camera(K=K, image_size=(color.shape[1], color.shape[0]))
     mc, md, _ = _mirror(color, depth, K)  # K's principal point is the centre here, so the camera stays valid
-    frames = [SimpleNamespace(index=i, timestamp=float(i), is_rgbd=True, color=c, depth=d, camera=camera,
-                              points=None, T_cam_lidar=None) for i, (c, d) in enumerate([(color, depth), (mc, md)])]
+    frames = [
+        SimpleNamespace(
+            index=i, timestamp=float(i), is_rgbd=True, color=c, depth=d, camera=camera, points=None, T_cam_lidar=None
+        )
+        for i, (c, d) in enumerate([(color, depth), (mc, md)])
+    ]
     # with tracking on, the mirror image is first tried as a tracked frame: tracking must refuse it
     # too, and the model's answer then goes through the same rule
-    session = StreamSession(StreamRegistrar(registrar, capacity=3, tracking=tracking), KeyframePolicy(30, 0.05, 30),
-                            RunStats(), 1e9)
+    session = StreamSession(
+        StreamRegistrar(registrar, capacity=3, tracking=tracking), KeyframePolicy(30, 0.05, 30), RunStats(), 1e9
+    )
     poses = []
     records = [session.process(f, lambda ts, T: poses.append(T.copy())) for f in frames]
     assert [r["status"] for r in records] == ["keyframe", "failed"]
     assert "not accepted" in records[1]["reason"]
     assert records[1]["method"] == "model"
     assert ("tracking_refused" in records[1]) == (tracking == "icp")
-    assert np.array_equal(poses[1], poses[0])   # held: the refused estimate did not move the trajectory
+    assert np.array_equal(poses[1], poses[0])  # held: the refused estimate did not move the trajectory
 
 
 def test_calibration_picks_the_rule_with_no_false_accepts() -> None:
     from dinoreg_edge.bench.acceptance import choose_rule, rates
 
     def row(kind, ratio, free=0.0, correct=True):
-        return {"kind": kind, "status": "ok", "inliers": int(ratio * 1000), "correspondences": 1000,
-                "free_space": free, "correct": correct}
+        return {
+            "kind": kind,
+            "status": "ok",
+            "inliers": int(ratio * 1000),
+            "correspondences": 1000,
+            "free_space": free,
+            "correct": correct,
+        }
 
-    rows = [row("true", 0.6), row("true", 0.25, 0.02), row("true", 0.21, 0.3),
-            row("mirror", 0.3, 0.2), row("different_scenes", 0.12, 0.0)]
+    rows = [
+        row("true", 0.6),
+        row("true", 0.25, 0.02),
+        row("true", 0.21, 0.3),
+        row("mirror", 0.3, 0.2),
+        row("different_scenes", 0.12, 0.0),
+    ]
     rule = choose_rule(rows)
     r = rates(rows, rule)
-    assert r["false_accepts"] == 0 and r["false_rejects"] == 1      # the 0.21 pair with 30 % free space is lost
+    assert r["false_accepts"] == 0 and r["false_rejects"] == 1  # the 0.21 pair with 30 % free space is lost
     assert rule.min_inlier_ratio > 0.3 and 0.12 < rule.min_verified_ratio <= 0.25 and 0.02 <= rule.max_free_space < 0.2
 
 

@@ -1,4 +1,5 @@
 """The architecture latency study's variant overrides (bench/architecture_latency.py); no export here."""
+
 from __future__ import annotations
 
 import pytest
@@ -32,8 +33,11 @@ def test_export_refuses_a_weight_shape_override_on_a_checkpoint_before_any_work(
     from dinoreg_edge.export.command import run_export
     from dinoreg_edge.model.overrides import changes_weight_shapes, parse_overrides
 
-    assert parse_overrides(["sinkhorn=20", "voxel=0.05,angle_k=1"]) == [("sinkhorn", "20"), ("voxel", "0.05"),
-                                                                          ("angle_k", "1")]
+    assert parse_overrides(["sinkhorn=20", "voxel=0.05,angle_k=1"]) == [
+        ("sinkhorn", "20"),
+        ("voxel", "0.05"),
+        ("angle_k", "1"),
+    ]
     assert changes_weight_shapes("sinkhorn=20,kernel=8") == ["kernel"]
     with pytest.raises(InputError, match="kernel changes weight shapes"):
         run_export(tmp_path / "missing.pt", tmp_path / "out", None, None, False, 0, None, 1, overrides=["kernel=8"])
@@ -49,6 +53,7 @@ def test_train_override_is_for_new_runs_only(tmp_path):
 
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "last.pt").write_bytes(b"")
-    result = CliRunner().invoke(app, ["train", "--out", str(tmp_path / "run"), "--synthetic", "2", "--resume",
-                                      "--override", "voxel=0.05"])
+    result = CliRunner().invoke(
+        app, ["train", "--out", str(tmp_path / "run"), "--synthetic", "2", "--resume", "--override", "voxel=0.05"]
+    )
     assert result.exit_code == 2 and "a resumed run keeps the config" in result.output

@@ -1,4 +1,5 @@
 """Classical baselines (bench.baselines) on real redkitchen pairs and the benchmark runner (bench.evaluate)."""
+
 from __future__ import annotations
 
 import csv
@@ -11,9 +12,9 @@ import numpy as np
 import pytest
 from realdata import load_rgbd
 
-from dinoreg_edge.cli.bench import command as bench_command
 from dinoreg_edge.bench import baselines as B
 from dinoreg_edge.bench import evaluate as E
+from dinoreg_edge.cli.bench import command as bench_command
 from dinoreg_edge.core.metrics import rotation_translation_error
 from dinoreg_edge.data.pairs import write_pairs
 from dinoreg_edge.errors import ConfigError, InputError
@@ -82,21 +83,50 @@ def tiny_pairs(redkitchen, tmp_path):
     for i, j, b in ((0, 10, "3DMatch"), (200, 210, "3DMatch"), (100, 140, "3DLoMatch")):
         pi = np.loadtxt(redkitchen / f"frame-{i:06d}.pose.txt")
         pj = np.loadtxt(redkitchen / f"frame-{j:06d}.pose.txt")
-        side = lambda k: {"color": str(redkitchen / f"frame-{k:06d}.color.jpg"),  # noqa: E731
-                          "depth": str(redkitchen / f"frame-{k:06d}.depth.png")}
-        pairs.append({"ref": side(i), "src": side(j), "T": (np.linalg.inv(pi) @ pj).tolist(), "overlap": 0.5,
-                      "bin": b, "scene": "redkitchen", "ref_index": i, "src_index": j})
+
+        def side(k):
+            return {
+                "color": str(redkitchen / f"frame-{k:06d}.color.jpg"),  # noqa: E731
+                "depth": str(redkitchen / f"frame-{k:06d}.depth.png"),
+            }
+
+        pairs.append(
+            {
+                "ref": side(i),
+                "src": side(j),
+                "T": (np.linalg.inv(pi) @ pj).tolist(),
+                "overlap": 0.5,
+                "bin": b,
+                "scene": "redkitchen",
+                "ref_index": i,
+                "src_index": j,
+            }
+        )
     return write_pairs({"K": K.tolist(), "pairs": pairs, "params": {}}, tmp_path / "tiny.json")
 
 
-REQUIRED = ("n", "PIR", "IR", "FMR", "RR", "RRE", "RTE", "ms_per_pair", "RRE_median_all", "RTE_median_all",
-            "bin", "method", "scenes")
+REQUIRED = (
+    "n",
+    "PIR",
+    "IR",
+    "FMR",
+    "RR",
+    "RRE",
+    "RTE",
+    "ms_per_pair",
+    "RRE_median_all",
+    "RTE_median_all",
+    "bin",
+    "method",
+    "scenes",
+)
 
 
 def test_run_benchmark_sift_writes_json_and_csv(tiny_pairs, tmp_path):
     calls = []
-    summary, rows = E.run_benchmark(tiny_pairs, method=("baseline", "sift"), threads=2,
-                                    progress=lambda d, t: calls.append((d, t)))
+    summary, rows = E.run_benchmark(
+        tiny_pairs, method=("baseline", "sift"), threads=2, progress=lambda d, t: calls.append((d, t))
+    )
     assert calls == [(1, 3), (2, 3), (3, 3)]
     for key in REQUIRED:
         assert key in summary, key

@@ -4,6 +4,7 @@ References are independent of the code under test: OpenCV's projectPoints (pinho
 fisheye), KITTI's own P2 @ R0_rect @ Tr_velo_to_cam formula parsed here by hand, cv2.resize for the
 pixel-centre convention, and hand-written files in each format's published layout.
 """
+
 from __future__ import annotations
 
 import json
@@ -120,10 +121,12 @@ def test_kitti_projection_matches_opencv_and_kitti_formula(frame):
     uv_rt, z_rt = project_points(pts, K, T)  # the runtime's pinhole projection
     err_runtime = np.abs(uv_rt[front] - uv[front]).max()
 
-    print(f"\nKITTI {frame}: {len(pts)} points, {front.sum()} in front, {in_image.sum()} in the "
-          f"{calib.camera.width}x{calib.camera.height} image; max |uv diff| px over points in front: "
-          f"KITTI formula {err_kitti:.3g}, cv2.projectPoints(R) {err_cv2:.3g}, runtime {err_runtime:.3g}; "
-          f"in image: cv2 Rodrigues rvec {err_rod:.3g} (same rotation orthonormalised: {err_rod_orth:.3g})")
+    print(
+        f"\nKITTI {frame}: {len(pts)} points, {front.sum()} in front, {in_image.sum()} in the "
+        f"{calib.camera.width}x{calib.camera.height} image; max |uv diff| px over points in front: "
+        f"KITTI formula {err_kitti:.3g}, cv2.projectPoints(R) {err_cv2:.3g}, runtime {err_runtime:.3g}; "
+        f"in image: cv2 Rodrigues rvec {err_rod:.3g} (same rotation orthonormalised: {err_rod_orth:.3g})"
+    )
     assert err_kitti <= 1e-6
     assert err_cv2 <= 1e-6
     assert err_runtime <= 1e-6
@@ -132,16 +135,19 @@ def test_kitti_projection_matches_opencv_and_kitti_formula(frame):
 
 
 # ----------------------------------------------------------------------------- (b) distortion
-@pytest.mark.parametrize("dist", [DIST5, np.array([0.1, -0.05, 2e-3, 1e-3, 0.01, 0.05, -0.02, 0.01])],
-                         ids=["plumb_bob5", "rational8"])
+@pytest.mark.parametrize(
+    "dist", [DIST5, np.array([0.1, -0.05, 2e-3, 1e-3, 0.01, 0.05, -0.02, 0.01])], ids=["plumb_bob5", "rational8"]
+)
 def test_distorted_projection_matches_opencv(dist):
     cam = _camera(dist)
     pts = _random_points(np.random.default_rng(0), 5000, 0.7)
     uv, z, in_image = cam.project(pts)
     ref, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), np.array(cam.K), np.array(cam.distortion))
     err = np.abs(ref.reshape(-1, 2) - uv).max()
-    print(f"\ndistortion {dist.size} coeffs: max |ours - cv2.projectPoints| = {err:.3g} px over {len(pts)} points "
-          f"({in_image.sum()} in image)")
+    print(
+        f"\ndistortion {dist.size} coeffs: max |ours - cv2.projectPoints| = {err:.3g} px over {len(pts)} points "
+        f"({in_image.sum()} in image)"
+    )
     assert err <= 1e-6
     # undistortion inverts it for the points inside the image
     back = cam.undistort_points(uv[in_image])
@@ -155,8 +161,9 @@ def test_fisheye_projection_matches_opencv():
     cam = _camera(np.array([0.05, -0.01, 3e-3, -1e-3]), "equidistant")
     pts = _random_points(np.random.default_rng(1), 5000, 2.0)
     uv, _, _ = cam.project(pts)
-    ref, _ = cv2.fisheye.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), np.array(cam.K),
-                                       np.array(cam.distortion))
+    ref, _ = cv2.fisheye.projectPoints(
+        pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), np.array(cam.K), np.array(cam.distortion)
+    )
     err = np.abs(ref.reshape(-1, 2) - uv).max()
     print(f"\nfisheye: max |ours - cv2.fisheye.projectPoints| = {err:.3g} px")
     assert err <= 1e-6
@@ -247,11 +254,18 @@ def test_kalibr_chain_with_extrinsics_round_trip(tmp_path):
     T_lidar[:3, :3] = rotation_about_axis([1, 0, 0], -math.pi / 2)
     T_lidar[:3, 3] = [0.0, -0.08, -0.05]
     chain = {
-        "cam0": KalibrCamera(Camera(ODD, (752, 480), [-0.28, 0.07, 1e-4, -2e-5], "radtan", name="cam0"),
-                             T_cam_imu=T_imu, T_cam_lidar=T_lidar, rostopic="/cam0/image_raw",
-                             extra={"cam_overlaps": [1], "timeshift_cam_imu": 0.0012}),
-        "cam1": KalibrCamera(Camera(ODD, (752, 480), [-0.27, 0.06, 1e-4, 1e-5], "radtan", name="cam1"),
-                             T_cn_cnm1=T_pair, rostopic="/cam1/image_raw"),
+        "cam0": KalibrCamera(
+            Camera(ODD, (752, 480), [-0.28, 0.07, 1e-4, -2e-5], "radtan", name="cam0"),
+            T_cam_imu=T_imu,
+            T_cam_lidar=T_lidar,
+            rostopic="/cam0/image_raw",
+            extra={"cam_overlaps": [1], "timeshift_cam_imu": 0.0012},
+        ),
+        "cam1": KalibrCamera(
+            Camera(ODD, (752, 480), [-0.27, 0.06, 1e-4, 1e-5], "radtan", name="cam1"),
+            T_cn_cnm1=T_pair,
+            rostopic="/cam1/image_raw",
+        ),
     }
     path = tmp_path / "camchain-imucam.yaml"
     write_kalibr_camchain(path, chain)
@@ -272,21 +286,28 @@ def test_hand_written_files_in_published_layouts(tmp_path):
         "  data: [525.0, 0, 319.5, 0, 525.0, 239.5, 0, 0, 1]\ndistortion_model: plumb_bob\n"
         "distortion_coefficients:\n  rows: 1\n  cols: 5\n  data: [0.1, -0.2, 0.001, 0.002, 0.0]\n"
         "rectification_matrix:\n  rows: 3\n  cols: 3\n  data: [1, 0, 0, 0, 1, 0, 0, 0, 1]\n"
-        "projection_matrix:\n  rows: 3\n  cols: 4\n  data: [525.0, 0, 319.5, 0, 0, 525.0, 239.5, 0, 0, 0, 1, 0]\n")
+        "projection_matrix:\n  rows: 3\n  cols: 4\n  data: [525.0, 0, 319.5, 0, 0, 525.0, 239.5, 0, 0, 0, 1, 0]\n"
+    )
     (tmp_path / "ocv.yml").write_text(
         "%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\ncamera_matrix: !!opencv-matrix\n   rows: 3\n"
         "   cols: 3\n   dt: d\n   data: [ 525., 0., 319.5, 0., 525., 239.5, 0., 0., 1. ]\n"
         "distortion_coefficients: !!opencv-matrix\n   rows: 5\n   cols: 1\n   dt: d\n"
-        "   data: [ 0.1, -0.2, 1.0e-03, 2.0e-03, 0. ]\n")
+        "   data: [ 0.1, -0.2, 1.0e-03, 2.0e-03, 0. ]\n"
+    )
     (tmp_path / "camchain.yaml").write_text(
         "cam0:\n  cam_overlaps: [1]\n  camera_model: pinhole\n  distortion_coeffs: [0.1, -0.2, 0.001, 0.002]\n"
         "  distortion_model: radtan\n  intrinsics: [525.0, 525.0, 319.5, 239.5]\n  resolution: [640, 480]\n"
-        "  rostopic: /cam0/image_raw\n")
+        "  rostopic: /cam0/image_raw\n"
+    )
     expected = Camera(intrinsic_matrix(525.0, 525.0, 319.5, 239.5), (640, 480), [0.1, -0.2, 0.001, 0.002, 0.0])
     assert read_ros_camera_info(tmp_path / "ros.yaml") == expected.replace(name="narrow_stereo")
     assert read_opencv_yaml(tmp_path / "ocv.yml") == expected
     assert load_camera(tmp_path / "camchain.yaml") == expected.replace(name="cam0")
-    assert [detect_format(tmp_path / n) for n in ("ros.yaml", "ocv.yml", "camchain.yaml")] == ["ros", "opencv", "kalibr"]
+    assert [detect_format(tmp_path / n) for n in ("ros.yaml", "ocv.yml", "camchain.yaml")] == [
+        "ros",
+        "opencv",
+        "kalibr",
+    ]
 
 
 # ----------------------------------------------------------------------------- (d) validation
@@ -366,25 +387,57 @@ def _write(tmp_path: Path, name: str, text: str) -> Path:
     return path
 
 
-ROS_OK = ("image_width: 640\nimage_height: 480\ncamera_matrix: {rows: 3, cols: 3, data: [500, 0, 320, 0, 500, 240, 0, 0, 1]}\n"
-          "distortion_model: plumb_bob\ndistortion_coefficients: {rows: 1, cols: 5, data: [0, 0, 0, 0, 0]}\n")
+ROS_OK = (
+    "image_width: 640\nimage_height: 480\ncamera_matrix: {rows: 3, cols: 3, data: [500, 0, 320, 0, 500, 240, 0, 0, 1]}\n"
+    "distortion_model: plumb_bob\ndistortion_coefficients: {rows: 1, cols: 5, data: [0, 0, 0, 0, 0]}\n"
+)
 
 
 @pytest.mark.parametrize(
     "name, text, words",
     [
-        ("ros.yaml", ROS_OK.replace("camera_matrix: {rows: 3, cols: 3, data: [500, 0, 320, 0, 500, 240, 0, 0, 1]}\n", ""),
-         ["ros camera_info", "missing key 'camera_matrix'"]),
+        (
+            "ros.yaml",
+            ROS_OK.replace("camera_matrix: {rows: 3, cols: 3, data: [500, 0, 320, 0, 500, 240, 0, 0, 1]}\n", ""),
+            ["ros camera_info", "missing key 'camera_matrix'"],
+        ),
         ("ros.yaml", ROS_OK.replace("image_height: 480\n", ""), ["missing key 'image_height'"]),
-        ("ros.yaml", ROS_OK.replace("data: [500, 0, 320,", "data: [.nan, 0, 320,"), ["camera_matrix.data", "non-finite"]),
-        ("ros.yaml", ROS_OK.replace("320, 0, 500, 240, 0, 0, 1]", "320, 0, 500, 240, 0, 0]"), ["expected 9 numbers, got 8"]),
+        (
+            "ros.yaml",
+            ROS_OK.replace("data: [500, 0, 320,", "data: [.nan, 0, 320,"),
+            ["camera_matrix.data", "non-finite"],
+        ),
+        (
+            "ros.yaml",
+            ROS_OK.replace("320, 0, 500, 240, 0, 0, 1]", "320, 0, 500, 240, 0, 0]"),
+            ["expected 9 numbers, got 8"],
+        ),
         ("ros.yaml", ROS_OK.replace("data: [500, 0, 320,", "data: [-500, 0, 320,"), ["ros camera_info", "fx=-500"]),
-        ("ocv.yaml", "%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\n", ["opencv filestorage", "missing key 'camera_matrix'"]),
-        ("chain.yaml", "cam0:\n  camera_model: pinhole\n  resolution: [640, 480]\n  distortion_model: radtan\n",
-         ["kalibr camchain", "missing key 'intrinsics' in 'cam0'"]),
-        ("chain.yaml", "cam0:\n  camera_model: omni\n  intrinsics: [1, 500, 500, 320, 240]\n", ["only 'pinhole'", "'omni'"]),
-        ("kitti.txt", "P2: 1 0 0 0 0 1 0 0 0 0 1 0\nTr_velo_to_cam: 1 0 0 0 0 1 0 0 0 0 1 0\n", ["missing key 'R0_rect'"]),
-        ("kitti.txt", "P2: 1 0 0 0 0 1 0 0 0 0 1\nTr: 1 0 0 0 0 1 0 0 0 0 1 0\n", ["'P2'", "expected 12 numbers", "got 11"]),
+        (
+            "ocv.yaml",
+            "%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\n",
+            ["opencv filestorage", "missing key 'camera_matrix'"],
+        ),
+        (
+            "chain.yaml",
+            "cam0:\n  camera_model: pinhole\n  resolution: [640, 480]\n  distortion_model: radtan\n",
+            ["kalibr camchain", "missing key 'intrinsics' in 'cam0'"],
+        ),
+        (
+            "chain.yaml",
+            "cam0:\n  camera_model: omni\n  intrinsics: [1, 500, 500, 320, 240]\n",
+            ["only 'pinhole'", "'omni'"],
+        ),
+        (
+            "kitti.txt",
+            "P2: 1 0 0 0 0 1 0 0 0 0 1 0\nTr_velo_to_cam: 1 0 0 0 0 1 0 0 0 0 1 0\n",
+            ["missing key 'R0_rect'"],
+        ),
+        (
+            "kitti.txt",
+            "P2: 1 0 0 0 0 1 0 0 0 0 1\nTr: 1 0 0 0 0 1 0 0 0 0 1 0\n",
+            ["'P2'", "expected 12 numbers", "got 11"],
+        ),
         ("kitti.txt", "P2: 700 0 600 0 0 700 180 0 0 0 1 0\nTr: 1 0 0 0 0 1 0 0 0 0 -1 0\n", ["Tr", "determinant -1"]),
         ("intr.txt", "585 0 320\n0 585 240\n0 0\n", ["3dmatch", "expected 9 numbers", "got 8"]),
         ("notes.txt", "hello: world\n", ["unknown format"]),
@@ -411,8 +464,15 @@ def test_other_load_errors(tmp_path):
     with pytest.raises(CalibrationError, match="640x480 images but 1280x720"):
         load_calibration(ros, image_size=(1280, 720))
     with pytest.raises(CalibrationError, match="missing key 'cam3'"):
-        load_calibration(_write(tmp_path, "c.yaml", "cam0:\n  camera_model: pinhole\n  intrinsics: [500, 500, 320, 240]\n"
-                                "  distortion_model: none\n  resolution: [640, 480]\n"), camera="cam3")
+        load_calibration(
+            _write(
+                tmp_path,
+                "c.yaml",
+                "cam0:\n  camera_model: pinhole\n  intrinsics: [500, 500, 320, 240]\n"
+                "  distortion_model: none\n  resolution: [640, 480]\n",
+            ),
+            camera="cam3",
+        )
     with pytest.raises(CalibrationError, match="k3..k6"):
         save_calibration(tmp_path / "k.yaml", _camera(), "kalibr")
     with pytest.raises(CalibrationError, match="distortion"):
@@ -476,8 +536,10 @@ def test_kitti_fov_mask(frame):
     # the runtime's mapping agrees on which points have a pixel
     sm = spatial_mapping(pts, calib.camera.K, calib.camera.image_hw, (26, 87), 3, calib.T_cam_lidar)
     assert np.array_equal(sm.valid, mask)
-    print(f"\nKITTI {frame}: fov_mask keeps {mask.sum()} of {len(pts)} points ({mask.mean():.1%}); "
-          f"{(h[:, 2] <= 0).sum()} behind the camera; kept depth {kept[:, 2].min():.2f}..{kept[:, 2].max():.2f} m")
+    print(
+        f"\nKITTI {frame}: fov_mask keeps {mask.sum()} of {len(pts)} points ({mask.mean():.1%}); "
+        f"{(h[:, 2] <= 0).sum()} behind the camera; kept depth {kept[:, 2].min():.2f}..{kept[:, 2].max():.2f} m"
+    )
 
 
 # ----------------------------------------------------------------------------- perturbations
@@ -543,8 +605,9 @@ def test_format_registry_matches_formats_and_the_docs(tmp_path):
         assert len(items) == len(titles) and all(i.startswith(t) for i, t in zip(items, titles)), items
 
     # every registered format that writes reads back through detection, and its detector claims it
-    lidar = CameraLidarCalibration(Camera(K_OK, (640, 480)), RigidTransform.from_rt(rotation_about_axis([0, 1, 0], 0.1),
-                                                                     [0.1, 0.0, 0.2]).matrix)
+    lidar = CameraLidarCalibration(
+        Camera(K_OK, (640, 480)), RigidTransform.from_rt(rotation_about_axis([0, 1, 0], 0.1), [0.1, 0.0, 0.2]).matrix
+    )
     for fmt in REGISTRY.values():
         if fmt.write is None:
             continue

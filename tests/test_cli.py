@@ -2,6 +2,7 @@
 
 Runs through typer's ``CliRunner`` (the same click command the console script runs).
 """
+
 from __future__ import annotations
 
 import json
@@ -64,7 +65,12 @@ def test_shared_options_mean_the_same_everywhere() -> None:
                 assert param.bare_type() == "int" and param.min == 1, f"{name} --threads"
     # one declaration per shared option: the same help text wherever it appears
     for opt in SHARED_HELP:
-        helps = {(p.help or "").split(" (default")[0].split(" Repeatable")[0] for n in seen.get(opt, ()) for o, p in _options(n).items() if o == opt}
+        helps = {
+            (p.help or "").split(" (default")[0].split(" Repeatable")[0]
+            for n in seen.get(opt, ())
+            for o, p in _options(n).items()
+            if o == opt
+        }
         assert len(helps) <= 1 or opt == "--root", f"{opt} is declared with different help texts: {helps}"
     # every command that measures writes JSON a script can read
     for name in ("bench", "stress", "profile", "quantize"):
@@ -73,20 +79,39 @@ def test_shared_options_mean_the_same_everywhere() -> None:
         assert "--json" in _options(name), name
 
 
-@pytest.mark.parametrize("args, says", [
-    (["export", "--random-init", "--preset", "tiny", "--image-size", "100", "100", "--out", "{tmp}/b"], "14"),
-    (["export", "--random-init", "--preset", "no-such-preset", "--out", "{tmp}/b"], "no-such-preset"),
-    (["bench", "{tmp}/missing.json", "--baseline", "sift"], "pairs file not found"),
-    (["profile", "--bundle", "{tmp}/nowhere"], "nowhere"),
-    (["run", "{tmp}/missing.yaml"], "deploy config not found"),
-    (["pairs", "{tmp}/noscan", "--out", "{tmp}/p.json"], "scene folder not found"),
-    (["stress", "{tmp}/missing.json", "--bundle", "{tmp}/nowhere"], "nowhere"),
-    (["train", "--out", "{tmp}/run"], "nothing to train on"),
-    (["quantize", "{tmp}/nowhere", "--calib", "{tmp}", "--out", "{tmp}/q"], "nowhere"),
-    (["register", "--bundle", "{tmp}", "--ref-color", "a.jpg", "--ref-depth", "a.png", "--src-color", "b.jpg",
-      "--src-depth", "b.png", "--intrinsics", "{tmp}/k.txt"], "intrinsics file not found"),
-    (["demo", "--limit", "2"], "--root and --limit apply to --pairs"),
-])
+@pytest.mark.parametrize(
+    "args, says",
+    [
+        (["export", "--random-init", "--preset", "tiny", "--image-size", "100", "100", "--out", "{tmp}/b"], "14"),
+        (["export", "--random-init", "--preset", "no-such-preset", "--out", "{tmp}/b"], "no-such-preset"),
+        (["bench", "{tmp}/missing.json", "--baseline", "sift"], "pairs file not found"),
+        (["profile", "--bundle", "{tmp}/nowhere"], "nowhere"),
+        (["run", "{tmp}/missing.yaml"], "deploy config not found"),
+        (["pairs", "{tmp}/noscan", "--out", "{tmp}/p.json"], "scene folder not found"),
+        (["stress", "{tmp}/missing.json", "--bundle", "{tmp}/nowhere"], "nowhere"),
+        (["train", "--out", "{tmp}/run"], "nothing to train on"),
+        (["quantize", "{tmp}/nowhere", "--calib", "{tmp}", "--out", "{tmp}/q"], "nowhere"),
+        (
+            [
+                "register",
+                "--bundle",
+                "{tmp}",
+                "--ref-color",
+                "a.jpg",
+                "--ref-depth",
+                "a.png",
+                "--src-color",
+                "b.jpg",
+                "--src-depth",
+                "b.png",
+                "--intrinsics",
+                "{tmp}/k.txt",
+            ],
+            "intrinsics file not found",
+        ),
+        (["demo", "--limit", "2"], "--root and --limit apply to --pairs"),
+    ],
+)
 def test_bad_input_is_one_line_and_exit_code_2(tmp_path: Path, args: list[str], says: str) -> None:
     result = CliRunner().invoke(app, [a.replace("{tmp}", str(tmp_path)) for a in args])
     assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
@@ -101,5 +126,5 @@ def test_item16_json_flag_prints_an_error_object_for_bad_input(tmp_path: Path) -
     deploy.write_text("bundle: ../nowhere\nsource: {type: synthetic, options: {num_frames: 2}}\n")
     result = CliRunner().invoke(app, ["run", str(deploy), "--json"])
     assert result.exit_code == 2
-    doc = json.loads(result.stdout)   # exactly one object; the error line goes to stderr
+    doc = json.loads(result.stdout)  # exactly one object; the error line goes to stderr
     assert doc["status"] == "error" and "not a bundle folder" in doc["reason"]

@@ -1,5 +1,6 @@
 """The committed trained default (models/default-int8) on the demo's own synthetic pairs: the M5 acceptance
 (every pair RRE < 2 deg, RTE < 5 cm) as a test, and what the LGR estimate alone reaches (``--refine none``)."""
+
 from __future__ import annotations
 
 import json
@@ -42,7 +43,7 @@ def test_refine_none_reports_the_lgr_estimate(default_bundle, tmp_path):
     assert summary["refine"] == "none" and len(summary["pairs"]) == 2
     for r in summary["pairs"]:
         assert r["refinement"] is None and "icp" not in r["timings_ms"]
-        assert r["registered"] == (r["RMSE"] < 0.2)   # RR, core.metrics.is_registered
+        assert r["registered"] == (r["RMSE"] < 0.2)  # RR, core.metrics.is_registered
     # LGR alone: pair 0's pose is pulled off by one ambiguous shape (18 deg measured), which is what
     # the verified ICP corrects (test_default_bundle_passes_every_demo_pair). The bundle's acceptance
     # rule refuses that wrong estimate: 'failed', and it is kept as T_lgr only.
@@ -58,7 +59,11 @@ def test_refine_none_reports_the_lgr_estimate(default_bundle, tmp_path):
     wrong, right = unchecked["pairs"]
     assert unchecked["acceptance"] == "off" and wrong["status"] == right["status"] == "ok"
     assert wrong["RRE"] == first["RRE_lgr"] and not wrong["registered"]
-    assert right["registered"] and right["RRE"] < 3.0 and (right["RRE"], right["RTE"]) == (right["RRE_lgr"], right["RTE_lgr"])
+    assert (
+        right["registered"]
+        and right["RRE"] < 3.0
+        and (right["RRE"], right["RTE"]) == (right["RRE_lgr"], right["RTE_lgr"])
+    )
 
 
 def test_bad_refine_mode_is_one_line_exit_2(tmp_path):

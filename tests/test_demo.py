@@ -3,6 +3,7 @@
 The session's tiny bundle has random weights, so its estimates are not expected to pass the demo
 thresholds: the tests check the report and the exit-code contract (0 all pass / 1 some fail), not accuracy.
 """
+
 from __future__ import annotations
 
 import json
@@ -16,8 +17,22 @@ from typer.testing import CliRunner
 from dinoreg_edge.app import demo as demo_module
 from dinoreg_edge.cli import app
 
-PAIR_KEYS = {"name", "overlap", "status", "reason", "T", "T_gt", "RRE", "RTE", "registered", "passed", "inliers",
-             "num_correspondences", "confidence", "timings_ms"}
+PAIR_KEYS = {
+    "name",
+    "overlap",
+    "status",
+    "reason",
+    "T",
+    "T_gt",
+    "RRE",
+    "RTE",
+    "registered",
+    "passed",
+    "inliers",
+    "num_correspondences",
+    "confidence",
+    "timings_ms",
+}
 
 
 def _invoke(args):
@@ -41,8 +56,8 @@ def _check_pair(row: dict, T_gt: np.ndarray | None = None) -> None:
     assert PAIR_KEYS <= set(row)
     assert row["status"] in ("ok", "failed")
     assert np.asarray(row["T"]).shape == (4, 4)
-    assert row["passed"] == (row["RRE"] < 2.0 and row["RTE"] < 0.05)      # core.metrics.passes
-    assert row["registered"] == (row["RMSE"] < 0.2)                        # core.metrics.is_registered (RR)
+    assert row["passed"] == (row["RRE"] < 2.0 and row["RTE"] < 0.05)  # core.metrics.passes
+    assert row["registered"] == (row["RMSE"] < 0.2)  # core.metrics.is_registered (RR)
     assert row["timings_ms"]["total"] > 0 and "ref_geometry" in row["timings_ms"]
     if T_gt is not None:
         np.testing.assert_allclose(row["T_gt"], T_gt, atol=1e-9)
@@ -67,8 +82,21 @@ def test_demo_json_on_synthetic_pair_writes_figure(tiny_bundle, tmp_path):
 
 def test_demo_seed_picks_other_scenes(tiny_bundle, tmp_path):
     bundle, _ = tiny_bundle
-    result = _invoke(["--bundle", str(bundle), "--count", "1", "--seed", "5", "--json", "--refine", "none",
-                      "--figure", str(tmp_path / "d.png")])
+    result = _invoke(
+        [
+            "--bundle",
+            str(bundle),
+            "--count",
+            "1",
+            "--seed",
+            "5",
+            "--json",
+            "--refine",
+            "none",
+            "--figure",
+            str(tmp_path / "d.png"),
+        ]
+    )
     summary = _summary(result)
     assert summary["data"].endswith("scene seeds 5..5)") and summary["refine"] == "none"
     T_gt = demo_module.synthetic_pairs(1, seed=5)[0].T
@@ -84,8 +112,14 @@ def test_demo_tables_say_the_bundle_is_random(tiny_bundle, tmp_path):
     out = result.stdout
     assert "random-weight bundle: estimates are not meaningful" in out
     assert "No trained model exists yet" not in out
-    for text in ("synthetic-0", "estimated T (src -> ref)", "median per-stage time", "registered", "passed",
-                 f"wrote figure: {fig}"):
+    for text in (
+        "synthetic-0",
+        "estimated T (src -> ref)",
+        "median per-stage time",
+        "registered",
+        "passed",
+        f"wrote figure: {fig}",
+    ):
         assert text in out
     if result.exit_code == 1:
         assert "did not pass" in out and "synthetic-0" in out
@@ -99,14 +133,40 @@ def test_demo_on_a_pairs_file(tiny_bundle, tmp_path):
     poses = {i: np.loadtxt(scan / f"frame-{i:06d}.pose.txt") for i in (0, 20, 40)}
     side = lambda i: {"color": f"frame-{i:06d}.color.jpg", "depth": f"frame-{i:06d}.depth.png"}  # noqa: E731
     T = {(a, b): np.linalg.inv(poses[a]) @ poses[b] for a, b in ((0, 20), (20, 40))}
-    doc = {"K": K.tolist(), "depth_scale": 1000.0,
-           "pairs": [{"ref": side(a), "src": side(b), "T": T[a, b].tolist(), "overlap": 0.6, "scene": "redkitchen",
-                      "ref_index": a, "src_index": b} for a, b in T]}
+    doc = {
+        "K": K.tolist(),
+        "depth_scale": 1000.0,
+        "pairs": [
+            {
+                "ref": side(a),
+                "src": side(b),
+                "T": T[a, b].tolist(),
+                "overlap": 0.6,
+                "scene": "redkitchen",
+                "ref_index": a,
+                "src_index": b,
+            }
+            for a, b in T
+        ],
+    }
     pairs = tmp_path / "pairs.json"
     pairs.write_text(json.dumps(doc))
     fig = tmp_path / "real.png"
-    result = _invoke(["--bundle", str(bundle), "--pairs", str(pairs), "--root", str(scan), "--limit", "1", "--json",
-                      "--figure", str(fig)])
+    result = _invoke(
+        [
+            "--bundle",
+            str(bundle),
+            "--pairs",
+            str(pairs),
+            "--root",
+            str(scan),
+            "--limit",
+            "1",
+            "--json",
+            "--figure",
+            str(fig),
+        ]
+    )
     summary = _summary(result)
     assert summary["data"] == str(pairs)
     assert [r["name"] for r in summary["pairs"]] == ["redkitchen:0-20"]
@@ -120,7 +180,7 @@ def test_missing_default_bundle_is_one_line_exit_2(monkeypatch, tmp_path):
     monkeypatch.setattr(demo_module, "DEFAULT_BUNDLE", missing)
     result = _invoke(["--count", "1", "--json", "--figure", str(tmp_path / "x.png")])
     assert result.exit_code == 2
-    assert json.loads(result.stdout)["status"] == "error"   # --json: one JSON object on stdout, errors too
+    assert json.loads(result.stdout)["status"] == "error"  # --json: one JSON object on stdout, errors too
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and str(missing) in lines[0] and "dinoreg-edge quantize" in lines[0]
     assert not (tmp_path / "x.png").exists()
@@ -133,14 +193,17 @@ def test_default_bundle_is_used_when_present(monkeypatch, tiny_bundle):
     assert demo_module.resolve_demo_bundle(None, print) == bundle
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["--bundle", "{tmp}/no-such-bundle"], "{tmp}/no-such-bundle"),
-    (["--bundle", "{tmp}", "--pairs", "{tmp}/no-pairs.json"], "{tmp}"),
-    (["--pairs", "{tmp}/p.json", "--count", "2"], "--limit"),
-    (["--pairs", "{tmp}/p.json", "--seed", "4"], "--seed"),
-    (["--limit", "2"], "--pairs"),
-    (["--figure", "{tmp}/no-dir/f.png"], "{tmp}/no-dir"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--bundle", "{tmp}/no-such-bundle"], "{tmp}/no-such-bundle"),
+        (["--bundle", "{tmp}", "--pairs", "{tmp}/no-pairs.json"], "{tmp}"),
+        (["--pairs", "{tmp}/p.json", "--count", "2"], "--limit"),
+        (["--pairs", "{tmp}/p.json", "--seed", "4"], "--seed"),
+        (["--limit", "2"], "--pairs"),
+        (["--figure", "{tmp}/no-dir/f.png"], "{tmp}/no-dir"),
+    ],
+)
 def test_bad_input_is_one_line_exit_2(tmp_path, args, needle):
     result = _invoke([a.format(tmp=tmp_path) for a in args])
     assert result.exit_code == 2, result.output

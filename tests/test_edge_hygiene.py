@@ -1,5 +1,6 @@
 """Edge hygiene (M8b): nothing collected by the runtimes the project loads, nothing written outside the
 output folder but the declared cache, and deploy.yaml's calibration reaching every replay source."""
+
 from __future__ import annotations
 
 import os
@@ -10,7 +11,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
 from realdata import DATA, require
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -22,8 +22,11 @@ def _files_under(folder: Path) -> list[str]:
 
 
 def _clean_env(home: Path) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith(("ORT_", "DINOREG_", "XDG_")) and k not in ("MPLCONFIGDIR",)}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith(("ORT_", "DINOREG_", "XDG_")) and k not in ("MPLCONFIGDIR",)
+    }
     env["HOME"] = str(home)
     return env
 
@@ -43,11 +46,12 @@ from dinoreg_edge.core.plotting import headless_pyplot
 ref, src, T, _ = SyntheticScene(seed=4).sample_pair(overlap=0.6, rng=np.random.default_rng(0))
 result = Registrar({str(bundle)!r}, threads=1).register_rgbd(ref.color, ref.depth, src.color, src.depth, ref.K)
 plt = headless_pyplot()
-plt.figure(); plt.plot([0, 1]); plt.savefig({str(tmp_path / 'figure.png')!r})
+plt.figure(); plt.plot([0, 1]); plt.savefig({str(tmp_path / "figure.png")!r})
 print("status", result.status)
 """
-    run = subprocess.run([sys.executable, "-c", script], env=_clean_env(home), capture_output=True, text=True,
-                         timeout=300, cwd=tmp_path)
+    run = subprocess.run(
+        [sys.executable, "-c", script], env=_clean_env(home), capture_output=True, text=True, timeout=300, cwd=tmp_path
+    )
     assert run.returncode == 0, run.stderr[-2000:]
     assert "status" in run.stdout
     written = _files_under(home)
@@ -59,8 +63,9 @@ def test_importing_onnxruntime_without_the_project_does_record_events(tmp_path):
     """The control: the files the test above checks for are what ONNX Runtime writes on its own."""
     home = tmp_path / "home"
     home.mkdir()
-    run = subprocess.run([sys.executable, "-c", "import onnxruntime"], env=_clean_env(home), capture_output=True,
-                         text=True, timeout=120)
+    run = subprocess.run(
+        [sys.executable, "-c", "import onnxruntime"], env=_clean_env(home), capture_output=True, text=True, timeout=120
+    )
     assert run.returncode == 0, run.stderr
     written = _files_under(home)
     if not written:
@@ -103,8 +108,12 @@ def test_deploy_calibration_overrides_a_tum_replay(tmp_path, tiny_bundle):
     bundle, _ = tiny_bundle
     folder = _tum_copy(tmp_path, "desk-recording")
     (tmp_path / "K.txt").write_text("520 0 320\n0 520 240\n0 0 1\n")
-    cfg = {"bundle": str(bundle), "source": {"type": "tum", "path": str(folder), "options": {"stop": 3}},
-           "calibration": "K.txt", "outputs": {"dir": str(tmp_path / "out")}}
+    cfg = {
+        "bundle": str(bundle),
+        "source": {"type": "tum", "path": str(folder), "options": {"stop": 3}},
+        "calibration": "K.txt",
+        "outputs": {"dir": str(tmp_path / "out")},
+    }
     (tmp_path / "deploy.yaml").write_text(yaml.safe_dump(cfg))
     config = load_deploy_config(tmp_path / "deploy.yaml")
     source = make_source(config)
@@ -149,12 +158,36 @@ def test_setup_builds_the_package_without_setuptools_warnings(tmp_path):
     # a copy (without the virtualenv, the history and the large model files), so that the build
     # leaves nothing (build/, *.egg-info) in the checkout under test
     tree = tmp_path / "src"
-    shutil.copytree(ROOT, tree, ignore=shutil.ignore_patterns(".venv", ".git", "build", "*.egg-info", "__pycache__",
-                                                               "*.onnx", "*.pt", "*.png", "tests"))
-    run = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w",
-                          str(tmp_path / "wheel"), str(tree)], capture_output=True, text=True, timeout=600)
+    shutil.copytree(
+        ROOT,
+        tree,
+        ignore=shutil.ignore_patterns(
+            ".venv", ".git", "build", "*.egg-info", "__pycache__", "*.onnx", "*.pt", "*.png", "tests"
+        ),
+    )
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-w",
+            str(tmp_path / "wheel"),
+            str(tree),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
-    noise = [line for line in (run.stdout + run.stderr).splitlines()
-             if "SetuptoolsDeprecationWarning" in line or "Package would be ignored" in line
-             or "Installing" in line and "as data is deprecated" in line]
+    noise = [
+        line
+        for line in (run.stdout + run.stderr).splitlines()
+        if "SetuptoolsDeprecationWarning" in line
+        or "Package would be ignored" in line
+        or "Installing" in line
+        and "as data is deprecated" in line
+    ]
     assert not noise, "\n".join(noise[:10])

@@ -1,4 +1,5 @@
 """Export to a bundle and the torch-free runtime, against the PyTorch reference on real frames."""
+
 from __future__ import annotations
 
 import json
@@ -11,16 +12,16 @@ import pytest
 import torch
 from realdata import REDKITCHEN, TINY_SEED, load_rgbd, require
 
+from dinoreg_edge.core.depth import depth_to_points
+from dinoreg_edge.core.image_io import read_depth
+from dinoreg_edge.core.transforms import relative_rotation_error_deg
+from dinoreg_edge.core.voxel import voxel_subsample
+from dinoreg_edge.errors import InputError
 from dinoreg_edge.export.command import run_export
 from dinoreg_edge.model.config import build_preset
 from dinoreg_edge.model.dinoreg import build_model
 from dinoreg_edge.model.inputs import frame_from_rgbd
 from dinoreg_edge.runtime.bundle import Bundle, BundleError
-from dinoreg_edge.errors import InputError
-from dinoreg_edge.core.depth import depth_to_points
-from dinoreg_edge.core.voxel import voxel_subsample
-from dinoreg_edge.core.image_io import read_depth
-from dinoreg_edge.core.transforms import relative_rotation_error_deg
 from dinoreg_edge.runtime.model_scale import pose_to_metres
 from dinoreg_edge.runtime.pipeline import Registrar, StreamRegistrar
 
@@ -159,14 +160,15 @@ def test_lidar_frames_are_cropped_to_the_camera_and_mapped(tiny_bundle, kitti):
 
 def test_geometry_only_checkpoint_exports_and_runs(tmp_path):
     require(REDKITCHEN)
-    from dinoreg_edge.model.checkpoint import save_model
-
     import dataclasses
+
+    from dinoreg_edge.model.checkpoint import save_model
 
     # geometry only (GeoTransformer-style), at the tiny preset's widths to keep the test fast
     tiny = build_preset("tiny")
-    config = dataclasses.replace(tiny, name="tiny-geometric", vit=None,
-                                 transformer=dataclasses.replace(tiny.transformer, pe="geometric"))
+    config = dataclasses.replace(
+        tiny, name="tiny-geometric", vit=None, transformer=dataclasses.replace(tiny.transformer, pe="geometric")
+    )
     ckpt = tmp_path / "geo.pt"
     save_model(ckpt, build_model(config, seed=1))
     out = tmp_path / "geo-bundle"
@@ -232,15 +234,41 @@ def test_corrupted_bundle_is_named(tiny_bundle, tmp_path):
 def test_register_cli_json_and_exit_codes(tiny_bundle, tmp_path):
     out, _ = tiny_bundle
     f = lambda i, kind: str(REDKITCHEN / f"frame-{i:06d}.{kind}")  # noqa: E731
-    base = [sys.executable, "-m", "dinoreg_edge.cli", "register", "--bundle", str(out),
-            "--intrinsics", str(REDKITCHEN / "camera-intrinsics.txt")]
-    args = ["--ref-color", f(0, "color.jpg"), "--ref-depth", f(0, "depth.png"),
-            "--src-color", f(20, "color.jpg"), "--src-depth", f(20, "depth.png")]
+    base = [
+        sys.executable,
+        "-m",
+        "dinoreg_edge.cli",
+        "register",
+        "--bundle",
+        str(out),
+        "--intrinsics",
+        str(REDKITCHEN / "camera-intrinsics.txt"),
+    ]
+    args = [
+        "--ref-color",
+        f(0, "color.jpg"),
+        "--ref-depth",
+        f(0, "depth.png"),
+        "--src-color",
+        f(20, "color.jpg"),
+        "--src-depth",
+        f(20, "depth.png"),
+    ]
     proc = subprocess.run([*base, *args, "--json"], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
-    assert set(result) == {"status", "reason", "T", "inliers", "num_correspondences", "confidence", "timings_ms",
-                           "T_lgr", "refinement", "model_scale"}
+    assert set(result) == {
+        "status",
+        "reason",
+        "T",
+        "inliers",
+        "num_correspondences",
+        "confidence",
+        "timings_ms",
+        "T_lgr",
+        "refinement",
+        "model_scale",
+    }
     assert np.array(result["T"]).shape == (4, 4)
     small = tmp_path / "small.png"
     cv2.imwrite(str(small), np.zeros((240, 320), np.uint16))

@@ -1,16 +1,17 @@
 """runtime.geometry against independent references: Open3D back-projection, brute-force voxels and
 radius search."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from realdata import load_rgbd
 
+from dinoreg_edge.core.depth import depth_to_points
+from dinoreg_edge.core.voxel import voxel_subsample
 from dinoreg_edge.errors import GeometryError, InputError
 from dinoreg_edge.runtime.geometry.config import INDOOR_PYRAMID, PyramidConfig
-from dinoreg_edge.core.depth import depth_to_points
 from dinoreg_edge.runtime.geometry.pyramid import build_pyramid, radius_neighbors
-from dinoreg_edge.core.voxel import voxel_subsample
 
 
 def test_depth_to_points_matches_open3d(redkitchen):
@@ -119,8 +120,9 @@ def test_pyramid_stack_indices_are_global_and_padded(redkitchen):
     # subsampling of stage i -> i+1 for cloud 1 equals brute force on that cloud alone
     i = 2
     sl, sub_sl = pyr.cloud_slice(i, 1), pyr.cloud_slice(i + 1, 1)
-    ref = _radius_reference(pyr.points[i + 1][sub_sl], pyr.points[i][sl], INDOOR_PYRAMID.stage_radius(i),
-                            INDOOR_PYRAMID.neighbor_limits[i])
+    ref = _radius_reference(
+        pyr.points[i + 1][sub_sl], pyr.points[i][sl], INDOOR_PYRAMID.stage_radius(i), INDOOR_PYRAMID.neighbor_limits[i]
+    )
     local = np.where(ref >= sl.stop - sl.start, pyr.points[i].shape[0], ref + sl.start)
     ours = pyr.subsampling[i][sub_sl]
     # Same neighbour sets; order may differ only between (float32-)equidistant neighbours.

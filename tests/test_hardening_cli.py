@@ -1,4 +1,5 @@
 """M8 hardening of the commands' own inputs and messages (items 8, 15, 16, 18 of the issue)."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -4,6 +4,7 @@ One test (or two) per item of the issue: 5 calibration size and distortion in ``
 exit code on a failed result, 8 unreadable calibration files, 9 image read limits, 10 truncated
 JPEGs with an end-of-image marker, 11 implausible calibration values, 17 LiDAR packet plausibility.
 """
+
 from __future__ import annotations
 
 import json
@@ -36,17 +37,27 @@ TUM_D = [0.2624, -0.9531, -0.0054, 0.0026, 1.1633]
 
 def _ros_yaml(path: Path, K: np.ndarray, size: tuple[int, int], dist=(0.0, 0.0, 0.0, 0.0, 0.0)) -> Path:
     data = ", ".join(repr(float(v)) for v in np.asarray(K).reshape(-1))
-    path.write_text(f"image_width: {size[0]}\nimage_height: {size[1]}\n"
-                    f"camera_matrix: {{rows: 3, cols: 3, data: [{data}]}}\n"
-                    f"distortion_model: plumb_bob\n"
-                    f"distortion_coefficients: {{rows: 1, cols: {len(dist)}, data: {list(map(float, dist))}}}\n")
+    path.write_text(
+        f"image_width: {size[0]}\nimage_height: {size[1]}\n"
+        f"camera_matrix: {{rows: 3, cols: 3, data: [{data}]}}\n"
+        f"distortion_model: plumb_bob\n"
+        f"distortion_coefficients: {{rows: 1, cols: {len(dist)}, data: {list(map(float, dist))}}}\n"
+    )
     return path
 
 
 def _frame_args(i: int, j: int, src_depth: str | None = None) -> list[str]:
     f = lambda k, kind: str(REDKITCHEN / f"frame-{k:06d}.{kind}")  # noqa: E731
-    return ["--ref-color", f(i, "color.jpg"), "--ref-depth", f(i, "depth.png"),
-            "--src-color", f(j, "color.jpg"), "--src-depth", src_depth or f(j, "depth.png")]
+    return [
+        "--ref-color",
+        f(i, "color.jpg"),
+        "--ref-depth",
+        f(i, "depth.png"),
+        "--src-color",
+        f(j, "color.jpg"),
+        "--src-depth",
+        src_depth or f(j, "depth.png"),
+    ]
 
 
 class _FakeRegistrar:
@@ -119,8 +130,10 @@ def test_item5_register_undistorts_colour_linearly_and_depth_nearest(tmp_path, m
 
     H, W = 480, 640
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    for cam in (Camera(TUM_K, (W, H), TUM_D),
-                Camera(intrinsic_matrix(300.0, 300.0, 320.5, 239.5), (W, H), [0.1, 0.01, -0.001, 1e-4], "equidistant")):
+    for cam in (
+        Camera(TUM_K, (W, H), TUM_D),
+        Camera(intrinsic_matrix(300.0, 300.0, 320.5, 239.5), (W, H), [0.1, 0.01, -0.001, 1e-4], "equidistant"),
+    ):
         # Closed form (the camera model, not OpenCV): output pixel (u, v) shows the input at K distort(K^-1 (u, v, 1)).
         src = cam.distort_normalized(np.stack([(u.ravel() - cam.cx) / cam.fx, (v.ravel() - cam.cy) / cam.fy], axis=1))
         su = (cam.fx * src[:, 0] + cam.cx).reshape(H, W)
@@ -151,8 +164,9 @@ def test_item5_register_undistorts_colour_linearly_and_depth_nearest(tmp_path, m
     seen = _FakeRegistrar.seen
     np.testing.assert_array_equal(seen["K"], TUM_K)
     raw_depth = read_depth(REDKITCHEN / "frame-000000.depth.png")
-    exp_color, exp_depth, _ = undistort_rgbd(Camera(TUM_K, (W, H), TUM_D),
-                                             read_color(REDKITCHEN / "frame-000000.color.jpg"), raw_depth)
+    exp_color, exp_depth, _ = undistort_rgbd(
+        Camera(TUM_K, (W, H), TUM_D), read_color(REDKITCHEN / "frame-000000.color.jpg"), raw_depth
+    )
     assert np.array_equal(seen["ref_depth"], exp_depth) and np.array_equal(seen["ref_color"], exp_color)
     assert not np.array_equal(seen["ref_depth"], raw_depth)
 
@@ -167,7 +181,7 @@ def test_item7a_register_exits_1_when_the_result_failed(monkeypatch, tmp_path):
     result = _register(monkeypatch, *_frame_args(0, 20), "--intrinsics", intr, status="failed")
     assert result.exit_code == 1 and "status: failed (fake: nothing to register)" in result.stdout
     assert _register(monkeypatch, *_frame_args(0, 20), "--intrinsics", intr).exit_code == 0
-    assert _FakeRegistrar.acceptance == "bundle"     # the bundle's calibrated acceptance rule, by default
+    assert _FakeRegistrar.acceptance == "bundle"  # the bundle's calibrated acceptance rule, by default
     assert _register(monkeypatch, *_frame_args(0, 20), "--intrinsics", intr, "--acceptance", "off").exit_code == 0
     assert _FakeRegistrar.acceptance is None
     refused = _register(monkeypatch, *_frame_args(0, 20), "--intrinsics", intr, "--acceptance", "on")
@@ -179,8 +193,10 @@ def test_item7a_register_exits_1_when_the_result_failed(monkeypatch, tmp_path):
     monkeypatch.undo()
     empty = tmp_path / "empty.png"
     cv2.imwrite(str(empty), np.zeros((480, 640), np.uint16))
-    result = CliRunner().invoke(app, ["register", "--bundle", str(DEFAULT_BUNDLE), *_frame_args(0, 20, str(empty)),
-                                      "--intrinsics", intr, "--json"])
+    result = CliRunner().invoke(
+        app,
+        ["register", "--bundle", str(DEFAULT_BUNDLE), *_frame_args(0, 20, str(empty)), "--intrinsics", intr, "--json"],
+    )
     assert result.exit_code == 1, result.output
     assert json.loads(result.stdout)["status"] == "failed"
 
@@ -192,9 +208,13 @@ def test_item8_unreadable_calibration_files_are_one_line_errors(tmp_path, monkey
     with pytest.raises(CalibrationError, match="not UTF-8 text"):
         load_calibration(binary)
     rows = tmp_path / "cv.yaml"
-    rows.write_text("%YAML:1.0\nimage_width: 640\nimage_height: 480\ncamera_matrix: !!opencv-matrix\n"
-                    "   rows: 3\n   cols: 3\n   dt: d\n   data: [ 500., 0., 320., 0., 500., 240., 0., 0. ]\n")
-    with pytest.raises(CalibrationError, match=r"cv.yaml: key 'camera_matrix': not a valid !!opencv-matrix \(rows x cols"):
+    rows.write_text(
+        "%YAML:1.0\nimage_width: 640\nimage_height: 480\ncamera_matrix: !!opencv-matrix\n"
+        "   rows: 3\n   cols: 3\n   dt: d\n   data: [ 500., 0., 320., 0., 500., 240., 0., 0. ]\n"
+    )
+    with pytest.raises(
+        CalibrationError, match=r"cv.yaml: key 'camera_matrix': not a valid !!opencv-matrix \(rows x cols"
+    ):
         load_calibration(rows)
     require(REDKITCHEN)
     for path in (binary, rows):
@@ -252,7 +272,7 @@ def test_item9_image_reads_refuse_special_files_and_oversized_images(tmp_path):
     _, enc = cv2.imencode(".jpg", np.full((16, 16, 3), 90, np.uint8))
     data = bytearray(enc.tobytes())
     sof = data.find(b"\xff\xc0")
-    data[sof + 5:sof + 9] = struct.pack(">HH", 10000, 12000)
+    data[sof + 5 : sof + 9] = struct.pack(">HH", 10000, 12000)
     big_jpeg = tmp_path / "big.jpg"
     big_jpeg.write_bytes(bytes(data))
     with pytest.raises(ImageReadError, match="12000x10000 image"):
@@ -269,7 +289,9 @@ def test_item10_truncated_jpeg_with_an_end_marker_is_refused(tmp_path):
     data = (REDKITCHEN / "frame-000000.color.jpg").read_bytes()
     cut = tmp_path / "cut.jpg"
     cut.write_bytes(data[: len(data) // 2] + b"\xff\xd9")  # cut in the middle, end-of-image marker appended
-    with pytest.raises(ImageReadError, match=r"cut.jpg: truncated JPEG \(its last 16x16 block decodes to the uniform grey 128"):
+    with pytest.raises(
+        ImageReadError, match=r"cut.jpg: truncated JPEG \(its last 16x16 block decodes to the uniform grey 128"
+    ):
         read_color(cut)
     # No false alarm on the real frames.
     for k in range(0, 500, 25):
@@ -282,12 +304,20 @@ def test_item10_truncated_jpeg_with_an_end_marker_is_refused(tmp_path):
     [
         (lambda: Camera(intrinsic_matrix(1e300, 500.0, 320.0, 240.0), (640, 480)), ["K", "fx=1e+300", "640x480"]),
         (lambda: Camera(intrinsic_matrix(500.0, 500.0, 320.0, 240.0, skew=1e300), (640, 480)), ["skew"]),
-        (lambda: Camera(intrinsic_matrix(500.0, 500.0, 320.0, 240.0), (640, 480), [1e308, 0, 0, 0, 0]),
-         ["distortion", "1e+308", "1000"]),
-        (lambda: Camera(intrinsic_matrix(500.0, 500.0, 320.0, 240.0), (int(1e11), 480)),
-         ["image_size", "100000000000", "65535"]),
-        (lambda: validate_transform(np.array([[1, 0, 0, 1e300], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]), "T_cam_lidar"),
-         ["T_cam_lidar", "translation", "1e+300", "1000 m"]),
+        (
+            lambda: Camera(intrinsic_matrix(500.0, 500.0, 320.0, 240.0), (640, 480), [1e308, 0, 0, 0, 0]),
+            ["distortion", "1e+308", "1000"],
+        ),
+        (
+            lambda: Camera(intrinsic_matrix(500.0, 500.0, 320.0, 240.0), (int(1e11), 480)),
+            ["image_size", "100000000000", "65535"],
+        ),
+        (
+            lambda: validate_transform(
+                np.array([[1, 0, 0, 1e300], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]), "T_cam_lidar"
+            ),
+            ["T_cam_lidar", "translation", "1e+300", "1000 m"],
+        ),
     ],
 )
 def test_item11_implausible_calibration_values_are_refused(build, words):
@@ -304,7 +334,8 @@ def test_item11_every_format_gets_the_bounds(tmp_path):
     (tmp_path / "kalibr.yaml").write_text(
         "cam0:\n  camera_model: pinhole\n  intrinsics: [500, 500, 320, 240]\n  distortion_model: radtan\n"
         "  distortion_coeffs: [0, 0, 0, 0]\n  resolution: [640, 480]\n"
-        "  T_cam_lidar: [[1, 0, 0, 1e300], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n")
+        "  T_cam_lidar: [[1, 0, 0, 1e300], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n"
+    )
     with pytest.raises(CalibrationError, match=r"kalibr.yaml: cam0.T_cam_lidar: implausible translation"):
         load_calibration(tmp_path / "kalibr.yaml")
     # real extremes stay accepted: a wide fisheye, a long lens, a 20-megapixel sensor, a rig 30 m long
@@ -319,8 +350,12 @@ def _ld06(start: int, end: int, dists, speed: int = 3600, stamp: int = 100) -> b
     return ld06_packet(start, end, dists, [200] * len(dists), speed, stamp)
 
 
-def _l2(seq: int, calib=(0.0075, 0.012, 2.0769, 0.0396, 0.015708, 0.00545, 3.0, 0.001),
-        line=(0.0, math.pi / 15000, 0.004623, 0.05, 30.0, -math.pi / 2, math.pi / 300, 1e-5), point_num: int = 300) -> bytes:
+def _l2(
+    seq: int,
+    calib=(0.0075, 0.012, 2.0769, 0.0396, 0.015708, 0.00545, 3.0, 0.001),
+    line=(0.0, math.pi / 15000, 0.004623, 0.05, 30.0, -math.pi / 2, math.pi / 300, 1e-5),
+    point_num: int = 300,
+) -> bytes:
     """A Unitree L2 point packet (type 102) with a valid CRC-32 over the payload."""
     payload = struct.pack("<4I", seq, 1020, 1700000000, 0) + struct.pack("<2I7f", 1000, 2000, 0, 0, 0, 40, 30, 5, 38)
     payload += struct.pack("<8f", *calib) + struct.pack("<8fI", *line, point_num)
@@ -334,9 +369,9 @@ def test_item17_lidar_decoders_refuse_implausible_packets_and_points():
 
     good = _ld06(1000, 1880, [1000] * 12)
     bad = [
-        _ld06(1000, 1880, [1000] * 12, speed=60000),      # 167 Hz: the datasheet says 5-13 Hz
-        _ld06(1000, 1880, [1000] * 12, stamp=45000),      # the timestamp restarts after 30000 ms
-        _ld06(1000, 1100, [1000] * 12),                   # 1 degree in 11 steps at 10 Hz = 39 600 samples/s
+        _ld06(1000, 1880, [1000] * 12, speed=60000),  # 167 Hz: the datasheet says 5-13 Hz
+        _ld06(1000, 1880, [1000] * 12, stamp=45000),  # the timestamp restarts after 30000 ms
+        _ld06(1000, 1100, [1000] * 12),  # 1 degree in 11 steps at 10 Hz = 39 600 samples/s
     ]
     dec = LD06Decoder()
     got = dec.feed(b"".join(bad) + good)
@@ -352,11 +387,11 @@ def test_item17_lidar_decoders_refuse_implausible_packets_and_points():
     line = (0.0, math.pi / 15000, 0.004623, 0.05, 30.0, -math.pi / 2, math.pi / 300, 1e-5)
     dec = UnitreeL2Decoder()
     stream = _l2(0)
-    stream += _l2(1, line=(math.nan, *line[1:]))                # NaN start angle: NaN points before
-    stream += _l2(2, calib=(math.inf, *calib[1:]))               # infinite axis offset
-    stream += _l2(3, calib=(*calib[:7], -0.001))                # negative range scale
-    stream += _l2(4, point_num=301)                            # more returns than the packet holds
-    stream += _l2(5, line=(0.0, 1.0, *line[2:]))                # 300 rad of horizontal sweep in one packet
+    stream += _l2(1, line=(math.nan, *line[1:]))  # NaN start angle: NaN points before
+    stream += _l2(2, calib=(math.inf, *calib[1:]))  # infinite axis offset
+    stream += _l2(3, calib=(*calib[:7], -0.001))  # negative range scale
+    stream += _l2(4, point_num=301)  # more returns than the packet holds
+    stream += _l2(5, line=(0.0, 1.0, *line[2:]))  # 300 rad of horizontal sweep in one packet
     stream += _l2(6)
     got = dec.feed(stream)
     assert [p.seq for p in got] == [0, 6] and dec.stats()["bad_packets"] == 5

@@ -1,6 +1,7 @@
 """M8 hardening of ``dinoreg-edge run``: earlier runs are never lost, a full disk stops the stream
 cleanly, exit codes say whether the stream worked, bad input is one line, every dropped frame is
 counted once by cause."""
+
 from __future__ import annotations
 
 import errno
@@ -31,7 +32,7 @@ def _deploy(tmp_path: Path, bundle: Path | str, **overrides) -> Path:
     return path
 
 
-def _run(*args) -> "object":
+def _run(*args) -> object:
     return CliRunner().invoke(app, ["run", *map(str, args)])
 
 
@@ -77,6 +78,7 @@ class _ListSource(FrameSource):
 
 # -- item 1 --------------------------------------------------------------------------------------
 
+
 def test_item1_a_failed_run_never_wipes_the_previous_outputs(tmp_path, tiny_bundle):
     bundle, _ = tiny_bundle
     out = tmp_path / "out"
@@ -111,6 +113,7 @@ def test_item1_a_failed_run_never_wipes_the_previous_outputs(tmp_path, tiny_bund
 
 
 # -- item 6 --------------------------------------------------------------------------------------
+
 
 class _Disk:
     """A disk with ``free`` bytes left, shared by every file opened on it."""
@@ -171,6 +174,7 @@ def test_item6_disk_full_stops_cleanly_with_whole_lines_a_summary_and_exit_1(tmp
 
 # -- item 7b -------------------------------------------------------------------------------------
 
+
 def test_item7b_exit_codes_say_whether_the_stream_worked(tmp_path, tiny_bundle, monkeypatch):
     from dinoreg_edge.devices.lidar import LidarError
 
@@ -210,6 +214,7 @@ def test_item7b_exit_codes_say_whether_the_stream_worked(tmp_path, tiny_bundle, 
 
 # -- item 8 --------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("case", ["unknown option", "baudrate", "--out file", "outputs.dir file", "ctrl-c"])
 def test_item8_bad_run_input_is_one_line_not_a_traceback(tmp_path, monkeypatch, case):
     (tmp_path / "a-file").write_text("not a folder\n")
@@ -218,14 +223,16 @@ def test_item8_bad_run_input_is_one_line_not_a_traceback(tmp_path, monkeypatch, 
         deploy = _deploy(tmp_path, "nowhere", source={"type": "synthetic", "options": {"num_frame": 3}})
         says = "source.options.num_frame"
     elif case == "baudrate":
-        deploy = _deploy(tmp_path, "nowhere", source={"type": "serial_lidar",
-                                                      "options": {"port": "/dev/ttyUSB9", "baudrate": -5}})
+        deploy = _deploy(
+            tmp_path, "nowhere", source={"type": "serial_lidar", "options": {"port": "/dev/ttyUSB9", "baudrate": -5}}
+        )
         says = "source.options.baudrate: expected a positive integer"
     elif case == "--out file":
         deploy, args, says = _deploy(tmp_path, "nowhere"), ["--out", tmp_path / "a-file"], "--out"
     elif case == "outputs.dir file":
         deploy, says = _deploy(tmp_path, "nowhere", outputs={"dir": str(tmp_path / "a-file")}), "outputs.dir"
     else:
+
         def interrupted(*a, **k):
             raise KeyboardInterrupt
 
@@ -243,17 +250,22 @@ def test_item8_bad_run_input_is_one_line_not_a_traceback(tmp_path, monkeypatch, 
 
 # -- item 12 -------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("outputs, field", [
-    ({"trajectory": "run.txt", "frames": "run.txt"}, "outputs.frames"),
-    ({"summary": "trajectory.txt"}, "outputs.summary"),
-    ({"frames": "log.jsonl", "summary": "./log.jsonl"}, "outputs.summary"),
-])
+
+@pytest.mark.parametrize(
+    "outputs, field",
+    [
+        ({"trajectory": "run.txt", "frames": "run.txt"}, "outputs.frames"),
+        ({"summary": "trajectory.txt"}, "outputs.summary"),
+        ({"frames": "log.jsonl", "summary": "./log.jsonl"}, "outputs.summary"),
+    ],
+)
 def test_item12_outputs_must_name_distinct_files(tmp_path, outputs, field):
     with pytest.raises(InputError, match=rf"field '{field}'.*same file"):
         load_deploy_config(_deploy(tmp_path, "b", outputs={"dir": "out", **outputs}))
 
 
 # -- item 13 -------------------------------------------------------------------------------------
+
 
 def test_item13_rerun_with_record_never_appends_to_the_old_recording(tmp_path, tiny_bundle):
     from dinoreg_edge.devices.replay.threedmatch import read_timestamps_file
@@ -277,6 +289,7 @@ def test_item13_rerun_with_record_never_appends_to_the_old_recording(tmp_path, t
 
 
 # -- item 14 -------------------------------------------------------------------------------------
+
 
 class _LossySource(FrameSource):
     """Frames with every kind of source-side drop: undecodable ones (skip_bad), device gaps, a bad frame."""
@@ -329,8 +342,14 @@ def test_item14_every_dropped_frame_is_counted_once_by_cause(tmp_path, tiny_bund
     assert result.exit_code == EXIT_OK, result.output
     assert "8 dropped" in result.stdout  # not "1 bad"
     summary = json.loads((tmp_path / "lossy" / "summary.json").read_text())
-    assert summary["dropped"] == {"bad_frame": 1, "error": 0, "unwritten": 0, "source_skipped": 5,
-                                  "source_lost": 2, "stale": 0}
+    assert summary["dropped"] == {
+        "bad_frame": 1,
+        "error": 0,
+        "unwritten": 0,
+        "source_skipped": 5,
+        "source_lost": 2,
+        "stale": 0,
+    }
     assert summary["dropped_total"] == 8 and summary["processed"] == 3
     records = _records(tmp_path / "lossy")
     assert _dropped_in_records(records) == {k: v for k, v in summary["dropped"].items() if v}

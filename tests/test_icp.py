@@ -1,5 +1,6 @@
 """Verified ICP refinement (runtime/icp.py): closed-form recovery on a real depth frame, the verification that
 keeps the learned pose when ICP disagrees with the correspondences, settings errors, and the pipeline switch."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -9,11 +10,11 @@ import pytest
 from realdata import REDKITCHEN, load_rgbd, require
 from scipy.spatial.transform import Rotation
 
-from dinoreg_edge.errors import InputError
 from dinoreg_edge.core.depth import depth_to_points
-from dinoreg_edge.core.voxel import voxel_subsample
-from dinoreg_edge.runtime.icp import IcpSettings, check_refine_mode, refine_with_icp
 from dinoreg_edge.core.transforms import relative_rotation_error_deg, relative_translation_error
+from dinoreg_edge.core.voxel import voxel_subsample
+from dinoreg_edge.errors import InputError
+from dinoreg_edge.runtime.icp import IcpSettings, check_refine_mode, refine_with_icp
 from dinoreg_edge.runtime.lgr import inlier_mask
 
 SETTINGS = IcpSettings.for_model(acceptance_radius=0.1, positive_radius=0.05)
@@ -38,15 +39,17 @@ def kitchen_cloud() -> np.ndarray:
 
 
 def _errors(T, T_true) -> tuple[float, float]:
-    return (float(relative_rotation_error_deg(T[:3, :3], T_true[:3, :3])),
-            float(relative_translation_error(T[:3, 3], T_true[:3, 3])))
+    return (
+        float(relative_rotation_error_deg(T[:3, :3], T_true[:3, :3])),
+        float(relative_translation_error(T[:3, 3], T_true[:3, 3])),
+    )
 
 
 def test_icp_recovers_a_known_motion_and_the_correspondences_verify_it(kitchen_cloud):
     ref = kitchen_cloud
-    T_true = _transform([3.0, -20.0, 2.0], [0.15, -0.05, 0.1])   # src -> ref
-    src = _apply(np.linalg.inv(T_true), ref)                       # the same surface seen from the moved camera
-    T_init = _transform([4.0, 3.0, -2.0], [0.04, 0.03, -0.02]) @ T_true   # ~5 deg, 5 cm off, like a weak LGR
+    T_true = _transform([3.0, -20.0, 2.0], [0.15, -0.05, 0.1])  # src -> ref
+    src = _apply(np.linalg.inv(T_true), ref)  # the same surface seen from the moved camera
+    T_init = _transform([4.0, 3.0, -2.0], [0.04, 0.03, -0.02]) @ T_true  # ~5 deg, 5 cm off, like a weak LGR
     rng = np.random.default_rng(0)
     pick = rng.choice(len(ref), 300, replace=False)
     out = refine_with_icp(ref, src, T_init, ref[pick], src[pick], SETTINGS)
@@ -55,8 +58,16 @@ def test_icp_recovers_a_known_motion_and_the_correspondences_verify_it(kitchen_c
     assert rre < 0.05 and rte < 0.002, (rre, rte)
     assert out.accepted and out.support_icp == 300 > out.support_initial
     assert out.fitness > 0.99 and out.inlier_rmse < 1e-3 and out.ms > 0
-    assert set(out.to_json()) == {"method", "accepted", "reason", "support_initial", "support_icp", "fitness",
-                                  "inlier_rmse_m", "ms"}
+    assert set(out.to_json()) == {
+        "method",
+        "accepted",
+        "reason",
+        "support_initial",
+        "support_icp",
+        "fitness",
+        "inlier_rmse_m",
+        "ms",
+    }
 
 
 def test_icp_pose_the_correspondences_contradict_is_rejected(kitchen_cloud):
@@ -66,9 +77,9 @@ def test_icp_pose_the_correspondences_contradict_is_rejected(kitchen_cloud):
     src = _apply(np.linalg.inv(T_true), ref)
     T_init = _transform([0.0, 0.0, 4.0], [0.03, 0.0, 0.0]) @ T_true
     pick = np.random.default_rng(1).choice(len(ref), 300, replace=False)
-    corr_src = _apply(np.linalg.inv(T_init), ref[pick])           # exact under T_init
+    corr_src = _apply(np.linalg.inv(T_init), ref[pick])  # exact under T_init
     out = refine_with_icp(ref, src, T_init, ref[pick], corr_src, SETTINGS)
-    assert _errors(out.T_icp, T_true)[0] < 0.1                      # ICP itself converged to the clouds' pose
+    assert _errors(out.T_icp, T_true)[0] < 0.1  # ICP itself converged to the clouds' pose
     assert not out.accepted and out.support_icp < out.support_initial == 300
     np.testing.assert_array_equal(out.T, T_init)
 
@@ -110,12 +121,15 @@ def test_inlier_mask_matches_a_direct_residual(kitchen_cloud):
     np.testing.assert_array_equal(inlier_mask(T, ref, src, 0.08), expected)
 
 
-@pytest.mark.parametrize("kwargs, needle", [
-    ({"distances_m": (), "verify_radius_m": 0.05}, "ICP distances"),
-    ({"distances_m": (0.1, -1.0), "verify_radius_m": 0.05}, "ICP distances"),
-    ({"distances_m": (0.1,), "verify_radius_m": float("nan")}, "ICP verify radius"),
-    ({"distances_m": (0.1,), "verify_radius_m": 0.05, "iterations": 0}, "ICP iterations"),
-])
+@pytest.mark.parametrize(
+    "kwargs, needle",
+    [
+        ({"distances_m": (), "verify_radius_m": 0.05}, "ICP distances"),
+        ({"distances_m": (0.1, -1.0), "verify_radius_m": 0.05}, "ICP distances"),
+        ({"distances_m": (0.1,), "verify_radius_m": float("nan")}, "ICP verify radius"),
+        ({"distances_m": (0.1,), "verify_radius_m": 0.05, "iterations": 0}, "ICP iterations"),
+    ],
+)
 def test_bad_settings_are_clear_errors(kwargs, needle):
     with pytest.raises(InputError, match=needle):
         IcpSettings(**kwargs)
@@ -200,14 +214,15 @@ def test_point_to_plane_icp_agrees_with_open3d_on_real_frames():
     assert has.mean() > 0.95
     assert np.median(np.abs(np.einsum("ij,ij->i", ours_normals[has], theirs_normals[has]))) > 0.999
     for dist in (0.1, 0.05):
-        theirs = reg.registration_icp(ps, pr, dist, T0, reg.TransformationEstimationPointToPlane(),
-                                      reg.ICPConvergenceCriteria(max_iteration=30))
+        theirs = reg.registration_icp(
+            ps, pr, dist, T0, reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=30)
+        )
         ours, fitness, rmse = point_to_plane_icp(ref, src, T0, dist, 30, ours_normals)
         rre, rte = _errors(ours, np.asarray(theirs.transformation))
         assert rre < 0.01 and rte < 0.001, (dist, rre, rte)
         assert fitness == pytest.approx(theirs.fitness, abs=0.01)
         assert rmse == pytest.approx(theirs.inlier_rmse, rel=0.05)
-        assert _errors(ours, T0)[0] > 1.0   # it did move
+        assert _errors(ours, T0)[0] > 1.0  # it did move
 
 
 def test_icp_from_ground_truth_bench_stays_put_on_identical_frames(tmp_path, capsys):
@@ -218,12 +233,26 @@ def test_icp_from_ground_truth_bench_stays_put_on_identical_frames(tmp_path, cap
 
     scan = require(REDKITCHEN)
     side = {"color": "frame-000000.color.jpg", "depth": "frame-000000.depth.png"}
-    doc = {"K": np.loadtxt(scan / "camera-intrinsics.txt").tolist(), "depth_scale": 1000.0,
-           "pairs": [{"ref": side, "src": side, "T": np.eye(4).tolist(), "overlap": 1.0, "scene": "redkitchen",
-                      "ref_index": 0, "src_index": 0}]}
+    doc = {
+        "K": np.loadtxt(scan / "camera-intrinsics.txt").tolist(),
+        "depth_scale": 1000.0,
+        "pairs": [
+            {
+                "ref": side,
+                "src": side,
+                "T": np.eye(4).tolist(),
+                "overlap": 1.0,
+                "scene": "redkitchen",
+                "ref_index": 0,
+                "src_index": 0,
+            }
+        ],
+    }
     pairs = tmp_path / "pairs.json"
     pairs.write_text(json.dumps(doc))
-    icp_from_ground_truth.main([str(pairs), "--root", str(scan), "--threads", "1", "--json-out", str(tmp_path / "o.json")])
+    icp_from_ground_truth.main(
+        [str(pairs), "--root", str(scan), "--threads", "1", "--json-out", str(tmp_path / "o.json")]
+    )
     out = capsys.readouterr().out.splitlines()
     result = json.loads(out[0])
     assert result == json.loads((tmp_path / "o.json").read_text())
@@ -235,6 +264,6 @@ def test_icp_from_ground_truth_bench_stays_put_on_identical_frames(tmp_path, cap
 def test_small_kdtree_queries_run_on_one_thread():
     from dinoreg_edge.core.threads import kdtree_workers
 
-    assert kdtree_workers(3000, 1, 2) == 1          # an ICP round's source points
-    assert kdtree_workers(10186, 34, 2) == 2        # the pyramid's first stage
+    assert kdtree_workers(3000, 1, 2) == 1  # an ICP round's source points
+    assert kdtree_workers(10186, 34, 2) == 2  # the pyramid's first stage
     assert kdtree_workers(10186, 34, 1) == 1

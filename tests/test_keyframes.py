@@ -1,5 +1,6 @@
 """The stream's keyframe policy (pure, plain values) and the stream session's keyframe / world-pose
 bookkeeping with a fake stream registrar (no bundle, no I/O)."""
+
 from __future__ import annotations
 
 from dataclasses import FrozenInstanceError
@@ -9,10 +10,10 @@ import numpy as np
 import pytest
 
 from dinoreg_edge.app.deploy_config import KeyframeConfig
-from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
 from dinoreg_edge.app.run_outputs import tum_line
 from dinoreg_edge.app.run_stats import RunStats
 from dinoreg_edge.app.stream_session import StreamSession
+from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
 
 POLICY = KeyframePolicy(min_inliers=30, min_confidence=0.05, max_interval=5)
 
@@ -25,15 +26,18 @@ def test_policy_from_config_copies_the_thresholds():
         policy.min_inliers = 3
 
 
-@pytest.mark.parametrize("ok, inliers, confidence, since, expected", [
-    (True, 100, 0.5, 1, False),      # strong registration, fresh keyframe: keep it
-    (True, 30, 0.05, 4, False),      # exactly at the thresholds is still good
-    (False, 100, 0.5, 1, True),      # failed registration: re-anchor
-    (True, 29, 0.5, 1, True),        # too few inliers
-    (True, 100, 0.049, 1, True),     # inlier ratio too low
-    (True, 100, 0.5, 5, True),       # keyframe max_interval frames old
-    (True, 100, 0.5, 6, True),
-])
+@pytest.mark.parametrize(
+    "ok, inliers, confidence, since, expected",
+    [
+        (True, 100, 0.5, 1, False),  # strong registration, fresh keyframe: keep it
+        (True, 30, 0.05, 4, False),  # exactly at the thresholds is still good
+        (False, 100, 0.5, 1, True),  # failed registration: re-anchor
+        (True, 29, 0.5, 1, True),  # too few inliers
+        (True, 100, 0.049, 1, True),  # inlier ratio too low
+        (True, 100, 0.5, 5, True),  # keyframe max_interval frames old
+        (True, 100, 0.5, 6, True),
+    ],
+)
 def test_policy_decides_from_plain_values(ok, inliers, confidence, since, expected):
     assert POLICY.new_keyframe(ok, inliers, confidence, since) is expected
 
@@ -46,7 +50,9 @@ class _FakeStream:
     def __init__(self, results):
         self.results = list(results)
         self.pins, self.added, self.pairs, self.priors = [], [], [], []
-        self.registrar = SimpleNamespace(prepare_rgbd=lambda color, depth, K, lazy=False: ("prepared", float(depth.mean())))
+        self.registrar = SimpleNamespace(
+            prepare_rgbd=lambda color, depth, K, lazy=False: ("prepared", float(depth.mean()))
+        )
 
     def add_prepared(self, key, prepared):
         self.added.append(key)
@@ -67,20 +73,42 @@ class _FakeStream:
 def _result(ok, inliers, dx, first_model_scale=None):
     T = np.eye(4)
     T[0, 3] = dx
-    return SimpleNamespace(ok=ok, status="ok" if ok else "failed", reason="" if ok else "too few inliers",
-                           inliers=inliers, confidence=0.5 if ok else 0.0, T=T, timings_ms={"fine": 1.234},
-                           tracked=False, tracking=None, model_scale=1.5, first_model_scale=first_model_scale)
+    return SimpleNamespace(
+        ok=ok,
+        status="ok" if ok else "failed",
+        reason="" if ok else "too few inliers",
+        inliers=inliers,
+        confidence=0.5 if ok else 0.0,
+        T=T,
+        timings_ms={"fine": 1.234},
+        tracked=False,
+        tracking=None,
+        model_scale=1.5,
+        first_model_scale=first_model_scale,
+    )
 
 
 def _frame(i, camera=True, depth=1.0):
-    return SimpleNamespace(index=i, timestamp=0.1 * i, is_rgbd=True, color=np.zeros((2, 2, 3), np.uint8),
-                           depth=np.full((2, 2), depth, np.float32),
-                           camera=SimpleNamespace(K=np.eye(3)) if camera else None)
+    return SimpleNamespace(
+        index=i,
+        timestamp=0.1 * i,
+        is_rgbd=True,
+        color=np.zeros((2, 2, 3), np.uint8),
+        depth=np.full((2, 2), depth, np.float32),
+        camera=SimpleNamespace(K=np.eye(3)) if camera else None,
+    )
 
 
 def test_session_chains_poses_through_keyframes_and_holds_the_pose_when_lost():
-    stream = _FakeStream([_result(True, 100, 0.1), _result(True, 10, 0.2, first_model_scale=2.0),
-                          _result(True, 100, 0.1), _result(False, 0, 9.0), _result(True, 100, 0.5)])
+    stream = _FakeStream(
+        [
+            _result(True, 100, 0.1),
+            _result(True, 10, 0.2, first_model_scale=2.0),
+            _result(True, 100, 0.1),
+            _result(False, 0, 9.0),
+            _result(True, 100, 0.5),
+        ]
+    )
     stats = RunStats()
     session = StreamSession(stream, POLICY, stats, latency_budget_ms=1e9)
     poses = []
@@ -93,15 +121,32 @@ def test_session_chains_poses_through_keyframes_and_holds_the_pose_when_lost():
     assert [round(x, 6) for _, x in poses] == [0.0, 0.1, 0.2, 0.3, 0.3, 0.8]
     assert [ts for ts, _ in poses] == pytest.approx([0.1 * i for i in range(6)])
     assert (stats.frames_in, stats.processed, stats.registered, stats.failed, stats.keyframes) == (6, 6, 4, 1, 3)
-    assert list(records[1]) == ["index", "timestamp", "status", "reason", "keyframe", "method", "inliers",
-                                "confidence", "T_key", "timings_ms", "model_scale", "latency_ms"]
+    assert list(records[1]) == [
+        "index",
+        "timestamp",
+        "status",
+        "reason",
+        "keyframe",
+        "method",
+        "inliers",
+        "confidence",
+        "T_key",
+        "timings_ms",
+        "model_scale",
+        "latency_ms",
+    ]
     assert records[1]["method"] == "model" and records[1]["model_scale"] == 1.5
     # a pair registered again at a finer scale after ICP refused the coarse estimate says which it tried first
     assert records[2]["first_model_scale"] == 2.0 and "first_model_scale" not in records[3]
     # constant-velocity prior against the keyframe: world x 0, 0.1 -> 0.2 (key 0); after the new keyframe at
     # frame 2 (x 0.2): 0.3 - 0.2; frame 4 failed: the motion is unknown, so the last pose (key 4) -> 0
-    assert stream.priors == [pytest.approx(0.0), pytest.approx(0.2), pytest.approx(0.1), pytest.approx(0.2),
-                             pytest.approx(0.0)]
+    assert stream.priors == [
+        pytest.approx(0.0),
+        pytest.approx(0.2),
+        pytest.approx(0.1),
+        pytest.approx(0.2),
+        pytest.approx(0.0),
+    ]
     assert records[1]["timings_ms"] == {"fine": 1.23} and records[1]["T_key"][0][3] == 0.1
 
 
@@ -129,7 +174,8 @@ def test_session_uses_the_deploy_calibration_over_the_frame_camera():
     stream.registrar = SimpleNamespace(prepare_rgbd=lambda color, depth, K, lazy=False: seen.append(K))
     K = np.diag([500.0, 500.0, 1.0])
     StreamSession(stream, POLICY, RunStats(), 1e9, calibration=SimpleNamespace(camera=SimpleNamespace(K=K))).process(
-        _frame(0), lambda ts, T: None)
+        _frame(0), lambda ts, T: None
+    )
     assert seen[0] is K
 
 
@@ -147,9 +193,17 @@ def test_tracker_moves_the_keyframe_to_the_last_frame_when_tracking_refuses_a_pr
         r.confidence, r.tracked, r.tracking = overlap, True, {"accepted": True}
         return r
 
-    refused = SimpleNamespace(ok=False, status="failed", reason="tracking refused the predicted pose: overlap",
-                              inliers=0, confidence=0.0, T=np.eye(4), timings_ms={}, tracked=False,
-                              tracking={"accepted": False, "reason": "overlap"})
+    refused = SimpleNamespace(
+        ok=False,
+        status="failed",
+        reason="tracking refused the predicted pose: overlap",
+        inliers=0,
+        confidence=0.0,
+        T=np.eye(4),
+        timings_ms={},
+        tracked=False,
+        tracking={"accepted": False, "reason": "overlap"},
+    )
     stream = _FakeStream([tracked(0.1), tracked(0.2), refused, tracked(0.1)])
     stream.tracking = "icp"
     calls = []

@@ -1,4 +1,5 @@
 """KPConv ops, blocks, normalisation and the KPConv-FPN backbone against naive references."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,6 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+from dinoreg_edge.core.depth import depth_to_points
+from dinoreg_edge.core.voxel import voxel_subsample
 from dinoreg_edge.model import kpconv as kp
 from dinoreg_edge.model.backbone import (
     INDOOR_BACKBONE,
@@ -25,9 +28,7 @@ from dinoreg_edge.model.kpconv import (
     segment_group_norm,
 )
 from dinoreg_edge.runtime.geometry.config import INDOOR_PYRAMID, OUTDOOR_PYRAMID, PyramidConfig
-from dinoreg_edge.core.depth import depth_to_points
 from dinoreg_edge.runtime.geometry.pyramid import build_pyramid
-from dinoreg_edge.core.voxel import voxel_subsample
 
 torch.set_num_threads(2)
 
@@ -174,8 +175,9 @@ def _kpconv_case(dtype: torch.dtype):
             torch.tensor(s_points, dtype=dtype),
             torch.from_numpy(nbrs),
         )
-    ref = naive_kpconv(feats, q_points, s_points, nbrs, np_(conv.kernel_points), np_(conv.weights), sigma,
-                       np_(conv.bias))
+    ref = naive_kpconv(
+        feats, q_points, s_points, nbrs, np_(conv.kernel_points), np_(conv.weights), sigma, np_(conv.bias)
+    )
     return nbrs, len(s_points), np_(out), ref
 
 
@@ -233,12 +235,14 @@ def test_strided_residual_block_matches_naive():
             if isinstance(m, torch.nn.GroupNorm):
                 m.weight.uniform_(0.5, 1.5)
                 m.bias.normal_(0, 0.1)
-        out = block(torch.from_numpy(feats), torch.from_numpy(q_points), torch.from_numpy(s_points),
-                    torch.from_numpy(sub))
+        out = block(
+            torch.from_numpy(feats), torch.from_numpy(q_points), torch.from_numpy(s_points), torch.from_numpy(sub)
+        )
 
     def unary(m, x, relu):
-        y = naive_group_norm(x @ np_(m.mlp.weight).T + np_(m.mlp.bias), m.norm.num_groups,
-                             np_(m.norm.norm.weight), np_(m.norm.norm.bias))
+        y = naive_group_norm(
+            x @ np_(m.mlp.weight).T + np_(m.mlp.bias), m.norm.num_groups, np_(m.norm.norm.weight), np_(m.norm.norm.bias)
+        )
         return leaky(y) if relu else y
 
     x = unary(block.unary1, feats, True)
@@ -326,14 +330,21 @@ def test_group_norm_bad_config():
 # ------------------------------------------------------------------------------------------------
 
 SMALL_VOXEL = 0.06
-SMALL_PYRAMID = PyramidConfig(num_stages=4, voxel_size=SMALL_VOXEL, init_radius=2.5 * SMALL_VOXEL,
-                              neighbor_limits=(38, 36, 36, 38))
+SMALL_PYRAMID = PyramidConfig(
+    num_stages=4, voxel_size=SMALL_VOXEL, init_radius=2.5 * SMALL_VOXEL, neighbor_limits=(38, 36, 36, 38)
+)
 
 
 def _small_backbone(mode: str) -> KPConvFPN:
     torch.manual_seed(0)
-    cfg = BackboneConfig(num_stages=4, init_dim=16, group_norm=8, init_radius=2.5 * SMALL_VOXEL,
-                         init_sigma=2.0 * SMALL_VOXEL, norm_mode=mode)
+    cfg = BackboneConfig(
+        num_stages=4,
+        init_dim=16,
+        group_norm=8,
+        init_radius=2.5 * SMALL_VOXEL,
+        init_sigma=2.0 * SMALL_VOXEL,
+        norm_mode=mode,
+    )
     return KPConvFPN(cfg).eval()
 
 
@@ -361,8 +372,11 @@ def test_frame_mode_is_partner_independent():
     def diff(x, y):
         return max((x[k] - y[k]).abs().max().item() for k in (0, 1))
 
-    diffs = {f"{mode}/{other}": diff(results[mode, "AB"], results[mode, other])
-             for mode, names in runs.items() for other in names[1:]}
+    diffs = {
+        f"{mode}/{other}": diff(results[mode, "AB"], results[mode, other])
+        for mode, names in runs.items()
+        for other in names[1:]
+    }
     print("cloud A features, max abs diff vs stacked with B:", {k: f"{v:.3g}" for k, v in diffs.items()})
     for other in ("AC", "CA", "A"):
         assert diffs[f"frame/{other}"] <= 1e-6
@@ -390,8 +404,9 @@ def test_outdoor_backbone_synthetic_scan():
     # Outdoor-scale scene: 80 m x 80 m ground with a little relief, walls and poles.
     ground = np.column_stack([rng.uniform(-40, 40, (1500, 2)), rng.normal(0, 0.05, 1500)])
     wall = np.column_stack([rng.uniform(-30, 30, 800), np.full(800, 12.0), rng.uniform(0, 4, 800)])
-    poles = np.concatenate([np.column_stack([np.full(100, x), np.full(100, -8.0), np.linspace(0, 6, 100)])
-                            for x in range(-30, 31, 10)])
+    poles = np.concatenate(
+        [np.column_stack([np.full(100, x), np.full(100, -8.0), np.linspace(0, 6, 100)]) for x in range(-30, 31, 10)]
+    )
     cloud = voxel_subsample(np.concatenate([ground, wall, poles]).astype(np.float32), OUTDOOR_PYRAMID.voxel_size)
     torch.manual_seed(0)
     net = KPConvFPN(OUTDOOR_BACKBONE).eval()  # GeoTransformer's KITTI layout, full width
@@ -408,10 +423,17 @@ def test_outdoor_backbone_synthetic_scan():
 def test_state_dict_names_follow_geotransformer():
     net = _small_backbone("pair")
     keys = set(net.state_dict())
-    for k in ("encoder1_1.KPConv.weights", "encoder1_1.KPConv.kernel_points", "encoder1_1.norm.norm.weight",
-              "encoder1_2.unary1.mlp.weight", "encoder2_2.unary_shortcut.mlp.weight",
-              "encoder4_3.norm_conv.norm.weight",
-              "decoder3.mlp.weight", "decoder3.norm.norm.weight", "decoder2.mlp.weight"):
+    for k in (
+        "encoder1_1.KPConv.weights",
+        "encoder1_1.KPConv.kernel_points",
+        "encoder1_1.norm.norm.weight",
+        "encoder1_2.unary1.mlp.weight",
+        "encoder2_2.unary_shortcut.mlp.weight",
+        "encoder4_3.norm_conv.norm.weight",
+        "decoder3.mlp.weight",
+        "decoder3.norm.norm.weight",
+        "decoder2.mlp.weight",
+    ):
         assert k in keys, k
     assert not any(k.startswith("decoder4") for k in keys)
 
@@ -434,8 +456,10 @@ def test_backbone_config_validation():
 
 def test_backbone_rejects_mismatched_pyramid():
     net = _small_backbone("pair")
-    pyr = build_pyramid([small_cloud(9, 300).astype(np.float32) * 3],
-                        PyramidConfig(5, SMALL_VOXEL, 2.5 * SMALL_VOXEL, (20, 20, 20, 20, 20)))
+    pyr = build_pyramid(
+        [small_cloud(9, 300).astype(np.float32) * 3],
+        PyramidConfig(5, SMALL_VOXEL, 2.5 * SMALL_VOXEL, (20, 20, 20, 20, 20)),
+    )
     t = pyramid_to_tensors(pyr)
     with pytest.raises(ValueError, match="expected 4 'points'"):
         net(torch.ones(t["points"][0].shape[0], 1), **t)

@@ -5,6 +5,7 @@ inside functions count: a lazy import is still a dependency), resolves it to a `
 sub-package and fails with the offending file, line and import when it points to a higher layer,
 or sideways to another package of the same layer.
 """
+
 from __future__ import annotations
 
 import ast
@@ -40,8 +41,11 @@ def _unit_of(relative: Path) -> str:
 
 
 def _modules(root: Path) -> list[Path]:
-    return sorted(p for p in root.rglob("*.py")
-                  if not (set(p.relative_to(root).parts[:-1]) & SKIP_DIRS) and p.relative_to(root).parts[0] not in SKIP_DIRS)
+    return sorted(
+        p
+        for p in root.rglob("*.py")
+        if not (set(p.relative_to(root).parts[:-1]) & SKIP_DIRS) and p.relative_to(root).parts[0] not in SKIP_DIRS
+    )
 
 
 def _imported_units(tree: ast.AST, relative: Path) -> list[tuple[int, str, str]]:
@@ -100,12 +104,15 @@ def test_every_import_runs_downward() -> None:
     assert not problems, "imports against the layer order:\n" + "\n".join(problems)
 
 
-@pytest.mark.parametrize("planted, expected", [
-    ("from dinoreg_edge.runtime.pipeline import Registrar\n", "upward: calib may not import runtime"),
-    ("def lazy():\n    from dinoreg_edge.bench import metrics\n", "upward: calib may not import bench"),
-    ("from ...runtime import bundle\n", "upward: calib may not import runtime"),
-    ("import dinoreg_edge\n", "upward: calib may not import __init__"),
-])
+@pytest.mark.parametrize(
+    "planted, expected",
+    [
+        ("from dinoreg_edge.runtime.pipeline import Registrar\n", "upward: calib may not import runtime"),
+        ("def lazy():\n    from dinoreg_edge.bench import metrics\n", "upward: calib may not import bench"),
+        ("from ...runtime import bundle\n", "upward: calib may not import runtime"),
+        ("import dinoreg_edge\n", "upward: calib may not import __init__"),
+    ],
+)
 def test_a_planted_upward_import_is_caught(tmp_path: Path, planted: str, expected: str) -> None:
     tree = tmp_path / "pkg"
     for rel in ("calib/formats/__init__.py", "runtime/bundle.py", "errors.py"):
@@ -150,7 +157,12 @@ def test_only_the_command_line_imports_typer() -> None:
         if _unit_of(relative) == "cli":
             continue
         for node in ast.walk(ast.parse(path.read_text())):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
-                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module or ""]
+                if isinstance(node, ast.ImportFrom)
+                else []
+            )
             offenders += [f"{relative}:{node.lineno}" for n in names if n.split(".")[0] == "typer"]
     assert not offenders, f"typer imported outside cli/: {offenders}"

@@ -1,4 +1,5 @@
 """Spatial mapping, window gather and window aggregation against explicit loops and conv2d."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -7,10 +8,10 @@ import torch
 import torch.nn.functional as F
 from realdata import load_rgbd
 
-from dinoreg_edge.model.fusion import FusionConfig, PatchFusion, gather_windows_torch
-from dinoreg_edge.errors import InputError
 from dinoreg_edge.core.depth import depth_to_points
 from dinoreg_edge.core.voxel import voxel_subsample
+from dinoreg_edge.errors import InputError
+from dinoreg_edge.model.fusion import FusionConfig, PatchFusion, gather_windows_torch
 from dinoreg_edge.runtime.mapping import gather_windows, spatial_mapping, window_indices
 
 
@@ -24,7 +25,7 @@ def _loop_gather(fmap: np.ndarray, cells: np.ndarray, k: int) -> np.ndarray:
             for dc in range(-r, r + 1):
                 rr, cc = row + dr, col + dc
                 if 0 <= rr < Hg and 0 <= cc < Wg:
-                    out[n, w * C:(w + 1) * C] = fmap[:, rr, cc]
+                    out[n, w * C : (w + 1) * C] = fmap[:, rr, cc]
                 w += 1
     return out
 
@@ -45,7 +46,9 @@ def test_window_gather_matches_loop_including_borders(k):
 def test_window_aggregation_is_a_kxk_convolution():
     torch.manual_seed(0)
     C, Hg, Wg, k = 5, 6, 8, 3
-    fusion = PatchFusion(visual_dim=C, geometric_dim=4, config=FusionConfig(window=k, reduced_dim=6, ffn_hidden=8, output_dim=4))
+    fusion = PatchFusion(
+        visual_dim=C, geometric_dim=4, config=FusionConfig(window=k, reduced_dim=6, ffn_hidden=8, output_dim=4)
+    )
     fmap = torch.randn(C, Hg, Wg)
     cells = np.array([[0, 0], [5, 7], [2, 3], [0, 7], [5, 0], [3, 1]])
     windows = gather_windows_torch(fmap, torch.from_numpy(window_indices(cells, (Hg, Wg), k)))

@@ -3,6 +3,7 @@
 Every vectorised function is checked against an independent reference: brute-force numpy or plain
 Python loops, scipy's Rotation.align_vectors for Kabsch, and a naive loop re-implementation of LGR.
 """
+
 from __future__ import annotations
 
 import time
@@ -98,7 +99,7 @@ def brute_force_superpoint_matching(ref, src, k, dual, ref_masks, src_masks):
         rows = [sum(S[a]) for a in range(len(ri))]
         cols = [sum(S[:, b]) for b in range(len(si))]
         S = np.array([[S[a, b] / rows[a] * S[a, b] / cols[b] for b in range(len(si))] for a in range(len(ri))])
-    pairs = sorted(((-S[a, b], ri[a], si[b]) for a in range(len(ri)) for b in range(len(si))))[:k]
+    pairs = sorted((-S[a, b], ri[a], si[b]) for a in range(len(ri)) for b in range(len(si)))[:k]
     return [p[1] for p in pairs], [p[2] for p in pairs], [-p[0] for p in pairs]
 
 
@@ -150,7 +151,10 @@ def naive_extract(log_scores, ref_pts, src_pts, ref_m, src_m, k, thr, mutual):
     out = []
     P, K, L = ref_pts.shape[0], ref_pts.shape[1], src_pts.shape[1]
     for b in range(P):
-        S = [[float(np.exp(log_scores[b, i, j])) if (ref_m[b, i] and src_m[b, j]) else 0.0 for j in range(L)] for i in range(K)]
+        S = [
+            [float(np.exp(log_scores[b, i, j])) if (ref_m[b, i] and src_m[b, j]) else 0.0 for j in range(L)]
+            for i in range(K)
+        ]
         row_top = set()
         for i in range(K):
             for j in sorted(range(L), key=lambda j: (-S[i][j], j))[:k]:
@@ -206,8 +210,14 @@ def test_extract_correspondences_reports_point_indices_and_accepts_no_dustbin():
     ref_idx = rng.integers(0, 1000, size=(P, K))
     src_idx = rng.integers(0, 1000, size=(P, L))
     corr = extract_correspondences(
-        log_scores, ref_pts, src_pts, topk=2, threshold=0.0, has_dustbin=False,
-        ref_knn_indices=ref_idx, src_knn_indices=src_idx,
+        log_scores,
+        ref_pts,
+        src_pts,
+        topk=2,
+        threshold=0.0,
+        has_dustbin=False,
+        ref_knn_indices=ref_idx,
+        src_knn_indices=src_idx,
     )
     padded = np.full((P, K + 1, L + 1), -np.inf)
     padded[:, :K, :L] = log_scores
@@ -367,8 +377,10 @@ def test_lgr_recovers_transform_with_60_percent_outliers(structured):
         assert (res.inlier_mask & true_in).sum() >= 0.97 * true_in.sum()
         assert (res.inlier_mask & is_out).sum() <= 0.02 * is_out.sum()
         assert res.num_hypotheses == 40 and not res.used_fallback
-    print(f"\nLGR structured={structured}: RRE deg max {max(rre):.4f} mean {np.mean(rre):.4f}; "
-          f"RTE m max {max(rte):.5f} mean {np.mean(rte):.5f}")
+    print(
+        f"\nLGR structured={structured}: RRE deg max {max(rre):.4f} mean {np.mean(rre):.4f}; "
+        f"RTE m max {max(rte):.5f} mean {np.mean(rte):.5f}"
+    )
     assert max(rre) < 0.5
     assert max(rte) < 0.01
 

@@ -1,4 +1,5 @@
 """Benchmark metrics (core.metrics) on constructed cases with closed-form answers."""
+
 from __future__ import annotations
 
 import math
@@ -100,7 +101,7 @@ def test_fmr_threshold_edge():
     for n, expect in ((20, True), (21, False)):
         src = rng.uniform(-1, 1, (n, 3))
         ref = apply(T_GT, src) + np.array([1.0, 0, 0])  # all wrong ...
-        ref[0] = apply(T_GT, src[:1])[0]                 # ... but one
+        ref[0] = apply(T_GT, src[:1])[0]  # ... but one
         m = M.pair_metrics(T_GT, T_GT, src, (ref, src))
         assert m.IR == pytest.approx(1 / n)
         assert m.FMR is expect, (n, m.IR)
@@ -140,10 +141,16 @@ def test_pir_constructed_case():
     sel = np.array([[0, 0], [1, 1], [2, 2], [0, 1]])
     assert M.patch_inlier_ratio(sel, gt) == 0.5
     assert M.patch_inlier_ratio(np.zeros((0, 2), np.int64), gt) is None
+
     # the same through FrameGeometry-like objects (superpoints, fine points, patch indices)
     def geom(nodes, knn):
-        return SimpleNamespace(superpoints=nodes, fine_points=knn.reshape(-1, 3),
-                               node_knn_indices=np.arange(24).reshape(3, 8), node_knn_masks=masks)
+        return SimpleNamespace(
+            superpoints=nodes,
+            fine_points=knn.reshape(-1, 3),
+            node_knn_indices=np.arange(24).reshape(3, 8),
+            node_knn_masks=masks,
+        )
+
     assert M.patch_inlier_ratio_from_geometry(geom(ref_nodes, ref_knn), geom(src_nodes, src_knn), sel, T_GT) == 0.5
 
 
@@ -167,8 +174,16 @@ def test_gt_patch_correspondences_match_the_torch_targets():
     sm[:, 0] = True
     got_idx, got_ov = M.gt_patch_correspondences(ref_nodes, src_nodes, ref_knn, src_knn, rm, sm, T_GT, 0.05)
     t = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
-    exp_idx, exp_ov = get_node_correspondences(t(ref_nodes), t(src_nodes), t(ref_knn), t(src_knn), t(T_GT), 0.05,
-                                               ref_knn_masks=torch.as_tensor(rm), src_knn_masks=torch.as_tensor(sm))
+    exp_idx, exp_ov = get_node_correspondences(
+        t(ref_nodes),
+        t(src_nodes),
+        t(ref_knn),
+        t(src_knn),
+        t(T_GT),
+        0.05,
+        ref_knn_masks=torch.as_tensor(rm),
+        src_knn_masks=torch.as_tensor(sm),
+    )
     assert len(got_idx) > 20
     exp = {tuple(map(int, ij)): float(o) for ij, o in zip(exp_idx, exp_ov)}
     got = {tuple(map(int, ij)): float(o) for ij, o in zip(got_idx, got_ov)}
@@ -180,14 +195,27 @@ def test_gt_patch_correspondences_match_the_torch_targets():
 
 
 def _pm(scene, rr, rre, ir, ms=10.0):
-    return M.PairMetrics(name="p", scene=scene, overlap=0.5, bin="3DMatch", status="ok", PIR=None, IR=ir,
-                         FMR=None if ir is None else ir >= 0.05, num_correspondences=None, RMSE=0.1 if rr else 1.0,
-                         RR=rr, RRE=rre, RTE=rre / 10, KITTI_RR=rr, ms=ms)
+    return M.PairMetrics(
+        name="p",
+        scene=scene,
+        overlap=0.5,
+        bin="3DMatch",
+        status="ok",
+        PIR=None,
+        IR=ir,
+        FMR=None if ir is None else ir >= 0.05,
+        num_correspondences=None,
+        RMSE=0.1 if rr else 1.0,
+        RR=rr,
+        RRE=rre,
+        RTE=rre / 10,
+        KITTI_RR=rr,
+        ms=ms,
+    )
 
 
 def test_summarize_scene_mean_and_pair_mean():
-    rows = [_pm("a", True, 2.0, 0.5), _pm("a", False, 90.0, 0.01), _pm("a", True, 4.0, 0.2),
-            _pm("b", True, 1.0, 0.3)]
+    rows = [_pm("a", True, 2.0, 0.5), _pm("a", False, 90.0, 0.01), _pm("a", True, 4.0, 0.2), _pm("b", True, 1.0, 0.3)]
     s = M.summarize(rows)
     assert s["pair_mean"]["n"] == 4
     assert s["pair_mean"]["RR"] == pytest.approx(3 / 4)
@@ -223,7 +251,7 @@ def test_rr_and_pass_are_the_one_pair_of_recall_definitions():
     assert M.passes(1.99, 0.049) and not M.passes(2.0, 0.01) and not M.passes(0.5, 0.05)
     src = np.random.default_rng(0).uniform(-1, 1, (500, 3))
     T_est = np.eye(4)
-    T_est[:3, :3] = Rotation.from_euler("z", 3.0, degrees=True).as_matrix()   # 3 deg off: registered, not passed
+    T_est[:3, :3] = Rotation.from_euler("z", 3.0, degrees=True).as_matrix()  # 3 deg off: registered, not passed
     rows = [M.pair_metrics(np.eye(4), np.eye(4), src, name="exact"), M.pair_metrics(T_est, np.eye(4), src, name="3deg")]
     assert [(r.RR, r.passed) for r in rows] == [(True, True), (True, False)]
     summary = M.summarize(rows, by_scene=False)["pair_mean"]

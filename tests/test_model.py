@@ -1,5 +1,6 @@
 """The assembled DINOReg model on real redkitchen pairs: forward, training step, per-frame
 normalisation, checkpoints and bad input."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -9,11 +10,11 @@ import pytest
 import torch
 from realdata import load_rgbd
 
+from dinoreg_edge.errors import GeometryError, InputError
 from dinoreg_edge.model.checkpoint import load_model, save_model
 from dinoreg_edge.model.config import build_preset
 from dinoreg_edge.model.dinoreg import build_model
 from dinoreg_edge.model.inputs import frame_from_rgbd
-from dinoreg_edge.errors import GeometryError, InputError
 
 torch.set_num_threads(2)
 

@@ -1,5 +1,6 @@
 """The model scale (runtime.model_scale): the rule's counts in closed form, and registration at a
 scale against the ground truth of real pairs."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -10,11 +11,16 @@ from dinoreg_edge.core.transforms import relative_rotation_error_deg
 from dinoreg_edge.core.voxel import occupied_voxels, voxel_subsample
 from dinoreg_edge.data.locations import MODELS_DIR
 from dinoreg_edge.errors import ConfigError, InputError
-from dinoreg_edge.runtime.model_scale import (ModelScaleRule, pose_to_metres, pose_to_model_units, to_metres,
-                                               to_model_units)
+from dinoreg_edge.runtime.model_scale import (
+    ModelScaleRule,
+    pose_to_metres,
+    pose_to_model_units,
+    to_metres,
+    to_model_units,
+)
 from dinoreg_edge.runtime.pipeline import Registrar
 
-SUPERPOINT_VOXEL = 0.24   # the default model: 3 cm input voxel, 4 stages (3 cm x 2^3)
+SUPERPOINT_VOXEL = 0.24  # the default model: 3 cm input voxel, 4 stages (3 cm x 2^3)
 
 
 def _plane(side_m: float, spacing_m: float = 0.01) -> np.ndarray:
@@ -38,7 +44,7 @@ def test_occupied_voxels_counts_the_cells_of_a_plane_in_closed_form():
     plane = _plane(2.4)
     # cells of V metres over [0, 2.4) x [0, 2.4), one layer in z: ceil(2.4 / V)^2
     for voxel, cells in ((0.24, 10), (0.36, 7), (0.48, 5), (0.1, 24)):
-        assert occupied_voxels(plane, voxel) == cells ** 2
+        assert occupied_voxels(plane, voxel) == cells**2
     # nested grids: the barycentres of a finer grid occupy the same coarse cells as the points
     assert occupied_voxels(voxel_subsample(plane, 0.015), 0.36) == occupied_voxels(plane, 0.36)
 
@@ -68,8 +74,7 @@ def test_unit_conversions_are_inverse_and_keep_rotations():
     np.testing.assert_allclose(pose_to_metres(model, 2.0), T)
     # the same motion: moving points in model units, then converting, equals moving them in metres
     moved = (model[:3, :3] @ to_model_units(points, 2.0).T).T + model[:3, 3]
-    np.testing.assert_allclose(to_metres(moved.astype(np.float32), 2.0), (T[:3, :3] @ points.T).T + T[:3, 3],
-                               atol=1e-5)
+    np.testing.assert_allclose(to_metres(moved.astype(np.float32), 2.0), (T[:3, :3] @ points.T).T + T[:3, 3], atol=1e-5)
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +82,7 @@ def kitchen_pair():
     require(REDKITCHEN)
     c0, d0, K, p0 = load_rgbd(REDKITCHEN, 0)
     c1, d1, _, p1 = load_rgbd(REDKITCHEN, 20)
-    return c0, d0, c1, d1, K, np.linalg.solve(p0, p1)   # src (frame 20) -> ref (frame 0)
+    return c0, d0, c1, d1, K, np.linalg.solve(p0, p1)  # src (frame 20) -> ref (frame 0)
 
 
 def _errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
@@ -109,7 +114,7 @@ def test_auto_scale_registers_a_room_scale_pair_in_metres(kitchen_pair):
 def test_a_pair_registers_at_the_finer_frames_scale_and_frames_are_prepared_again(kitchen_pair):
     c0, d0, c1, d1, K, T_gt = kitchen_pair
     reg = Registrar(MODELS_DIR / "default-int8", threads=2)
-    ref = reg.prepare_rgbd(c0, d0, K, scale=2.0)     # prepared coarser than the pair will be
+    ref = reg.prepare_rgbd(c0, d0, K, scale=2.0)  # prepared coarser than the pair will be
     src = reg.prepare_rgbd(c1, d1, K)
     assert ref.scale == 2.0 and src.scale == src.scale_limit
     result = reg.register(ref, src)
@@ -117,8 +122,9 @@ def test_a_pair_registers_at_the_finer_frames_scale_and_frames_are_prepared_agai
     rre, rte = _errors(result.T, T_gt)
     assert result.ok and rre < 5.0 and rte < 0.1, (rre, rte)
     # a ready-made cloud has no depth to choose from: scale 1 with auto, and the pair follows it
-    cloud = reg.prepare_cloud(voxel_subsample(to_metres(ref.geometry.pyramid.points[0], ref.scale), 0.03), c0, K,
-                              d0.shape)
+    cloud = reg.prepare_cloud(
+        voxel_subsample(to_metres(ref.geometry.pyramid.points[0], ref.scale), 0.03), c0, K, d0.shape
+    )
     assert cloud.scale == 1.0 and cloud.inputs is None
     assert reg.register(cloud, src).model_scale == 1.0 and src.scale == 1.0
     with pytest.raises(InputError, match="ready-made cloud at model scale 1"):
@@ -129,14 +135,14 @@ def test_second_opinion_only_for_an_automatic_coarse_estimate_icp_refused():
     auto = ModelScaleRule()
     assert auto.second_opinion_scale(1.5, icp_verified=False) == 1.0
     assert auto.second_opinion_scale(2.0, icp_verified=False) == 1.0
-    assert auto.second_opinion_scale(2.0, icp_verified=True) is None     # ICP confirmed it
-    assert auto.second_opinion_scale(2.0, icp_verified=None) is None     # ICP did not run: nothing to go on
-    assert auto.second_opinion_scale(1.0, icp_verified=False) is None    # already the network's own unit
+    assert auto.second_opinion_scale(2.0, icp_verified=True) is None  # ICP confirmed it
+    assert auto.second_opinion_scale(2.0, icp_verified=None) is None  # ICP did not run: nothing to go on
+    assert auto.second_opinion_scale(1.0, icp_verified=False) is None  # already the network's own unit
     assert ModelScaleRule(fixed=2.0).second_opinion_scale(2.0, icp_verified=False) is None  # the user's choice
 
 
 def test_without_icp_auto_keeps_scale_1_and_a_fixed_scale_stays():
-    big = _plane(5.0)    # 2 with ICP (test above)
+    big = _plane(5.0)  # 2 with ICP (test above)
     unverified = ModelScaleRule().unverified()
     assert unverified.label == "auto" and unverified.frame_limit(big, SUPERPOINT_VOXEL) == 1.0
     assert ModelScaleRule(fixed=2.0).unverified().frame_limit(big, SUPERPOINT_VOXEL) == 2.0
@@ -164,5 +170,5 @@ def test_a_coarse_estimate_icp_refuses_is_registered_again_at_scale_1():
     assert result.first_model_scale == 1.5 and result.model_scale == 1.0 == ref.scale == src.scale
     assert result.to_json()["first_model_scale"] == 1.5
     cloud = M.rmse_source_cloud(d1, K)
-    assert M.registration_rmse(cloud, first.T, T_gt) > 0.2          # what the coarse scale alone returns
+    assert M.registration_rmse(cloud, first.T, T_gt) > 0.2  # what the coarse scale alone returns
     assert M.registration_rmse(cloud, result.T, T_gt) < 0.2

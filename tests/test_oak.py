@@ -9,6 +9,7 @@
 * ``build_rgbd_pipeline`` wiring on a recording stand-in whose every called method must exist on
   the real depthai node classes (device nodes cannot be created without a device).
 """
+
 from __future__ import annotations
 
 import datetime
@@ -36,7 +37,7 @@ def td(s: float) -> datetime.timedelta:
     return datetime.timedelta(seconds=s)
 
 
-def color_frame(img: np.ndarray, ts: float, seq: int, kind=None) -> "dai.ImgFrame":
+def color_frame(img: np.ndarray, ts: float, seq: int, kind=None) -> dai.ImgFrame:
     f = dai.ImgFrame()
     f.setCvFrame(img, kind or dai.ImgFrame.Type.BGR888i)
     f.setTimestamp(td(ts))
@@ -44,7 +45,7 @@ def color_frame(img: np.ndarray, ts: float, seq: int, kind=None) -> "dai.ImgFram
     return f
 
 
-def depth_frame(mm: np.ndarray, ts: float, seq: int) -> "dai.ImgFrame":
+def depth_frame(mm: np.ndarray, ts: float, seq: int) -> dai.ImgFrame:
     f = dai.ImgFrame()
     f.setFrame(mm)
     f.setType(dai.ImgFrame.Type.RAW16)
@@ -140,8 +141,9 @@ def test_intrinsics_fake_handler_equals_camera_scaled():
     dist = _intrinsics(calib, CAM_A, (640, 400), undistorted=False)
     assert dist.distortion_model == "plumb_bob"
     np.testing.assert_allclose(dist.distortion, [0.1, -0.05, 0.001, 0.002, 0.01])
-    fish = _intrinsics(FakeCalibration(K_1280, (1280, 800), (0.1, 0.01, 0.0, 0.001), "Fisheye"), CAM_A, (640, 400),
-                       undistorted=False)
+    fish = _intrinsics(
+        FakeCalibration(K_1280, (1280, 800), (0.1, 0.01, 0.0, 0.001), "Fisheye"), CAM_A, (640, 400), undistorted=False
+    )
     assert fish.distortion_model == "equidistant"
     with pytest.raises(OakError, match="not supported"):
         _intrinsics(FakeCalibration(K_1280, (1280, 800), model="Equirectangular"), CAM_A, (640, 400), undistorted=False)
@@ -219,24 +221,28 @@ class XLinkQueue:
 
     def __init__(self, seqs, session):
         self.groups = [
-            {"color": color_frame(np.full((H, W, 3), 10 * session + s, np.uint8), 100.0 * session + s / 15, s),
-             "depth": depth_frame(np.full((H, W), 1000 + s, np.uint16), 100.0 * session + s / 15, s)}
+            {
+                "color": color_frame(np.full((H, W, 3), 10 * session + s, np.uint8), 100.0 * session + s / 15, s),
+                "depth": depth_frame(np.full((H, W), 1000 + s, np.uint16), 100.0 * session + s / 15, s),
+            }
             for s in seqs
         ]
 
     def get(self, timeout):
         if not self.groups:
-            raise RuntimeError("Communication exception - possible device error/misconfiguration. "
-                               "Original message 'Couldn't read data from stream: 'color' (X_LINK_ERROR)'")
+            raise RuntimeError(
+                "Communication exception - possible device error/misconfiguration. "
+                "Original message 'Couldn't read data from stream: 'color' (X_LINK_ERROR)'"
+            )
         return self.groups.pop(0)
 
 
 def test_reconnect_after_disconnects_failed_attempts_and_timeouts():
     plan = [
-        lambda: host_session([0, 1, 2, 4, 5], 1),                  # seq 3 lost on the device
+        lambda: host_session([0, 1, 2, 4, 5], 1),  # seq 3 lost on the device
         lambda: (_ for _ in ()).throw(RuntimeError("No available devices")),
         lambda: OakSession(XLinkQueue([0, 1, 2], 2), CALIB, "xlink2"),
-        lambda: host_session([0, 1, 2], 3, stop_after=False),      # then silence: queue timeouts
+        lambda: host_session([0, 1, 2], 3, stop_after=False),  # then silence: queue timeouts
         lambda: (_ for _ in ()).throw(RuntimeError("No available devices")),
         lambda: (_ for _ in ()).throw(RuntimeError("No available devices")),
     ]
@@ -254,8 +260,17 @@ def test_reconnect_after_disconnects_failed_attempts_and_timeouts():
         delays.append(d)
         time.sleep(min(d, 0.01))
 
-    src = OakSource(W, H, fps=15, device_factory=factory, initial_backoff_s=0.01, max_backoff_s=0.015,
-                    max_reconnect_attempts=2, frame_timeout_s=0.5, sleep=sleep)
+    src = OakSource(
+        W,
+        H,
+        fps=15,
+        device_factory=factory,
+        initial_backoff_s=0.01,
+        max_backoff_s=0.015,
+        max_reconnect_attempts=2,
+        frame_timeout_s=0.5,
+        sleep=sleep,
+    )
     frames = []
     with pytest.raises(OakError, match="did not come back after 2 attempts"):
         for f in src:
@@ -337,8 +352,11 @@ class _Inputs:
         return _Port(self.g, f"{self.node}.inputs[{key}]")
 
 
-_PORTS = {"StereoDepth": {"depth", "inputAlignTo", "left", "right"}, "Sync": {"out"},
-          "ImageAlign": {"input", "inputAlignTo", "outputAligned"}}
+_PORTS = {
+    "StereoDepth": {"depth", "inputAlignTo", "left", "right"},
+    "Sync": {"out"},
+    "ImageAlign": {"input", "inputAlignTo", "outputAligned"},
+}
 
 
 class _Node:
@@ -360,6 +378,7 @@ class _Node:
             if name == "requestOutput":
                 return _Port(self.g, f"{self.label}.requestOutput{args[0]}")
             return self
+
         return method
 
 
@@ -372,16 +391,27 @@ class _Pipeline:
 
 
 def _fake_dai():
-    node = SimpleNamespace(**{k: SimpleNamespace(kind=k, PresetMode=dai.node.StereoDepth.PresetMode)
-                              for k in ("Camera", "StereoDepth", "Sync", "ImageAlign")})
-    return SimpleNamespace(node=node, ImgFrame=dai.ImgFrame, ImgResizeMode=dai.ImgResizeMode,
-                           CameraBoardSocket=dai.CameraBoardSocket, Platform=dai.Platform)
+    node = SimpleNamespace(
+        **{
+            k: SimpleNamespace(kind=k, PresetMode=dai.node.StereoDepth.PresetMode)
+            for k in ("Camera", "StereoDepth", "Sync", "ImageAlign")
+        }
+    )
+    return SimpleNamespace(
+        node=node,
+        ImgFrame=dai.ImgFrame,
+        ImgResizeMode=dai.ImgResizeMode,
+        CameraBoardSocket=dai.CameraBoardSocket,
+        Platform=dai.Platform,
+    )
 
 
 @pytest.mark.parametrize("platform", ["RVC2", "RVC4"])
 def test_build_rgbd_pipeline_wiring_uses_real_api(platform):
     g = _Graph()
-    q = oak.build_rgbd_pipeline(_fake_dai(), _Pipeline(g), 640, 400, 15, CAM_A, platform=getattr(dai.Platform, platform))
+    q = oak.build_rgbd_pipeline(
+        _fake_dai(), _Pipeline(g), 640, 400, 15, CAM_A, platform=getattr(dai.Platform, platform)
+    )
     assert q == "queue" and g.queue == ("Sync.out", 4, False)
     color = "Camera[CAM_A].requestOutput(640, 400)"
     links = set(g.links)
@@ -390,8 +420,11 @@ def test_build_rgbd_pipeline_wiring_uses_real_api(platform):
     if platform == "RVC2":
         assert {(color, "StereoDepth.inputAlignTo"), ("StereoDepth.depth", "Sync.inputs[depth]")} <= links
     else:
-        assert {("StereoDepth.depth", "ImageAlign.input"), (color, "ImageAlign.inputAlignTo"),
-                ("ImageAlign.outputAligned", "Sync.inputs[depth]")} <= links
+        assert {
+            ("StereoDepth.depth", "ImageAlign.input"),
+            (color, "ImageAlign.inputAlignTo"),
+            ("ImageAlign.outputAligned", "Sync.inputs[depth]"),
+        } <= links
     for kind, names in g.calls.items():  # every call exists in the installed depthai
         missing = [n for n in names if not hasattr(getattr(dai.node, kind), n)]
         assert not missing, (kind, missing)

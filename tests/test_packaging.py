@@ -1,8 +1,10 @@
 """Every sub-package folder is listed in pyproject.toml, so a non-editable install ships it."""
+
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
+
+import tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 SKIP = {"tests", ".venv", "build", "scripts", ".ci", "models"}

@@ -1,4 +1,5 @@
 """Pair builder (data.pair_builder): RGBD-3DMatch construction on real redkitchen frames, pairs file I/O (data.pairs)."""
+
 from __future__ import annotations
 
 import json
@@ -9,12 +10,12 @@ import pytest
 from realdata import load_rgbd
 
 from dinoreg_edge.cli.pairs import command as pairs_command
+from dinoreg_edge.core.depth import depth_to_points
 from dinoreg_edge.core.overlap import pair_overlap
+from dinoreg_edge.core.voxel import voxel_subsample
 from dinoreg_edge.data import pair_builder as B
 from dinoreg_edge.data import pairs as P
 from dinoreg_edge.errors import InputError
-from dinoreg_edge.core.depth import depth_to_points
-from dinoreg_edge.core.voxel import voxel_subsample
 
 SUBSET = dict(sample_every=10, frame_range=(0, 200))  # 20 samples, one group, 190 pairs
 
@@ -59,9 +60,9 @@ def _brute_force_overlap(ref: np.ndarray, src: np.ndarray, T: np.ndarray, radius
     nearest = np.empty(src_t.shape[0])
     ref_sq = (ref**2).sum(1)
     for s in range(0, src_t.shape[0], 2048):
-        a = src_t[s:s + 2048]
+        a = src_t[s : s + 2048]
         d2 = (a**2).sum(1)[:, None] + ref_sq[None, :] - 2.0 * a @ ref.T
-        nearest[s:s + 2048] = d2.min(axis=1)
+        nearest[s : s + 2048] = d2.min(axis=1)
     hit = nearest <= r2
     for i in np.nonzero(np.abs(nearest - r2) < 1e-9)[0]:
         hit[i] = bool((np.sqrt(((ref - src_t[i]) ** 2).sum(1)) <= radius).any())
@@ -106,8 +107,9 @@ def test_deterministic_and_progress(doc, redkitchen):
 
 
 def test_grouping_and_sample_cap(redkitchen):
-    d = B.build_pairs(redkitchen, sample_every=20, group_size=4, max_samples_per_scene=10, min_overlap=0.0,
-                      frame_range=(0, 400))
+    d = B.build_pairs(
+        redkitchen, sample_every=20, group_size=4, max_samples_per_scene=10, min_overlap=0.0, frame_range=(0, 400)
+    )
     # samples 0, 20, ..., 180; groups [0..60], [80..140], [160, 180] -> 6 + 6 + 1 pairs
     assert d["counts"]["traversed"] == 13
     groups = [{0, 20, 40, 60}, {80, 100, 120, 140}, {160, 180}]

@@ -1,5 +1,6 @@
 """Latency profiler (bench/profile.py): stage merging, statistics, budgets, pinning, and one real run
 of a tiny random-init bundle on real redkitchen pairs (pairwise + stream, --vs itself, --plot)."""
+
 from __future__ import annotations
 
 import json
@@ -27,8 +28,18 @@ from dinoreg_edge.core.threads import pin_process
 from dinoreg_edge.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[1]
-BLOCK_KEYS = {"stages", "end_to_end_ms", "fps", "peak_rss_mb", "cpu_s", "cpu_util", "threads", "mode", "over_budget",
-              "overlap_ms"}
+BLOCK_KEYS = {
+    "stages",
+    "end_to_end_ms",
+    "fps",
+    "peak_rss_mb",
+    "cpu_s",
+    "cpu_util",
+    "threads",
+    "mode",
+    "over_budget",
+    "overlap_ms",
+}
 
 
 def _naive_percentile(values: list[float], q: float) -> float:
@@ -53,21 +64,50 @@ def test_percentiles_match_linear_interpolation():
 
 
 def test_merge_sums_both_frames_and_maps_names():
-    timings = {"ref_geometry": 10.0, "src_geometry": 12.5, "ref_visual": 3.0, "src_visual": 4.0, "ref_mapping": 0.5,
-               "src_mapping": 0.25, "ref_geometric": 20.0, "src_geometric": 21.0, "fusion": 100.0,
-               "coarse_matching": 2.0, "fine_matching": 50.0, "correspondences": 5.0, "lgr": 1.0, "new_step": 7.0}
+    timings = {
+        "ref_geometry": 10.0,
+        "src_geometry": 12.5,
+        "ref_visual": 3.0,
+        "src_visual": 4.0,
+        "ref_mapping": 0.5,
+        "src_mapping": 0.25,
+        "ref_geometric": 20.0,
+        "src_geometric": 21.0,
+        "fusion": 100.0,
+        "coarse_matching": 2.0,
+        "fine_matching": 50.0,
+        "correspondences": 5.0,
+        "lgr": 1.0,
+        "new_step": 7.0,
+    }
     merged = merge_stage_timings(timings)
-    assert merged == {"preprocess+geometry": 22.5, "visual": 7.0, "mapping": 0.75, "geometric": 41.0,
-                      "fusion+transformer": 100.0, "coarse_matching": 2.0, "fine_matching": 50.0,
-                      "correspondences": 5.0, "lgr": 1.0, "new_step": 7.0}
+    assert merged == {
+        "preprocess+geometry": 22.5,
+        "visual": 7.0,
+        "mapping": 0.75,
+        "geometric": 41.0,
+        "fusion+transformer": 100.0,
+        "coarse_matching": 2.0,
+        "fine_matching": 50.0,
+        "correspondences": 5.0,
+        "lgr": 1.0,
+        "new_step": 7.0,
+    }
     assert sum(merged.values()) == pytest.approx(sum(timings.values()))
     # a pair-normalised bundle times the geometric subgraph per pair (no prefix): same stage
     assert merge_stage_timings({"geometric": 3.0, "src_geometric": 1.0}) == {"geometric": 4.0}
 
 
 def _deploy(tmp_path: Path, stage_budgets: dict[str, float], latency: float, name: str = "deploy.yaml") -> Path:
-    lines = ["bundle: some/bundle", "source:", "  type: synthetic", "runtime:", "  threads: 2",
-             f"  latency_budget_ms: {latency}", "  max_points: 8000"]
+    lines = [
+        "bundle: some/bundle",
+        "source:",
+        "  type: synthetic",
+        "runtime:",
+        "  threads: 2",
+        f"  latency_budget_ms: {latency}",
+        "  max_points: 8000",
+    ]
     if stage_budgets:
         lines += ["  stage_budgets_ms:", *[f"    {k}: {v}" for k, v in stage_budgets.items()]]
     path = tmp_path / name
@@ -79,10 +119,14 @@ def test_budgets_from_deploy_file(tmp_path):
     budgets, config = load_budgets(_deploy(tmp_path, {"geometry": 50, "fine_matching": 200}, 900))
     assert budgets.stages == {"preprocess+geometry": 50.0, "fine_matching": 200.0}  # runtime alias mapped
     assert budgets.end_to_end_ms == 900.0 and config.runtime.max_points == 8000
-    block = {"stages": {"preprocess+geometry": {"p50": 60.0}, "fine_matching": {"p50": 150.0}},
-             "end_to_end_ms": {"p50": 901.0}}
-    assert flag_over_budget(block, budgets) == [{"stage": "preprocess+geometry", "p50": 60.0, "budget": 50.0},
-                                                {"stage": "end_to_end", "p50": 901.0, "budget": 900.0}]
+    block = {
+        "stages": {"preprocess+geometry": {"p50": 60.0}, "fine_matching": {"p50": 150.0}},
+        "end_to_end_ms": {"p50": 901.0},
+    }
+    assert flag_over_budget(block, budgets) == [
+        {"stage": "preprocess+geometry", "p50": 60.0, "budget": 50.0},
+        {"stage": "end_to_end", "p50": 901.0, "budget": 900.0},
+    ]
     assert flag_over_budget(block, Budgets({"preprocess+geometry": 60.0}, 901.0)) == []  # equal is within budget
     assert flag_over_budget(block, Budgets()) == []
     with pytest.raises(InputError, match="unknown stage 'fusoin'"):
@@ -117,13 +161,15 @@ def test_pin_process_pins_every_thread_and_restores():
 
 
 def test_module_is_torch_free():
-    probe = ("import builtins, sys\nreal = builtins.__import__\n"
-             "def guard(name, *a, **k):\n"
-             "    if name == 'torch' or name.startswith('torch.'):\n"
-             "        raise ImportError('torch is blocked')\n"
-             "    return real(name, *a, **k)\n"
-             "builtins.__import__ = guard\n"
-             "import dinoreg_edge.bench.profile\nassert 'torch' not in sys.modules\n")
+    probe = (
+        "import builtins, sys\nreal = builtins.__import__\n"
+        "def guard(name, *a, **k):\n"
+        "    if name == 'torch' or name.startswith('torch.'):\n"
+        "        raise ImportError('torch is blocked')\n"
+        "    return real(name, *a, **k)\n"
+        "builtins.__import__ = guard\n"
+        "import dinoreg_edge.bench.profile\nassert 'torch' not in sys.modules\n"
+    )
     proc = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
 
@@ -138,8 +184,19 @@ def test_command_options_parse():
     app.command()(profile_command)
     result = CliRunner().invoke(app, ["--help"])
     assert result.exit_code == 0
-    for option in ("--bundle", "--pairs", "--root", "--threads", "--stream", "--json-out", "--plot", "--vs", "--warmup",
-                   "--repeats", "--deploy"):
+    for option in (
+        "--bundle",
+        "--pairs",
+        "--root",
+        "--threads",
+        "--stream",
+        "--json-out",
+        "--plot",
+        "--vs",
+        "--warmup",
+        "--repeats",
+        "--deploy",
+    ):
         assert option in result.output
 
 
@@ -190,9 +247,15 @@ def real_pairs_file(tmp_path_factory) -> Path:
     K = np.loadtxt(scan / "camera-intrinsics.txt").tolist()
     pose = {i: np.loadtxt(scan / f"frame-{i:06d}.pose.txt") for i in (0, 20, 40, 60)}
     img = lambda i, kind: str(scan / f"frame-{i:06d}.{kind}")  # noqa: E731
-    pairs = [{"ref": {"color": img(a, "color.jpg"), "depth": img(a, "depth.png")},
-              "src": {"color": img(b, "color.jpg"), "depth": img(b, "depth.png")},
-              "T": np.linalg.solve(pose[a], pose[b]).tolist(), "overlap": None} for a, b in ((0, 20), (40, 60))]
+    pairs = [
+        {
+            "ref": {"color": img(a, "color.jpg"), "depth": img(a, "depth.png")},
+            "src": {"color": img(b, "color.jpg"), "depth": img(b, "depth.png")},
+            "T": np.linalg.solve(pose[a], pose[b]).tolist(),
+            "overlap": None,
+        }
+        for a, b in ((0, 20), (40, 60))
+    ]
     path = tmp_path_factory.mktemp("pairs") / "pairs.json"
     path.write_text(json.dumps({"K": K, "pairs": pairs}))
     return path
@@ -205,9 +268,21 @@ def test_profile_pairwise_and_stream(tiny_bundle, real_pairs_file, tmp_path):
     out_json, out_png = tmp_path / "out" / "profile.json", tmp_path / "out" / "profile.png"
     calls = []
 
-    report = run_profile(bundle, pairs=real_pairs_file, threads=2, stream=True, warmup=1, repeats=2, deploy=tiny,
-                         json_out=out_json, plot=out_png, progress=lambda m, n: calls.append(n), stream_frames=4,
-                         vs=bundle, vs_tracking="off")
+    report = run_profile(
+        bundle,
+        pairs=real_pairs_file,
+        threads=2,
+        stream=True,
+        warmup=1,
+        repeats=2,
+        deploy=tiny,
+        json_out=out_json,
+        plot=out_png,
+        progress=lambda m, n: calls.append(n),
+        stream_frames=4,
+        vs=bundle,
+        vs_tracking="off",
+    )
 
     # 2 bundles x (pairwise: 1 warm-up + 2 repeats x 2 pairs; stream: 1 warm-up + 2 repeats x 4 frames)
     assert len(calls) == 2 * ((1 + 2 * 2) + (1 + 2 * 4)) and set(calls) == {len(calls)}
@@ -227,8 +302,11 @@ def test_profile_pairwise_and_stream(tiny_bundle, real_pairs_file, tmp_path):
     assert report["stream"]["speedup_p50"] > 1.5
     # tiny budgets: the budgeted stages that ran and the end-to-end latency are flagged
     assert {f["stage"] for f in report["over_budget"]} == {"fusion+transformer", "preprocess+geometry", "end_to_end"}
-    assert {f["stage"] for f in model_stream["over_budget"]} == {"fusion+transformer", "preprocess+geometry",
-                                                                  "end_to_end"}
+    assert {f["stage"] for f in model_stream["over_budget"]} == {
+        "fusion+transformer",
+        "preprocess+geometry",
+        "end_to_end",
+    }
     # a tracked frame's own preprocessing is its dense cloud
     assert {f["stage"] for f in report["stream"]["over_budget"]} == {"preprocess+geometry", "end_to_end"}
     assert all(f["p50"] > f["budget"] for b in (report, model_stream) for f in b["over_budget"])
@@ -250,8 +328,17 @@ def test_profile_vs_same_bundle(tiny_bundle, real_pairs_file, tmp_path):
     bundle, _ = tiny_bundle
     huge = _deploy(tmp_path, {s: 1e9 for s in STAGES}, 1e9, "huge_budget.yaml")
 
-    report = run_profile(bundle, pairs=real_pairs_file, num_pairs=1, threads=2, vs=bundle, warmup=1, repeats=2,
-                         deploy=huge, plot=tmp_path / "vs.png")
+    report = run_profile(
+        bundle,
+        pairs=real_pairs_file,
+        num_pairs=1,
+        threads=2,
+        vs=bundle,
+        warmup=1,
+        repeats=2,
+        deploy=huge,
+        plot=tmp_path / "vs.png",
+    )
 
     assert report["pairs"] == 1 and "stream" not in report  # pairwise only without --stream
     for b in (report, report["vs"]):
@@ -261,7 +348,8 @@ def test_profile_vs_same_bundle(tiny_bundle, real_pairs_file, tmp_path):
     assert report["vs"]["bundle"] == str(bundle) and report["vs"]["label"] != report["label"]
     assert 0.5 < report["speedup_p50"] < 2.0
     assert report["speedup_p50"] == pytest.approx(
-        report["vs"]["end_to_end_ms"]["p50"] / report["end_to_end_ms"]["p50"], rel=1e-3)
+        report["vs"]["end_to_end_ms"]["p50"] / report["end_to_end_ms"]["p50"], rel=1e-3
+    )
     assert set(report["stage_speedup_p50"]) == set(report["stages"])
     assert (tmp_path / "vs.png").stat().st_size > 5000
 

@@ -1,4 +1,5 @@
 """Long work shows progress in a log (no terminal): a line with count, rate and ETA, not silence."""
+
 from __future__ import annotations
 
 import io

@@ -1,4 +1,5 @@
 """The package's public API: the names README and DESIGN promise, importable from ``dinoreg_edge``."""
+
 from __future__ import annotations
 
 import subprocess
@@ -31,9 +32,11 @@ def test_unknown_name_is_an_attribute_error() -> None:
 
 def test_import_is_light() -> None:
     """``import dinoreg_edge`` loads neither ONNX Runtime nor the runtime until a public name is used."""
-    probe = ("import sys, dinoreg_edge\n"
-             "assert 'onnxruntime' not in sys.modules and 'dinoreg_edge.runtime.pipeline' not in sys.modules\n"
-             "dinoreg_edge.Registrar\n"
-             "assert 'dinoreg_edge.runtime.pipeline' in sys.modules\n")
+    probe = (
+        "import sys, dinoreg_edge\n"
+        "assert 'onnxruntime' not in sys.modules and 'dinoreg_edge.runtime.pipeline' not in sys.modules\n"
+        "dinoreg_edge.Registrar\n"
+        "assert 'dinoreg_edge.runtime.pipeline' in sys.modules\n"
+    )
     proc = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr

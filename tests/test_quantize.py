@@ -1,5 +1,6 @@
 """INT8 quantization: metrics, calibration split, sensitivity fallback, bundle quantization on real
 frames (the INT8 bundle registers a real pair), the report and the command line."""
+
 from __future__ import annotations
 
 import json
@@ -13,14 +14,13 @@ from realdata import REDKITCHEN, require
 from typer.testing import CliRunner
 
 from dinoreg_edge.cli import app
+from dinoreg_edge.errors import InputError
 from dinoreg_edge.quantize.calibration import CalibrationSet
 from dinoreg_edge.quantize.compare import output_errors
 from dinoreg_edge.quantize.policy import SubgraphPolicy, make_policy
 from dinoreg_edge.quantize.quantizer import quantize_subgraph
 from dinoreg_edge.quantize.sensitivity import node_sqnr, quantized_nodes, rank_by_sensitivity
 from dinoreg_edge.runtime.bundle import read_manifest, sha256_file, verify_bundle
-from dinoreg_edge.errors import InputError
-
 
 # ------------------------------------------------------------------------------------------ metrics
 
@@ -29,8 +29,12 @@ def test_output_errors_closed_form():
     rng = np.random.default_rng(0)
     a = rng.normal(size=(50, 8)).astype(np.float32)
     same = output_errors([[a]], [[a.copy()]], ["f"])["f"]
-    assert same == {"cosine": pytest.approx(1.0), "row_cosine": pytest.approx(1.0), "max_abs_error": 0.0,
-                    "max_rel_error": 0.0}
+    assert same == {
+        "cosine": pytest.approx(1.0),
+        "row_cosine": pytest.approx(1.0),
+        "max_abs_error": 0.0,
+        "max_rel_error": 0.0,
+    }
     # a uniform scale keeps every cosine at 1 but shows up in the max errors: |2a - a| = |a|
     scaled = output_errors([[a]], [[2 * a]], ["f"])["f"]
     assert scaled["cosine"] == pytest.approx(1.0) and scaled["row_cosine"] == pytest.approx(1.0)
@@ -87,19 +91,34 @@ def _mlp(path: Path, outlier: float = 1.0) -> list[dict[str, np.ndarray]]:
     w2 = rng.normal(size=(32, 8)).astype(np.float32) / 6
     w2[0, 0] = outlier * np.abs(w2).max() if outlier != 1.0 else w2[0, 0]
     graph = helper.make_graph(
-        [helper.make_node("MatMul", ["x", "w1"], ["h"], name="mm1"), helper.make_node("Relu", ["h"], ["r"], name="relu"),
-         helper.make_node("MatMul", ["r", "w2"], ["y"], name="mm2")], "mlp",
+        [
+            helper.make_node("MatMul", ["x", "w1"], ["h"], name="mm1"),
+            helper.make_node("Relu", ["h"], ["r"], name="relu"),
+            helper.make_node("MatMul", ["r", "w2"], ["y"], name="mm2"),
+        ],
+        "mlp",
         [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["n", 16])],
         [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["n", 8])],
-        [numpy_helper.from_array(w1, "w1"), numpy_helper.from_array(w2, "w2")])
+        [numpy_helper.from_array(w1, "w1"), numpy_helper.from_array(w2, "w2")],
+    )
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
     return [{"x": rng.normal(size=(64, 16)).astype(np.float32)} for _ in range(12)]
 
 
 def test_quantize_subgraph_meets_tolerance_with_qdq(tmp_path):
     feeds = _mlp(tmp_path / "mlp.onnx")
-    r = quantize_subgraph("mlp", tmp_path / "mlp.onnx", tmp_path / "q.onnx", SubgraphPolicy(True), feeds[:8], feeds[8:],
-                          ["y"], tmp_path, tolerance=0.99, min_speedup=0)
+    r = quantize_subgraph(
+        "mlp",
+        tmp_path / "mlp.onnx",
+        tmp_path / "q.onnx",
+        SubgraphPolicy(True),
+        feeds[:8],
+        feeds[8:],
+        ["y"],
+        tmp_path,
+        tolerance=0.99,
+        min_speedup=0,
+    )
     assert r.precision == "int8" and r.tolerance_met and r.excluded_nodes == []
     assert r.quantized_nodes == 2 and r.errors["worst_cosine"] >= 0.99
     ops = {n.op_type for n in onnx.load(str(tmp_path / "q.onnx")).graph.node}
@@ -115,8 +134,18 @@ def test_int16_activations_are_more_accurate_than_uint8(tmp_path):
     for act in ("uint8", "int16"):
         work = tmp_path / act
         work.mkdir()
-        r = quantize_subgraph("mlp", tmp_path / "mlp.onnx", work / "q.onnx", SubgraphPolicy(True, activations=act),
-                              feeds[:8], feeds[8:], ["y"], work, tolerance=0.0, min_speedup=0)
+        r = quantize_subgraph(
+            "mlp",
+            tmp_path / "mlp.onnx",
+            work / "q.onnx",
+            SubgraphPolicy(True, activations=act),
+            feeds[:8],
+            feeds[8:],
+            ["y"],
+            work,
+            tolerance=0.0,
+            min_speedup=0,
+        )
         worst[act] = r.errors["worst_cosine"]
         assert "QuantizeLinear" in {n.op_type for n in onnx.load(str(work / "q.onnx")).graph.node}
     assert 1 - worst["int16"] < (1 - worst["uint8"]) / 10, worst
@@ -126,8 +155,18 @@ def test_sensitivity_ranks_outlier_weights_first_and_fallback_reaches_tolerance(
     # one entry of W2 is 200x the others: per-tensor INT8 then rounds the rest of W2 to almost nothing
     feeds = _mlp(tmp_path / "mlp.onnx", outlier=200.0)
     policy = SubgraphPolicy(True, per_channel=False)
-    r = quantize_subgraph("mlp", tmp_path / "mlp.onnx", tmp_path / "q.onnx", policy, feeds[:8], feeds[8:], ["y"],
-                          tmp_path, tolerance=0.999, min_speedup=0)
+    r = quantize_subgraph(
+        "mlp",
+        tmp_path / "mlp.onnx",
+        tmp_path / "q.onnx",
+        policy,
+        feeds[:8],
+        feeds[8:],
+        ["y"],
+        tmp_path,
+        tolerance=0.999,
+        min_speedup=0,
+    )
     assert r.rounds[0]["worst_cosine"] < 0.999  # fully quantized misses the tolerance
     assert r.rounds[0]["node_sqnr_db"] and next(iter(r.rounds[0]["node_sqnr_db"])) == "mm2"
     assert r.excluded_nodes[0] == "mm2" and r.tolerance_met and r.errors["worst_cosine"] >= 0.999
@@ -135,8 +174,9 @@ def test_sensitivity_ranks_outlier_weights_first_and_fallback_reaches_tolerance(
     # the ranking itself, from the fully quantized model
     onnx_q, work = tmp_path / "all.onnx", tmp_path / "work"
     work.mkdir()
-    quantize_subgraph("mlp", tmp_path / "mlp.onnx", onnx_q, policy, feeds[:8], feeds[8:], ["y"], work, tolerance=0.0,
-                      min_speedup=0)
+    quantize_subgraph(
+        "mlp", tmp_path / "mlp.onnx", onnx_q, policy, feeds[:8], feeds[8:], ["y"], work, tolerance=0.0, min_speedup=0
+    )
     assert set(quantized_nodes(onnx.load(str(onnx_q)), ["MatMul"])) == {"mm1", "mm2"}
     scores = node_sqnr(tmp_path / "mlp.onnx", onnx_q, feeds[8:], ["MatMul"])
     assert rank_by_sensitivity(scores) == ["mm2", "mm1"] and scores["mm2"] < scores["mm1"]
@@ -144,8 +184,18 @@ def test_sensitivity_ranks_outlier_weights_first_and_fallback_reaches_tolerance(
 
 def test_speed_check_keeps_a_subgraph_float_when_int8_is_not_faster(tmp_path):
     feeds = _mlp(tmp_path / "mlp.onnx")
-    r = quantize_subgraph("mlp", tmp_path / "mlp.onnx", tmp_path / "q.onnx", SubgraphPolicy(True), feeds[:8], feeds[8:],
-                          ["y"], tmp_path, tolerance=0.99, min_speedup=1000.0)  # no INT8 graph is 1000x faster
+    r = quantize_subgraph(
+        "mlp",
+        tmp_path / "mlp.onnx",
+        tmp_path / "q.onnx",
+        SubgraphPolicy(True),
+        feeds[:8],
+        feeds[8:],
+        ["y"],
+        tmp_path,
+        tolerance=0.99,
+        min_speedup=1000.0,
+    )  # no INT8 graph is 1000x faster
     assert r.precision == "fp32" and "under the 1000x minimum" in r.kept_float
     assert r.timing["fp32_ms"] > 0 and r.timing["int8_ms"] > 0 and r.timing["int8_worst_cosine"] >= 0.99
     assert sha256_file(tmp_path / "q.onnx") == sha256_file(tmp_path / "mlp.onnx")
@@ -207,7 +257,9 @@ def test_int8_bundle_registers_a_real_pair_close_to_fp32(int8_bundle):
     r32, ref32, _ = results["fp32"]
     assert r8.T.shape == (4, 4) and np.isfinite(r8.T).all() and r8.num_correspondences > 0
     # same preprocessing, close features: the geometric features of the INT8 bundle point the same way
-    cos = (ref8.coarse * ref32.coarse).sum(1) / np.linalg.norm(ref8.coarse, axis=1) / np.linalg.norm(ref32.coarse, axis=1)
+    cos = (
+        (ref8.coarse * ref32.coarse).sum(1) / np.linalg.norm(ref8.coarse, axis=1) / np.linalg.norm(ref32.coarse, axis=1)
+    )
     assert cos.mean() >= 0.99, cos.mean()
 
 
@@ -219,8 +271,23 @@ def test_quantize_cli_report_and_bad_input(int8_bundle, tmp_path):
     pose = {i: np.loadtxt(scan / f"frame-{i:06d}.pose.txt") for i in (0, 20)}
     side = lambda i: {"color": f"frame-{i:06d}.color.jpg", "depth": f"frame-{i:06d}.depth.png"}  # noqa: E731
     pairs = tmp_path / "pairs.json"
-    pairs.write_text(json.dumps({"K": K, "pairs": [{"ref": side(0), "src": side(20), "T": np.linalg.solve(
-        pose[0], pose[20]).tolist(), "overlap": 0.6, "bin": "3DMatch", "scene": "redkitchen"}]}))
+    pairs.write_text(
+        json.dumps(
+            {
+                "K": K,
+                "pairs": [
+                    {
+                        "ref": side(0),
+                        "src": side(20),
+                        "T": np.linalg.solve(pose[0], pose[20]).tolist(),
+                        "overlap": 0.6,
+                        "bin": "3DMatch",
+                        "scene": "redkitchen",
+                    }
+                ],
+            }
+        )
+    )
 
     from dinoreg_edge.bench.quantization_report import build_report, render_report
 
@@ -231,18 +298,22 @@ def test_quantize_cli_report_and_bad_input(int8_bundle, tmp_path):
     assert d == pytest.approx(100 * (e2e["int8"]["IR"] - e2e["fp32"]["IR"]), abs=0.01)
     for mode in ("pairwise", "stream"):
         lat = report["latency"][mode]
-        assert lat["speedup"] == pytest.approx(lat["fp32"]["end_to_end_ms_p50"] / lat["int8"]["end_to_end_ms_p50"],
-                                               rel=1e-3)
+        assert lat["speedup"] == pytest.approx(
+            lat["fp32"]["end_to_end_ms_p50"] / lat["int8"]["end_to_end_ms_p50"], rel=1e-3
+        )
         assert "visual" in lat["stage_speedup"]
     assert report["subgraphs"]["fine"]["why_float"]
     render_report(report)  # renders without error
 
-    bad = runner.invoke(app, ["quantize", str(fp32), "--calib", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")])
+    bad = runner.invoke(
+        app, ["quantize", str(fp32), "--calib", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]
+    )
     assert bad.exit_code == 2 and "expected a 3DMatch-layout scan folder or a pairs file" in bad.stderr
     again = runner.invoke(app, ["quantize", str(int8), "--calib", str(scan), "--out", str(tmp_path / "o2")])
     assert again.exit_code == 2 and "already quantized" in again.stderr
-    unknown = runner.invoke(app, ["quantize", str(fp32), "--calib", str(scan), "--out", str(tmp_path / "o3"),
-                                  "--float", "vision"])
+    unknown = runner.invoke(
+        app, ["quantize", str(fp32), "--calib", str(scan), "--out", str(tmp_path / "o3"), "--float", "vision"]
+    )
     assert unknown.exit_code == 2 and "--float 'vision'" in unknown.stderr
     same = runner.invoke(app, ["quantize", str(fp32), "--calib", str(scan), "--out", str(fp32)])
     assert same.exit_code == 2 and "--out must differ" in same.stderr

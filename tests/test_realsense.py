@@ -2,6 +2,7 @@
 mapping on duck-typed librealsense objects, and the whole source on a fake pyrealsense2 module
 (stream configuration, alignment call, depth scale, frame-number gaps, reconnect after the
 "Frame didn't arrive" RuntimeError librealsense raises on a timeout / unplug)."""
+
 from __future__ import annotations
 
 import sys
@@ -50,8 +51,9 @@ class FakeFrame:
 
 
 def intr(model="brown_conrady", coeffs=(0.1, -0.2, 0.001, 0.002, 0.05), w=64, h=48):
-    return SimpleNamespace(width=w, height=h, fx=60.0, fy=61.0, ppx=w / 2 - 0.8, ppy=h / 2 - 0.1, model=model,
-                           coeffs=list(coeffs))
+    return SimpleNamespace(
+        width=w, height=h, fx=60.0, fy=61.0, ppx=w / 2 - 0.8, ppy=h / 2 - 0.1, model=model, coeffs=list(coeffs)
+    )
 
 
 def test_convert_fake_frames():
@@ -82,7 +84,10 @@ def test_intrinsics_models():
     uv_cv, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), c.K, np.array([0.1, -0.2, 0.001, 0.002, 0.05]))
     np.testing.assert_allclose(c.project(p)[0], uv_cv.reshape(1, 2), atol=1e-9)
     assert not camera_from_rs_intrinsics(intr("inverse_brown_conrady", [0.0] * 5)).is_distorted
-    assert camera_from_rs_intrinsics(intr("distortion.kannala_brandt4", [0.1, 0.01, 0.0, 0.0, 0.0])).distortion_model == "equidistant"
+    assert (
+        camera_from_rs_intrinsics(intr("distortion.kannala_brandt4", [0.1, 0.01, 0.0, 0.0, 0.0])).distortion_model
+        == "equidistant"
+    )
     with pytest.raises(RealSenseError, match="ftheta"):
         camera_from_rs_intrinsics(intr("ftheta", [0.9, 0, 0, 0, 0]))
 
@@ -113,8 +118,10 @@ class FakeRS:
                 self.numbers = list(plan)
                 sensor = SimpleNamespace(get_depth_scale=lambda: 0.001)
                 video = SimpleNamespace(get_intrinsics=lambda: intr(w=8, h=6, coeffs=[0.0] * 5))
-                return SimpleNamespace(get_device=lambda: SimpleNamespace(first_depth_sensor=lambda: sensor),
-                                       get_stream=lambda s: SimpleNamespace(as_video_stream_profile=lambda: video))
+                return SimpleNamespace(
+                    get_device=lambda: SimpleNamespace(first_depth_sensor=lambda: sensor),
+                    get_stream=lambda s: SimpleNamespace(as_video_stream_profile=lambda: video),
+                )
 
             def wait_for_frames(self, timeout_ms):
                 if not self.numbers:
@@ -141,8 +148,9 @@ def test_source_on_fake_pyrealsense2_reconnects():
     gone = RuntimeError("No device connected")
     rs = FakeRS([[1, 2, 4], gone, [7, 8], gone, gone])
     delays = []
-    src = RealSenseSource(8, 6, 30, serial="123", rs_module=rs, initial_backoff_s=0.01, max_reconnect_attempts=2,
-                          sleep=delays.append)
+    src = RealSenseSource(
+        8, 6, 30, serial="123", rs_module=rs, initial_backoff_s=0.01, max_reconnect_attempts=2, sleep=delays.append
+    )
     frames = []
     with pytest.raises(RealSenseError, match="did not come back"):
         for f in src:

@@ -1,6 +1,7 @@
 """Crash-safe recorder: round trip through ThreeDMatchSource, refusal rules, simulated crash states, and
 a real SIGKILL of a recording subprocess (repeated) followed by resume.
 """
+
 from __future__ import annotations
 
 import os
@@ -68,8 +69,12 @@ def test_record_synthetic_and_replay_round_trip(tmp_path):
 
 
 def test_jpg_option_and_distorted_camera(tmp_path):
-    cam = Camera(K=[[150.0, 0, 80], [0, 151, 60], [0, 0, 1]], image_size=(W, H),
-                 distortion=[0.1, -0.05, 0.001, 0.002, 0.01], name="cam")
+    cam = Camera(
+        K=[[150.0, 0, 80], [0, 151, 60], [0, 0, 1]],
+        image_size=(W, H),
+        distortion=[0.1, -0.05, 0.001, 0.002, 0.01],
+        name="cam",
+    )
     rng = np.random.default_rng(0)
     color = _smooth_image(rng)
     depth = rng.uniform(0.5, 4.0, (H, W)).astype(np.float32)
@@ -143,8 +148,11 @@ def test_resume_cleans_simulated_crash_states(tmp_path):
     replay = ThreeDMatchSource(out)
     assert [f.index for f in replay] == [0, 1, 2] and replay.bad_frames == 0
     with Recorder(out) as rec:
-        assert sorted(rec.cleaned[1:]) == [".tmp-frame-000003.depth.png", "frame-000003.color.png",
-                                          "frame-000007.pose.txt"]
+        assert sorted(rec.cleaned[1:]) == [
+            ".tmp-frame-000003.depth.png",
+            "frame-000003.color.png",
+            "frame-000007.pose.txt",
+        ]
         assert rec.cleaned[0].startswith("timestamps.txt")
         assert rec.next_index == 3
         for e in expected[3:]:
@@ -195,11 +203,12 @@ def test_sigkill_mid_recording_then_resume(tmp_path):
     cache: dict[int, Frame] = {}
     rng = np.random.default_rng(0)
     partial_seen = 0
-    for round_ in range(ROUNDS):
+    for _round in range(ROUNDS):
         before = _committed(out)
         target = before + int(rng.integers(3, 9))
-        proc = subprocess.Popen([sys.executable, "-c", code, str(out)], cwd=ROOT,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        proc = subprocess.Popen(
+            [sys.executable, "-c", code, str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+        )
         try:
             deadline = time.monotonic() + 30.0
             while _committed(out) < target:
@@ -219,8 +228,9 @@ def test_sigkill_mid_recording_then_resume(tmp_path):
         assert proc.stdout.read().decode().split() == ["start", str(before)]
         names = os.listdir(out)
         committed = {n for n, _ in read_timestamps_file(out / "timestamps.txt")}
-        partial_seen += any(n.startswith(".tmp-") or (n.startswith("frame-") and int(n[6:12]) not in committed)
-                            for n in names)
+        partial_seen += any(
+            n.startswith(".tmp-") or (n.startswith("frame-") and int(n[6:12]) not in committed) for n in names
+        )
         count = _check_folder(out, reference, cache)
         assert count >= target
     # resume in-process: continues numbering after the last complete frame, then everything replays

@@ -2,6 +2,7 @@
 Redwood on small fixtures written here in the real file layouts. Independent references: cv2 /
 numpy file reads, a brute-force association, closed-form trajectories, KITTI's own projection formula.
 """
+
 from __future__ import annotations
 
 import json
@@ -104,7 +105,7 @@ def test_threedmatch_invalid_65535_becomes_zero(tmp_path):
 
 def test_threedmatch_corrupt_frames_are_skipped_and_counted(tmp_path):
     folder = _copy_frames(tmp_path / "scan", [0, 1, 2, 3, 4, 5])
-    _truncate(folder / "frame-000002.depth.png")      # libpng read error
+    _truncate(folder / "frame-000002.depth.png")  # libpng read error
     _truncate(folder / "frame-000003.color.jpg", 0.7)  # OpenCV would silently grey-fill this one
     (folder / "frame-000005.pose.txt").write_text("not a pose\n")
     src = ThreeDMatchSource(folder)
@@ -222,7 +223,8 @@ def _write_odometry_fixture(root: Path, n: int = 3) -> tuple[np.ndarray, np.ndar
         P[:3, 3] = rng.normal(0, 5, 3)
         poses.append(P)
     (root / "poses" / "04.txt").write_text(
-        "\n".join(" ".join(f"{v:.12e}" for v in P[:3].reshape(-1)) for P in poses) + "\n")
+        "\n".join(" ".join(f"{v:.12e}" for v in P[:3].reshape(-1)) for P in poses) + "\n"
+    )
     (seq / "times.txt").write_text("".join(f"{0.1037 * k + 0.002:.6e}\n" for k in range(n)))
     return m["P2"].reshape(3, 4), Tr, np.array(poses), scans
 
@@ -286,7 +288,8 @@ def test_associate_matches_brute_force_reference():
     # greedy by smallest difference, not per rgb in order: rgb 0 loses depth 0 to rgb 1
     assert associate([1.000, 1.012], [1.010, 1.025], 0.02) == [(1, 0)]
     assert associate([1.000, 1.012], [1.010, 1.025], 0.02) == _brute_force_associate(
-        [1.000, 1.012], [1.010, 1.025], 0.02)
+        [1.000, 1.012], [1.010, 1.025], 0.02
+    )
 
 
 def _gt_pose(t: float) -> np.ndarray:
@@ -418,8 +421,9 @@ def test_redwood_fixture_default_primesense_and_json_intrinsics(tmp_path):
         raw = cv2.imread(str(REDKITCHEN / f"frame-{k:06d}.depth.png"), cv2.IMREAD_UNCHANGED)
         np.testing.assert_array_equal(f.depth, raw.astype(np.float32) / np.float32(1000.0))
     # Open3D JSON intrinsics are column-major: fx != fy and cx != cy expose a transposition
-    (folder / "camera_intrinsic.json").write_text(json.dumps(
-        {"width": 640, "height": 480, "intrinsic_matrix": [500.0, 0, 0, 0, 510.0, 0, 321.0, 241.0, 1.0]}))
+    (folder / "camera_intrinsic.json").write_text(
+        json.dumps({"width": 640, "height": 480, "intrinsic_matrix": [500.0, 0, 0, 0, 510.0, 0, 321.0, 241.0, 1.0]})
+    )
     cam2 = next(iter(RedwoodSource(folder))).camera
     np.testing.assert_array_equal(cam2.K, [[500, 0, 321], [0, 510, 241], [0, 0, 1]])
     # corrupt colour in the middle: skipped, counted
@@ -446,7 +450,11 @@ def test_open_source_detection_and_errors(tmp_path):
     with pytest.raises(InputError, match="unknown layout"):
         open_source(unknown)
     missing = tmp_path / "missing"
-    for make in (lambda: open_source(missing), lambda: TUMSource(missing, K=np.eye(3)).open(),
-                 lambda: RedwoodSource(missing).open(), lambda: open_source(f"tum://{missing}")):
+    for make in (
+        lambda: open_source(missing),
+        lambda: TUMSource(missing, K=np.eye(3)).open(),
+        lambda: RedwoodSource(missing).open(),
+        lambda: open_source(f"tum://{missing}"),
+    ):
         with pytest.raises(InputError, match=str(missing)):
             make()

@@ -1,4 +1,5 @@
 """The streaming `run` loop: deploy.yaml validation, outputs, bad frames, latest-frame policy, SIGINT."""
+
 from __future__ import annotations
 
 import json
@@ -14,17 +15,19 @@ import pytest
 import yaml
 
 from dinoreg_edge.app.deploy_config import load_deploy_config
+from dinoreg_edge.app.run import LatestFrameFeeder, run_stream
 from dinoreg_edge.devices.base import Frame, FrameSource
 from dinoreg_edge.errors import InputError
-from dinoreg_edge.app.run import LatestFrameFeeder, run_stream
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _write(tmp_path: Path, bundle: Path, **overrides) -> Path:
-    cfg = {"bundle": str(bundle), "source": {"type": "synthetic", "options": {"num_frames": 6, "seed": 3,
-                                                                              "width": 160, "height": 120}},
-           "outputs": {"dir": str(tmp_path / "out")}}
+    cfg = {
+        "bundle": str(bundle),
+        "source": {"type": "synthetic", "options": {"num_frames": 6, "seed": 3, "width": 160, "height": 120}},
+        "outputs": {"dir": str(tmp_path / "out")},
+    }
     cfg.update(overrides)
     path = tmp_path / "deploy.yaml"
     path.write_text(yaml.safe_dump(cfg))
@@ -53,14 +56,17 @@ def test_repo_deploy_yaml_is_valid():
     assert config.runtime.tracking == "icp" and config.keyframe.min_tracked_overlap == 0.7
 
 
-@pytest.mark.parametrize("patch, field", [
-    ({"source": {"type": "webcam"}}, "source.type"),
-    ({"runtime": {"threads": 0}}, "runtime.threads"),
-    ({"runtime": {"thread": 2}}, "runtime.thread"),
-    ({"runtime": {"refine": "ransac"}}, "runtime.refine"),
-    ({"runtime": {"acceptance": "on"}}, "runtime.acceptance"),
-    ({"keyframe": {"min_confidence": 2}}, "keyframe.min_confidence"),
-])
+@pytest.mark.parametrize(
+    "patch, field",
+    [
+        ({"source": {"type": "webcam"}}, "source.type"),
+        ({"runtime": {"threads": 0}}, "runtime.threads"),
+        ({"runtime": {"thread": 2}}, "runtime.thread"),
+        ({"runtime": {"refine": "ransac"}}, "runtime.refine"),
+        ({"runtime": {"acceptance": "on"}}, "runtime.acceptance"),
+        ({"keyframe": {"min_confidence": 2}}, "keyframe.min_confidence"),
+    ],
+)
 def test_deploy_errors_name_the_field(tmp_path, patch, field):
     path = _write(tmp_path, tmp_path, **patch)
     with pytest.raises(InputError, match=field.replace(".", r"\.")):
@@ -98,7 +104,9 @@ class _FlakySource(FrameSource):
     def _frames(self):
         for i, f in enumerate(self.inner):
             if i == 2:
-                f = Frame(index=f.index, timestamp=f.timestamp, color=f.color, depth=np.zeros_like(f.depth), camera=f.camera)
+                f = Frame(
+                    index=f.index, timestamp=f.timestamp, color=f.color, depth=np.zeros_like(f.depth), camera=f.camera
+                )
             yield f
 
 
@@ -135,10 +143,18 @@ def test_latest_frame_feeder_drops_stale_frames_and_counts_them():
 
 def test_sigint_stops_cleanly_and_flushes(tmp_path, tiny_bundle):
     bundle, _ = tiny_bundle
-    path = _write(tmp_path, bundle, source={"type": "synthetic", "options": {"num_frames": 10000, "seed": 2,
-                                                                             "width": 160, "height": 120}})
-    proc = subprocess.Popen([sys.executable, "-m", "dinoreg_edge.cli", "run", str(path), "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    path = _write(
+        tmp_path,
+        bundle,
+        source={"type": "synthetic", "options": {"num_frames": 10000, "seed": 2, "width": 160, "height": 120}},
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dinoreg_edge.cli", "run", str(path), "--json"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
     traj = tmp_path / "out" / "trajectory.txt"
     deadline = time.time() + 120
     while time.time() < deadline and (not traj.exists() or len(traj.read_text().splitlines()) < 3):

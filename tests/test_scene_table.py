@@ -1,4 +1,5 @@
 """The recipe's per-scene table and the ICP-rule comparison: what they read and how they count."""
+
 from __future__ import annotations
 
 import json
@@ -10,9 +11,21 @@ from dinoreg_edge.errors import InputError
 
 
 def _bench(path, rows):
-    path.write_text(json.dumps({"runs": [{"method": m, "bin": b, "n": n, "pair_mean": {"RR": rr, "pass": p,
-                                          "RRE_median_registered": 1.0, "RTE_median_registered": 0.02}}
-                                         for m, b, n, rr, p in rows]}))
+    path.write_text(
+        json.dumps(
+            {
+                "runs": [
+                    {
+                        "method": m,
+                        "bin": b,
+                        "n": n,
+                        "pair_mean": {"RR": rr, "pass": p, "RRE_median_registered": 1.0, "RTE_median_registered": 0.02},
+                    }
+                    for m, b, n, rr, p in rows
+                ]
+            }
+        )
+    )
 
 
 def test_scene_table_marks_unseen_scenes_and_pairs_each_row_with_the_baseline(tmp_path):
@@ -20,8 +33,10 @@ def test_scene_table_marks_unseen_scenes_and_pairs_each_row_with_the_baseline(tm
     (run / "eval").mkdir(parents=True)
     base.mkdir()
     (run / "fold.txt").write_text("redkitchen apc\n")
-    _bench(run / "eval" / "tum.json", [("bundle:x refine=icp", "3DMatch", 10, 0.9, 0.6),
-                                      ("bundle:x refine=none", "3DMatch", 10, 0.8, 0.4)])
+    _bench(
+        run / "eval" / "tum.json",
+        [("bundle:x refine=icp", "3DMatch", 10, 0.9, 0.6), ("bundle:x refine=none", "3DMatch", 10, 0.8, 0.4)],
+    )
     _bench(run / "eval" / "redkitchen.json", [("bundle:x refine=icp", "3DLoMatch", 4, 1.0, 0.25)])
     _bench(base / "tum.json", [("baseline:fpfh_icp", "3DMatch", 10, 0.7, 0.5)])
     rows = scene_table.scene_rows(run, base)
@@ -41,8 +56,15 @@ def test_icp_rule_summary_counts_failures_as_not_registered():
     good = {"RRE": 1.0, "RTE": 0.01, "RMSE": 0.02}
     coarse = {"RRE": 3.0, "RTE": 0.01, "RMSE": 0.05}
     rows = [
-        {"scene": "s", "bin": "3DMatch", "ok": True, "lgr": coarse, "first_rule": coarse, "runtime_rule": good,
-         "kept": {"first_rule": False, "runtime_rule": True}},
+        {
+            "scene": "s",
+            "bin": "3DMatch",
+            "ok": True,
+            "lgr": coarse,
+            "first_rule": coarse,
+            "runtime_rule": good,
+            "kept": {"first_rule": False, "runtime_rule": True},
+        },
         {"scene": "s", "bin": "3DMatch", "ok": False},
     ]
     (entry,) = icp_rules.summarise(rows)
@@ -54,14 +76,34 @@ def test_icp_rule_summary_counts_failures_as_not_registered():
 
 
 def test_release_bar_cells_compare_pair_counts():
-    rows = [{"run": "r", "scene": "tum", "bin": "3DMatch", "n": 132, "RR_icp": 130 / 132, "fine_icp": 1.0,
-             "RR_fpfh_icp": 1.0, "fine_fpfh_icp": 1.0},
-            {"run": "r", "scene": "apc", "bin": "3DLoMatch", "n": 18, "RR_icp": 4 / 18, "fine_icp": 0.0,
-             "RR_fpfh_icp": 2 / 18, "fine_fpfh_icp": 0.0}]
+    rows = [
+        {
+            "run": "r",
+            "scene": "tum",
+            "bin": "3DMatch",
+            "n": 132,
+            "RR_icp": 130 / 132,
+            "fine_icp": 1.0,
+            "RR_fpfh_icp": 1.0,
+            "fine_fpfh_icp": 1.0,
+        },
+        {
+            "run": "r",
+            "scene": "apc",
+            "bin": "3DLoMatch",
+            "n": 18,
+            "RR_icp": 4 / 18,
+            "fine_icp": 0.0,
+            "RR_fpfh_icp": 2 / 18,
+            "fine_fpfh_icp": 0.0,
+        },
+    ]
     cells = {(c["scene"], c["criterion"]): c for c in scene_table.release_bar(rows)}
     assert not cells[("tum", "RR")]["pass"] and cells[("tum", "RR")]["target"] == 1.0  # 100 + 5 capped at 100
     assert cells[("tum", "fine RR")]["pass"]
-    assert cells[("apc", "RR")]["pass"] and cells[("apc", "RR")]["target"] == pytest.approx(4 / 18)  # 2 x base, met exactly
+    assert cells[("apc", "RR")]["pass"] and cells[("apc", "RR")]["target"] == pytest.approx(
+        4 / 18
+    )  # 2 x base, met exactly
     assert cells[("apc", "fine RR")]["pass"]  # 0 >= 0
 
 

@@ -1,6 +1,7 @@
 """Training data from the layouts users record in (M10 item 1): TUM folders, folders of sequences
 with their own intrinsics, several scenes in one pairs file, the recorder's output; the trainer's
 scene balance and the sensor-augmented views."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -8,6 +9,8 @@ import json
 
 import numpy as np
 import pytest
+from realdata import DATA as SHARED_DATA
+from realdata import require as need
 from scipy.spatial import cKDTree
 
 from dinoreg_edge.core.depth import depth_to_points
@@ -18,7 +21,6 @@ from dinoreg_edge.data import pairs as P
 from dinoreg_edge.data.scenes import find_scenes
 from dinoreg_edge.data.tum import PUBLISHED_CAMERAS, published_sensor
 from dinoreg_edge.errors import InputError
-from realdata import DATA as SHARED_DATA, require as need
 
 TUM = SHARED_DATA / "tum-fr1-xyz"
 APC = SHARED_DATA / "apc-shelf"
@@ -26,9 +28,18 @@ REDKITCHEN = SHARED_DATA / "redkitchen"
 SMALL = dict(sample_every=6, group_size=6, max_samples_per_scene=None, min_overlap=0.1)
 
 
-@pytest.mark.parametrize("name, sensor", [
-    ("rgbd_dataset_freiburg1_xyz", "freiburg1"), ("tum-fr1-xyz", "freiburg1"), ("rgbd_dataset_freiburg2_desk", "freiburg2"),
-    ("FR3_office", "freiburg3"), ("fr12-lab", None), ("kitchen", None), ("frame-000001", None)])
+@pytest.mark.parametrize(
+    "name, sensor",
+    [
+        ("rgbd_dataset_freiburg1_xyz", "freiburg1"),
+        ("tum-fr1-xyz", "freiburg1"),
+        ("rgbd_dataset_freiburg2_desk", "freiburg2"),
+        ("FR3_office", "freiburg3"),
+        ("fr12-lab", None),
+        ("kitchen", None),
+        ("frame-000001", None),
+    ],
+)
 def test_sensor_from_folder_name(tmp_path, name, sensor):
     assert published_sensor(tmp_path / name) == sensor
 
@@ -100,8 +111,9 @@ def test_folder_of_sequences_keeps_each_k_and_selects_scenes(tmp_path):
     by_name = {s.name: s for s in scenes}
     for name, K in ks.items():
         np.testing.assert_array_equal(K, by_name[name].K)
-    rest = B.build_pairs(APC, exclude_scenes=[s.name for s in scenes if s.name != "seq-C"], sample_every=3,
-                         group_size=5, min_overlap=0.1)
+    rest = B.build_pairs(
+        APC, exclude_scenes=[s.name for s in scenes if s.name != "seq-C"], sample_every=3, group_size=5, min_overlap=0.1
+    )
     assert rest["params"]["scenes"] == ["seq-C"]
     with pytest.raises(InputError, match="--scenes: no scene named seq-Z"):
         B.build_pairs(APC, scenes=["seq-Z"])
@@ -165,10 +177,14 @@ def test_sensor_views_keep_the_camera_frame():
     h, w = d2.shape
     assert h < 480 and abs(w / h - 640 / 480) < 0.01 and c2.shape[:2] == (h, w)
     x0, y0 = int(round(K[0, 2] - K2[0, 2])), int(round(K[1, 2] - K2[1, 2]))
-    np.testing.assert_array_equal(c2, color[y0:y0 + h, x0:x0 + w])
-    np.testing.assert_allclose(depth_to_points(d2, K2, 0.1, 6.0),
-                               depth_to_points(depth[y0:y0 + h, x0:x0 + w].copy(), K[:, :].copy() - [[0, 0, x0], [0, 0, y0], [0, 0, 0]], 0.1, 6.0),
-                               atol=1e-6)
+    np.testing.assert_array_equal(c2, color[y0 : y0 + h, x0 : x0 + w])
+    np.testing.assert_allclose(
+        depth_to_points(d2, K2, 0.1, 6.0),
+        depth_to_points(
+            depth[y0 : y0 + h, x0 : x0 + w].copy(), K[:, :].copy() - [[0, 0, x0], [0, 0, y0], [0, 0, 0]], 0.1, 6.0
+        ),
+        atol=1e-6,
+    )
     pts_crop = depth_to_points(d2, K2, 0.1, 6.0).astype(np.float64)
     full = cKDTree(depth_to_points(depth, K, 0.1, 6.0).astype(np.float64))
     assert float(full.query(pts_crop)[0].max()) < 1e-5  # the crop sees the same points in the same frame
@@ -194,8 +210,20 @@ def test_trainer_balances_scenes_and_draws_views():
         for i in range(n):
             rv = [_Frame(f"{scene}{i}r{v}") for v in range(views)]
             sv = [_Frame(f"{scene}{i}s{v}") for v in range(views)]
-            out.append(TrainingPair(rv[0], sv[0], np.eye(4), f"{scene}:{i}", "scan", 0.5, f"{scene}-seq{i % 11}",
-                                    scene, rv if views > 1 else [], sv if views > 1 else []))
+            out.append(
+                TrainingPair(
+                    rv[0],
+                    sv[0],
+                    np.eye(4),
+                    f"{scene}:{i}",
+                    "scan",
+                    0.5,
+                    f"{scene}-seq{i % 11}",
+                    scene,
+                    rv if views > 1 else [],
+                    sv if views > 1 else [],
+                )
+            )
         return out
 
     import torch
@@ -229,8 +257,24 @@ def test_pairs_cli_takes_several_scene_folders(tmp_path):
     from dinoreg_edge.cli import app
 
     out = tmp_path / "p.json"
-    res = CliRunner().invoke(app, ["pairs", str(REDKITCHEN), str(TUM), "--out", str(out), "--frames", "0:30",
-                                   "--every", "6", "--group-size", "5", "--min-overlap", "0.1"])
+    res = CliRunner().invoke(
+        app,
+        [
+            "pairs",
+            str(REDKITCHEN),
+            str(TUM),
+            "--out",
+            str(out),
+            "--frames",
+            "0:30",
+            "--every",
+            "6",
+            "--group-size",
+            "5",
+            "--min-overlap",
+            "0.1",
+        ],
+    )
     assert res.exit_code == 0, res.output
     doc = json.loads(out.read_text())
     assert {p["scene"] for p in doc["pairs"]} == {"redkitchen", "tum-fr1-xyz"}

@@ -10,6 +10,7 @@
   yield every valid packet exactly once; the source runs on real pseudo-terminals (os.openpty +
   pyserial) with an unplug / replug in the middle.
 """
+
 from __future__ import annotations
 
 import math
@@ -121,15 +122,24 @@ def garbage(rng: np.random.Generator, n: int, with_fake_headers: bool = True) ->
     g = bytearray(rng.integers(0, 256, n, dtype=np.uint8).tobytes())
     if with_fake_headers and n >= 6:
         k = int(rng.integers(0, n - 4))
-        g[k:k + 2] = b"\x54\x2c"  # a header that leads nowhere
+        g[k : k + 2] = b"\x54\x2c"  # a header that leads nowhere
     return bytes(g)
 
 
 L2_STATE = (1000, 2000, 0.1, 0.0, 0.0, 40.0, 30.0, 5.0, 38.0)
 
 
-def l2_point_packet(seq: int, calib, line, ranges, intens, point_num: int = 300,
-                    sec: int = 1700000000, nsec: int = 5000, crc_scope: str = "data") -> bytes:
+def l2_point_packet(
+    seq: int,
+    calib,
+    line,
+    ranges,
+    intens,
+    point_num: int = 300,
+    sec: int = 1700000000,
+    nsec: int = 5000,
+    crc_scope: str = "data",
+) -> bytes:
     payload = struct.pack("<4I", seq, 1020, sec, nsec)
     payload += struct.pack("<2I7f", *L2_STATE)
     payload += struct.pack("<8f", *calib)
@@ -164,8 +174,9 @@ def l2_reference(calib, line, ranges, intens, point_num=300, rmin=0.0, rmax=100.
                 A = (-math.cos(beta) * math.sin(xi) + math.sin(beta) * math.cos(xi) * math.sin(alpha)) * r + b
                 B = math.cos(alpha) * math.cos(xi) * r
                 C = (math.sin(beta) * math.sin(xi) + math.cos(beta) * math.cos(xi) * math.sin(alpha)) * r
-                pts.append([math.cos(theta) * A - math.sin(theta) * B,
-                            math.sin(theta) * A + math.cos(theta) * B, C + a])
+                pts.append(
+                    [math.cos(theta) * A - math.sin(theta) * B, math.sin(theta) * A + math.cos(theta) * B, C + a]
+                )
                 its.append(intens[j])
         alpha += ainc
         theta += hstep
@@ -177,8 +188,11 @@ class L2Stream:
         self.rng = np.random.default_rng(seed)
         self.seq = 0
         self.theta = 0.0
-        self.calib = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.001) if zero_axis else \
-            (0.0075, 0.012, 2.0769, 0.0396, 0.015708, 0.00545, 3.0, 0.001)
+        self.calib = (
+            (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.001)
+            if zero_axis
+            else (0.0075, 0.012, 2.0769, 0.0396, 0.015708, 0.00545, 3.0, 0.001)
+        )
 
     def next(self):
         rng = self.rng
@@ -196,7 +210,7 @@ def chunks(data: bytes, rng: np.random.Generator, hi: int = 120):
     i = 0
     while i < len(data):
         n = int(rng.integers(1, hi))
-        yield data[i:i + n]
+        yield data[i : i + n]
         i += n
 
 
@@ -262,7 +276,7 @@ def test_ld06_resync_every_valid_packet_once(seed):
     rng = np.random.default_rng(seed)
     gen = LD06Stream(seed)
     stream, truth, n_bad = b"", [], 0
-    for k in range(120):
+    for _k in range(120):
         pkt, tr = gen.next()
         r = rng.random()
         if r < 0.15:
@@ -329,7 +343,9 @@ def test_l2_range_limits_point_num_and_crc_scope():
     calib = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.001)
     line = (0.0, 0.0, 0.004, 1.0, 10.0, 0.0, 0.01, 1e-5)
     ranges = np.array([500, 2000, 20000, 0, 5000] + [3000] * 295)
-    (p,) = UnitreeL2Decoder(max_range_m=4.0).feed(l2_point_packet(0, calib, line, ranges, np.arange(300) % 256, point_num=5))
+    (p,) = UnitreeL2Decoder(max_range_m=4.0).feed(
+        l2_point_packet(0, calib, line, ranges, np.arange(300) % 256, point_num=5)
+    )
     # only 2.0 m passes: 0.5 < range_min, 20 > range_max, 0 invalid, 5.0 > user max; point_num = 5
     np.testing.assert_allclose(np.linalg.norm(p.points, axis=1), [2.0], rtol=1e-6)
     assert p.intensities.tolist() == [1.0]
@@ -368,7 +384,7 @@ def test_l2_resync_every_valid_packet_once(seed):
     gen = L2Stream(seed + 10)
     stream, truth, n_bad_crc = b"", [], 0
     imu_seq = 0
-    for k in range(40):
+    for _k in range(40):
         pkt, tr = gen.next()
         r = rng.random()
         if r < 0.15:
@@ -456,6 +472,7 @@ def port_sequence(ports: list[FakePort]):
             return next(it)
         except StopIteration:
             raise serial.SerialException("no such port") from None
+
     return factory
 
 
@@ -483,11 +500,12 @@ def test_revolution_frames_and_partial_frame_on_unplug():
         valid = np.concatenate([np.frombuffer(p, np.uint8, 36, 6).reshape(12, 3)[:, :2].any(axis=1) for p, _ in seg])
         wraps = np.flatnonzero(np.diff(ang) < -math.pi) + 1
         cum = np.concatenate([[0], np.cumsum(valid)])
-        return [pts[cum[a]:cum[b]] for a, b in zip(wraps[:-1], wraps[1:])]
+        return [pts[cum[a] : cum[b]] for a, b in zip(wraps[:-1], wraps[1:])]
 
     ports = [FakePort(list(chunks(b"".join(p for p, _ in seg), rng, 90))) for seg in (seg1, seg2)]
-    src = SerialLidarSource(port_factory=port_sequence(ports), decoder="ld06", initial_backoff_s=0.0,
-                            max_reconnect_attempts=3)
+    src = SerialLidarSource(
+        port_factory=port_sequence(ports), decoder="ld06", initial_backoff_s=0.0, max_reconnect_attempts=3
+    )
     frames = collect(src)
     expected = turns(seg1) + turns(seg2)
     assert len(frames) == len(expected) == 3 + 2
@@ -504,17 +522,25 @@ def test_revolution_frames_and_partial_frame_on_unplug():
 def test_points_and_period_policies():
     gen = LD06Stream(13, zero_fraction=0.0)
     data = b"".join(gen.next()[0] for _ in range(10))  # 120 points
-    src = SerialLidarSource(port_factory=port_sequence([FakePort([data])]), points_per_frame=50,
-                            initial_backoff_s=0.0, max_reconnect_attempts=1)
+    src = SerialLidarSource(
+        port_factory=port_sequence([FakePort([data])]),
+        points_per_frame=50,
+        initial_backoff_s=0.0,
+        max_reconnect_attempts=1,
+    )
     frames = collect(src)
     assert [len(f.points) for f in frames] == [50, 50]
     assert src.dropped_frames == 1  # the last 20 points never made a frame
 
     ticks = iter(np.arange(0, 100, 0.1))
     data = b"".join(gen.next()[0] for _ in range(10))
-    src = SerialLidarSource(port_factory=port_sequence([FakePort([data[k:k + 47] for k in range(0, len(data), 47)])]),
-                            frame_period_s=0.35, initial_backoff_s=0.0, max_reconnect_attempts=1,
-                            clock=lambda: float(next(ticks)))
+    src = SerialLidarSource(
+        port_factory=port_sequence([FakePort([data[k : k + 47] for k in range(0, len(data), 47)])]),
+        frame_period_s=0.35,
+        initial_backoff_s=0.0,
+        max_reconnect_attempts=1,
+        clock=lambda: float(next(ticks)),
+    )
     frames = collect(src)
     assert [f.meta["n_packets"] for f in frames] == [4, 4]  # one packet per 0.1 s tick
 
@@ -584,9 +610,15 @@ def run_pty_session(decoder, phases: list[bytes], baudrate: int, seed: int, hi: 
     link = PtyLink(baudrate)
     link.plug()
     rng = np.random.default_rng(seed)
-    src = SerialLidarSource(port_factory=link.factory, decoder=decoder, packets_per_frame=1,
-                            initial_backoff_s=0.005, max_backoff_s=0.05, max_reconnect_attempts=20,
-                            idle_timeout_s=5.0)
+    src = SerialLidarSource(
+        port_factory=link.factory,
+        decoder=decoder,
+        packets_per_frame=1,
+        initial_backoff_s=0.005,
+        max_backoff_s=0.05,
+        max_reconnect_attempts=20,
+        idle_timeout_s=5.0,
+    )
     errors: list[BaseException] = []
 
     def emulator():
@@ -600,7 +632,7 @@ def run_pty_session(decoder, phases: list[bytes], baudrate: int, seed: int, hi: 
                 assert link.opened.wait(10), "the source never opened the port"
                 link.write(data, rng, hi)
                 written += len(data)
-                wait_for(lambda: src.bytes_received >= written)
+                wait_for(lambda: src.bytes_received >= written)  # noqa: B023 (called within this iteration)
             link.unplug()  # for good: the source gives up after max_reconnect_attempts
         except BaseException as exc:  # noqa: BLE001 - reported by the test
             errors.append(exc)
@@ -619,7 +651,7 @@ def test_pty_ld06_garbage_bad_crc_split_and_replug():
     phases, truth, n_bad = [], [], 0
     for phase in range(2):
         data = b""
-        for k in range(60):
+        for _k in range(60):
             pkt, tr = gen.next()
             if rng.random() < 0.12:
                 data += corrupt(pkt, rng)
@@ -650,7 +682,7 @@ def test_pty_unitree_l2_with_imu_garbage_bad_crc_and_replug():
     phases, truth, n_bad, imu = [], [], 0, 0
     for phase in range(2):
         data = b""
-        for k in range(12):
+        for _k in range(12):
             pkt, tr = gen.next()
             if rng.random() < 0.2:
                 data += corrupt(pkt, rng, 12, 1032)

@@ -4,6 +4,7 @@ Every check compares against something independent: closed-form marginals, a pla
 Sinkhorn scaling in numpy, naive Python loops for the patch overlaps and the circle loss, and
 hand-computed label sets for the point-matching loss.
 """
+
 from __future__ import annotations
 
 import math
@@ -25,7 +26,6 @@ from dinoreg_edge.model.targets import (
     get_node_correspondences,
     sample_node_correspondences,
 )
-
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -199,10 +199,16 @@ def test_sinkhorn_scaling_form_exports_and_matches_in_onnx_runtime(tmp_path):
         ot.alpha.fill_(1.3)
     scores, row_masks, col_masks = _sinkhorn_case(seed=7)
     path = tmp_path / "scaling.onnx"
-    torch.onnx.export(Scaling(ot), (scores, row_masks, col_masks), str(path), dynamo=False, opset_version=17,
-                      input_names=["scores", "row_masks", "col_masks"], output_names=["log_probs"],
-                      dynamic_axes={"scores": {0: "B", 1: "K", 2: "L"}, "row_masks": {0: "B", 1: "K"},
-                                    "col_masks": {0: "B", 1: "L"}})
+    torch.onnx.export(
+        Scaling(ot),
+        (scores, row_masks, col_masks),
+        str(path),
+        dynamo=False,
+        opset_version=17,
+        input_names=["scores", "row_masks", "col_masks"],
+        output_names=["log_probs"],
+        dynamic_axes={"scores": {0: "B", 1: "K", 2: "L"}, "row_masks": {0: "B", 1: "K"}, "col_masks": {0: "B", 1: "L"}},
+    )
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     s2, rm2, cm2 = _sinkhorn_case(seed=8, b=4, k=9, l=20, scale=3.0)
     got = session.run(None, {"scores": s2.numpy(), "row_masks": rm2.numpy(), "col_masks": cm2.numpy()})[0]
@@ -280,9 +286,10 @@ def test_sinkhorn_onnx_export_dynamic_shapes_and_ort_parity(tmp_path):
     got = session.run(None, {"scores": s2.numpy(), "row_masks": rm2.numpy(), "col_masks": cm2.numpy()})[0]
     want = ot(s2, rm2, cm2).detach().numpy()
     assert got.shape == (2, 10, 21)
-    valid = np.concatenate([rm2.numpy(), np.ones((2, 1), bool)], 1)[:, :, None] & np.concatenate(
-        [cm2.numpy(), np.ones((2, 1), bool)], 1
-    )[:, None, :]
+    valid = (
+        np.concatenate([rm2.numpy(), np.ones((2, 1), bool)], 1)[:, :, None]
+        & np.concatenate([cm2.numpy(), np.ones((2, 1), bool)], 1)[:, None, :]
+    )
     err = np.abs(got - want)[valid].max()
     assert err <= 1e-4, err
     assert (got[~valid] < -1e11).all() and np.isfinite(got).all()
@@ -344,9 +351,16 @@ def test_node_correspondences_match_brute_force(dtype):
     ref_nodes, src_nodes, ref_knn, src_knn, transform, radius, ref_masks, src_masks, ref_km, src_km = case
     t = lambda a: torch.as_tensor(a, dtype=dtype)  # noqa: E731
     indices, overlaps = get_node_correspondences(
-        t(ref_nodes), t(src_nodes), t(ref_knn), t(src_knn), t(transform), radius,
-        ref_masks=torch.as_tensor(ref_masks), src_masks=torch.as_tensor(src_masks),
-        ref_knn_masks=torch.as_tensor(ref_km), src_knn_masks=torch.as_tensor(src_km),
+        t(ref_nodes),
+        t(src_nodes),
+        t(ref_knn),
+        t(src_knn),
+        t(transform),
+        radius,
+        ref_masks=torch.as_tensor(ref_masks),
+        src_masks=torch.as_tensor(src_masks),
+        ref_knn_masks=torch.as_tensor(ref_km),
+        src_knn_masks=torch.as_tensor(src_km),
     )
     assert indices.dtype == torch.int64 and indices.shape[1] == 2
     got = {(int(i), int(j)): float(o) for (i, j), o in zip(indices, overlaps)}
@@ -367,8 +381,12 @@ def test_node_correspondences_sphere_prefilter_rejects_disjoint_pairs():
     src_nodes = np.array([[0.45, 0, 0], [2.22, 0, 0]])  # gaps 0.25 and 0.02 (< radius)
     src_knn = src_nodes[:, None, :] + offsets[None]
     indices, overlaps = get_node_correspondences(
-        torch.tensor(ref_nodes), torch.tensor(src_nodes), torch.tensor(ref_knn), torch.tensor(src_knn),
-        torch.eye(4, dtype=torch.float64), 0.05,
+        torch.tensor(ref_nodes),
+        torch.tensor(src_nodes),
+        torch.tensor(ref_knn),
+        torch.tensor(src_knn),
+        torch.eye(4, dtype=torch.float64),
+        0.05,
     )
     assert indices.tolist() == [[1, 1]]
     # One point of each 4-point patch is within 0.05 of the other: overlap (1/4 + 1/4) / 2.
@@ -489,7 +507,10 @@ def test_circle_loss_ideal_features_closed_form_and_much_smaller_than_random():
     random_loss = loss_fn(rnd_ref, rnd_src, corr, corr_ov)
     random_loss.backward()
     assert torch.isfinite(rnd_ref.grad).all() and torch.isfinite(rnd_src.grad).all()
-    assert float(ideal.detach()) < 0.25 * float(random_loss.detach()), (float(ideal.detach()), float(random_loss.detach()))
+    assert float(ideal.detach()) < 0.25 * float(random_loss.detach()), (
+        float(ideal.detach()),
+        float(random_loss.detach()),
+    )
 
 
 def test_circle_loss_optimisation_halves_loss():

@@ -1,5 +1,6 @@
 """The frame-source registry (devices/registry.py) is the one list of source types: deploy.yaml's
 schema, the run loop, replay.open_source and the README all agree with it."""
+
 from __future__ import annotations
 
 import re
@@ -36,7 +37,7 @@ def _readme_source_list() -> str:
     while depth:
         depth += {"(": 1, ")": -1}.get(section[end], 0)
         end += 1
-    return " ".join(section[start:end - 1].split())
+    return " ".join(section[start : end - 1].split())
 
 
 def _ticked(text: str) -> list[str]:
@@ -85,12 +86,14 @@ def test_every_factory_is_a_frame_source_and_every_entry_is_described():
 
 
 def test_sources_are_imported_only_when_used():
-    code = ("import sys; from dinoreg_edge.app.deploy_config import load_deploy_config; import dinoreg_edge.app.run; "
-            f"load_deploy_config({str(ROOT / 'deploy.yaml')!r}); "
-            "mods = [m for m in sys.modules if m.split('.')[0] in ('depthai', 'pyrealsense2', 'serial') "
-            "or m.startswith(('dinoreg_edge.devices.oak', 'dinoreg_edge.devices.realsense', "
-            "'dinoreg_edge.devices.lidar', 'dinoreg_edge.devices.synthetic', 'dinoreg_edge.devices.replay'))]; "
-            "print(mods)")
+    code = (
+        "import sys; from dinoreg_edge.app.deploy_config import load_deploy_config; import dinoreg_edge.app.run; "
+        f"load_deploy_config({str(ROOT / 'deploy.yaml')!r}); "
+        "mods = [m for m in sys.modules if m.split('.')[0] in ('depthai', 'pyrealsense2', 'serial') "
+        "or m.startswith(('dinoreg_edge.devices.oak', 'dinoreg_edge.devices.realsense', "
+        "'dinoreg_edge.devices.lidar', 'dinoreg_edge.devices.synthetic', 'dinoreg_edge.devices.replay'))]; "
+        "print(mods)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]", out
 
@@ -98,17 +101,28 @@ def test_sources_are_imported_only_when_used():
 def test_replay_formats_come_from_the_registry():
     assert replay.FORMATS == tuple(replay_formats()) == ("3dmatch", "tum", "kitti-object", "kitti-odometry", "redwood")
     assert {fmt: s.name for fmt, (s, _) in replay_formats().items()} == {
-        "3dmatch": "3dmatch", "tum": "tum", "kitti-object": "kitti", "kitti-odometry": "kitti", "redwood": "redwood"}
+        "3dmatch": "3dmatch",
+        "tum": "tum",
+        "kitti-object": "kitti",
+        "kitti-odometry": "kitti",
+        "redwood": "redwood",
+    }
     assert replay_prefixes()["7scenes"] == "3dmatch" and replay_prefixes()["kitti"] == "kitti-object"
     assert set(replay_formats()) <= set(replay_prefixes())
 
 
-@pytest.mark.parametrize("uri, cls, split", [
-    ("kitti:{}", replay.KittiSource, "object"), ("KITTI-odometry://{}", replay.KittiSource, "odometry"),
-    ("kitti-object:{}", replay.KittiSource, "object"), ("tum:{}", replay.TUMSource, None),
-    ("redwood://{}", replay.RedwoodSource, None), ("7scenes:{}", replay.ThreeDMatchSource, None),
-    ("3dmatch:{}", replay.ThreeDMatchSource, None),
-])
+@pytest.mark.parametrize(
+    "uri, cls, split",
+    [
+        ("kitti:{}", replay.KittiSource, "object"),
+        ("KITTI-odometry://{}", replay.KittiSource, "odometry"),
+        ("kitti-object:{}", replay.KittiSource, "object"),
+        ("tum:{}", replay.TUMSource, None),
+        ("redwood://{}", replay.RedwoodSource, None),
+        ("7scenes:{}", replay.ThreeDMatchSource, None),
+        ("3dmatch:{}", replay.ThreeDMatchSource, None),
+    ],
+)
 def test_open_source_prefix_builds_the_registered_reader(tmp_path, uri, cls, split):
     src = replay.open_source(uri.format(tmp_path))
     assert type(src) is cls

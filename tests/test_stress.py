@@ -1,4 +1,5 @@
 """Calibration-noise stress sweeps: level structure, determinism, parallel and Ray backends, plot."""
+
 from __future__ import annotations
 
 import json
@@ -15,10 +16,25 @@ def _pairs_file(tmp_path):
     require(REDKITCHEN)
     K = np.loadtxt(REDKITCHEN / "camera-intrinsics.txt").tolist()
     pose = lambda i: np.loadtxt(REDKITCHEN / f"frame-{i:06d}.pose.txt")  # noqa: E731
-    frame = lambda i: {"color": str(REDKITCHEN / f"frame-{i:06d}.color.jpg"),  # noqa: E731
-                       "depth": str(REDKITCHEN / f"frame-{i:06d}.depth.png")}
-    pairs = [{"ref": frame(0), "src": frame(15), "T": (np.linalg.inv(pose(0)) @ pose(15)).tolist(), "overlap": 0.6,
-              "bin": "3DMatch", "scene": "redkitchen", "ref_index": 0, "src_index": 15}]
+
+    def frame(i):
+        return {
+            "color": str(REDKITCHEN / f"frame-{i:06d}.color.jpg"),  # noqa: E731
+            "depth": str(REDKITCHEN / f"frame-{i:06d}.depth.png"),
+        }
+
+    pairs = [
+        {
+            "ref": frame(0),
+            "src": frame(15),
+            "T": (np.linalg.inv(pose(0)) @ pose(15)).tolist(),
+            "overlap": 0.6,
+            "bin": "3DMatch",
+            "scene": "redkitchen",
+            "ref_index": 0,
+            "src_index": 15,
+        }
+    ]
     path = tmp_path / "pairs.json"
     path.write_text(json.dumps({"K": K, "pairs": pairs}))
     return path
@@ -50,8 +66,10 @@ def test_stress_backends_agree_and_write_json_and_plot(tmp_path, tiny_bundle):
     assert ray_run["backend"] == "ray:local" and parallel["backend"].startswith("local processes")
     # noise changes the mapping: the noisy level's correspondences differ from the clean ones
     rows = {json.dumps(r["level"]): r for r in serial["rows"]}
-    assert rows["{}"]["num_correspondences"] != rows['{"pixel_noise": 10.0}']["num_correspondences"] or \
-        rows["{}"]["IR"] != rows['{"pixel_noise": 10.0}']["IR"]
+    assert (
+        rows["{}"]["num_correspondences"] != rows['{"pixel_noise": 10.0}']["num_correspondences"]
+        or rows["{}"]["IR"] != rows['{"pixel_noise": 10.0}']["IR"]
+    )
     out = write_json(serial, tmp_path / "stress.json")
     assert json.loads(out.read_text())["levels"][0]["noise"]["pixel_noise"] == 0.0
     png = plot_stress(serial, tmp_path / "stress.png")

@@ -1,5 +1,6 @@
 """The subgraph registry (runtime/subgraphs.py) against the torch wrappers, the committed bundles and
 the runtime's feeds: one list of subgraph, input and output names that all of them agree on."""
+
 from __future__ import annotations
 
 import json
@@ -33,8 +34,17 @@ def test_registry_layout_rules():
     assert SUBGRAPH_NAMES == ("visual", "geometric", "fusion", "fine")
     assert [s.name for s in subgraphs_for(Layout(4, True))] == list(SUBGRAPH_NAMES)
     assert [s.name for s in subgraphs_for(Layout(4, False))] == ["geometric", "fusion", "fine"]
-    assert geometric_inputs(3) == ("points_0", "points_1", "points_2", "neighbors_0", "neighbors_1", "neighbors_2",
-                                   "subsampling_0", "subsampling_1", "upsampling_1")
+    assert geometric_inputs(3) == (
+        "points_0",
+        "points_1",
+        "points_2",
+        "neighbors_0",
+        "neighbors_1",
+        "neighbors_2",
+        "subsampling_0",
+        "subsampling_1",
+        "upsampling_1",
+    )
     assert len(geometric_inputs(5)) == 4 * 5 - 3
     fusion = SUBGRAPHS["fusion"]
     assert fusion.input_names(Layout(4, False)) == ("ref_coarse", "src_coarse", "ref_points", "src_points")
@@ -105,10 +115,12 @@ def test_manifests_that_disagree_with_the_registry_are_refused(tmp_path):
     def fewer_stages(doc):
         doc["model"]["config"]["pyramid"]["num_stages"] = 3
 
-    for edit, message in ((rename_input, r"subgraph 'geometric' inputs \['pts_0'"),
-                          (unknown_subgraph, "unknown subgraph 'vision'"),
-                          (drop_visual, r"subgraphs \['visual'\] are not listed"),
-                          (fewer_stages, "3-stage")):
+    for edit, message in (
+        (rename_input, r"subgraph 'geometric' inputs \['pts_0'"),
+        (unknown_subgraph, "unknown subgraph 'vision'"),
+        (drop_visual, r"subgraphs \['visual'\] are not listed"),
+        (fewer_stages, "3-stage"),
+    ):
         with pytest.raises(BundleError, match=message):
             read_manifest(_edited_manifest(tmp_path / edit.__name__, edit))
 
@@ -116,9 +128,10 @@ def test_manifests_that_disagree_with_the_registry_are_refused(tmp_path):
 def test_runtime_feeds_carry_the_registry_names():
     """The pipeline's feeds (runtime/feeds.py) on the committed bundle: RecordingBundle checks every
     feed's names against the registry, so one registered pair covers every subgraph."""
+    from realdata import REDKITCHEN, load_rgbd, require
+
     from dinoreg_edge.quantize.calibration import RecordingBundle
     from dinoreg_edge.runtime.pipeline import Registrar
-    from realdata import REDKITCHEN, load_rgbd, require
 
     require(REDKITCHEN)
     _manifest(COMMITTED[0])

@@ -1,6 +1,7 @@
 """devices.synthetic against independent references: closed-form ray/plane and ray/sphere hits,
 signed distances of the primitives, reprojection between two views, brute-force overlap and voxel
 grids, and the statistics of the noise model."""
+
 from __future__ import annotations
 
 import subprocess
@@ -168,7 +169,7 @@ def test_sphere_depth_matches_closed_form_quadratic():
     d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
     d = d.reshape(-1, 3) @ R.T
     oc = o - sphere.centre
-    a, b, c = np.sum(d * d, 1), d @ oc, oc @ oc - sphere.radius ** 2
+    a, b, c = np.sum(d * d, 1), d @ oc, oc @ oc - sphere.radius**2
     disc = b * b - a * c
     inside = disc > 1e-3  # away from the silhouette
     t = (-b[inside] - np.sqrt(disc[inside])) / a[inside]
@@ -330,7 +331,7 @@ def test_kinect_noise_bounds_and_dropout(scene_small):
     inner[b:-b, b:-b] = True
     kept = (noisy.depth > 0) & inner
     # disparity step at depth z: dz = z^2 * step / (fx * baseline); plus mm rounding
-    quant = z ** 2 * noise.disparity_step / (noise.disparity_focal * noise.baseline) + noise.depth_step
+    quant = z**2 * noise.disparity_step / (noise.disparity_focal * noise.baseline) + noise.depth_step
     err = np.abs(noisy.depth - z)
     assert np.all(err[kept] <= 5 * noise.depth_sigma_coeff * z[kept] ** 2 + quant[kept] + 1e-6)
     assert np.abs(noisy.depth[kept] - z[kept]).mean() > 1e-4  # it did change something
@@ -353,8 +354,9 @@ def test_noise_free_by_default(scene_small):
 
 
 def test_smooth_trajectory_is_smooth_and_collision_free(scene_small):
-    poses = scene_small.smooth_trajectory(120, fps=30.0, rng=np.random.default_rng(0),
-                                          linear_speed=0.3, angular_speed=20.0)
+    poses = scene_small.smooth_trajectory(
+        120, fps=30.0, rng=np.random.default_rng(0), linear_speed=0.3, angular_speed=20.0
+    )
     assert poses.shape == (120, 4, 4)
     step = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
     assert step.max() < 0.3 / 30 * 1.5
@@ -428,8 +430,10 @@ def test_render_time_full_resolution():
     t0 = time.perf_counter()
     scene.render_depth(pose)
     depth_only = time.perf_counter() - t0
-    print(f"synthetic 640x480: scene build {build:.3f} s, render best {min(times):.3f} s "
-          f"(median {sorted(times)[1]:.3f} s), depth-only {depth_only:.3f} s")
+    print(
+        f"synthetic 640x480: scene build {build:.3f} s, render best {min(times):.3f} s "
+        f"(median {sorted(times)[1]:.3f} s), depth-only {depth_only:.3f} s"
+    )
     assert frame.color.shape == (480, 640, 3)
     assert np.allclose(frame.K, [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
     assert min(times) < 1.0

@@ -1,4 +1,5 @@
 """core/, calib/, data/, devices/ and runtime/ must import without torch (an edge box installs no PyTorch)."""
+
 from __future__ import annotations
 
 import subprocess
@@ -38,9 +39,12 @@ def test_edge_packages_import_without_torch():
 
 def test_command_line_loads_without_onnx_or_torch():
     # the edge install has neither: `dinoreg-edge --help` / `demo` must not need them at import time
-    probe = PROBE.replace('name == "torch" or name.startswith("torch.")',
-                          'name.split(".")[0] in ("torch", "onnx")').split("import dinoreg_edge")[0]
-    probe += ("import sys\nimport dinoreg_edge.cli\n"
-              "assert not {'torch', 'onnx'} & set(sys.modules), sorted({'torch', 'onnx'} & set(sys.modules))\n")
+    probe = PROBE.replace(
+        'name == "torch" or name.startswith("torch.")', 'name.split(".")[0] in ("torch", "onnx")'
+    ).split("import dinoreg_edge")[0]
+    probe += (
+        "import sys\nimport dinoreg_edge.cli\n"
+        "assert not {'torch', 'onnx'} & set(sys.modules), sorted({'torch', 'onnx'} & set(sys.modules))\n"
+    )
     proc = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr

@@ -1,16 +1,15 @@
 """Tracking by motion (runtime/tracking.py, the StreamRegistrar's tracking mode, the StreamTracker) on
 real frames with ground truth, and the trajectory metrics against closed-form answers."""
-from __future__ import annotations
 
+from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from realdata import DATA, REDKITCHEN, load_rgbd, require
 
-from dinoreg_edge.data.locations import MODELS_DIR
 from dinoreg_edge.core.trajectory_metrics import rigid_alignment, trajectory_error
 from dinoreg_edge.core.transforms import relative_rotation_error_deg
+from dinoreg_edge.data.locations import MODELS_DIR
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.runtime.tracking import TrackingSettings, check_tracking_mode
 
@@ -41,7 +40,7 @@ def test_a_rigidly_moved_trajectory_has_no_ate_and_no_rpe():
     gt = _helix()
     offset = _rot_z(40.0)
     offset[:3, 3] = [0.3, -1.0, 2.0]
-    est = offset[None] @ gt     # the same trajectory in another world frame
+    est = offset[None] @ gt  # the same trajectory in another world frame
     err = trajectory_error(est, gt)
     assert err.frames == 30 and err.ate_rmse_m < 1e-9
     assert err.rpe_translation_rmse_m < 1e-9 and err.rpe_rotation_rmse_deg < 1e-6
@@ -52,16 +51,16 @@ def test_a_rigidly_moved_trajectory_has_no_ate_and_no_rpe():
 def test_ate_and_rpe_of_known_errors():
     gt = _helix()
     est = gt.copy()
-    est[10:, 2, 3] += 0.1      # a 10 cm jump between frames 9 and 10, kept after
+    est[10:, 2, 3] += 0.1  # a 10 cm jump between frames 9 and 10, kept after
     err = trajectory_error(est, gt)
     # RPE: one of the 29 one-frame motions is 10 cm off
-    assert err.rpe_translation_rmse_m == pytest.approx(np.sqrt(0.1 ** 2 / 29), rel=1e-9)
+    assert err.rpe_translation_rmse_m == pytest.approx(np.sqrt(0.1**2 / 29), rel=1e-9)
     assert err.rpe_rotation_rmse_deg < 1e-6
     # ATE after the best rigid alignment is below the unaligned error and above zero
     unaligned = np.sqrt(np.mean(np.sum((est[:, :3, 3] - gt[:, :3, 3]) ** 2, axis=1)))
     assert 0.0 < err.ate_rmse_m < unaligned
     gt_nan = gt.copy()
-    gt_nan[5] = np.nan          # a frame without ground truth is left out
+    gt_nan[5] = np.nan  # a frame without ground truth is left out
     assert trajectory_error(est, gt_nan).frames == 29
     with pytest.raises(InputError, match="one length"):
         trajectory_error(est[:5], gt)
@@ -110,7 +109,7 @@ def test_a_prediction_is_refined_to_the_ground_truth_and_a_wrong_one_refused(reg
     bad[:3, 3] += [0.4, 0.0, 0.0]
     wrong = registrar.track(ref, src, bad)
     assert not wrong.accepted and wrong.reason
-    assert not ref.complete and not src.complete     # tracking ran no model stage
+    assert not ref.complete and not src.complete  # tracking ran no model stage
 
 
 def test_a_frame_of_another_place_is_not_tracked(registrar):
@@ -118,8 +117,9 @@ def test_a_frame_of_another_place_is_not_tracked(registrar):
     shelf = require(DATA / "apc-shelf" / "seq-A")
     c0, d0, K, _ = load_rgbd(scan, 0)
     c2, d2, K2, _ = load_rgbd(shelf, 0)
-    out = registrar.track(registrar.prepare_rgbd(c0, d0, K, lazy=True), registrar.prepare_rgbd(c2, d2, K2, lazy=True),
-                          np.eye(4))
+    out = registrar.track(
+        registrar.prepare_rgbd(c0, d0, K, lazy=True), registrar.prepare_rgbd(c2, d2, K2, lazy=True), np.eye(4)
+    )
     assert not out.accepted
 
 
@@ -159,7 +159,7 @@ def test_stream_tracks_with_a_prior_and_falls_back_to_the_model(registrar):
     far[:3, 3] = [0.5, 0.0, 0.0]
     fallback = stream.register("key", "new", far)
     assert fallback.ok and not fallback.tracked and fallback.tracking["accepted"] is False
-    assert "src_geometric" not in fallback.timings_ms     # paid by the call before
+    assert "src_geometric" not in fallback.timings_ms  # paid by the call before
     assert np.linalg.norm(fallback.T[:3, 3] - T_gt[:3, 3]) < 0.05
 
 
@@ -176,7 +176,7 @@ def test_stream_tracker_on_a_real_sequence_tracks_most_frames_near_the_ground_tr
         est.append(step.T_world)
         gt.append(pose)
         tracked += int(step.result is not None and step.result.tracked)
-    assert tracked == 11                      # every frame after the first, without the model
+    assert tracked == 11  # every frame after the first, without the model
     err = trajectory_error(np.asarray(est), np.asarray(gt))
     assert err.ate_rmse_m < 0.03 and err.rpe_rotation_rmse_deg < 1.0
 
@@ -186,8 +186,23 @@ def test_trajectory_bench_on_real_frames(tmp_path):
 
     scan = require(REDKITCHEN)
     out = tmp_path / "t.json"
-    main([str(scan), "--frames", "8", "--bundle", str(require(BUNDLE)), "--tracker", "dinoreg",
-          "--tracker", "open3d-multiscale", "--json-out", str(out), "--plot", str(tmp_path / "t.png")])
+    main(
+        [
+            str(scan),
+            "--frames",
+            "8",
+            "--bundle",
+            str(require(BUNDLE)),
+            "--tracker",
+            "dinoreg",
+            "--tracker",
+            "open3d-multiscale",
+            "--json-out",
+            str(out),
+            "--plot",
+            str(tmp_path / "t.png"),
+        ]
+    )
     import json
 
     report = json.loads(out.read_text())
@@ -218,8 +233,16 @@ def test_run_on_a_real_tum_replay_tracks_and_follows_the_ground_truth(tmp_path):
 
     tum = require(DATA / "tum-fr1-xyz")
     deploy = tmp_path / "deploy.yaml"
-    deploy.write_text(yaml.safe_dump({"bundle": str(require(BUNDLE)), "source": {"type": "tum", "path": str(tum)},
-                                      "runtime": {"threads": 2}, "outputs": {"dir": str(tmp_path / "out")}}))
+    deploy.write_text(
+        yaml.safe_dump(
+            {
+                "bundle": str(require(BUNDLE)),
+                "source": {"type": "tum", "path": str(tum)},
+                "runtime": {"threads": 2},
+                "outputs": {"dir": str(tmp_path / "out")},
+            }
+        )
+    )
     summary = run_stream(load_deploy_config(deploy), max_frames=15, say=lambda _m: None)
     assert summary["ok"] and summary["processed"] == 15
     assert summary["tracked"] >= 12 and summary["tracked"] <= summary["registered"] == 14
@@ -257,7 +280,7 @@ def test_completing_a_lazy_frame_reuses_its_dense_cloud(registrar, monkeypatch):
     monkeypatch.setattr(preprocess, "dense_cloud", counting)
     frame = registrar.prepare_rgbd(c0, d0, K, lazy=True)
     full = registrar.prepare_rgbd(c0, d0, K)
-    assert len(calls) == 2                   # one each
+    assert len(calls) == 2  # one each
     registrar.complete(frame)
-    assert len(calls) == 2                   # completion built no second dense cloud
+    assert len(calls) == 2  # completion built no second dense cloud
     np.testing.assert_array_equal(frame.geometry.superpoints, full.geometry.superpoints)

@@ -1,4 +1,5 @@
 """Trainer: exact resume, overfitting one pair, augmentation geometry, the ``train`` command."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -24,7 +25,8 @@ def _micro_config():
     """The tiny preset cut down (1 ViT block, one self/cross pair, 30 Sinkhorn iterations) for speed."""
     cfg = build_preset("tiny")
     return dataclasses.replace(
-        cfg, vit=dataclasses.replace(cfg.vit, depth=1),
+        cfg,
+        vit=dataclasses.replace(cfg.vit, depth=1),
         transformer=dataclasses.replace(cfg.transformer, blocks=("self", "cross")),
         matching=dataclasses.replace(cfg.matching, sinkhorn_iterations=30),
     )
@@ -38,8 +40,10 @@ def kitchen_pairs():
     for i in (0, 20, 40):
         color, depth, K, pose = load_rgbd(REDKITCHEN, i)
         frames[i] = (frame_from_rgbd(color, depth, K, cfg), pose)
-    pairs = [TrainingPair(frames[a][0], frames[b][0], np.linalg.inv(frames[a][1]) @ frames[b][1], f"k:{a}-{b}", "scan")
-             for a, b in ((0, 20), (20, 40))]
+    pairs = [
+        TrainingPair(frames[a][0], frames[b][0], np.linalg.inv(frames[a][1]) @ frames[b][1], f"k:{a}-{b}", "scan")
+        for a, b in ((0, 20), (20, 40))
+    ]
     return cfg, pairs
 
 
@@ -90,7 +94,8 @@ def _coarse_micro_config():
     cfg = _micro_config()
     pyramid = PyramidConfig(4, 0.05, 2.5 * 0.05, cfg.pyramid.neighbor_limits)
     return dataclasses.replace(
-        cfg, pyramid=pyramid,
+        cfg,
+        pyramid=pyramid,
         backbone=dataclasses.replace(cfg.backbone, init_radius=pyramid.init_radius, init_sigma=2 * pyramid.voxel_size),
         loss=dataclasses.replace(cfg.loss, num_targets=64),
     )
@@ -101,15 +106,25 @@ def test_tiny_run_overfits_one_pair(tmp_path):
     torch.set_num_threads(2)
     cfg = _coarse_micro_config()
     (c0, d0, K, p0), (c1, d1, _, p1) = load_rgbd(REDKITCHEN, 0), load_rgbd(REDKITCHEN, 20)
-    pair = TrainingPair(frame_from_rgbd(c0, d0, K, cfg), frame_from_rgbd(c1, d1, K, cfg), np.linalg.inv(p0) @ p1,
-                        "k:0-20", "scan")
-    tc = TrainConfig(steps=80, lr=2e-3, lr_decay=1.0, checkpoint_every=1000, validate_every=0, seed=0,
-                     augmentation=Augmentation(0.0, 0.0, 0.0))
+    pair = TrainingPair(
+        frame_from_rgbd(c0, d0, K, cfg), frame_from_rgbd(c1, d1, K, cfg), np.linalg.inv(p0) @ p1, "k:0-20", "scan"
+    )
+    tc = TrainConfig(
+        steps=80,
+        lr=2e-3,
+        lr_decay=1.0,
+        checkpoint_every=1000,
+        validate_every=0,
+        seed=0,
+        augmentation=Augmentation(0.0, 0.0, 0.0),
+    )
     trainer = Trainer(build_model(cfg, seed=0), [pair], tc, tmp_path)
     trainer.run()
     losses = [r["loss"] for r in trainer.history]
     start, end = np.mean(losses[:3]), np.mean(losses[-3:])
-    print(f"overfit one pair: loss {start:.3f} -> {end:.3f} ({100 * (1 - end / start):.0f} % lower) in {len(losses)} steps")
+    print(
+        f"overfit one pair: loss {start:.3f} -> {end:.3f} ({100 * (1 - end / start):.0f} % lower) in {len(losses)} steps"
+    )
     assert end < 0.5 * start
     png = plot_history(trainer.history, [{"step": 80, "PIR": 0.5, "IR": 0.4, "RR": 1.0}], tmp_path / "loss.png")
     assert png.stat().st_size > 10_000
@@ -151,12 +166,22 @@ def test_rigid_augmentation_keeps_ground_truth_consistent(kitchen_pairs):
 def _write_pairs(path, frames):
     poses = {i: np.loadtxt(REDKITCHEN / f"frame-{i:06d}.pose.txt") for f in frames for i in f}
     K = np.loadtxt(REDKITCHEN / "camera-intrinsics.txt").tolist()
-    doc = {"K": K, "depth_scale": 1000.0, "pairs": [
-        {"ref": {"color": f"frame-{a:06d}.color.jpg", "depth": f"frame-{a:06d}.depth.png"},
-         "src": {"color": f"frame-{b:06d}.color.jpg", "depth": f"frame-{b:06d}.depth.png"},
-         "T": (np.linalg.inv(poses[a]) @ poses[b]).tolist(), "overlap": ov, "scene": "redkitchen",
-         "ref_index": a, "src_index": b}
-        for (a, b), ov in zip(frames, (0.5, 0.2))]}
+    doc = {
+        "K": K,
+        "depth_scale": 1000.0,
+        "pairs": [
+            {
+                "ref": {"color": f"frame-{a:06d}.color.jpg", "depth": f"frame-{a:06d}.depth.png"},
+                "src": {"color": f"frame-{b:06d}.color.jpg", "depth": f"frame-{b:06d}.depth.png"},
+                "T": (np.linalg.inv(poses[a]) @ poses[b]).tolist(),
+                "overlap": ov,
+                "scene": "redkitchen",
+                "ref_index": a,
+                "src_index": b,
+            }
+            for (a, b), ov in zip(frames, (0.5, 0.2))
+        ],
+    }
     path.write_text(json.dumps(doc))
     return path
 
@@ -165,8 +190,23 @@ def test_train_command_runs_resumes_and_refuses_overwrite(tmp_path):
     require(REDKITCHEN)
     pairs = _write_pairs(tmp_path / "pairs.json", [(0, 20), (20, 40)])
     out = tmp_path / "run"
-    args = ["train", "--out", str(out), "--pairs", str(pairs), "--root", str(REDKITCHEN), "--val-pairs", str(pairs),
-            "--val-count", "2", "--validate-every", "2", "--checkpoint-every", "1"]
+    args = [
+        "train",
+        "--out",
+        str(out),
+        "--pairs",
+        str(pairs),
+        "--root",
+        str(REDKITCHEN),
+        "--val-pairs",
+        str(pairs),
+        "--val-count",
+        "2",
+        "--validate-every",
+        "2",
+        "--checkpoint-every",
+        "1",
+    ]
     runner = CliRunner()
     r = runner.invoke(app, args + ["--steps", "2"])
     assert r.exit_code == 0, r.output
@@ -177,8 +217,11 @@ def test_train_command_runs_resumes_and_refuses_overwrite(tmp_path):
     assert r.exit_code == 2 and "--resume" in r.output
     r = runner.invoke(app, args + ["--steps", "3", "--resume"])
     assert r.exit_code == 0, r.output
-    steps = [json.loads(line)["step"] for line in (out / "history.jsonl").read_text().splitlines()
-             if json.loads(line)["kind"] == "step"]
+    steps = [
+        json.loads(line)["step"]
+        for line in (out / "history.jsonl").read_text().splitlines()
+        if json.loads(line)["kind"] == "step"
+    ]
     assert steps == [0, 1, 2]
     r = runner.invoke(app, ["train", "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "nothing to train on" in r.output
@@ -188,8 +231,23 @@ def test_train_command_runs_resumes_and_refuses_overwrite(tmp_path):
     import torch
 
     tuned = tmp_path / "tuned"
-    init_args = ["train", "--out", str(tuned), "--pairs", str(pairs), "--root", str(REDKITCHEN), "--steps", "1",
-                 "--lr", "0", "--checkpoint-every", "1", "--init", str(out / "last.pt")]
+    init_args = [
+        "train",
+        "--out",
+        str(tuned),
+        "--pairs",
+        str(pairs),
+        "--root",
+        str(REDKITCHEN),
+        "--steps",
+        "1",
+        "--lr",
+        "0",
+        "--checkpoint-every",
+        "1",
+        "--init",
+        str(out / "last.pt"),
+    ]
     r = runner.invoke(app, init_args)
     assert r.exit_code == 0, r.output
     start = torch.load(out / "last.pt", weights_only=True)
@@ -208,8 +266,9 @@ def test_release_checkpoint_is_half_size_and_loads_as_float32(tmp_path):
     model = build_model(cfg, seed=0)
     frame = TrainingPair(None, None, np.eye(4), "unused", "scan")  # the trainer only needs a non-empty list
     trainer = Trainer(model, [frame], TrainConfig(), tmp_path)
-    trainer.history = [{"step": i, "loss": 3.0 - i / 100, "coarse_loss": 1.0, "fine_loss": 2.0 - i / 100}
-                       for i in range(200)]
+    trainer.history = [
+        {"step": i, "loss": 3.0 - i / 100, "coarse_loss": 1.0, "fine_loss": 2.0 - i / 100} for i in range(200)
+    ]
     trainer.step = 200
     trainer.validation = [{"step": 200, "PIR": 0.3, "IR": 0.2, "RR": 0.5}]
     full = trainer.save(tmp_path / "last.pt")

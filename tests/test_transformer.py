@@ -4,6 +4,7 @@ References are independent of the implementation: explicit block-diagonal rotati
 with torch.block_diag, naive numpy loops for distances / k-NN triplet angles, scipy rotations for
 rigid invariance, and hand-written per-pair score loops.
 """
+
 from __future__ import annotations
 
 import math
@@ -84,7 +85,10 @@ def test_apply_rotary_equals_block_diagonal_matrices():
     print(f"apply_rotary vs block-diag R(p): max abs diff {err:.2e}")
     assert err < 1e-12
     # Rotating the full D-vector with D/2 angles == rotating each head's slice with its own angles.
-    heads = [apply_rotary(x[:, h * 4 : (h + 1) * 4], cos[:, h * 2 : (h + 1) * 2], sin[:, h * 2 : (h + 1) * 2]) for h in range(4)]
+    heads = [
+        apply_rotary(x[:, h * 4 : (h + 1) * 4], cos[:, h * 2 : (h + 1) * 2], sin[:, h * 2 : (h + 1) * 2])
+        for h in range(4)
+    ]
     assert torch.allclose(torch.cat(heads, dim=1), got, atol=1e-12)
     with pytest.raises(TransformerInputError):
         apply_rotary(x, cos[:, :3], sin[:, :3])
@@ -344,11 +348,14 @@ def test_cross_block_updates_src_from_updated_ref():
 
 # The standard preset (hidden 256) for DINOReg's own mode; the fallback modes at a smaller width so the
 # file stays fast on 2 cores (the O(N^2 k D^2) angle embedding dominates the run time).
-@pytest.mark.parametrize("pe, overrides", [
-    ("mixed", {}),
-    ("geometric", {"hidden_dim": 64, "output_dim": 48}),
-    ("none", {"hidden_dim": 64, "output_dim": 48}),
-])
+@pytest.mark.parametrize(
+    "pe, overrides",
+    [
+        ("mixed", {}),
+        ("geometric", {"hidden_dim": 64, "output_dim": 48}),
+        ("none", {"hidden_dim": 64, "output_dim": 48}),
+    ],
+)
 def test_transformer_runs_with_finite_gradients(pe, overrides):
     torch.manual_seed(0)
     model = VisualGeometricTransformer.from_preset("standard", input_dim=64, pe=pe, **overrides)
@@ -358,15 +365,19 @@ def test_transformer_runs_with_finite_gradients(pe, overrides):
     assert ref_out.shape == (300, dout) and src_out.shape == (250, dout)
     (ref_out.square().mean() + src_out.square().mean()).backward()
     grads = {n: p.grad for n, p in model.named_parameters()}
-    assert all(g is not None and torch.isfinite(g).all() for g in grads.values()), [n for n, g in grads.items() if g is None]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads.values()), [
+        n for n, g in grads.items() if g is None
+    ]
     if pe == "mixed":
         assert grads["positional.mlp_pp.2.weight"].abs().sum() > 0
         assert grads["positional.mlp_p.2.weight"].abs().sum() > 0
     if pe != "none":
         assert grads["embedding.proj_r.weight"].abs().sum() > 0
         assert grads["embedding.proj_a.weight"].abs().sum() > 0
-    print(f"pe={pe}: ref {tuple(ref_out.shape)} src {tuple(src_out.shape)}, "
-          f"grad norm {torch.sqrt(sum((g.double() ** 2).sum() for g in grads.values())).item():.3g}")
+    print(
+        f"pe={pe}: ref {tuple(ref_out.shape)} src {tuple(src_out.shape)}, "
+        f"grad norm {torch.sqrt(sum((g.double() ** 2).sum() for g in grads.values())).item():.3g}"
+    )
 
 
 def test_ref_output_is_permutation_equivariant():

@@ -1,4 +1,5 @@
 """The dense view check (runtime/view_check.py): closed-form walls and a rendered room with its true pose."""
+
 from __future__ import annotations
 
 import cv2
@@ -29,10 +30,12 @@ def test_a_wall_against_itself_moved_and_mirrored() -> None:
     color = _texture()
     ref = DepthView.from_rgbd(color, _wall(), K)
     same = view_agreement(ref, ref, np.eye(4))
-    assert same.free_space == 0.0 and same.consistent > 0.97 and same.correlation > 0.99 and same.detail_correlation > 0.99
+    assert (
+        same.free_space == 0.0 and same.consistent > 0.97 and same.correlation > 0.99 and same.detail_correlation > 0.99
+    )
 
     T = np.eye(4)
-    T[2, 3] = -0.5     # src points land 0.5 m in front of the surface the ref camera saw
+    T[2, 3] = -0.5  # src points land 0.5 m in front of the surface the ref camera saw
     assert view_agreement(ref, ref, T).free_space == 1.0
 
     mirror = DepthView.from_rgbd(np.ascontiguousarray(color[:, ::-1]), _wall(), K)
@@ -44,7 +47,7 @@ def test_a_wall_against_itself_moved_and_mirrored() -> None:
 def test_geometry_only_views_and_empty_depth() -> None:
     ref = DepthView.from_rgbd(None, _wall(), K)
     agreement = view_agreement(ref, ref, np.eye(4))
-    assert agreement.correlation == 0.0 and agreement.consistent > 0.97       # no colour: not measured
+    assert agreement.correlation == 0.0 and agreement.consistent > 0.97  # no colour: not measured
     assert DepthView.from_rgbd(None, np.zeros((H, W), np.float32), K) is None
     assert set(agreement.to_json()) == {"free_space", "consistent", "correlation", "detail_correlation"}
 

@@ -170,8 +170,7 @@ def _to_chunked(sd: dict[str, torch.Tensor], depth: int, chunks: int = 2) -> dic
 
 
 def _ours(registers: int = 0, **kw: object) -> DinoV2ViT:
-    cfg = ViTConfig(embed_dim=DIM, depth=DEPTH, num_heads=HEADS, num_register_tokens=registers,
-                    input_size=INPUT, **kw)
+    cfg = ViTConfig(embed_dim=DIM, depth=DEPTH, num_heads=HEADS, num_register_tokens=registers, input_size=INPUT, **kw)
     return DinoV2ViT(cfg).eval()
 
 
@@ -351,8 +350,9 @@ def test_frozen_table_exports_without_resize(tmp_path) -> None:
     path = tmp_path / "vit.onnx"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # tracer warnings about the Python-side shape check
-        torch.onnx.export(model, (x,), str(path), dynamo=False, opset_version=17,
-                          input_names=["images"], output_names=["features"])
+        torch.onnx.export(
+            model, (x,), str(path), dynamo=False, opset_version=17, input_names=["images"], output_names=["features"]
+        )
     ops = {n.op_type for n in onnx.load(str(path)).graph.node}
     assert "Resize" not in ops, sorted(ops)
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])

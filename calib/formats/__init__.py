@@ -2,6 +2,7 @@
 
 YAML is parsed with ``yaml.safe_load`` only; OpenCV files with ``cv2.FileStorage``.
 """
+
 from __future__ import annotations
 
 from dinoreg_edge.calib.formats.dispatch import (
@@ -37,9 +38,26 @@ from dinoreg_edge.calib.formats.threedmatch import (
 )
 
 __all__ = [
-    "FORMATS", "KalibrCamera", "KittiCalib", "detect_format", "image_size_of", "kitti_from_camera_lidar",
-    "load_calibration", "load_camera", "load_kitti_calibration", "parse_ros_camera_info", "read_3dmatch_intrinsics",
-    "read_kalibr_camchain", "read_kalibr_camera", "read_kitti_calib", "read_opencv_yaml", "read_ros_camera_info",
-    "save_calibration", "write_3dmatch_intrinsics", "write_kalibr_camchain", "write_kitti_calib",
-    "write_opencv_yaml", "write_ros_camera_info",
+    "FORMATS",
+    "KalibrCamera",
+    "KittiCalib",
+    "detect_format",
+    "image_size_of",
+    "kitti_from_camera_lidar",
+    "load_calibration",
+    "load_camera",
+    "load_kitti_calibration",
+    "parse_ros_camera_info",
+    "read_3dmatch_intrinsics",
+    "read_kalibr_camchain",
+    "read_kalibr_camera",
+    "read_kitti_calib",
+    "read_opencv_yaml",
+    "read_ros_camera_info",
+    "save_calibration",
+    "write_3dmatch_intrinsics",
+    "write_kalibr_camchain",
+    "write_kitti_calib",
+    "write_opencv_yaml",
+    "write_ros_camera_info",
 ]

@@ -1,8 +1,10 @@
 """Helpers shared by the calibration file readers and writers: error messages, YAML, numbers."""
+
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Mapping, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -84,8 +86,12 @@ def read_text(path: Path, fmt: str) -> str:
     except OSError as exc:
         raise fail(fmt, path, f"cannot read file ({exc.strerror or exc})") from None
     except UnicodeDecodeError as exc:
-        raise fail(fmt, path, f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start}); "
-                              "a calibration file is a text file (binary or another encoding?)") from None
+        raise fail(
+            fmt,
+            path,
+            f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start}); "
+            "a calibration file is a text file (binary or another encoding?)",
+        ) from None
 
 
 def num_str(value: float) -> str:

@@ -3,6 +3,7 @@
 Every format is an entry of :data:`calib.formats.registry.REGISTRY` (detect, read, write); the
 functions here only walk it.
 """
+
 from __future__ import annotations
 
 import os

@@ -14,19 +14,30 @@
 Only the ``pinhole`` camera model maps onto :class:`Camera` (omni, ds, eucm are refused). Kalibr's
 radtan has 4 coefficients; a camera with k3 (or more) cannot be written as radtan.
 """
+
 from __future__ import annotations
 
 import os
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
 from dinoreg_edge.calib.camera import EQUIDISTANT, Camera, intrinsic_matrix
 from dinoreg_edge.calib.extrinsics import validate_transform
-from dinoreg_edge.calib.formats._common import checked, dump_yaml, fail, floats, integer, load_yaml, numbers, require_key
+from dinoreg_edge.calib.formats._common import (
+    checked,
+    dump_yaml,
+    fail,
+    floats,
+    integer,
+    load_yaml,
+    numbers,
+    require_key,
+)
 from dinoreg_edge.core.transforms import invert_transform
 
 FORMAT = "kalibr camchain"
@@ -61,16 +72,29 @@ class KalibrCamera:
             return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
 
         return (
-            self.camera == other.camera and same(self.T_cam_imu, other.T_cam_imu)
-            and same(self.T_cn_cnm1, other.T_cn_cnm1) and same(self.T_cam_lidar, other.T_cam_lidar)
-            and self.rostopic == other.rostopic and dict(self.extra or {}) == dict(other.extra or {})
+            self.camera == other.camera
+            and same(self.T_cam_imu, other.T_cam_imu)
+            and same(self.T_cn_cnm1, other.T_cn_cnm1)
+            and same(self.T_cam_lidar, other.T_cam_lidar)
+            and self.rostopic == other.rostopic
+            and dict(self.extra or {}) == dict(other.extra or {})
         )
 
     __hash__ = None  # type: ignore[assignment]
 
 
-_KNOWN = {"camera_model", "intrinsics", "distortion_model", "distortion_coeffs", "resolution", "rostopic",
-          "T_cam_imu", "T_cn_cnm1", "T_cam_lidar", "T_lidar_cam"}
+_KNOWN = {
+    "camera_model",
+    "intrinsics",
+    "distortion_model",
+    "distortion_coeffs",
+    "resolution",
+    "rostopic",
+    "T_cam_imu",
+    "T_cn_cnm1",
+    "T_cam_lidar",
+    "T_lidar_cam",
+}
 
 
 def _transform(entry: Mapping[str, Any], key: str, path: Any, cam: str) -> np.ndarray | None:
@@ -86,8 +110,7 @@ def _parse_entry(cam: str, entry: Any, path: Any) -> KalibrCamera:
     model = str(require_key(entry, "camera_model", FORMAT, path, cam))
     if model != "pinhole":
         raise fail(FORMAT, path, f"{cam}.camera_model: only 'pinhole' is supported, got {model!r}")
-    fu, fv, pu, pv = numbers(require_key(entry, "intrinsics", FORMAT, path, cam), FORMAT, path,
-                             f"{cam}.intrinsics", 4)
+    fu, fv, pu, pv = numbers(require_key(entry, "intrinsics", FORMAT, path, cam), FORMAT, path, f"{cam}.intrinsics", 4)
     res = require_key(entry, "resolution", FORMAT, path, cam)
     if not isinstance(res, (list, tuple)) or len(res) != 2:
         raise fail(FORMAT, path, f"key '{cam}.resolution': expected [width, height], got {res!r}")
@@ -98,22 +121,39 @@ def _parse_entry(cam: str, entry: Any, path: Any) -> KalibrCamera:
         raise fail(FORMAT, path, f"{cam}.distortion_model: expected radtan, equidistant or none, got {dist_model!r}")
     if dist_model == "none":
         coeffs = np.zeros(4)
-        if "distortion_coeffs" in entry and np.any(numbers(entry["distortion_coeffs"], FORMAT, path,
-                                                           f"{cam}.distortion_coeffs") != 0):
+        if "distortion_coeffs" in entry and np.any(
+            numbers(entry["distortion_coeffs"], FORMAT, path, f"{cam}.distortion_coeffs") != 0
+        ):
             raise fail(FORMAT, path, f"{cam}.distortion_coeffs: non-zero coefficients with distortion_model none")
     else:
-        coeffs = numbers(require_key(entry, "distortion_coeffs", FORMAT, path, cam), FORMAT, path,
-                         f"{cam}.distortion_coeffs", 4)
+        coeffs = numbers(
+            require_key(entry, "distortion_coeffs", FORMAT, path, cam), FORMAT, path, f"{cam}.distortion_coeffs", 4
+        )
     model = "equidistant" if dist_model == "equidistant" else "radtan"
-    camera = checked(FORMAT, path, lambda: Camera(K=intrinsic_matrix(fu, fv, pu, pv), image_size=(width, height),
-                                                  distortion=coeffs, distortion_model=model, name=cam))
+    camera = checked(
+        FORMAT,
+        path,
+        lambda: Camera(
+            K=intrinsic_matrix(fu, fv, pu, pv),
+            image_size=(width, height),
+            distortion=coeffs,
+            distortion_model=model,
+            name=cam,
+        ),
+    )
     T_cam_lidar = _transform(entry, "T_cam_lidar", path, cam)
     if T_cam_lidar is None and "T_lidar_cam" in entry:
         T_cam_lidar = invert_transform(_transform(entry, "T_lidar_cam", path, cam))
     rostopic = entry.get("rostopic")
     extra = {k: v for k, v in entry.items() if k not in _KNOWN}
-    return KalibrCamera(camera, _transform(entry, "T_cam_imu", path, cam), _transform(entry, "T_cn_cnm1", path, cam),
-                        T_cam_lidar, None if rostopic is None else str(rostopic), extra or None)
+    return KalibrCamera(
+        camera,
+        _transform(entry, "T_cam_imu", path, cam),
+        _transform(entry, "T_cn_cnm1", path, cam),
+        T_cam_lidar,
+        None if rostopic is None else str(rostopic),
+        extra or None,
+    )
 
 
 def parse_kalibr_camchain(data: Any, path: Any = "<dict>") -> dict[str, KalibrCamera]:
@@ -149,8 +189,12 @@ def _entry_dict(entry: KalibrCamera, path: Any, cam: str) -> dict[str, Any]:
         model, coeffs = "equidistant", D
     else:
         if np.any(D[4:] != 0):
-            raise fail(FORMAT, path, f"{cam}: Kalibr radtan holds 4 coefficients (k1, k2, r1, r2); "
-                                     f"this camera has k3..k6 = {D[4:].tolist()}")
+            raise fail(
+                FORMAT,
+                path,
+                f"{cam}: Kalibr radtan holds 4 coefficients (k1, k2, r1, r2); "
+                f"this camera has k3..k6 = {D[4:].tolist()}",
+            )
         model, coeffs = "radtan", D[:4]
     out: dict[str, Any] = {
         "camera_model": "pinhole",

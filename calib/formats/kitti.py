@@ -16,14 +16,15 @@ represents the KITTI projection exactly: K_i @ (T_cam_lidar @ [x; 1])[:3] = P_i 
 The files hold no image size: it is read from an image (``image_path``) or given; the default
 1242 x 375 is the most common KITTI size (sizes vary per drive, e.g. 1224 x 370).
 """
+
 from __future__ import annotations
 
 import os
 import re
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 
@@ -118,9 +119,12 @@ class KittiCalib:
             return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
 
         return (
-            sorted(self.P) == sorted(other.P) and all(np.array_equal(self.P[i], other.P[i]) for i in self.P)
-            and same(self.Tr_velo_to_cam, other.Tr_velo_to_cam) and same(self.R0_rect, other.R0_rect)
-            and same(self.Tr_imu_to_velo, other.Tr_imu_to_velo) and self.variant == other.variant
+            sorted(self.P) == sorted(other.P)
+            and all(np.array_equal(self.P[i], other.P[i]) for i in self.P)
+            and same(self.Tr_velo_to_cam, other.Tr_velo_to_cam)
+            and same(self.R0_rect, other.R0_rect)
+            and same(self.Tr_imu_to_velo, other.Tr_imu_to_velo)
+            and self.variant == other.variant
             and sorted(self.extra) == sorted(other.extra)
             and all(np.array_equal(self.extra[k], other.extra[k]) for k in self.extra)
         )
@@ -131,8 +135,9 @@ class KittiCalib:
 def _matrix(values: Mapping[str, np.ndarray], key: str, shape: tuple[int, int], path: object) -> np.ndarray:
     arr = values[key]
     if arr.size != shape[0] * shape[1]:
-        raise fail(FORMAT, path, f"key {key!r}: expected {shape[0] * shape[1]} numbers ({shape[0]}x{shape[1]}), "
-                                 f"got {arr.size}")
+        raise fail(
+            FORMAT, path, f"key {key!r}: expected {shape[0] * shape[1]} numbers ({shape[0]}x{shape[1]}), got {arr.size}"
+        )
     if not np.isfinite(arr).all():
         raise fail(FORMAT, path, f"key {key!r}: contains non-finite values: {arr.tolist()}")
     return arr.reshape(shape)
@@ -238,8 +243,12 @@ def kitti_from_camera_lidar(calib: CameraLidarCalibration, camera: int = 2, vari
     if variant not in ("object", "odometry"):
         raise fail(FORMAT, "<write>", f"variant must be 'object' or 'odometry', got {variant!r}")
     if calib.camera.is_distorted:
-        raise fail(FORMAT, "<write>", "KITTI files describe rectified (undistorted) cameras; this camera has "
-                                      f"distortion {calib.camera.distortion.tolist()}")
+        raise fail(
+            FORMAT,
+            "<write>",
+            "KITTI files describe rectified (undistorted) cameras; this camera has "
+            f"distortion {calib.camera.distortion.tolist()}",
+        )
     P = {camera: np.hstack([np.array(calib.camera.K), np.zeros((3, 1))])}
     R0 = np.eye(3) if variant == "object" else None
     return KittiCalib(P, np.array(calib.T_cam_lidar[:3]), R0, None, variant)

@@ -20,6 +20,7 @@ alternative key names (``cameraMatrix``/``K``, ``dist_coeffs``/``distCoeffs``/``
 Optional keys: ``distortion_model`` (``plumb_bob`` default, or ``equidistant`` / ``fisheye``),
 ``camera_name``, ``frame_id``.
 """
+
 from __future__ import annotations
 
 import os
@@ -85,8 +86,12 @@ class _Storage:
             mat = node.mat()
         except cv2.error as exc:  # e.g. rows x cols disagreeing with the number of data values
             reason = getattr(exc, "err", "") or str(exc).strip().splitlines()[-1]
-            raise fail(FORMAT, self.path, f"key {keys[0]!r}: not a valid !!opencv-matrix (rows x cols must match the "
-                                          f"number of data values; OpenCV: {reason})") from None
+            raise fail(
+                FORMAT,
+                self.path,
+                f"key {keys[0]!r}: not a valid !!opencv-matrix (rows x cols must match the "
+                f"number of data values; OpenCV: {reason})",
+            ) from None
         if mat is None:
             raise fail(FORMAT, self.path, f"key {keys[0]!r}: expected an !!opencv-matrix or a list of numbers")
         return np.asarray(mat, dtype=np.float64)
@@ -115,8 +120,18 @@ def read_opencv_yaml(path: str | os.PathLike[str]) -> Camera:
         frame_id = fs.string("frame_id")
     finally:
         fs.close()
-    return checked(FORMAT, path, lambda: Camera(K=K.reshape(3, 3), image_size=(width, height), distortion=D,
-                                                distortion_model=model, name=name, frame_id=frame_id))
+    return checked(
+        FORMAT,
+        path,
+        lambda: Camera(
+            K=K.reshape(3, 3),
+            image_size=(width, height),
+            distortion=D,
+            distortion_model=model,
+            name=name,
+            frame_id=frame_id,
+        ),
+    )
 
 
 def write_opencv_yaml(path: str | os.PathLike[str], camera: Camera) -> None:

@@ -14,6 +14,7 @@ parser and writer, plus the three functions below) and one :class:`CalibrationFo
 
 The functions for the five built-in formats are adapters over their modules, below.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -88,8 +89,12 @@ class CalibrationFormat:
 def check_size(camera: Camera, size: Size, fmt: str, path: Path) -> None:
     """A file that records its image size must agree with the size the caller gave."""
     if size is not None and camera.image_size != size:
-        raise fail(fmt, path, f"the file is for {camera.width}x{camera.height} images but {size[0]}x{size[1]} "
-                              "was given (use Camera.scaled for a resized image)")
+        raise fail(
+            fmt,
+            path,
+            f"the file is for {camera.width}x{camera.height} images but {size[0]}x{size[1]} "
+            "was given (use Camera.scaled for a resized image)",
+        )
 
 
 # ------------------------------------------------------------------ adapters of the built-in formats
@@ -148,7 +153,9 @@ def _read_kalibr(path: Path, size: Size, camera: Any) -> Calibration:
 
 
 def _write_kalibr(path: Path, cam: Camera, lidar: CameraLidarCalibration | None, index: int) -> None:
-    kalibr.write_kalibr_camchain(path, kalibr.KalibrCamera(cam, T_cam_lidar=None if lidar is None else lidar.T_cam_lidar))
+    kalibr.write_kalibr_camchain(
+        path, kalibr.KalibrCamera(cam, T_cam_lidar=None if lidar is None else lidar.T_cam_lidar)
+    )
 
 
 def _is_kitti(probe: Probe) -> bool:
@@ -169,16 +176,50 @@ def _write_kitti(path: Path, cam: Camera, lidar: CameraLidarCalibration | None, 
 
 
 # ------------------------------------------------------------------ the registry (listing order = FORMATS)
-REGISTRY: dict[str, CalibrationFormat] = {f.name: f for f in (
-    CalibrationFormat("3dmatch", "3DMatch", "3DMatch camera-intrinsics.txt (3x3 numbers)", 30,
-                      _is_3dmatch, _read_3dmatch, _write_3dmatch, has_image_size=False),
-    CalibrationFormat("ros", "ROS camera_info", "ROS camera_info YAML (camera_matrix, image_width, ...)", 50,
-                      _is_ros, _read_ros, _write_ros),
-    CalibrationFormat("opencv", "OpenCV FileStorage", "OpenCV FileStorage (%YAML / XML / JSON with camera_matrix)", 10,
-                      _is_opencv, _read_opencv, _write_opencv),
-    CalibrationFormat("kalibr", "Kalibr camchain", "Kalibr camchain YAML (cam0: ...)", 40,
-                      _is_kalibr, _read_kalibr, _write_kalibr),
-    CalibrationFormat("kitti", "KITTI calib", "KITTI calib (P0..P3, R0_rect, Tr_velo_to_cam or Tr lines)", 20,
-                      _is_kitti, _read_kitti, _write_kitti, has_image_size=False),
-)}
+REGISTRY: dict[str, CalibrationFormat] = {
+    f.name: f
+    for f in (
+        CalibrationFormat(
+            "3dmatch",
+            "3DMatch",
+            "3DMatch camera-intrinsics.txt (3x3 numbers)",
+            30,
+            _is_3dmatch,
+            _read_3dmatch,
+            _write_3dmatch,
+            has_image_size=False,
+        ),
+        CalibrationFormat(
+            "ros",
+            "ROS camera_info",
+            "ROS camera_info YAML (camera_matrix, image_width, ...)",
+            50,
+            _is_ros,
+            _read_ros,
+            _write_ros,
+        ),
+        CalibrationFormat(
+            "opencv",
+            "OpenCV FileStorage",
+            "OpenCV FileStorage (%YAML / XML / JSON with camera_matrix)",
+            10,
+            _is_opencv,
+            _read_opencv,
+            _write_opencv,
+        ),
+        CalibrationFormat(
+            "kalibr", "Kalibr camchain", "Kalibr camchain YAML (cam0: ...)", 40, _is_kalibr, _read_kalibr, _write_kalibr
+        ),
+        CalibrationFormat(
+            "kitti",
+            "KITTI calib",
+            "KITTI calib (P0..P3, R0_rect, Tr_velo_to_cam or Tr lines)",
+            20,
+            _is_kitti,
+            _read_kitti,
+            _write_kitti,
+            has_image_size=False,
+        ),
+    )
+}
 DETECTION_ORDER: tuple[CalibrationFormat, ...] = tuple(sorted(REGISTRY.values(), key=lambda f: f.priority))

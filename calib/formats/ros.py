@@ -14,21 +14,38 @@ The :class:`Camera` describes the raw (distorted) image: K and D. The rectificat
 matrices (stereo rectification, new camera matrix) are checked for shape but not kept; the writer
 stores R = I and P = [K | 0], the monocular convention.
 """
+
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
 from dinoreg_edge.calib.camera import EQUIDISTANT, Camera
-from dinoreg_edge.calib.formats._common import checked, dump_yaml, fail, floats, integer, load_yaml, numbers, require_key
+from dinoreg_edge.calib.formats._common import (
+    checked,
+    dump_yaml,
+    fail,
+    floats,
+    integer,
+    load_yaml,
+    numbers,
+    require_key,
+)
 
 FORMAT = "ros camera_info"
 ROS_KEYS = (
-    "image_width", "image_height", "camera_name", "camera_matrix", "distortion_model",
-    "distortion_coefficients", "rectification_matrix", "projection_matrix",
+    "image_width",
+    "image_height",
+    "camera_name",
+    "camera_matrix",
+    "distortion_model",
+    "distortion_coefficients",
+    "rectification_matrix",
+    "projection_matrix",
 )
 
 
@@ -61,8 +78,11 @@ def parse_ros_camera_info(data: Any, path: Any = "<dict>") -> Camera:
             _ros_matrix(data, key, path, shape)
     name = data.get("camera_name")
     name = None if name is None else str(name)
-    return checked(FORMAT, path, lambda: Camera(K=K, image_size=(width, height), distortion=D,
-                                                distortion_model=str(model), name=name))
+    return checked(
+        FORMAT,
+        path,
+        lambda: Camera(K=K, image_size=(width, height), distortion=D, distortion_model=str(model), name=name),
+    )
 
 
 def read_ros_camera_info(path: str | os.PathLike[str]) -> Camera:

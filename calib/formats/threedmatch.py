@@ -3,6 +3,7 @@
 The file holds no image size and no distortion. The size comes from ``image_size`` (default
 640 x 480, the Kinect v1 resolution of 3DMatch / 7-Scenes) or from an image file.
 """
+
 from __future__ import annotations
 
 import os

@@ -1,4 +1,5 @@
 """Serial LiDAR sources: protocol decoders (LD06 / LD19, Unitree L2) and the pyserial frame source."""
+
 from __future__ import annotations
 
 from dinoreg_edge.devices.lidar.ldrobot import LD06Decoder, crc8_ldrobot

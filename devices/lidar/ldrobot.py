@@ -43,6 +43,7 @@ counted in ``bad_packets``:
 Returns farther than ``max_range_m`` (default 12 m, the datasheet range) are dropped from the
 points and counted in ``rejected_points``: a corrupted distance field is most often far beyond it.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -111,8 +112,13 @@ class LD06Decoder(StreamDecoder):
     header = bytes([LD06_HEADER, LD06_VERLEN])
     default_frame = ("revolution", 1)  # one frame per 360-degree turn
 
-    def __init__(self, clockwise: bool = True, min_range_m: float = 0.0, max_span_deg: float = 30.0,
-                 max_range_m: float = LD06_MAX_RANGE_M) -> None:
+    def __init__(
+        self,
+        clockwise: bool = True,
+        min_range_m: float = 0.0,
+        max_span_deg: float = 30.0,
+        max_range_m: float = LD06_MAX_RANGE_M,
+    ) -> None:
         super().__init__()
         self.clockwise = bool(clockwise)
         self.min_range_m = float(min_range_m)
@@ -128,7 +134,7 @@ class LD06Decoder(StreamDecoder):
     def _parse_at(self, buf: bytearray, pos: int) -> tuple[ParseStatus, int, LidarPacket | None]:
         if len(buf) - pos < LD06_PACKET_SIZE:
             return ParseStatus.NEED_MORE, 0, None
-        pkt = bytes(buf[pos:pos + LD06_PACKET_SIZE])
+        pkt = bytes(buf[pos : pos + LD06_PACKET_SIZE])
         if crc8_ldrobot(pkt[:46]) != pkt[46]:
             self.bad_crc += 1
             return ParseStatus.BAD, 0, None
@@ -164,9 +170,9 @@ class LD06Decoder(StreamDecoder):
         too_far = valid & (dist_m > self.max_range_m)
         self.rejected_points += int(too_far.sum())
         valid &= ~too_far
-        pts = np.stack(
-            [dist_m * np.cos(theta), sign * dist_m * np.sin(theta), np.zeros(LD06_POINTS)], axis=1
-        )[valid].astype(np.float32)
+        pts = np.stack([dist_m * np.cos(theta), sign * dist_m * np.sin(theta), np.zeros(LD06_POINTS)], axis=1)[
+            valid
+        ].astype(np.float32)
         packet = LidarPacket(
             points=pts,
             intensities=inten[valid],
@@ -200,4 +206,3 @@ class LD06Decoder(StreamDecoder):
     def scan_rate_hz(packet: LidarPacket) -> float:
         """Rotation rate from the packet's speed field (speed / 360)."""
         return float(packet.raw.get("speed_deg_s", 0)) / 360.0
-

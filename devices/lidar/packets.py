@@ -7,6 +7,7 @@ candidate packet, and on a failed check (bad CRC, bad length, bad tail, implausi
 advances by ONE byte and searches again. A corrupted packet therefore never swallows the valid
 packets next to it, whatever the chunk boundaries are.
 """
+
 from __future__ import annotations
 
 import enum
@@ -59,9 +60,9 @@ class PacketDecoder(Protocol):
 
     name: str
     default_baudrate: int
-    bad_crc: int           # candidate packets whose checksum failed
-    discarded_bytes: int   # bytes that were not part of any valid packet
-    packets: int           # valid packets decoded
+    bad_crc: int  # candidate packets whose checksum failed
+    discarded_bytes: int  # bytes that were not part of any valid packet
+    packets: int  # valid packets decoded
 
     def feed(self, data: bytes) -> list[LidarPacket]: ...
 
@@ -73,9 +74,9 @@ class PacketDecoder(Protocol):
 
 
 class ParseStatus(enum.Enum):
-    OK = "ok"                # a valid packet of ``length`` bytes starts here
+    OK = "ok"  # a valid packet of ``length`` bytes starts here
     NEED_MORE = "need_more"  # the candidate is incomplete: wait for more bytes
-    BAD = "bad"              # not a valid packet: advance one byte and search again
+    BAD = "bad"  # not a valid packet: advance one byte and search again
 
 
 class StreamDecoder:
@@ -98,7 +99,7 @@ class StreamDecoder:
             raise TypeError(f"{type(self).__name__} must define a non-empty header")
         self._buf = bytearray()
         self.bad_crc = 0
-        self.bad_packets = 0      # failed length / tail / plausibility checks (not CRC)
+        self.bad_packets = 0  # failed length / tail / plausibility checks (not CRC)
         self.rejected_points = 0  # returns of accepted packets dropped as implausible (out of range, non-finite)
         self.discarded_bytes = 0
         self.packets = 0

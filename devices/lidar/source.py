@@ -23,20 +23,22 @@ and the decoder's partial packet, and reopens the port with exponential backoff
 (``initial_backoff_s`` doubling up to ``max_backoff_s``). Packet-level counters (bad CRCs,
 discarded bytes, lost packets) are in :meth:`SerialLidarSource.stats`.
 """
+
 from __future__ import annotations
 
 import logging
 import math
 import time
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 
-from dinoreg_edge.errors import InputError
 from dinoreg_edge.devices.base import Frame, FrameSource, reconnect_with_backoff
 from dinoreg_edge.devices.lidar.ldrobot import LD06Decoder
 from dinoreg_edge.devices.lidar.packets import LidarPacket, PacketDecoder
 from dinoreg_edge.devices.lidar.unitree import UnitreeL2Decoder
+from dinoreg_edge.errors import InputError
 
 __all__ = ["LidarError", "SerialLidarSource", "make_decoder"]
 
@@ -95,7 +97,12 @@ class _FrameAssembler:
         return lost
 
     def _append(
-        self, pts: np.ndarray, inten: np.ndarray, pkt: LidarPacket, now: float, count_packet: bool,
+        self,
+        pts: np.ndarray,
+        inten: np.ndarray,
+        pkt: LidarPacket,
+        now: float,
+        count_packet: bool,
         count_dropped: bool = True,
     ) -> None:
         if self._host_t0 is None:
@@ -175,8 +182,9 @@ class _FrameAssembler:
             self._clear()  # the turn in progress at (re)connect is incomplete
             self._started = True
         # A packet split by the wrap counts in both frames; its loss estimate only in the first.
-        self._append(pkt.points[n_before:], pkt.intensities[n_before:], pkt, now, count_packet=True,
-                     count_dropped=wrap == 0)
+        self._append(
+            pkt.points[n_before:], pkt.intensities[n_before:], pkt, now, count_packet=True, count_dropped=wrap == 0
+        )
         return done
 
 
@@ -235,8 +243,9 @@ class SerialLidarSource(FrameSource):
             raise LidarError(f"decoder: expected a PacketDecoder with feed(bytes), got {decoder!r}")
         self.port = port
         # pyserial would only refuse a bad rate at open, with a bare ValueError
-        if baudrate is not None and (isinstance(baudrate, bool) or not isinstance(baudrate, (int, np.integer))
-                                     or baudrate <= 0):
+        if baudrate is not None and (
+            isinstance(baudrate, bool) or not isinstance(baudrate, (int, np.integer)) or baudrate <= 0
+        ):
             raise LidarError(f"baudrate: expected a positive integer (bits per second), got {baudrate!r}")
         self.baudrate = int(baudrate if baudrate is not None else getattr(self.decoder, "default_baudrate", 115200))
         self.timeout = float(timeout)
@@ -339,10 +348,17 @@ class SerialLidarSource(FrameSource):
         if not self.reconnect:
             raise LidarError(f"{self.port or 'port_factory'}: LiDAR link lost ({why}) and reconnect is disabled")
         attempts = reconnect_with_backoff(
-            self._open_port, (OSError,),
-            lambda n, exc: LidarError(f"{self.port or 'port_factory'}: LiDAR did not come back after {n} attempts "
-                                      f"(last error: {exc})"),
-            self.initial_backoff_s, self.max_backoff_s, self.max_reconnect_attempts, self._sleep, self.name)
+            self._open_port,
+            (OSError,),
+            lambda n, exc: LidarError(
+                f"{self.port or 'port_factory'}: LiDAR did not come back after {n} attempts (last error: {exc})"
+            ),
+            self.initial_backoff_s,
+            self.max_backoff_s,
+            self.max_reconnect_attempts,
+            self._sleep,
+            self.name,
+        )
         self.reconnects += 1
         log.info("%s: reconnected after %d attempt(s)", self.name, attempts)
 

@@ -58,6 +58,7 @@ out non-finite (float32 overflow) are dropped and counted in ``rejected_points``
 by the packet's own range_min / range_max and the user's limits (the datasheet's 0.05-30 m is quoted
 at 90 % reflectivity, not a hard limit of the range field).
 """
+
 from __future__ import annotations
 
 import struct
@@ -116,14 +117,27 @@ _ANGLE_FIELDS = ("theta_angle_bias", "alpha_angle_bias", "beta_angle", "xi_angle
 USER_CMD_STANDBY_TYPE = 2  # SDK: cmd_value 0 = start rotation, 1 = standby
 
 _COMMON = [
-    ("seq", "<u4"), ("payload_size", "<u4"), ("sec", "<u4"), ("nsec", "<u4"),
-    ("sys_rotation_period", "<u4"), ("com_rotation_period", "<u4"),
-    ("dirty_index", "<f4"), ("packet_lost_up", "<f4"), ("packet_lost_down", "<f4"),
-    ("apd_temperature", "<f4"), ("apd_voltage", "<f4"), ("laser_voltage", "<f4"),
+    ("seq", "<u4"),
+    ("payload_size", "<u4"),
+    ("sec", "<u4"),
+    ("nsec", "<u4"),
+    ("sys_rotation_period", "<u4"),
+    ("com_rotation_period", "<u4"),
+    ("dirty_index", "<f4"),
+    ("packet_lost_up", "<f4"),
+    ("packet_lost_down", "<f4"),
+    ("apd_temperature", "<f4"),
+    ("apd_voltage", "<f4"),
+    ("laser_voltage", "<f4"),
     ("imu_temperature", "<f4"),
-    ("a_axis_dist", "<f4"), ("b_axis_dist", "<f4"), ("theta_angle_bias", "<f4"),
-    ("alpha_angle_bias", "<f4"), ("beta_angle", "<f4"), ("xi_angle", "<f4"),
-    ("range_bias", "<f4"), ("range_scale", "<f4"),
+    ("a_axis_dist", "<f4"),
+    ("b_axis_dist", "<f4"),
+    ("theta_angle_bias", "<f4"),
+    ("alpha_angle_bias", "<f4"),
+    ("beta_angle", "<f4"),
+    ("xi_angle", "<f4"),
+    ("range_bias", "<f4"),
+    ("range_scale", "<f4"),
 ]
 _COMMON_STATE_END = [name for name, _ in _COMMON].index("a_axis_dist")  # fields before it: DataInfo, state
 
@@ -131,14 +145,31 @@ _COMMON_STATE_END = [name for name, _ in _COMMON].index("a_axis_dist")  # fields
 def l2_point_dtype(two_d: bool = False) -> np.dtype:
     """numpy dtype of the LidarPointData (3-D, 1020 bytes) or Lidar2DPointData (5512 bytes) payload."""
     if two_d:
-        line = [("scan_period", "<f4"), ("range_min", "<f4"), ("range_max", "<f4"),
-                ("angle_min", "<f4"), ("angle_increment", "<f4"), ("time_increment", "<f4"),
-                ("point_num", "<u4"), ("ranges", "<u2", (1800,)), ("intensities", "u1", (1800,))]
+        line = [
+            ("scan_period", "<f4"),
+            ("range_min", "<f4"),
+            ("range_max", "<f4"),
+            ("angle_min", "<f4"),
+            ("angle_increment", "<f4"),
+            ("time_increment", "<f4"),
+            ("point_num", "<u4"),
+            ("ranges", "<u2", (1800,)),
+            ("intensities", "u1", (1800,)),
+        ]
     else:
-        line = [("com_horizontal_angle_start", "<f4"), ("com_horizontal_angle_step", "<f4"),
-                ("scan_period", "<f4"), ("range_min", "<f4"), ("range_max", "<f4"),
-                ("angle_min", "<f4"), ("angle_increment", "<f4"), ("time_increment", "<f4"),
-                ("point_num", "<u4"), ("ranges", "<u2", (300,)), ("intensities", "u1", (300,))]
+        line = [
+            ("com_horizontal_angle_start", "<f4"),
+            ("com_horizontal_angle_step", "<f4"),
+            ("scan_period", "<f4"),
+            ("range_min", "<f4"),
+            ("range_max", "<f4"),
+            ("angle_min", "<f4"),
+            ("angle_increment", "<f4"),
+            ("time_increment", "<f4"),
+            ("point_num", "<u4"),
+            ("ranges", "<u2", (300,)),
+            ("intensities", "u1", (300,)),
+        ]
     return np.dtype(_COMMON + line)
 
 
@@ -189,9 +220,7 @@ def l2_points_from_fields(
     return _l2_points(f, min_range_m, max_range_m)[:3]
 
 
-def _l2_points(
-    f: np.void, min_range_m: float, max_range_m: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+def _l2_points(f: np.void, min_range_m: float, max_range_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """:func:`l2_points_from_fields` and the number of in-range points dropped as non-finite."""
     two_d = "com_horizontal_angle_start" not in f.dtype.names
     cap = 1800 if two_d else 300
@@ -209,8 +238,11 @@ def _l2_points(
     else:
         beta, xi = float(f["beta_angle"]), float(f["xi_angle"])
         sb, cb, sx, cx = np.sin(beta), np.cos(beta), np.sin(xi), np.cos(xi)
-        theta = (float(f["com_horizontal_angle_start"]) + float(f["theta_angle_bias"])
-                 + j * float(f["com_horizontal_angle_step"]))
+        theta = (
+            float(f["com_horizontal_angle_start"])
+            + float(f["theta_angle_bias"])
+            + j * float(f["com_horizontal_angle_step"])
+        )
         st, ct = np.sin(theta), np.cos(theta)
         A = (-cb * sx + sb * cx * sa) * r + float(f["b_axis_dist"])
         B = ca * cx * r
@@ -292,16 +324,16 @@ class UnitreeL2Decoder(StreamDecoder):
         if len(buf) - pos < size:
             return ParseStatus.NEED_MORE, 0, None
         end = pos + size
-        if buf[end - 2:end] != L2_TAIL:
+        if buf[end - 2 : end] != L2_TAIL:
             self.bad_packets += 1
             return ParseStatus.BAD, 0, None
         crc_start = pos + HEADER_SIZE if self.crc_scope == "data" else pos
         (crc_stored,) = struct.unpack_from("<I", buf, end - TAIL_SIZE)
-        if zlib.crc32(memoryview(buf)[crc_start:end - TAIL_SIZE]) != crc_stored:
+        if zlib.crc32(memoryview(buf)[crc_start : end - TAIL_SIZE]) != crc_stored:
             self.bad_crc += 1
             return ParseStatus.BAD, 0, None
 
-        payload = bytes(buf[pos + HEADER_SIZE:end - TAIL_SIZE])
+        payload = bytes(buf[pos + HEADER_SIZE : end - TAIL_SIZE])
         rec = None
         if ptype in (TYPE_POINT, TYPE_POINT_2D):
             rec = np.frombuffer(payload, dtype=_DT2 if ptype == TYPE_POINT_2D else _DT3, count=1)[0]
@@ -318,8 +350,11 @@ class UnitreeL2Decoder(StreamDecoder):
             if ptype == TYPE_IMU:
                 v = struct.unpack_from("<4I10f", payload, 0)
                 self.last_imu = {
-                    "seq": v[0], "stamp": v[2] + v[3] * 1e-9, "quaternion": v[4:8],
-                    "angular_velocity": v[8:11], "linear_acceleration": v[11:14],
+                    "seq": v[0],
+                    "stamp": v[2] + v[3] * 1e-9,
+                    "quaternion": v[4:8],
+                    "angular_velocity": v[8:11],
+                    "linear_acceleration": v[11:14],
                 }
             return ParseStatus.OK, size, None
 

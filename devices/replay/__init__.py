@@ -10,6 +10,7 @@ Every reader takes ``start``, ``stop``, ``step`` (slice of the recording), ``rea
 the path when the folder or a required file is missing at ``open()``; and skips a corrupt or
 missing frame file with ``skip_bad`` (counted in ``bad_frames``) instead of raising mid-stream.
 """
+
 from __future__ import annotations
 
 import os
@@ -20,21 +21,43 @@ from typing import Any
 from dinoreg_edge.devices.registry import replay_formats, replay_prefixes
 from dinoreg_edge.devices.replay._base import FrameDecodeError, ReplayError, ReplaySource
 from dinoreg_edge.devices.replay.kitti import KittiSource, read_kitti_poses, read_velodyne_bin
-from dinoreg_edge.devices.replay.redwood import PRIMESENSE_DEFAULT, RedwoodSource, read_open3d_intrinsics, read_trajectory_log
+from dinoreg_edge.devices.replay.redwood import (
+    PRIMESENSE_DEFAULT,
+    RedwoodSource,
+    read_open3d_intrinsics,
+    read_trajectory_log,
+)
 from dinoreg_edge.devices.replay.threedmatch import FRAME_FILE, TIMESTAMPS_FILE, ThreeDMatchSource, read_timestamps_file
 from dinoreg_edge.devices.replay.tum import TUMSource, associate, interpolate_pose, read_tum_list, read_tum_trajectory
 
 __all__ = [
-    "FORMATS", "FrameDecodeError", "KittiSource", "PRIMESENSE_DEFAULT", "RedwoodSource", "ReplayError",
-    "ReplaySource", "TUMSource", "ThreeDMatchSource", "associate", "detect_format", "interpolate_pose",
-    "open_source", "read_kitti_poses", "read_open3d_intrinsics", "read_timestamps_file", "read_trajectory_log",
-    "read_tum_list", "read_tum_trajectory", "read_velodyne_bin",
+    "FORMATS",
+    "FrameDecodeError",
+    "KittiSource",
+    "PRIMESENSE_DEFAULT",
+    "RedwoodSource",
+    "ReplayError",
+    "ReplaySource",
+    "TUMSource",
+    "ThreeDMatchSource",
+    "associate",
+    "detect_format",
+    "interpolate_pose",
+    "open_source",
+    "read_kitti_poses",
+    "read_open3d_intrinsics",
+    "read_timestamps_file",
+    "read_trajectory_log",
+    "read_tum_list",
+    "read_tum_trajectory",
+    "read_velodyne_bin",
 ]
 
 FORMATS = tuple(replay_formats())  # ("3dmatch", "tum", "kitti-object", "kitti-odometry", "redwood")
-_PREFIXES = replay_prefixes()       # format or alias ("7scenes", "kitti") -> format
-_SCHEME = re.compile(r"^(" + "|".join(map(re.escape, sorted(_PREFIXES, key=len, reverse=True))) + r"):(?://)?(.*)$",
-                     re.IGNORECASE)
+_PREFIXES = replay_prefixes()  # format or alias ("7scenes", "kitti") -> format
+_SCHEME = re.compile(
+    r"^(" + "|".join(map(re.escape, sorted(_PREFIXES, key=len, reverse=True))) + r"):(?://)?(.*)$", re.IGNORECASE
+)
 _LAYOUTS = (
     "3dmatch: frame-XXXXXX.color.jpg / frame-XXXXXX.depth.png (+ camera-intrinsics.txt); "
     "tum: rgb.txt + depth.txt; kitti-object: image_2/ + velodyne/ + calib/ (or training/); "
@@ -56,8 +79,9 @@ def detect_format(folder: str | os.PathLike[str]) -> str:
     """
     p = Path(folder)
     if not p.is_dir():
-        raise ReplayError(f"recording folder {p} does not exist" if not p.exists()
-                          else f"recording {p} is not a folder")
+        raise ReplayError(
+            f"recording folder {p} does not exist" if not p.exists() else f"recording {p} is not a folder"
+        )
     if (p / "rgb.txt").is_file() and (p / "depth.txt").is_file():
         return "tum"
     if _has_frame_files(p) or ((p / TIMESTAMPS_FILE).is_file() and (p / "camera-intrinsics.txt").is_file()):
@@ -85,8 +109,11 @@ def open_source(path_or_uri: str | os.PathLike[str], **kw: Any) -> ReplaySource:
         fmt = _PREFIXES[m.group(1).lower()]
         folder = Path(m.group(2))
         if not folder.is_dir():
-            raise ReplayError(f"recording folder {folder} does not exist" if not folder.exists()
-                              else f"recording {folder} is not a folder")
+            raise ReplayError(
+                f"recording folder {folder} does not exist"
+                if not folder.exists()
+                else f"recording {folder} is not a folder"
+            )
     else:
         folder = Path(text)
         fmt = detect_format(folder)

@@ -5,6 +5,7 @@ Every reader is a :class:`ReplaySource`: it lists the recording's frames once at
 frame at a time while iterating. A frame whose files are missing or corrupt is skipped through
 :meth:`FrameSource.skip_bad` (logged, counted in ``bad_frames``); iteration never raises for it.
 """
+
 from __future__ import annotations
 
 import abc
@@ -12,16 +13,20 @@ import math
 import os
 import re
 import time
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from dinoreg_edge.calib.formats.discovery import CALIBRATION_NAMES, find_calibration  # noqa: F401  (re-exported)
 from dinoreg_edge.core import text_rows
-from dinoreg_edge.errors import InputError
 from dinoreg_edge.core.image_io import INVALID_DEPTH_RAW, read_color, read_depth  # noqa: F401  (re-exported)
 from dinoreg_edge.devices.base import Frame, FrameSource
+from dinoreg_edge.errors import InputError
+
+if TYPE_CHECKING:
+    from dinoreg_edge.calib.camera import Camera
 
 __all__ = [
     "FrameDecodeError",
@@ -34,7 +39,6 @@ __all__ = [
     "require_dir",
     "require_file",
 ]
-
 
 
 class ReplayError(InputError):
@@ -66,8 +70,11 @@ def require_file(path: Path, what: str) -> Path:
     return path
 
 
-def read_numeric_lines(path: Path, what: str, columns: int | Sequence[int] | None = None,
-                       ) -> list[tuple[int, list[str]]]:
+def read_numeric_lines(
+    path: Path,
+    what: str,
+    columns: int | Sequence[int] | None = None,
+) -> list[tuple[int, list[str]]]:
     """:func:`core.text_rows.read_numeric_lines`, raising :class:`ReplayError`."""
     return text_rows.read_numeric_lines(path, what, columns, ReplayError)
 
@@ -128,8 +135,9 @@ class ReplaySource(FrameSource):
 
     name = "replay"
 
-    def __init__(self, start: int = 0, stop: int | None = None, step: int = 1,
-                 realtime: bool = False, speed: float = 1.0) -> None:
+    def __init__(
+        self, start: int = 0, stop: int | None = None, step: int = 1, realtime: bool = False, speed: float = 1.0
+    ) -> None:
         super().__init__()
         if isinstance(start, bool) or not isinstance(start, (int, np.integer)) or start < 0:
             raise ReplayError(f"start must be an integer >= 0, got {start!r}")
@@ -159,15 +167,18 @@ class ReplaySource(FrameSource):
     def _timestamp(self, position: int, entry: Any) -> float:
         """Recorded timestamp (seconds) of an entry, without loading it (for pacing)."""
 
-    def _read_registered_rgbd(self, color_path: Path, depth_path: Path, depth_scale: float,
-                              what: object) -> tuple[np.ndarray, np.ndarray]:
+    def _read_registered_rgbd(
+        self, color_path: Path, depth_path: Path, depth_scale: float, what: object
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Colour + depth (metres) of one frame, checked against ``self.camera``'s image size."""
         color = read_color(color_path)
         depth = read_depth(depth_path, depth_scale)
         hw = self.camera.image_hw
         if color.shape[:2] != hw or depth.shape != hw:
-            raise FrameDecodeError(f"{what}: colour {color.shape[1]}x{color.shape[0]} / depth "
-                                   f"{depth.shape[1]}x{depth.shape[0]} differ from the camera {hw[1]}x{hw[0]}")
+            raise FrameDecodeError(
+                f"{what}: colour {color.shape[1]}x{color.shape[0]} / depth "
+                f"{depth.shape[1]}x{depth.shape[0]} differ from the camera {hw[1]}x{hw[0]}"
+            )
         return color, depth
 
     # -- FrameSource
@@ -183,7 +194,7 @@ class ReplaySource(FrameSource):
     def selected(self) -> range:
         """Positions that iteration visits (the ``start:stop:step`` slice)."""
         self.open()
-        return range(len(self._entries))[self.start:self.stop:self.step]
+        return range(len(self._entries))[self.start : self.stop : self.step]
 
     def __len__(self) -> int:
         return len(self.selected())
@@ -215,7 +226,8 @@ class ReplaySource(FrameSource):
 # Cameras
 # ---------------------------------------------------------------------------------------------
 
-def camera_from_spec(spec: Any, image_size: tuple[int, int] | None, what: str) -> "Camera":
+
+def camera_from_spec(spec: Any, image_size: tuple[int, int] | None, what: str) -> Camera:
     """A :class:`Camera` from a Camera, a calibration file path, or a (3, 3) K (needs ``image_size``).
 
     ``image_size`` (width, height) is used for files without one (3DMatch text) and checked
@@ -238,8 +250,9 @@ def camera_from_spec(spec: Any, image_size: tuple[int, int] | None, what: str) -
     except (TypeError, ValueError):
         K = None
     if K is None or K.shape != (3, 3):
-        raise ReplayError(f"{what}: expected a Camera, a calibration file path or a (3, 3) K matrix, "
-                          f"got {type(spec).__name__}")
+        raise ReplayError(
+            f"{what}: expected a Camera, a calibration file path or a (3, 3) K matrix, got {type(spec).__name__}"
+        )
     if image_size is None:
         raise ReplayError(f"{what}: a bare K matrix needs the image size (no image found to read it from)")
     return Camera(K=K, image_size=image_size)

@@ -21,6 +21,7 @@ ground-truth **LiDAR** pose ``pose = pose_cam0 @ Tr`` (LiDAR -> world: Tr takes 
 camera 0, the poses file takes camera 0 into the world). Object-split frames have no pose and
 timestamps ``index / 10`` s (the LiDAR's 10 Hz).
 """
+
 from __future__ import annotations
 
 import os
@@ -62,8 +63,10 @@ def read_velodyne_bin(path: Path) -> np.ndarray:
     except OSError as exc:
         raise FrameDecodeError(f"{path}: cannot read it ({exc.strerror or exc})") from None
     if not data or len(data) % 16:
-        raise FrameDecodeError(f"{path}: {len(data)} bytes is not a whole number of (x, y, z, r) float32 "
-                               "points (16 bytes each): truncated or not a KITTI scan")
+        raise FrameDecodeError(
+            f"{path}: {len(data)} bytes is not a whole number of (x, y, z, r) float32 "
+            "points (16 bytes each): truncated or not a KITTI scan"
+        )
     pts = np.frombuffer(data, dtype="<f4").reshape(-1, 4)
     if not np.isfinite(pts).all():
         raise FrameDecodeError(f"{path}: contains non-finite coordinates")
@@ -108,8 +111,14 @@ class KittiSource(ReplaySource):
 
     name = "kitti"
 
-    def __init__(self, root: str | os.PathLike[str], split: str = "object", sequence: int | str | None = None,
-                 camera: int = 2, **kw: Any) -> None:
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        split: str = "object",
+        sequence: int | str | None = None,
+        camera: int = 2,
+        **kw: Any,
+    ) -> None:
         super().__init__(**kw)
         if split not in ("object", "odometry"):
             raise ReplayError(f"split must be 'object' or 'odometry', got {split!r}")
@@ -119,8 +128,9 @@ class KittiSource(ReplaySource):
             raise ReplayError("sequence is for split='odometry' only")
         self.root = Path(root)
         self.split = split
-        self.sequence = None if sequence is None else (f"{int(sequence):02d}" if str(sequence).isdigit()
-                                                        else str(sequence))
+        self.sequence = (
+            None if sequence is None else (f"{int(sequence):02d}" if str(sequence).isdigit() else str(sequence))
+        )
         self.camera_index = int(camera)
         self._calib: KittiCalib | None = None  # odometry: one file per sequence
         self._calib_cache: dict[tuple[str, tuple[int, int]], CameraLidarCalibration] = {}
@@ -144,8 +154,10 @@ class KittiSource(ReplaySource):
         self.folder = folder
         img_dir, velo_dir, ids = self._images(folder)
         calib_dir = require_dir(folder / "calib", "KITTI calib folder")
-        return [_Entry(i, img_dir / f"{i}.png", velo_dir / f"{i}.bin", calib_dir / f"{i}.txt",
-                       k / KITTI_LIDAR_HZ, None) for k, i in enumerate(ids)]
+        return [
+            _Entry(i, img_dir / f"{i}.png", velo_dir / f"{i}.bin", calib_dir / f"{i}.txt", k / KITTI_LIDAR_HZ, None)
+            for k, i in enumerate(ids)
+        ]
 
     def _scan_odometry(self, root: Path) -> list[_Entry]:
         if self.sequence is not None:
@@ -153,8 +165,10 @@ class KittiSource(ReplaySource):
             pose_candidates = [root / "poses" / f"{self.sequence}.txt", seq_dir / "poses.txt"]
         else:
             if not (root / "calib.txt").is_file():
-                raise ReplayError(f"KITTI odometry: {root} is not a sequence folder (no calib.txt); "
-                                  "pass sequence=NN with the dataset root")
+                raise ReplayError(
+                    f"KITTI odometry: {root} is not a sequence folder (no calib.txt); "
+                    "pass sequence=NN with the dataset root"
+                )
             seq_dir = root
             pose_candidates = [root.parent.parent / "poses" / f"{root.name}.txt", root / "poses.txt"]
         self.folder = seq_dir
@@ -182,8 +196,11 @@ class KittiSource(ReplaySource):
             n = int(i) if i.isdigit() else k
             if n >= len(times) or (poses is not None and n >= len(poses)):
                 raise ReplayError(f"KITTI odometry {seq_dir}: image {i}.png has no timestamp / pose line")
-            entries.append(_Entry(i, img_dir / f"{i}.png", velo_dir / f"{i}.bin", None, times[n],
-                                  None if poses is None else poses[n]))
+            entries.append(
+                _Entry(
+                    i, img_dir / f"{i}.png", velo_dir / f"{i}.bin", None, times[n], None if poses is None else poses[n]
+                )
+            )
         return entries
 
     # -- loading
@@ -205,10 +222,19 @@ class KittiSource(ReplaySource):
         if entry.calib is not None and not entry.calib.is_file():
             raise FrameDecodeError(f"{entry.calib}: file is missing")
         cl = self._calibration(entry, (color.shape[1], color.shape[0]))
-        meta = {"reflectance": np.ascontiguousarray(scan[:, 3]), "frame_id": entry.frame_id,
-                "files": [str(entry.image), str(entry.velodyne)] + ([str(entry.calib)] if entry.calib else [])}
-        return Frame(index=position, timestamp=entry.timestamp, color=color,
-                     points=np.ascontiguousarray(scan[:, :3]), camera=cl.camera,
-                     T_cam_lidar=np.array(cl.T_cam_lidar),
-                     pose=None if entry.pose is None else entry.pose.copy(),
-                     source=str(entry.image), meta=meta)
+        meta = {
+            "reflectance": np.ascontiguousarray(scan[:, 3]),
+            "frame_id": entry.frame_id,
+            "files": [str(entry.image), str(entry.velodyne)] + ([str(entry.calib)] if entry.calib else []),
+        }
+        return Frame(
+            index=position,
+            timestamp=entry.timestamp,
+            color=color,
+            points=np.ascontiguousarray(scan[:, :3]),
+            camera=cl.camera,
+            T_cam_lidar=np.array(cl.T_cam_lidar),
+            pose=None if entry.pose is None else entry.pose.copy(),
+            source=str(entry.image),
+            meta=meta,
+        )

@@ -16,6 +16,7 @@ the camera is Open3D's ``PrimeSenseDefault``: fx = fy = 525, cx = 319.5, cy = 23
 (the Redwood / ICL-NUIM sensor model); images of another size then need ``camera=``.
 Timestamps: ``index / fps`` (default 30 Hz; the layout stores none).
 """
+
 from __future__ import annotations
 
 import json
@@ -43,8 +44,11 @@ __all__ = ["RedwoodSource", "read_trajectory_log", "read_open3d_intrinsics", "PR
 
 COLOR_DIRS = ("color", "image", "rgb")
 INTRINSICS_NAMES = ("camera_intrinsic.json", "intrinsic.json", "intrinsics.json", "camera-intrinsics.json")
-PRIMESENSE_DEFAULT = Camera(K=np.array([[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]]),
-                            image_size=(640, 480), name="primesense_default")
+PRIMESENSE_DEFAULT = Camera(
+    K=np.array([[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]]),
+    image_size=(640, 480),
+    name="primesense_default",
+)
 _IMAGE_EXT = (".jpg", ".jpeg", ".png")
 
 
@@ -56,8 +60,10 @@ def read_trajectory_log(path: Path) -> dict[int, np.ndarray]:
     """
     rows = read_numeric_lines(path, "redwood trajectory", columns=(3, 4))
     if len(rows) % 5:
-        raise ReplayError(f"redwood trajectory {path}: {len(rows)} lines is not a whole number of "
-                          "5-line blocks (metadata line + 4x4 matrix)")
+        raise ReplayError(
+            f"redwood trajectory {path}: {len(rows)} lines is not a whole number of "
+            "5-line blocks (metadata line + 4x4 matrix)"
+        )
     out: dict[int, np.ndarray] = {}
     for b in range(0, len(rows), 5):
         no, meta = rows[b]
@@ -126,8 +132,14 @@ class RedwoodSource(ReplaySource):
 
     name = "redwood"
 
-    def __init__(self, folder: str | os.PathLike[str], depth_scale: float = 1000.0, camera: Any = None,
-                 fps: float = 30.0, **kw: Any) -> None:
+    def __init__(
+        self,
+        folder: str | os.PathLike[str],
+        depth_scale: float = 1000.0,
+        camera: Any = None,
+        fps: float = 30.0,
+        **kw: Any,
+    ) -> None:
         super().__init__(**kw)
         if not (depth_scale > 0):
             raise ReplayError(f"depth_scale must be > 0 (raw units per metre), got {depth_scale!r}")
@@ -144,8 +156,10 @@ class RedwoodSource(ReplaySource):
         folder = require_dir(self.folder, "Redwood folder")
         color_dir = next((folder / d for d in COLOR_DIRS if (folder / d).is_dir()), None)
         if color_dir is None:
-            raise ReplayError(f"Redwood folder {folder}: missing colour folder {folder / 'color'} "
-                              f"(also accepted: {', '.join(COLOR_DIRS[1:])})")
+            raise ReplayError(
+                f"Redwood folder {folder}: missing colour folder {folder / 'color'} "
+                f"(also accepted: {', '.join(COLOR_DIRS[1:])})"
+            )
         depth_dir = require_dir(folder / "depth", "Redwood depth folder")
         colors, depths = _list_images(color_dir), [p for p in _list_images(depth_dir) if p.suffix.lower() == ".png"]
         by_stem = {p.stem: p for p in depths}
@@ -154,8 +168,10 @@ class RedwoodSource(ReplaySource):
         elif len(colors) == len(depths):
             pairs = list(zip(colors, depths))
         else:
-            raise ReplayError(f"Redwood folder {folder}: {len(colors)} colour images in {color_dir} but "
-                              f"{len(depths)} depth images in {depth_dir}, and their names do not match")
+            raise ReplayError(
+                f"Redwood folder {folder}: {len(colors)} colour images in {color_dir} but "
+                f"{len(depths)} depth images in {depth_dir}, and their names do not match"
+            )
         if not pairs:
             raise ReplayError(f"Redwood folder {folder}: no images in {color_dir} / {depth_dir}")
         log_path = folder / "trajectory.log"
@@ -188,9 +204,11 @@ class RedwoodSource(ReplaySource):
                 cam = PRIMESENSE_DEFAULT
         if size is not None and cam.image_size != size:
             which = "PrimeSense default" if cam is PRIMESENSE_DEFAULT else "calibration"
-            raise ReplayError(f"Redwood folder {folder}: the camera ({which}) is for {cam.width}x{cam.height} "
-                              f"images but the images are {size[0]}x{size[1]}; "
-                              "pass camera=... or add camera_intrinsic.json")
+            raise ReplayError(
+                f"Redwood folder {folder}: the camera ({which}) is for {cam.width}x{cam.height} "
+                f"images but the images are {size[0]}x{size[1]}; "
+                "pass camera=... or add camera_intrinsic.json"
+            )
         return cam
 
     def _timestamp(self, position: int, entry: _Entry) -> float:
@@ -199,6 +217,13 @@ class RedwoodSource(ReplaySource):
     def _load(self, position: int, entry: _Entry) -> Frame:
         color, depth = self._read_registered_rgbd(entry.color, entry.depth, self.depth_scale, entry)
         pose = self.poses.get(position)
-        return Frame(index=position, timestamp=entry.timestamp, color=color, depth=depth, camera=self.camera,
-                     pose=None if pose is None else pose.copy(), source=str(entry.color),
-                     meta={"color_file": str(entry.color), "depth_file": str(entry.depth)})
+        return Frame(
+            index=position,
+            timestamp=entry.timestamp,
+            color=color,
+            depth=depth,
+            camera=self.camera,
+            pose=None if pose is None else pose.copy(),
+            source=str(entry.color),
+            meta={"color_file": str(entry.color), "depth_file": str(entry.depth)},
+        )

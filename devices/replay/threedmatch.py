@@ -16,6 +16,7 @@ ignored); this is what makes a folder that is still being recorded, or whose rec
 safe to replay. Without it every ``frame-XXXXXX`` with a colour or depth file is read, in number
 order, at ``index / fps`` seconds (default 30 Hz, the Kinect rate).
 """
+
 from __future__ import annotations
 
 import os
@@ -27,8 +28,14 @@ import numpy as np
 
 from dinoreg_edge.calib.camera import Camera
 from dinoreg_edge.calib.formats import image_size_of
-from dinoreg_edge.data.scans import (DEPTH_SUFFIX, FRAME_FILE_RE, INTRINSICS_FILE, TIMESTAMPS_FILE, frame_stem,
-                                     read_timestamps_file)
+from dinoreg_edge.data.scans import (
+    DEPTH_SUFFIX,
+    FRAME_FILE_RE,
+    INTRINSICS_FILE,
+    TIMESTAMPS_FILE,
+    frame_stem,
+    read_timestamps_file,
+)
 from dinoreg_edge.devices.base import Frame
 from dinoreg_edge.devices.replay._base import (
     FrameDecodeError,
@@ -77,8 +84,14 @@ class ThreeDMatchSource(ReplaySource):
 
     name = "3dmatch"
 
-    def __init__(self, folder: str | os.PathLike[str], depth_scale: float = 1000.0,
-                 camera: Any = None, fps: float = 30.0, **kw: Any) -> None:
+    def __init__(
+        self,
+        folder: str | os.PathLike[str],
+        depth_scale: float = 1000.0,
+        camera: Any = None,
+        fps: float = 30.0,
+        **kw: Any,
+    ) -> None:
         super().__init__(**kw)
         if not (depth_scale > 0):
             raise ReplayError(f"depth_scale must be > 0 (raw units per metre), got {depth_scale!r}")
@@ -117,8 +130,9 @@ class ThreeDMatchSource(ReplaySource):
         if listed is None:
             numbers = sorted(n for n, s in files.items() if "color" in s or "depth" in s)
             if not numbers:
-                raise ReplayError(f"3DMatch scan folder {folder}: no frame-XXXXXX.color.(jpg|png) / "
-                                  "frame-XXXXXX.depth.png files")
+                raise ReplayError(
+                    f"3DMatch scan folder {folder}: no frame-XXXXXX.color.(jpg|png) / frame-XXXXXX.depth.png files"
+                )
             listed = [(n, n / self.fps) for n in numbers]
         entries = []
         for n, ts in listed:
@@ -147,12 +161,16 @@ class ThreeDMatchSource(ReplaySource):
             if calib is None:
                 if not entries:
                     return None  # an empty recording: nothing to calibrate yet
-                raise ReplayError(f"3DMatch scan folder {folder}: missing required file "
-                                  f"{folder / INTRINSICS_FILE} (or pass camera=...)")
+                raise ReplayError(
+                    f"3DMatch scan folder {folder}: missing required file "
+                    f"{folder / INTRINSICS_FILE} (or pass camera=...)"
+                )
             cam = camera_from_spec(calib, size, "3dmatch camera")
         if size is not None and cam.image_size != size:
-            raise ReplayError(f"3DMatch scan folder {folder}: the calibration is for {cam.width}x{cam.height} "
-                              f"images but the images are {size[0]}x{size[1]}")
+            raise ReplayError(
+                f"3DMatch scan folder {folder}: the calibration is for {cam.width}x{cam.height} "
+                f"images but the images are {size[0]}x{size[1]}"
+            )
         return cam
 
     def _timestamp(self, position: int, entry: _Entry) -> float:
@@ -172,13 +190,22 @@ class ThreeDMatchSource(ReplaySource):
         hw = self.camera.image_hw if self.camera is not None else None
         for what, img in (("colour", color), ("depth", depth)):
             if img is not None and hw is not None and img.shape[:2] != hw:
-                raise FrameDecodeError(f"{name}: {what} image is {img.shape[1]}x{img.shape[0]}, "
-                                       f"the camera is {hw[1]}x{hw[0]}")
+                raise FrameDecodeError(
+                    f"{name}: {what} image is {img.shape[1]}x{img.shape[0]}, the camera is {hw[1]}x{hw[0]}"
+                )
         meta: dict[str, Any] = {"files": [str(p) for p in (entry.color, entry.depth, entry.pose) if p]}
         if entry.pose is not None:
             pose = read_matrix_file(entry.pose, (4, 4))
             if not np.isfinite(pose).all():  # 3DMatch marks frames without a pose with -inf
                 pose = None
                 meta["pose_invalid"] = True
-        return Frame(index=entry.number, timestamp=entry.timestamp, color=color, depth=depth,
-                     camera=self.camera, pose=pose, source=str(self.folder / name), meta=meta)
+        return Frame(
+            index=entry.number,
+            timestamp=entry.timestamp,
+            color=color,
+            depth=depth,
+            camera=self.camera,
+            pose=pose,
+            source=str(self.folder / name),
+            meta=meta,
+        )

@@ -8,6 +8,7 @@ Intrinsics, first found: the ``K`` argument (a Camera, a calibration file or a (
 published calibration of the sensor the folder name gives (``freiburg1`` / ``fr1`` ..., logged).
 Otherwise the source refuses to open, saying how to give them.
 """
+
 from __future__ import annotations
 
 import os
@@ -30,8 +31,8 @@ from dinoreg_edge.data.tum import (
     tum_camera,
 )
 from dinoreg_edge.devices.base import Frame
-from dinoreg_edge.errors import InputError
 from dinoreg_edge.devices.replay._base import ReplayError, ReplaySource, camera_from_spec, require_dir
+from dinoreg_edge.errors import InputError
 
 __all__ = ["TUMSource", "associate", "read_tum_list", "read_tum_trajectory", "interpolate_pose"]
 
@@ -55,8 +56,14 @@ class TUMSource(ReplaySource):
 
     name = "tum"
 
-    def __init__(self, folder: str | os.PathLike[str], depth_factor: float = TUM_DEPTH_FACTOR, max_dt: float = TUM_MAX_DT,
-                 K: Any = None, **kw: Any) -> None:
+    def __init__(
+        self,
+        folder: str | os.PathLike[str],
+        depth_factor: float = TUM_DEPTH_FACTOR,
+        max_dt: float = TUM_MAX_DT,
+        K: Any = None,
+        **kw: Any,
+    ) -> None:
         super().__init__(**kw)
         if not (depth_factor > 0):
             raise ReplayError(f"depth_factor must be > 0 (raw units per metre), got {depth_factor!r}")
@@ -88,8 +95,10 @@ class TUMSource(ReplaySource):
                 raise ReplayError(no_intrinsics_message(folder))
             self.camera, self.camera_source = found
         if size is not None and self.camera.image_size != size:
-            raise ReplayError(f"TUM sequence {folder}: the calibration is for {self.camera.width}x"
-                              f"{self.camera.height} images but the images are {size[0]}x{size[1]}")
+            raise ReplayError(
+                f"TUM sequence {folder}: the calibration is for {self.camera.width}x"
+                f"{self.camera.height} images but the images are {size[0]}x{size[1]}"
+            )
         return list(seq.entries)
 
     def _timestamp(self, position: int, entry: TUMEntry) -> float:
@@ -99,5 +108,13 @@ class TUMSource(ReplaySource):
         color, depth = self._read_registered_rgbd(entry.rgb, entry.depth, self.depth_factor, entry)
         pose = interpolate_pose(entry.rgb_t, self.gt_times, self.gt_poses, self.max_dt)
         meta = {"rgb_file": str(entry.rgb), "depth_file": str(entry.depth), "depth_timestamp": entry.depth_t}
-        return Frame(index=position, timestamp=entry.rgb_t, color=color, depth=depth, camera=self.camera,
-                     pose=pose, source=str(entry.rgb), meta=meta)
+        return Frame(
+            index=position,
+            timestamp=entry.rgb_t,
+            color=color,
+            depth=depth,
+            camera=self.camera,
+            pose=pose,
+            source=str(entry.rgb),
+            meta=meta,
+        )

@@ -26,9 +26,17 @@ primitive hits), ``shading`` (surface coordinates, normals, light), ``noise`` (S
 (camera placement, trajectories), ``pairs`` (pairs with a requested overlap), ``scene``
 (SyntheticScene) and ``source`` (SyntheticSource).
 """
+
 from __future__ import annotations
 
-from dinoreg_edge.devices.synthetic.camera import KINECT_CX, KINECT_CY, KINECT_FX, KINECT_SIZE, default_intrinsics, look_at
+from dinoreg_edge.devices.synthetic.camera import (
+    KINECT_CX,
+    KINECT_CY,
+    KINECT_FX,
+    KINECT_SIZE,
+    default_intrinsics,
+    look_at,
+)
 from dinoreg_edge.devices.synthetic.frame import SyntheticFrame
 from dinoreg_edge.devices.synthetic.layout import random_layout
 from dinoreg_edge.devices.synthetic.noise import SensorNoise, apply_sensor_noise

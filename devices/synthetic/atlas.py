@@ -1,5 +1,6 @@
 """The scene's textures: one procedural texture per face of the room and of every primitive, drawn
 in a fixed order and packed into one atlas for single-gather lookups."""
+
 from __future__ import annotations
 
 import math
@@ -58,8 +59,9 @@ class TextureAtlas:
         return top + (bot - top) * b
 
 
-def build_textures(layout: RoomLayout, rng: np.random.Generator, texel: float
-                   ) -> tuple[TextureAtlas, np.ndarray, list[tuple[str, object, np.ndarray]]]:
+def build_textures(
+    layout: RoomLayout, rng: np.random.Generator, texel: float
+) -> tuple[TextureAtlas, np.ndarray, list[tuple[str, object, np.ndarray]]]:
     """Texture every face of ``layout`` (room first, then boxes, spheres, cylinders): the atlas,
     the room's six face ids and the primitives as ``(kind, primitive, face ids)`` in render order."""
     atlas = TextureAtlas(texel)

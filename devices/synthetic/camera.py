@@ -2,6 +2,7 @@
 
 Camera frame: x right, y down, z forward; a pose is camera-to-world (4, 4).
 """
+
 from __future__ import annotations
 
 import math
@@ -9,7 +10,6 @@ import math
 import numpy as np
 
 from dinoreg_edge.devices.synthetic.validation import SyntheticError, vec3
-
 
 # Kinect / 7-Scenes intrinsics at 640x480 (the brief's default camera).
 KINECT_SIZE = (640, 480)
@@ -29,13 +29,18 @@ def default_intrinsics(width: int = 640, height: int = 480) -> np.ndarray:
     """(3, 3) Kinect / 7-Scenes intrinsics (fx = fy = 585, cx = 320, cy = 240 at 640x480) rescaled
     to ``width x height``; rescaling keeps pixel centres at integers: c' = (c + 0.5) * s - 0.5."""
     sx, sy = width / KINECT_SIZE[0], height / KINECT_SIZE[1]
-    return np.array([[KINECT_FX * sx, 0.0, (KINECT_CX + 0.5) * sx - 0.5],
-                     [0.0, KINECT_FX * sy, (KINECT_CY + 0.5) * sy - 0.5],
-                     [0.0, 0.0, 1.0]])
+    return np.array(
+        [
+            [KINECT_FX * sx, 0.0, (KINECT_CX + 0.5) * sx - 0.5],
+            [0.0, KINECT_FX * sy, (KINECT_CY + 0.5) * sy - 0.5],
+            [0.0, 0.0, 1.0],
+        ]
+    )
 
 
-def look_at(position: np.ndarray, target: np.ndarray, roll: float = 0.0,
-            up: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+def look_at(
+    position: np.ndarray, target: np.ndarray, roll: float = 0.0, up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+) -> np.ndarray:
     """(4, 4) camera-to-world pose at ``position`` looking at ``target`` (world metres), camera x
     right, y down, z forward, with world ``up`` appearing upward in the image; ``roll`` radians about
     the optical axis. Raises SyntheticError when the view direction is (anti)parallel to ``up``."""

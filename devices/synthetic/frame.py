@@ -1,4 +1,5 @@
 """One rendered synthetic RGB-D frame with its ground truth."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass

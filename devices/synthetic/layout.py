@@ -1,4 +1,5 @@
 """Random furnished rooms: a :class:`RoomLayout` drawn from a numpy generator."""
+
 from __future__ import annotations
 
 import math
@@ -62,17 +63,24 @@ def random_layout(rng: np.random.Generator, num_furniture: tuple[int, int] = (5,
         off = R @ np.array([rng.uniform(-0.5, 0.5) * b.half[0], rng.uniform(-0.5, 0.5) * b.half[1], 0.0])
         top_half = min(b.half[0], b.half[1])
         if kind < 0.45:
-            s = np.array([rng.uniform(0.07, min(0.25, b.half[0])), rng.uniform(0.07, min(0.2, b.half[1])),
-                          rng.uniform(0.05, 0.22)])
-            boxes.append(Box([b.centre[0] + off[0], b.centre[1] + off[1], top + s[2]], s,
-                             b.yaw + rng.uniform(-0.6, 0.6)))
+            s = np.array(
+                [
+                    rng.uniform(0.07, min(0.25, b.half[0])),
+                    rng.uniform(0.07, min(0.2, b.half[1])),
+                    rng.uniform(0.05, 0.22),
+                ]
+            )
+            boxes.append(
+                Box([b.centre[0] + off[0], b.centre[1] + off[1], top + s[2]], s, b.yaw + rng.uniform(-0.6, 0.6))
+            )
         elif kind < 0.75:
             rad = rng.uniform(0.07, min(0.22, top_half))
             spheres.append(Sphere([b.centre[0] + off[0], b.centre[1] + off[1], top + rad], rad))
         else:
             rad = rng.uniform(0.04, min(0.12, top_half))
-            cylinders.append(Cylinder([b.centre[0] + off[0], b.centre[1] + off[1]], top,
-                                      top + rng.uniform(0.12, 0.4), rad))
+            cylinders.append(
+                Cylinder([b.centre[0] + off[0], b.centre[1] + off[1]], top, top + rng.uniform(0.12, 0.4), rad)
+            )
 
     # Floor cylinders (bins, pillars, plant pots) and the occasional floor ball.
     for _ in range(int(rng.integers(1, 4))):

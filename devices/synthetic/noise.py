@@ -1,4 +1,5 @@
 """Kinect-like sensor noise on rendered depth and colour."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -39,36 +40,48 @@ class SensorNoise:
     color_sigma: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ("depth_sigma_coeff", "disparity_step", "baseline", "depth_step", "min_depth",
-                     "edge_threshold", "color_sigma"):
+        for name in (
+            "depth_sigma_coeff",
+            "disparity_step",
+            "baseline",
+            "depth_step",
+            "min_depth",
+            "edge_threshold",
+            "color_sigma",
+        ):
             if not (getattr(self, name) >= 0.0):
                 raise SyntheticError(f"SensorNoise.{name} must be >= 0, got {getattr(self, name)!r}")
         for name in ("edge_dropout", "dropout"):
             if not (0.0 <= getattr(self, name) <= 1.0):
                 raise SyntheticError(f"SensorNoise.{name} must be in [0, 1], got {getattr(self, name)!r}")
         if not self.max_depth > self.min_depth:
-            raise SyntheticError(
-                f"SensorNoise: max_depth ({self.max_depth}) must exceed min_depth ({self.min_depth})"
-            )
+            raise SyntheticError(f"SensorNoise: max_depth ({self.max_depth}) must exceed min_depth ({self.min_depth})")
         if self.border < 0:
             raise SyntheticError(f"SensorNoise.border must be >= 0 pixels, got {self.border}")
         if self.disparity_step > 0 and self.baseline <= 0:
             raise SyntheticError("SensorNoise: disparity quantisation needs baseline > 0")
         if self.disparity_focal is not None and not self.disparity_focal > 0:
-            raise SyntheticError(
-                f"SensorNoise.disparity_focal must be > 0 pixels or None, got {self.disparity_focal}"
-            )
+            raise SyntheticError(f"SensorNoise.disparity_focal must be > 0 pixels or None, got {self.disparity_focal}")
 
     @classmethod
-    def gaussian_only(cls, depth_sigma_coeff: float = 0.0015, color_sigma: float = 0.0) -> "SensorNoise":
+    def gaussian_only(cls, depth_sigma_coeff: float = 0.0015, color_sigma: float = 0.0) -> SensorNoise:
         """Only the z^2 Gaussian depth term (and optional colour noise): no quantisation/dropout."""
-        return cls(depth_sigma_coeff=depth_sigma_coeff, disparity_step=0.0, depth_step=0.0,
-                   min_depth=0.0, max_depth=1e9, edge_dropout=0.0, dropout=0.0, border=0,
-                   color_sigma=color_sigma)
+        return cls(
+            depth_sigma_coeff=depth_sigma_coeff,
+            disparity_step=0.0,
+            depth_step=0.0,
+            min_depth=0.0,
+            max_depth=1e9,
+            edge_dropout=0.0,
+            dropout=0.0,
+            border=0,
+            color_sigma=color_sigma,
+        )
 
 
-def apply_sensor_noise(depth: np.ndarray, color: np.ndarray, K: np.ndarray, noise: SensorNoise,
-                       rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def apply_sensor_noise(
+    depth: np.ndarray, color: np.ndarray, K: np.ndarray, noise: SensorNoise, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Noisy copies of a clean (H, W) float32 metre depth and (H, W, 3) uint8 colour image.
 
     See :class:`SensorNoise` for the model; ``K`` supplies fx for disparity quantisation when

@@ -1,4 +1,5 @@
 """Ground-truth overlap of two rendered depth maps, on the core geometry (float64, exact depth)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -31,8 +32,14 @@ def _voxel_cloud(depth: np.ndarray, K: np.ndarray, voxel: float) -> np.ndarray |
         raise SyntheticError(str(exc)) from None
 
 
-def compute_overlap(ref_depth: np.ndarray, src_depth: np.ndarray, K: np.ndarray,
-                    T_src_to_ref: np.ndarray, voxel: float = 0.025, radius: float = 0.0375) -> float:
+def compute_overlap(
+    ref_depth: np.ndarray,
+    src_depth: np.ndarray,
+    K: np.ndarray,
+    T_src_to_ref: np.ndarray,
+    voxel: float = 0.025,
+    radius: float = 0.0375,
+) -> float:
     """Fraction of src points with a ref point within ``radius`` metres after the GT transform.
 
     Both depth maps ((H, W) metres, 0 = invalid) are back-projected with ``K`` (3, 3), voxel-

@@ -4,11 +4,13 @@ The src camera is the ref camera moved by ``m`` times a random motion; ``m`` is 
 low-resolution depth, and the full-resolution overlap decides. Random draws happen in a fixed
 order, so the same generator gives the same pair.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,10 +25,10 @@ if TYPE_CHECKING:
     from dinoreg_edge.devices.synthetic.scene import SyntheticScene
 
 _M_GRID = np.linspace(0.0, 1.0, 21)  # where a motion's src camera is checked for free space
-_MIN_RANGE = 0.3                     # a motion must stay in free space up to at least this m
-_MOTION_DRAWS = 20                   # motions drawn per ref pose before a new ref pose is drawn
-_REFINES = 4                         # bisections per motion, each with a bias-corrected goal
-_SRC_CLEARANCE = 0.25                # metres from everything
+_MIN_RANGE = 0.3  # a motion must stay in free space up to at least this m
+_MOTION_DRAWS = 20  # motions drawn per ref pose before a new ref pose is drawn
+_REFINES = 4  # bisections per motion, each with a bias-corrected goal
+_SRC_CLEARANCE = 0.25  # metres from everything
 
 
 @dataclass(frozen=True)
@@ -135,8 +137,9 @@ class _PairSearch:
         ds = scene.render_depth(pose_src, K, w, h)
         return compute_overlap(dr, ds, K, np.linalg.inv(pose_ref) @ pose_src, self.voxel, self.radius)
 
-    def fit(self, pose_ref: np.ndarray, motion: _Motion, m_max: float, overlap: float,
-            tol: float) -> tuple[float, float] | None:
+    def fit(
+        self, pose_ref: np.ndarray, motion: _Motion, m_max: float, overlap: float, tol: float
+    ) -> tuple[float, float] | None:
         """(m, full-resolution overlap within ``tol`` of ``overlap``), or None for this motion."""
         low_cache: dict[float, float] = {}
 
@@ -161,8 +164,13 @@ class _PairSearch:
         return None
 
 
-def _render_pair(scene: SyntheticScene, pose_ref: np.ndarray, pose_src: np.ndarray,
-                 noise: SensorNoise | None, rng: np.random.Generator) -> tuple[SyntheticFrame, SyntheticFrame]:
+def _render_pair(
+    scene: SyntheticScene,
+    pose_ref: np.ndarray,
+    pose_src: np.ndarray,
+    noise: SensorNoise | None,
+    rng: np.random.Generator,
+) -> tuple[SyntheticFrame, SyntheticFrame]:
     ref = scene.render(pose_ref, index=0, timestamp=0.0)
     src = scene.render(pose_src, index=1, timestamp=1.0)
     if noise is not None:
@@ -171,10 +179,17 @@ def _render_pair(scene: SyntheticScene, pose_ref: np.ndarray, pose_src: np.ndarr
     return ref, src
 
 
-def sample_pair(scene: SyntheticScene, overlap: float, rng: np.random.Generator | None = None,
-                tol: float = 0.03, noise: SensorNoise | None = None, voxel: float = 0.025,
-                radius: float = 0.0375, max_attempts: int = 30, search_width: int = 160
-                ) -> tuple[SyntheticFrame, SyntheticFrame, np.ndarray, float]:
+def sample_pair(
+    scene: SyntheticScene,
+    overlap: float,
+    rng: np.random.Generator | None = None,
+    tol: float = 0.03,
+    noise: SensorNoise | None = None,
+    voxel: float = 0.025,
+    radius: float = 0.0375,
+    max_attempts: int = 30,
+    search_width: int = 160,
+) -> tuple[SyntheticFrame, SyntheticFrame, np.ndarray, float]:
     """See :meth:`SyntheticScene.sample_pair`."""
     if not (0.0 < overlap < 1.0):
         raise SyntheticError(f"overlap must be in (0, 1), got {overlap}")
@@ -194,6 +209,4 @@ def sample_pair(scene: SyntheticScene, overlap: float, rng: np.random.Generator 
         m, measured = fitted
         ref, src = _render_pair(scene, pose_ref, motion.src_pose(pose_ref, m), noise, rng)
         return ref, src, np.linalg.inv(ref.pose) @ src.pose, measured
-    raise SyntheticError(
-        f"sample_pair: could not reach overlap {overlap} +/- {tol} in {max_attempts} attempts"
-    )
+    raise SyntheticError(f"sample_pair: could not reach overlap {overlap} +/- {tol} in {max_attempts} attempts")

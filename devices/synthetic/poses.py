@@ -1,4 +1,5 @@
 """Camera placement in a scene: free-space bounds, random unobstructed views and smooth trajectories."""
+
 from __future__ import annotations
 
 import math
@@ -29,8 +30,9 @@ def view_ok(scene: SyntheticScene, pose: np.ndarray, min_median: float = 0.8) ->
     return v.size > 0.9 * d.size and float(np.median(v)) >= min_median and float(np.mean(v < 0.4)) < 0.1
 
 
-def random_pose(scene: SyntheticScene, rng: np.random.Generator | None = None, clearance: float = 0.3,
-                max_tries: int = 2000) -> np.ndarray:
+def random_pose(
+    scene: SyntheticScene, rng: np.random.Generator | None = None, clearance: float = 0.3, max_tries: int = 2000
+) -> np.ndarray:
     """See :meth:`SyntheticScene.random_pose`."""
     rng = np.random.default_rng([scene.seed, 1]) if rng is None else rng
     lo, hi = free_box(scene.layout.room_size)
@@ -56,9 +58,16 @@ def random_pose(scene: SyntheticScene, rng: np.random.Generator | None = None, c
     raise SyntheticError(f"random_pose: no free, unobstructed camera pose found in {max_tries} tries")
 
 
-def smooth_trajectory(scene: SyntheticScene, num_frames: int, fps: float = 30.0,
-                      rng: np.random.Generator | None = None, linear_speed: float = 0.25,
-                      angular_speed: float = 20.0, clearance: float = 0.25, max_tries: int = 200) -> np.ndarray:
+def smooth_trajectory(
+    scene: SyntheticScene,
+    num_frames: int,
+    fps: float = 30.0,
+    rng: np.random.Generator | None = None,
+    linear_speed: float = 0.25,
+    angular_speed: float = 20.0,
+    clearance: float = 0.25,
+    max_tries: int = 200,
+) -> np.ndarray:
     """See :meth:`SyntheticScene.smooth_trajectory`."""
     if num_frames < 1:
         raise SyntheticError(f"num_frames must be >= 1, got {num_frames}")
@@ -68,7 +77,7 @@ def smooth_trajectory(scene: SyntheticScene, num_frames: int, fps: float = 30.0,
     lo, hi = free_box(scene.layout.room_size)
     tsec = np.arange(num_frames) / float(fps)
     for attempt in range(max_tries):
-        shrink = 0.97 ** attempt
+        shrink = 0.97**attempt
         centre = rng.uniform(lo, hi)
         amp = np.minimum(centre - lo, hi - centre) * rng.uniform(0.5, 1.0, 3) * shrink
         amp = np.maximum(amp, 1e-3)
@@ -89,8 +98,10 @@ def smooth_trajectory(scene: SyntheticScene, num_frames: int, fps: float = 30.0,
             # Gaze at furniture height near the wall ahead (where the furniture stands), so the
             # view tilts down more when that wall is close instead of staring at bare wall.
             with np.errstate(divide="ignore"):
-                exits = [(L[0] - pos[i, 0]) / c if c > 0 else -pos[i, 0] / c if c < 0 else np.inf,
-                         (L[1] - pos[i, 1]) / sn if sn > 0 else -pos[i, 1] / sn if sn < 0 else np.inf]
+                exits = [
+                    (L[0] - pos[i, 0]) / c if c > 0 else -pos[i, 0] / c if c < 0 else np.inf,
+                    (L[1] - pos[i, 1]) / sn if sn > 0 else -pos[i, 1] / sn if sn < 0 else np.inf,
+                ]
             reach = max(min(exits) - 0.6, 0.6)
             z_target = 0.7 + 0.25 * math.sin(0.5 * tsec[i] + wob[1])
             pitch = min(max(math.atan2(z_target - pos[i, 2], reach), math.radians(-60)), math.radians(5))

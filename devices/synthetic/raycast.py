@@ -1,5 +1,6 @@
 """The ray caster: nearest hit per pixel (float32 camera-frame z) against the room and its primitives,
 each primitive intersected only over the pixel rectangle that can see it."""
+
 from __future__ import annotations
 
 import math
@@ -8,7 +9,6 @@ import numpy as np
 
 from dinoreg_edge.devices.synthetic.shapes import Box, Cylinder, Sphere
 from dinoreg_edge.devices.synthetic.validation import SyntheticError
-
 
 EPS_T = 1e-4  # metres: ignore hits closer than this along the ray (self-intersection guard)
 
@@ -41,7 +41,7 @@ def sphere_hit(sp: Sphere, R: np.ndarray, o: np.ndarray, aa: np.ndarray, bb: np.
     oc = (o - sp.centre).astype(np.float32)
     A = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
     B = d[0] * oc[0] + d[1] * oc[1] + d[2] * oc[2]
-    C = np.float32(oc @ oc - sp.radius ** 2)
+    C = np.float32(oc @ oc - sp.radius**2)
     disc = B * B - A * C
     with np.errstate(invalid="ignore"):
         t = (-B - np.sqrt(disc)) / A
@@ -54,7 +54,7 @@ def cylinder_hit(cy: Cylinder, R: np.ndarray, o: np.ndarray, aa: np.ndarray, bb:
     ox, oy = np.float32(o[0] - cy.centre_xy[0]), np.float32(o[1] - cy.centre_xy[1])
     A = d[0] * d[0] + d[1] * d[1]
     B = d[0] * ox + d[1] * oy
-    C = np.float32(ox * ox + oy * oy - cy.radius ** 2)
+    C = np.float32(ox * ox + oy * oy - cy.radius**2)
     disc = B * B - A * C
     with np.errstate(invalid="ignore", divide="ignore"):
         ts = (-B - np.sqrt(disc)) / A
@@ -66,7 +66,7 @@ def cylinder_hit(cy: Cylinder, R: np.ndarray, o: np.ndarray, aa: np.ndarray, bb:
             zc = cy.z1 if o[2] > cy.z1 else cy.z0
             tc = np.float32(zc - o[2]) / d[2]
             xc, yc = ox + tc * d[0], oy + tc * d[1]
-            cap = (tc > EPS_T) & (xc * xc + yc * yc <= np.float32(cy.radius ** 2))
+            cap = (tc > EPS_T) & (xc * xc + yc * yc <= np.float32(cy.radius**2))
             t = np.where(cap & (tc < t), tc, t)
     return t
 
@@ -74,8 +74,9 @@ def cylinder_hit(cy: Cylinder, R: np.ndarray, o: np.ndarray, aa: np.ndarray, bb:
 HITS = {"box": box_hit, "sphere": sphere_hit, "cylinder": cylinder_hit}
 
 
-def pixel_rect(corners_world: np.ndarray, pose: np.ndarray, K: np.ndarray, width: int,
-               height: int) -> tuple[int, int, int, int] | None:
+def pixel_rect(
+    corners_world: np.ndarray, pose: np.ndarray, K: np.ndarray, width: int, height: int
+) -> tuple[int, int, int, int] | None:
     """Image rectangle (u0, u1, v0, v1) covering a convex primitive (from its bounding corners),
     the whole image if it straddles the camera plane, None if it is entirely behind."""
     R, t = pose[:3, :3], pose[:3, 3]
@@ -94,8 +95,9 @@ def pixel_rect(corners_world: np.ndarray, pose: np.ndarray, K: np.ndarray, width
     return u0, u1, v0, v1
 
 
-def cast(room_size: np.ndarray, prims: list, pose: np.ndarray, K: np.ndarray, a: np.ndarray,
-         b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def cast(
+    room_size: np.ndarray, prims: list, pose: np.ndarray, K: np.ndarray, a: np.ndarray, b: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Nearest hit per pixel of the rays a (W,) = (u - cx) / fx, b (H,) = (v - cy) / fy: t (H, W)
     float32 = camera z of the hit (rays have d_cam.z = 1), and primitive id (H, W) int16 (-1 = room,
     k = ``prims[k]``, a ``(kind, primitive, face ids)``)."""

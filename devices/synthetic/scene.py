@@ -5,6 +5,7 @@ generator; rendering casts rays (:mod:`.raycast`), shades the hits (:mod:`.shadi
 optional sensor noise (:mod:`.noise`). Camera placement and trajectories are in :mod:`.poses`,
 pairs with a requested overlap in :mod:`.pairs`.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -35,9 +36,18 @@ class SyntheticScene:
         num_furniture: (min, max) number of floor-standing furniture boxes of a random layout.
     """
 
-    def __init__(self, seed: int = 0, width: int = 640, height: int = 480, K: np.ndarray | None = None,
-                 scale: float = 1.0, layout: RoomLayout | None = None, texel: float = 0.008,
-                 max_depth: float = 10.0, num_furniture: tuple[int, int] = (5, 9)) -> None:
+    def __init__(
+        self,
+        seed: int = 0,
+        width: int = 640,
+        height: int = 480,
+        K: np.ndarray | None = None,
+        scale: float = 1.0,
+        layout: RoomLayout | None = None,
+        texel: float = 0.008,
+        max_depth: float = 10.0,
+        num_furniture: tuple[int, int] = (5, 9),
+    ) -> None:
         if int(width) < 1 or int(height) < 1:
             raise SyntheticError(f"image size must be positive, got {width}x{height}")
         if not (scale > 0):
@@ -50,9 +60,13 @@ class SyntheticScene:
         K0 = default_intrinsics(int(width), int(height)) if K is None else check_K(K)
         self.width, self.height = max(1, int(round(width * scale))), max(1, int(round(height * scale)))
         sx, sy = self.width / int(width), self.height / int(height)
-        self.K = np.array([[K0[0, 0] * sx, K0[0, 1] * sx, (K0[0, 2] + 0.5) * sx - 0.5],
-                           [0.0, K0[1, 1] * sy, (K0[1, 2] + 0.5) * sy - 0.5],
-                           [0.0, 0.0, 1.0]])
+        self.K = np.array(
+            [
+                [K0[0, 0] * sx, K0[0, 1] * sx, (K0[0, 2] + 0.5) * sx - 0.5],
+                [0.0, K0[1, 1] * sy, (K0[1, 2] + 0.5) * sy - 0.5],
+                [0.0, 0.0, 1.0],
+            ]
+        )
         self.max_depth = float(max_depth)
         rng = np.random.default_rng(self.seed)
         self.layout = random_layout(rng, num_furniture) if layout is None else layout
@@ -72,16 +86,16 @@ class SyntheticScene:
             self._ray_cache[key] = (a, b)
         return self._ray_cache[key]
 
-    def _cast(self, pose: np.ndarray, K: np.ndarray, width: int, height: int
-              ) -> tuple[np.ndarray, np.ndarray]:
+    def _cast(self, pose: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
         """Nearest hit per pixel: t (H, W) float32 = camera z of the hit (rays have d_cam.z = 1),
         and primitive id (H, W) int16 (-1 = room, k = self._prims[k])."""
         return cast(self.layout.room_size, self._prims, pose, K, *self._rays(K, width, height))
 
     # --- public rendering ---------------------------------------------------------------------
 
-    def render_depth(self, pose: np.ndarray, K: np.ndarray | None = None, width: int | None = None,
-                     height: int | None = None) -> np.ndarray:
+    def render_depth(
+        self, pose: np.ndarray, K: np.ndarray | None = None, width: int | None = None, height: int | None = None
+    ) -> np.ndarray:
         """Noise-free (H, W) float32 depth in metres (0 beyond ``max_depth``) for a camera-to-world
         ``pose`` (4, 4); K / size default to the scene's camera. Cheaper than :meth:`render`."""
         pose = check_pose(pose)
@@ -91,9 +105,14 @@ class SyntheticScene:
         t, _ = self._cast(pose, K, w, h)
         return np.where(t <= self.max_depth, t, 0.0).astype(np.float32)
 
-    def render(self, pose: np.ndarray, noise: SensorNoise | None = None,
-               rng: np.random.Generator | None = None, index: int = 0,
-               timestamp: float = 0.0) -> SyntheticFrame:
+    def render(
+        self,
+        pose: np.ndarray,
+        noise: SensorNoise | None = None,
+        rng: np.random.Generator | None = None,
+        index: int = 0,
+        timestamp: float = 0.0,
+    ) -> SyntheticFrame:
         """Render the scene from a camera-to-world ``pose`` (4, 4) with the scene's camera.
 
         Returns a :class:`SyntheticFrame` (BGR uint8 colour, float32 metre depth, K, pose). Noise-
@@ -103,15 +122,15 @@ class SyntheticScene:
         pose = check_pose(pose)
         K, W, H = self.K, self.width, self.height
         t, ids = self._cast(pose, K, W, H)
-        color = shade(pose, t, ids, *self._rays(K, W, H), self.layout.room, self._room_faces, self._prims,
-                      self._atlas)
+        color = shade(pose, t, ids, *self._rays(K, W, H), self.layout.room, self._room_faces, self._prims, self._atlas)
         depth = np.where(t <= self.max_depth, t, 0.0).astype(np.float32)
         if noise is not None:
             if rng is None:
                 rng = np.random.default_rng([self.seed, 0x5EED])
             depth, color = apply_sensor_noise(depth, color, K, noise, rng)
-        return SyntheticFrame(color=color, depth=depth, K=K.copy(), pose=pose.copy(),
-                              timestamp=float(timestamp), index=int(index))
+        return SyntheticFrame(
+            color=color, depth=depth, K=K.copy(), pose=pose.copy(), timestamp=float(timestamp), index=int(index)
+        )
 
     # --- camera placement ---------------------------------------------------------------------
 
@@ -128,8 +147,9 @@ class SyntheticScene:
         """True when ``position`` is inside the room, at least ``clearance`` metres from everything."""
         return self.clearance(position) >= clearance
 
-    def random_pose(self, rng: np.random.Generator | None = None, clearance: float = 0.3,
-                    max_tries: int = 2000) -> np.ndarray:
+    def random_pose(
+        self, rng: np.random.Generator | None = None, clearance: float = 0.3, max_tries: int = 2000
+    ) -> np.ndarray:
         """(4, 4) camera-to-world pose inside the room (free of objects by ``clearance`` m, height
         0.9-1.9 m, 0.5 m from the walls) looking at furniture (75 %) or a wall / floor point, with a
         small random roll; views with a median depth under 0.8 m are redrawn. ``rng`` defaults to a
@@ -138,10 +158,17 @@ class SyntheticScene:
 
     # --- pairs with controlled overlap --------------------------------------------------------
 
-    def sample_pair(self, overlap: float, rng: np.random.Generator | None = None, tol: float = 0.03,
-                    noise: SensorNoise | None = None, voxel: float = 0.025, radius: float = 0.0375,
-                    max_attempts: int = 30, search_width: int = 160
-                    ) -> tuple[SyntheticFrame, SyntheticFrame, np.ndarray, float]:
+    def sample_pair(
+        self,
+        overlap: float,
+        rng: np.random.Generator | None = None,
+        tol: float = 0.03,
+        noise: SensorNoise | None = None,
+        voxel: float = 0.025,
+        radius: float = 0.0375,
+        max_attempts: int = 30,
+        search_width: int = 160,
+    ) -> tuple[SyntheticFrame, SyntheticFrame, np.ndarray, float]:
         """Two views whose overlap (:func:`compute_overlap`, src -> ref) is ``overlap`` +/- ``tol``.
 
         The src camera is the ref camera moved by ``m`` times a random motion: an orbit about a
@@ -163,9 +190,16 @@ class SyntheticScene:
 
     # --- trajectories -------------------------------------------------------------------------
 
-    def smooth_trajectory(self, num_frames: int, fps: float = 30.0, rng: np.random.Generator | None = None,
-                          linear_speed: float = 0.25, angular_speed: float = 20.0,
-                          clearance: float = 0.25, max_tries: int = 200) -> np.ndarray:
+    def smooth_trajectory(
+        self,
+        num_frames: int,
+        fps: float = 30.0,
+        rng: np.random.Generator | None = None,
+        linear_speed: float = 0.25,
+        angular_speed: float = 20.0,
+        clearance: float = 0.25,
+        max_tries: int = 200,
+    ) -> np.ndarray:
         """(num_frames, 4, 4) camera-to-world poses along a smooth path sampled at ``fps``.
 
         The position follows a Lissajous-like curve inside the free part of the room (peak speed
@@ -173,5 +207,4 @@ class SyntheticScene:
         at furniture height near the wall ahead, like a person scanning the room. Every pose keeps
         ``clearance`` metres from walls and objects (the curve is redrawn, smaller, until it does).
         """
-        return poses.smooth_trajectory(self, num_frames, fps, rng, linear_speed, angular_speed,
-                                        clearance, max_tries)
+        return poses.smooth_trajectory(self, num_frames, fps, rng, linear_speed, angular_speed, clearance, max_tries)

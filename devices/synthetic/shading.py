@@ -1,4 +1,5 @@
 """Surface parameterisation of the hit points (face, texture coordinates, normal) and their shading."""
+
 from __future__ import annotations
 
 import math
@@ -9,7 +10,6 @@ from dinoreg_edge.core.transforms import transform_points
 from dinoreg_edge.devices.synthetic.atlas import TextureAtlas
 from dinoreg_edge.devices.synthetic.shapes import Box, Cylinder, Sphere
 
-
 # Light: a fixed directional key light from above plus a weak opposite fill, so that the faces of
 # a box get different brightness (edges stay visible) and colour does not depend on the viewpoint.
 _LIGHT = np.array([0.35, 0.2, 1.0]) / np.linalg.norm([0.35, 0.2, 1.0])
@@ -17,8 +17,7 @@ _FILL = np.array([-0.6, -0.8, 0.3]) / np.linalg.norm([-0.6, -0.8, 0.3])
 _AMBIENT, _KEY, _FILL_W = 0.45, 0.55, 0.15
 
 
-def box_surface(box: Box, p: np.ndarray, faces: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def box_surface(box: Box, p: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Face id, surface coordinates s, t (metres) and outward world normal (N, 3) of points on a box."""
     Rb = box.rotation
     q = (p - box.centre) @ Rb  # world -> box frame
@@ -36,16 +35,18 @@ def box_surface(box: Box, p: np.ndarray, faces: np.ndarray
     return face, s, t, n_local @ Rb.T
 
 
-def sphere_surface(sp: Sphere, p: np.ndarray, faces: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def sphere_surface(
+    sp: Sphere, p: np.ndarray, faces: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     n = (p - sp.centre) / sp.radius
     lon = np.arctan2(n[:, 1], n[:, 0]) + math.pi
     lat = np.arccos(np.clip(n[:, 2], -1.0, 1.0))
     return np.full(p.shape[0], faces[0]), lon * sp.radius, lat * sp.radius, n
 
 
-def cylinder_surface(cy: Cylinder, p: np.ndarray, faces: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def cylinder_surface(
+    cy: Cylinder, p: np.ndarray, faces: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     dx, dy = p[:, 0] - cy.centre_xy[0], p[:, 1] - cy.centre_xy[1]
     rxy = np.hypot(dx, dy)
     dtop, dbot, dside = np.abs(p[:, 2] - cy.z1), np.abs(p[:, 2] - cy.z0), np.abs(rxy - cy.radius)
@@ -66,15 +67,29 @@ def cylinder_surface(cy: Cylinder, p: np.ndarray, faces: np.ndarray
 SURFACES = {"box": box_surface, "sphere": sphere_surface, "cylinder": cylinder_surface}
 
 
-def shade(pose: np.ndarray, t: np.ndarray, ids: np.ndarray, a: np.ndarray, b: np.ndarray, room: Box,
-          room_faces: np.ndarray, prims: list, atlas: TextureAtlas) -> np.ndarray:
+def shade(
+    pose: np.ndarray,
+    t: np.ndarray,
+    ids: np.ndarray,
+    a: np.ndarray,
+    b: np.ndarray,
+    room: Box,
+    room_faces: np.ndarray,
+    prims: list,
+    atlas: TextureAtlas,
+) -> np.ndarray:
     """(H, W, 3) uint8 BGR of a cast (t, ids from :func:`raycast.cast` with rays a, b): texture
     albedo x (ambient + Lambertian key + fill)."""
     H, W = t.shape
     R = pose[:3, :3]
-    dcam = np.stack([np.broadcast_to(a[None, :], (H, W)).ravel(),
-                     np.broadcast_to(b[:, None], (H, W)).ravel(),
-                     np.ones(H * W, np.float32)], axis=1)
+    dcam = np.stack(
+        [
+            np.broadcast_to(a[None, :], (H, W)).ravel(),
+            np.broadcast_to(b[:, None], (H, W)).ravel(),
+            np.ones(H * W, np.float32),
+        ],
+        axis=1,
+    )
     tf = t.ravel().astype(np.float64)
     idf = ids.ravel()
     face = np.empty(H * W, np.int64)
@@ -84,7 +99,7 @@ def shade(pose: np.ndarray, t: np.ndarray, ids: np.ndarray, a: np.ndarray, b: np
     order = np.argsort(idf, kind="stable")
     bounds = np.searchsorted(idf[order], np.arange(-1, len(prims) + 1))
     for k in range(-1, len(prims)):
-        sel = order[bounds[k + 1]:bounds[k + 2]]
+        sel = order[bounds[k + 1] : bounds[k + 2]]
         if sel.size == 0:
             continue
         p = transform_points(pose, dcam[sel].astype(np.float64) * tf[sel, None])  # world hit points

@@ -2,6 +2,7 @@
 
 World frame: metres, z up, room floor at z = 0, room spanning ``[0, Lx] x [0, Ly] x [0, Lz]``.
 """
+
 from __future__ import annotations
 
 import math
@@ -90,8 +91,14 @@ class Cylinder:
 
     def corners(self) -> np.ndarray:
         c = self.centre_xy
-        return np.array([[c[0] + x * self.radius, c[1] + y * self.radius, z]
-                         for x in (-1, 1) for y in (-1, 1) for z in (self.z0, self.z1)])
+        return np.array(
+            [
+                [c[0] + x * self.radius, c[1] + y * self.radius, z]
+                for x in (-1, 1)
+                for y in (-1, 1)
+                for z in (self.z0, self.z1)
+            ]
+        )
 
     def distance(self, p: np.ndarray) -> float:
         p = np.asarray(p, dtype=np.float64)

@@ -1,7 +1,8 @@
 """A :class:`FrameSource` of synthetic frames along a smooth trajectory through one scene."""
+
 from __future__ import annotations
 
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -39,10 +40,20 @@ class SyntheticSource(FrameSource):
 
     name = "synthetic"
 
-    def __init__(self, num_frames: int = 100, seed: int = 0, fps: float = 30.0,
-                 noise: SensorNoise | None = None, scene: SyntheticScene | None = None,
-                 width: int = 640, height: int = 480, scale: float = 1.0,
-                 linear_speed: float = 0.25, angular_speed: float = 20.0, realtime: bool = False) -> None:
+    def __init__(
+        self,
+        num_frames: int = 100,
+        seed: int = 0,
+        fps: float = 30.0,
+        noise: SensorNoise | None = None,
+        scene: SyntheticScene | None = None,
+        width: int = 640,
+        height: int = 480,
+        scale: float = 1.0,
+        linear_speed: float = 0.25,
+        angular_speed: float = 20.0,
+        realtime: bool = False,
+    ) -> None:
         super().__init__()
         self.realtime = bool(realtime)  # pace frames at ``fps`` like a live camera
         self.scene = scene if scene is not None else SyntheticScene(seed, width, height, scale=scale)
@@ -51,10 +62,15 @@ class SyntheticSource(FrameSource):
         self.noise = noise
         self.num_frames = int(num_frames)
         self.poses = self.scene.smooth_trajectory(
-            self.num_frames, self.fps, np.random.default_rng([self.seed, 4]),
-            linear_speed=linear_speed, angular_speed=angular_speed)
-        self.camera = Camera(K=self.scene.K, image_size=(self.scene.width, self.scene.height),
-                             name=f"synthetic{self.seed}")
+            self.num_frames,
+            self.fps,
+            np.random.default_rng([self.seed, 4]),
+            linear_speed=linear_speed,
+            angular_speed=angular_speed,
+        )
+        self.camera = Camera(
+            K=self.scene.K, image_size=(self.scene.width, self.scene.height), name=f"synthetic{self.seed}"
+        )
 
     @property
     def K(self) -> np.ndarray:
@@ -74,8 +90,15 @@ class SyntheticSource(FrameSource):
     def frame(self, i: int) -> Frame:
         """Frame ``i`` as a :class:`Frame` (same content as :meth:`render`)."""
         f = self.render(i)
-        return Frame(index=f.index, timestamp=f.timestamp, color=f.color, depth=f.depth,
-                     camera=self.camera, pose=f.pose, source=f"synthetic:{self.seed}")
+        return Frame(
+            index=f.index,
+            timestamp=f.timestamp,
+            color=f.color,
+            depth=f.depth,
+            camera=self.camera,
+            pose=f.pose,
+            source=f"synthetic:{self.seed}",
+        )
 
     def _frames(self) -> Iterator[Frame]:
         import time

@@ -1,5 +1,6 @@
 """Procedural surface textures: multi-octave value noise on a base colour plus random "posters"
 (stripes, blobs, polygons, colour grids, text) and small marks, so that every patch has detail."""
+
 from __future__ import annotations
 
 import math
@@ -15,8 +16,15 @@ def hsv_to_bgr(h: float, s: float, v: float) -> np.ndarray:
     return cv2.cvtColor(px.astype(np.uint8), cv2.COLOR_HSV2BGR)[0, 0].astype(np.float64)
 
 
-def fbm(rng: np.random.Generator, h: int, w: int, texel: float, cells: tuple[float, ...],
-         amps: tuple[float, ...], channels: int) -> np.ndarray:
+def fbm(
+    rng: np.random.Generator,
+    h: int,
+    w: int,
+    texel: float,
+    cells: tuple[float, ...],
+    amps: tuple[float, ...],
+    channels: int,
+) -> np.ndarray:
     """(h, w, channels) float32 multi-octave value noise: random lattices (cell sizes in metres)
     cubic-upsampled to the texture and summed with the given amplitudes."""
     out = np.zeros((h, w, channels), dtype=np.float32)
@@ -66,7 +74,7 @@ def poster(rng: np.random.Generator, ph: int, pw: int) -> np.ndarray:
         cell = int(rng.integers(max(3, min(ph, pw) // 10), max(4, min(ph, pw) // 3)))
         for y in range(0, ph, cell):
             for x in range(0, pw, cell):
-                img[y:y + cell, x:x + cell] = random_color(rng)
+                img[y : y + cell, x : x + cell] = random_color(rng)
     elif kind == 4:  # text lines
         img[:] = hsv_to_bgr(rng.random(), rng.uniform(0, 0.2), rng.uniform(0.8, 1.0)).astype(np.uint8)
         scale = max(0.3, ph / 160.0)
@@ -74,8 +82,16 @@ def poster(rng: np.random.Generator, ph: int, pw: int) -> np.ndarray:
         letters = string.ascii_uppercase + string.digits
         while y < ph:
             txt = "".join(letters[int(i)] for i in rng.integers(0, len(letters), int(rng.integers(3, 12))))
-            cv2.putText(img, txt, (int(rng.integers(0, max(1, pw // 4))), y), int(rng.integers(0, 8)),
-                        scale * rng.uniform(0.6, 1.2), random_color(rng), max(1, int(2 * scale)), aa)
+            cv2.putText(
+                img,
+                txt,
+                (int(rng.integers(0, max(1, pw // 4))), y),
+                int(rng.integers(0, 8)),
+                scale * rng.uniform(0.6, 1.2),
+                random_color(rng),
+                max(1, int(2 * scale)),
+                aa,
+            )
             y += int(rng.uniform(22, 40) * scale)
     else:  # a smooth colourful "photo"
         noise = fbm(rng, ph, pw, 1.0 / max(ph, pw), (0.5, 0.2, 0.08), (1.0, 0.5, 0.25), 3)
@@ -84,8 +100,7 @@ def poster(rng: np.random.Generator, ph: int, pw: int) -> np.ndarray:
     return img
 
 
-def face_texture(rng: np.random.Generator, w: int, h: int, texel: float, base: np.ndarray,
-                  style: str) -> np.ndarray:
+def face_texture(rng: np.random.Generator, w: int, h: int, texel: float, base: np.ndarray, style: str) -> np.ndarray:
     """(h, w, 3) uint8 BGR albedo of one face: base colour x value noise, plus decorations."""
     contrast = {"wall": 0.25, "floor": 0.3, "ceiling": 0.08, "furniture": 0.25, "round": 0.3}[style]
     n = fbm(rng, h, w, texel, (0.9, 0.35, 0.12, 0.04, 0.015), (0.45, 0.3, 0.22, 0.16, 0.12), 3)
@@ -109,7 +124,7 @@ def face_texture(rng: np.random.Generator, w: int, h: int, texel: float, base: n
         pw = max(3, min(w, int(rng.uniform(*size) / texel)))
         ph = max(3, min(h, int(rng.uniform(*size) / texel)))
         x0, y0 = int(rng.integers(0, w - pw + 1)), int(rng.integers(0, h - ph + 1))
-        img[y0:y0 + ph, x0:x0 + pw] = poster(rng, ph, pw)
+        img[y0 : y0 + ph, x0 : x0 + pw] = poster(rng, ph, pw)
     if style in ("wall", "floor", "furniture"):
         # Small sharp marks of modest contrast (scuffs, dots, strokes) everywhere, so that no patch
         # of a large surface is a featureless smooth gradient.

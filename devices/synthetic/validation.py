@@ -1,4 +1,5 @@
 """The synthetic source's error type and its argument checks (vectors, poses, intrinsics)."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,5 @@
 """Configuration of the KPConv multi-stage point pyramid (shared by the model and the runtime)."""
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -50,7 +51,7 @@ class PyramidConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "PyramidConfig":
+    def from_dict(cls, d: dict[str, Any]) -> PyramidConfig:
         return cls(
             num_stages=int(d["num_stages"]),
             voxel_size=float(d["voxel_size"]),
@@ -64,11 +65,14 @@ class PyramidConfig:
 # training data (80 % of points keep all their radius neighbours); ours were calibrated the same way
 # with `calibrate_neighbor_limits` on single real frames (`bench/calibrate_neighbors.py`): indoor on
 # redkitchen frames 0-380 (every 20th), outdoor on the two shared KITTI velodyne scans.
-INDOOR_PYRAMID = PyramidConfig(num_stages=4, voxel_size=0.025, init_radius=2.5 * 0.025,
-                               neighbor_limits=(34, 34, 34, 35))
-OUTDOOR_PYRAMID = PyramidConfig(num_stages=5, voxel_size=0.3, init_radius=4.25 * 0.3,
-                                neighbor_limits=(86, 101, 100, 84, 76))
+INDOOR_PYRAMID = PyramidConfig(
+    num_stages=4, voxel_size=0.025, init_radius=2.5 * 0.025, neighbor_limits=(34, 34, 34, 35)
+)
+OUTDOOR_PYRAMID = PyramidConfig(
+    num_stages=5, voxel_size=0.3, init_radius=4.25 * 0.3, neighbor_limits=(86, 101, 100, 84, 76)
+)
 # The tiny preset's coarser indoor pyramid (3 cm voxels: ~0.6x the points and ~0.7x the superpoints
 # of 2.5 cm, which makes CPU training and 2-core inference affordable); limits calibrated as above.
-TINY_INDOOR_PYRAMID = PyramidConfig(num_stages=4, voxel_size=0.03, init_radius=2.5 * 0.03,
-                                    neighbor_limits=(34, 34, 34, 35))
+TINY_INDOOR_PYRAMID = PyramidConfig(
+    num_stages=4, voxel_size=0.03, init_radius=2.5 * 0.03, neighbor_limits=(34, 34, 34, 35)
+)

@@ -5,17 +5,18 @@ the point axis; each cloud is subsampled and searched on its own, and indices ar
 stacked array. Missing neighbours are padded with a *shadow index* equal to the number of support
 points, which the network maps to a point at infinity / a zero feature.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from dinoreg_edge.core.threads import kdtree_workers
 from dinoreg_edge.core.voxel import check_points, voxel_subsample
 from dinoreg_edge.errors import GeometryError
 from dinoreg_edge.runtime.geometry.config import PyramidConfig
-from scipy.spatial import cKDTree
 
 
 @dataclass
@@ -53,7 +54,11 @@ class Pyramid:
 
 
 def radius_neighbors(
-    queries: np.ndarray, supports: np.ndarray, radius: float, limit: int, workers: int = 2,
+    queries: np.ndarray,
+    supports: np.ndarray,
+    radius: float,
+    limit: int,
+    workers: int = 2,
     tree: cKDTree | None = None,
 ) -> np.ndarray:
     """Up to ``limit`` support points within ``radius`` of each query, nearest first.
@@ -129,20 +134,26 @@ def build_pyramid(
         radius = config.stage_radius(i)
         sizes = lengths[i].tolist()
         offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).tolist()
-        local = [radius_neighbors(c[i], c[i], radius, config.neighbor_limits[i], workers, t[i])
-                 for c, t in zip(per_cloud_points, trees)]
+        local = [
+            radius_neighbors(c[i], c[i], radius, config.neighbor_limits[i], workers, t[i])
+            for c, t in zip(per_cloud_points, trees)
+        ]
         neighbors.append(_stack(local, offsets, points[i].shape[0], sizes))
         if i < config.num_stages - 1:
-            local = [radius_neighbors(c[i + 1], c[i], radius, config.neighbor_limits[i], workers, t[i])
-                     for c, t in zip(per_cloud_points, trees)]
+            local = [
+                radius_neighbors(c[i + 1], c[i], radius, config.neighbor_limits[i], workers, t[i])
+                for c, t in zip(per_cloud_points, trees)
+            ]
             subsampling.append(_stack(local, offsets, points[i].shape[0], sizes))
             if i == 0:
                 upsampling.append(np.zeros((0, config.neighbor_limits[1]), dtype=np.int64))
                 continue
             sub_sizes = lengths[i + 1].tolist()
             sub_offsets = np.concatenate([[0], np.cumsum(sub_sizes)[:-1]]).tolist()
-            local = [radius_neighbors(c[i], c[i + 1], 2 * radius, config.neighbor_limits[i + 1], workers, t[i + 1])
-                     for c, t in zip(per_cloud_points, trees)]
+            local = [
+                radius_neighbors(c[i], c[i + 1], 2 * radius, config.neighbor_limits[i + 1], workers, t[i + 1])
+                for c, t in zip(per_cloud_points, trees)
+            ]
             upsampling.append(_stack(local, sub_offsets, points[i + 1].shape[0], sub_sizes))
     return Pyramid(points, lengths, neighbors, subsampling, upsampling)
 
@@ -194,6 +205,7 @@ def stack_pyramids(pyramids: list[Pyramid]) -> Pyramid:
     lengths = [np.concatenate([p.lengths[i] for p in pyramids]) for i in range(S)]
     neighbors = [_stack([p.neighbors[i] for p in pyramids], offsets[i], totals[i], sizes[i]) for i in range(S)]
     subsampling = [_stack([p.subsampling[i] for p in pyramids], offsets[i], totals[i], sizes[i]) for i in range(S - 1)]
-    upsampling = [_stack([p.upsampling[i] for p in pyramids], offsets[i + 1], totals[i + 1], sizes[i + 1])
-                  for i in range(S - 1)]
+    upsampling = [
+        _stack([p.upsampling[i] for p in pyramids], offsets[i + 1], totals[i + 1], sizes[i + 1]) for i in range(S - 1)
+    ]
     return Pyramid(points, lengths, neighbors, subsampling, upsampling)
