@@ -23,7 +23,7 @@ runtime:
                              # p90 with tracking, README "Latency")
   max_points: 30000
   keep_latest_only: auto     # auto: drop stale frames for live / real-time sources
-  refine: icp                # after LGR: icp (kept only when the learned matches verify it) | none
+  refine: icp                # after LGR: icp (kept only when the learned matches verify it) | off
   acceptance: bundle         # bundle: frames the bundle's calibrated rule does not trust come back
                              # failed and do not move the trajectory (README "Acceptance") | off
   tracking: icp              # icp: verify each frame's predicted motion by ICP and run the model only

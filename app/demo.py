@@ -137,13 +137,12 @@ def run_demo(
         acceptance: 'bundle' (the bundle's calibrated acceptance rule, :mod:`runtime.acceptance`) or 'off'.
     """
     from dinoreg_edge.app.demo_figure import MAX_FIGURE_ROWS, figure_panel, write_figure
-    from dinoreg_edge.runtime.acceptance import acceptance_for
     from dinoreg_edge.runtime.pipeline import Registrar
 
     if figure is not None:  # checked before any pair is computed
         figure = check_output_file(figure, "--figure", ".png", create_folder=False)
     path = resolve_demo_bundle(bundle, say)
-    registrar = Registrar(path, threads=threads, refine=refine, acceptance=acceptance_for(acceptance))
+    registrar = Registrar(path, threads=threads, refine=refine, acceptance=acceptance)
     model, random_weights = describe_model(registrar.bundle.manifest)
     total, pairs, data = _demo_pairs(count, pairs_file, root, limit, seed, say)
     if progress is not None:

@@ -15,8 +15,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationIn
 from pydantic_core import PydanticCustomError
 
 from dinoreg_edge.devices.registry import UnknownSourceError, get_source_type
-from dinoreg_edge.errors import ConfigError, InputError
-from dinoreg_edge.runtime.model_scale import ModelScaleRule
+from dinoreg_edge.errors import InputError
+from dinoreg_edge.runtime.settings import RegistrationSettings
 
 
 class _Strict(BaseModel):
@@ -38,31 +38,17 @@ class SourceConfig(_Strict):
         return v
 
 
-class RuntimeConfig(_Strict):
-    threads: int = Field(2, ge=1)
+class RuntimeConfig(RegistrationSettings):
+    """``runtime:``: the registration settings (threads, max_points, refine, acceptance, tracking,
+    model_scale; :class:`~dinoreg_edge.runtime.settings.RegistrationSettings`, one definition of their
+    defaults and checks) plus the stream's budgets. ``bounded_memory`` is on: a stream must not grow."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
     latency_budget_ms: float = Field(1000.0, gt=0)  # per frame, end to end
     stage_budgets_ms: dict[str, float] = Field(default_factory=dict)
-    max_points: int | None = Field(30000, ge=100)
     keep_latest_only: Literal["auto", "always", "never"] = "auto"  # auto: for live or real-time sources
-    refine: Literal["icp", "none"] = "icp"  # after LGR: verified ICP (runtime/icp.py) or nothing
-    acceptance: Literal["bundle", "off"] = "bundle"  # the bundle's calibrated acceptance rule, or none
-    tracking: Literal["icp", "off"] = "icp"  # verify the predicted motion by ICP before the model (runtime/tracking.py)
-    model_scale: str | float = "auto"  # the network's unit of length: auto (per pair) or >= 1 (runtime/model_scale.py)
-
-    @field_validator("acceptance", "tracking", mode="before")
-    @classmethod
-    def _yaml_off(cls, v: Any) -> Any:
-        # YAML 1.1 (PyYAML's safe_load) reads an unquoted `off` as false: mean what was written
-        return "off" if v is False else v
-
-    @field_validator("model_scale", mode="before")
-    @classmethod
-    def _scale(cls, v: Any) -> str | float:
-        try:
-            rule = ModelScaleRule.parse(v)
-        except ConfigError as exc:
-            raise PydanticCustomError("model_scale", "{reason}", {"reason": str(exc)}) from None
-        return "auto" if rule.fixed is None else rule.fixed
+    bounded_memory: bool = True  # no ONNX Runtime arena
 
 
 class KeyframeConfig(_Strict):

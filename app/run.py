@@ -211,7 +211,6 @@ def run_stream(
         InputError for bad input, before any output is touched. Once the stream has started,
         failures (source lost, disk full, no frame processed) end in the summary (``ok: false``).
     """
-    from dinoreg_edge.runtime.acceptance import acceptance_for
     from dinoreg_edge.runtime.pipeline import Registrar, StreamRegistrar
     from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
 
@@ -222,15 +221,7 @@ def run_stream(
     outputs = recorder = None
     try:  # start-up: anything raised here (bad input, Ctrl-C) leaves the output folder as it was
         bundle = resolve_bundle(config, say)
-        registrar = Registrar(
-            bundle,
-            threads=config.runtime.threads,
-            max_points=config.runtime.max_points,
-            bounded_memory=True,  # a stream must not grow: no ORT arena
-            refine=config.runtime.refine,
-            acceptance=acceptance_for(config.runtime.acceptance),
-            model_scale=config.runtime.model_scale,
-        )
+        registrar = Registrar(bundle, config.runtime)
         _check_source_fits_bundle(config, source_type, registrar, bundle)
         calibration, stats = _load_calibration(config), RunStats()
         source.open()

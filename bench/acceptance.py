@@ -236,7 +236,7 @@ def measure(candidates: list[Candidate], bundle: Path, threads: int, progress=pr
     from dinoreg_edge.runtime.acceptance import free_space_violation
     from dinoreg_edge.runtime.pipeline import Registrar
 
-    registrar = Registrar(bundle, threads=threads, acceptance=None)
+    registrar = Registrar(bundle, threads=threads, acceptance="off")
     cache: dict[tuple[str, bool], Any] = {}
 
     def prepared(f: FrameRef, mirror: bool):

@@ -32,8 +32,8 @@ from dinoreg_edge.core import metrics as M
 from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.pairs import PairSpec, load_pairs
 from dinoreg_edge.errors import GeometryError, InputError
-from dinoreg_edge.runtime.icp import check_refine_mode
 from dinoreg_edge.runtime.model_scale import ModelScaleRule, pose_to_model_units
+from dinoreg_edge.runtime.settings import parse_mode
 
 ProgressFn = Callable[[int, int], None]
 # --------------------------------------------------------------------------------------------------
@@ -57,15 +57,12 @@ def _baseline_method(name: str) -> MethodFn:
 def _bundle_method(
     bundle_dir: Path, threads: int, refine: str = "icp", acceptance: str = "off", model_scale: str | float = "auto"
 ) -> MethodFn:
-    from dinoreg_edge.runtime.acceptance import acceptance_for
     from dinoreg_edge.runtime.pipeline import Registrar
 
     # by default the registration itself, every estimate kept: RR counts how often the pose is
     # right (the acceptance rule's own false-accept / false-reject rates are bench/acceptance.py's
     # job); acceptance 'bundle' measures what register / run return, a refused pair counting as missed
-    registrar = Registrar(
-        bundle_dir, threads=threads, refine=refine, acceptance=acceptance_for(acceptance), model_scale=model_scale
-    )
+    registrar = Registrar(bundle_dir, threads=threads, refine=refine, acceptance=acceptance, model_scale=model_scale)
 
     def run(rc, rd, sc, sd, K, T_gt):
         t0 = time.perf_counter()
@@ -151,7 +148,7 @@ def _make_method(method: tuple[str, Any] | tuple[str, Any, str], threads: int) -
     if kind == "bundle":
         if not Path(arg).is_dir():
             raise InputError(f"bundle folder not found: {arg}")
-        refine = check_refine_mode(method[2] if len(method) >= 3 else "icp")
+        refine = parse_mode("refine", method[2] if len(method) >= 3 else "icp").value
         acceptance = method[3] if len(method) >= 4 else "off"
         scale = ModelScaleRule.parse(method[4] if len(method) == 5 else "auto")
         label = (

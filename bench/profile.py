@@ -543,7 +543,7 @@ def run_profile(
         ``speedup_p50`` (its end-to-end p50 / this one's) with ``vs``, and the run's settings.
     """
     from dinoreg_edge.runtime.model_scale import ModelScaleRule
-    from dinoreg_edge.runtime.tracking import check_tracking_mode
+    from dinoreg_edge.runtime.settings import parse_mode
 
     if warmup < 0:
         raise InputError(f"warmup must be >= 0, got {warmup}")
@@ -560,7 +560,7 @@ def run_profile(
     max_points = config.runtime.max_points if config is not None else DEFAULT_MAX_POINTS
     refine = config.runtime.refine if config is not None else "icp"
     deployed = config.runtime.tracking if config is not None else "icp"
-    trackings = [check_tracking_mode(t) if t is not None else deployed for t in (tracking, vs_tracking)]
+    trackings = [parse_mode("tracking", t).value if t is not None else deployed for t in (tracking, vs_tracking)]
     deployed_scale = config.runtime.model_scale if config is not None else "auto"
     scales = [ModelScaleRule.parse(x if x is not None else deployed_scale).label for x in (model_scale, vs_model_scale)]
     keyframe = config.keyframe if config is not None else None

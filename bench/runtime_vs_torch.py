@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> None:
         else:
             model, _ = load_model(ckpt)
     # the same stages as the PyTorch model: no ICP, and the network in metres (model scale 1)
-    registrar = Registrar(bundle, threads=args.threads, refine="none", model_scale=1.0)
+    registrar = Registrar(bundle, threads=args.threads, refine="off", model_scale=1.0)
     cfg = model.config
     K = read_scene_intrinsics(scan)
 

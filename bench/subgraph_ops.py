@@ -29,7 +29,7 @@ def capture_feeds(bundle: Path, threads: int) -> tuple[dict[str, dict[str, Any]]
     from dinoreg_edge.bench.profile import load_profile_pairs
     from dinoreg_edge.runtime.pipeline import Registrar
 
-    registrar = Registrar(bundle, threads=threads, acceptance=None)
+    registrar = Registrar(bundle, threads=threads, acceptance="off")
     pairs, source = load_profile_pairs(None, 1)
     pair = pairs[0]
     feeds: dict[str, dict[str, Any]] = {}

@@ -9,6 +9,8 @@ one new module plus one line there. Every command turns bad input (any
 from __future__ import annotations
 
 import importlib
+import sys
+import warnings
 
 import typer
 
@@ -42,7 +44,13 @@ for _name, _module in COMMANDS.items():
     app.command(_name)(clean_errors(importlib.import_module(f"dinoreg_edge.cli.{_module}").command))
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings (a deprecated spelling) as one line on stderr, as errors are, without a source line."""
+    print(f"warning: {message}", file=sys.stderr if file is None else file)
+
+
 def main() -> None:
+    warnings.showwarning = _one_line_warning
     app()
 
 

@@ -65,17 +65,16 @@ def command(
     from rich.markup import escape
 
     from dinoreg_edge.bench.evaluate import format_table, run_benchmark, write_outputs
-    from dinoreg_edge.runtime.acceptance import acceptance_for
-    from dinoreg_edge.runtime.icp import check_refine_mode
     from dinoreg_edge.runtime.model_scale import ModelScaleRule
+    from dinoreg_edge.runtime.settings import parse_mode
 
     def as_list(v: Any) -> list:  # typer passes lists; Python callers may pass a single value
         return [] if v is None else (list(v) if isinstance(v, (list, tuple)) else [v])
 
     if json_out is not None:
         check_output_file(json_out, "--json-out", ".json")  # before the pairs are registered
-    modes = [check_refine_mode(m) for m in as_list(refine)] or ["icp"]
-    acceptance_for(acceptance)  # 'bundle' or 'off', checked before any pair is registered
+    modes = [parse_mode("refine", m).value for m in as_list(refine)] or ["icp"]
+    acceptance = parse_mode("acceptance", acceptance).value  # checked before any pair is registered
     scales = [ModelScaleRule.parse(x).label for x in as_list(model_scale)] or ["auto"]
     chosen = (
         [("bundle", v, m, acceptance, x) for v in as_list(bundle) for m in modes for x in scales]

@@ -4,7 +4,7 @@
 * ``--json``: print one JSON object to stdout (progress and messages go to stderr).
 * ``--json-out PATH``: write the command's results as JSON to a file.
 * ``--root DIR``: the folder a pairs file's image paths are relative to (default: the pairs file's folder).
-* ``--refine icp|none``: what runs after LGR.
+* ``--refine icp|off``: what runs after LGR.
 * ``--acceptance bundle|off``: the acceptance rule stored in the bundle (README "Acceptance"), or none.
 * ``--model-scale auto|S``: the network's unit of length (README "Model scale").
 """
@@ -25,7 +25,7 @@ PairsRoot = Annotated[
         "--root", help="Folder the pairs file's image paths are relative to (default: the pairs file's folder)."
     ),
 ]
-REFINE_HELP = "After LGR: icp (point-to-plane ICP, kept when the learned correspondences verify it) or none."
+REFINE_HELP = "After LGR: icp (point-to-plane ICP, kept when the learned correspondences verify it) or off (the LGR estimate; 'none' is a deprecated spelling)."
 Refine = Annotated[str, typer.Option("--refine", help=REFINE_HELP)]
 ThreadsFromDeploy = Annotated[
     int | None,

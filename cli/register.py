@@ -39,13 +39,14 @@ def command(
     from dinoreg_edge.calib.undistort import undistort_rgbd
     from dinoreg_edge.data.pairs import read_rgbd
     from dinoreg_edge.errors import InputError
-    from dinoreg_edge.runtime.acceptance import acceptance_for
     from dinoreg_edge.runtime.intrinsics import camera_for_images
-    from dinoreg_edge.runtime.model_scale import ModelScaleRule
     from dinoreg_edge.runtime.pipeline import Registrar
+    from dinoreg_edge.runtime.settings import RegistrationSettings
 
-    rule = acceptance_for(acceptance)
-    scale = ModelScaleRule.parse(model_scale)  # before the images are read
+    # checked before the images are read
+    settings = RegistrationSettings.build(
+        threads=threads, refine=refine, acceptance=acceptance, model_scale=model_scale
+    )
     if not intrinsics.is_file():
         raise InputError(f"intrinsics file not found: {intrinsics}")
     (rc, rd), (sc, sd) = read_rgbd(ref_color, ref_depth, depth_scale), read_rgbd(src_color, src_depth, depth_scale)
@@ -57,9 +58,7 @@ def command(
     camera = camera_for_images(intrinsics, (rd.shape[1], rd.shape[0]))
     rc, rd, undistorted = undistort_rgbd(camera, rc, rd)
     sc, sd, _ = undistort_rgbd(camera, sc, sd)
-    result = Registrar(bundle, threads=threads, refine=refine, acceptance=rule, model_scale=scale).register_rgbd(
-        rc, rd, sc, sd, undistorted.K
-    )
+    result = Registrar(bundle, settings).register_rgbd(rc, rd, sc, sd, undistorted.K)
     if json_out:
         sys.stdout.write(json.dumps(result.to_json()) + "\n")
         if not result.ok:

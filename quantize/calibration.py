@@ -158,7 +158,7 @@ def record_calibration(
 
     names, frames = calibration_pairs(source, count, root)
     bundle = RecordingBundle(bundle_dir, threads=threads)
-    registrar = Registrar(bundle, refine="none")  # only the subgraph inputs are recorded
+    registrar = Registrar(bundle, refine="off")  # only the subgraph inputs are recorded
     owner: dict[str, list[int]] = {}
     used: list[str] = []
     skipped: list[str] = []

@@ -203,16 +203,6 @@ class AcceptanceRule:
         return None
 
 
-ACCEPTANCE_MODES = ("bundle", "off")
-
-
-def acceptance_for(mode: str) -> str | None:
-    """``Registrar(acceptance=...)`` for a command-line / deploy.yaml mode: 'bundle' or 'off' (None)."""
-    if mode not in ACCEPTANCE_MODES:
-        raise ConfigError(f"acceptance must be one of {', '.join(ACCEPTANCE_MODES)}, got {mode!r}")
-    return None if mode == "off" else "bundle"
-
-
 # ---------------------------------------------------------------------------------------------
 # free-space consistency
 

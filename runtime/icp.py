@@ -43,7 +43,6 @@ from dinoreg_edge.core.transforms import transform_points
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.runtime.lgr import inlier_mask
 
-REFINE_MODES = ("icp", "none")
 ICP_ITERATIONS = 30  # per distance; stops earlier once the fit changes < CONVERGENCE
 NORMAL_NEIGHBOURS = 30  # max neighbours of the normal estimate (radius = the first ICP distance)
 CONVERGENCE = 1e-6  # on fitness and on inlier RMSE (m), as Open3D's ICPConvergenceCriteria
@@ -157,13 +156,6 @@ class IcpOutcome:
             "inlier_rmse_m": round(float(self.inlier_rmse), 5),
             "ms": round(float(self.ms), 3),
         }
-
-
-def check_refine_mode(mode: str) -> str:
-    """``mode`` if it is one of :data:`REFINE_MODES`, else a clear error."""
-    if mode not in REFINE_MODES:
-        raise InputError(f"refine: expected one of {', '.join(REFINE_MODES)}, got {mode!r}")
-    return mode
 
 
 def estimate_normals(

@@ -22,7 +22,7 @@ network was trained in, when ICP does not verify the coarse estimate (the learne
 lose their support under the ICP pose, or ICP moves too far from it: :mod:`runtime.icp`): the scale-1
 result is the one returned (:meth:`ModelScaleRule.second_opinion_scale`). On the validation pairs
 this is 3 of 140 kitchen pairs, all at 10-30 % overlap; the pairs ICP verifies (the rest) pay nothing.
-Without ICP (``refine='none'``) nothing can verify a coarse estimate, so ``auto`` keeps every pair at
+Without ICP (``refine='off'``) nothing can verify a coarse estimate, so ``auto`` keeps every pair at
 scale 1 (:meth:`ModelScaleRule.unverified`). A fixed scale is never changed.
 """
 
@@ -100,7 +100,7 @@ class ModelScaleRule:
         """The scale to register a pair at again after a result at ``scale``, or None to keep it.
 
         ``icp_verified``: whether ICP verified the estimate (None: ICP did not run, e.g. LGR failed or
-        ``refine='none'``). Only ``auto`` asks again, and only for an estimate ICP refused at a scale
+        ``refine='off'``). Only ``auto`` asks again, and only for an estimate ICP refused at a scale
         coarser than the finest step (the network's own unit).
         """
         if self.fixed is not None or icp_verified is not False or scale <= self.steps[0]:

@@ -37,11 +37,10 @@ from dinoreg_edge.runtime.feeds import (
     visual_feeds,
 )
 from dinoreg_edge.runtime.frame_geometry import FrameGeometry, prepare_frame_geometry
-from dinoreg_edge.runtime.icp import IcpSettings, IcpTarget, cap_points, check_refine_mode, refine_with_icp
+from dinoreg_edge.runtime.icp import IcpSettings, IcpTarget, cap_points, refine_with_icp
 from dinoreg_edge.runtime.lgr import inlier_mask, local_to_global_registration
 from dinoreg_edge.runtime.matching import extract_correspondences, superpoint_matching
 from dinoreg_edge.runtime.model_scale import (
-    ModelScaleRule,
     pose_to_metres,
     pose_to_model_units,
     to_metres,
@@ -55,7 +54,8 @@ from dinoreg_edge.runtime.preprocess import (
     prepare_rgbd_frame,
     preprocess_image,
 )
-from dinoreg_edge.runtime.tracking import TrackingSettings, TrackOutcome, check_tracking_mode, track_with_icp
+from dinoreg_edge.runtime.settings import AcceptanceMode, RefineMode, RegistrationSettings, parse_mode
+from dinoreg_edge.runtime.tracking import TrackingSettings, TrackOutcome, track_with_icp
 from dinoreg_edge.runtime.view_check import DepthView, view_agreement
 
 MIN_INLIERS = 3
@@ -155,7 +155,7 @@ class RegistrationResult:
         timings_ms: per-stage wall time, including the per-frame stages of both frames.
         T_lgr: (4, 4) the LGR estimate before refinement (None when failed before LGR).
         refinement: what the ICP refinement did (:meth:`runtime.icp.IcpOutcome.to_json`), or None
-            when it did not run (``refine='none'`` or a failed LGR).
+            when it did not run (``refine='off'`` or a failed LGR).
         patch_index: (C,) the row of ``superpoint_pairs`` each correspondence came from (None when
             failed before correspondences).
         model_scale: the model scale the pair was registered at (:mod:`runtime.model_scale`); the
@@ -261,47 +261,47 @@ class Registrar:
 
     Args:
         bundle: a :class:`Bundle` or a bundle folder.
-        threads: ONNX Runtime intra-op threads (not applied to a given Bundle's sessions) and the
-            ICP's KD-tree query threads.
-        max_points: cap on the voxelised cloud per frame (seeded random subset).
-        bounded_memory: no ONNX Runtime arena (long-running streams; see :class:`Bundle`).
-        refine: 'icp' (default): LGR's estimate is refined by point-to-plane ICP on the fine clouds,
-            kept only when the learned correspondences verify it (:mod:`runtime.icp`); 'none': LGR only.
-        model_scale: 'auto' (the default), a number >= 1 or a :class:`ModelScaleRule`: the unit of length
-            the network sees (:mod:`runtime.model_scale`); 1 is the unit it was trained in, metres.
-            With ``refine='none'``, ``auto`` keeps scale 1 (nothing would verify a coarse estimate).
-        acceptance: the rule that turns an untrusted estimate into ``failed`` (:mod:`runtime.acceptance`).
-            'bundle' (the default): the rule calibrated for this bundle and stored in its manifest
-            (``python -m dinoreg_edge.bench.acceptance --write-bundle``), or none when the manifest has
-            none; None: accept every estimate LGR finds (benchmarks that measure the raw registration).
+        settings: the :class:`~dinoreg_edge.runtime.settings.RegistrationSettings` (default: its
+            defaults); ``changes`` (keywords of its fields, e.g. ``threads=1, refine="off"``) are
+            applied on top. With ``refine`` off, ``model_scale`` auto keeps scale 1 (nothing would
+            verify a coarse estimate). ``threads`` is not applied to a given Bundle's sessions.
+        acceptance_rule: an explicit :class:`AcceptanceRule` (or None: accept every estimate) instead
+            of the one ``settings.acceptance`` selects (the rule calibrated for this bundle and stored
+            in its manifest, none when the manifest has none, or none when the mode is off).
     """
 
     def __init__(
         self,
         bundle: Bundle | str | Path,
-        threads: int = 2,
-        max_points: int | None = 30000,
-        bounded_memory: bool = False,
-        refine: str = "icp",
-        acceptance: AcceptanceRule | None | str = "bundle",
-        model_scale: str | float | ModelScaleRule = "auto",
+        settings: RegistrationSettings | None = None,
+        *,
+        acceptance_rule: AcceptanceRule | None | str = "bundle",
+        **changes: Any,
     ) -> None:
-        self.refine = check_refine_mode(refine)
-        self.model_scale = ModelScaleRule.parse(model_scale)
-        if self.refine == "none":  # a coarse scale only where ICP can verify its estimate
+        settings = settings or RegistrationSettings()
+        self.settings = settings.registration().replace(**changes) if changes else settings.registration()
+        self.refine = self.settings.refine
+        self.model_scale = self.settings.scale_rule
+        if self.refine is RefineMode.OFF:  # a coarse scale only where ICP can verify its estimate
             self.model_scale = self.model_scale.unverified()
+        threads = self.settings.threads
         self.bundle = (
-            bundle if isinstance(bundle, Bundle) else Bundle(bundle, threads=threads, bounded_memory=bounded_memory)
+            bundle
+            if isinstance(bundle, Bundle)
+            else Bundle(bundle, threads=threads, bounded_memory=self.settings.bounded_memory)
         )
-        self.acceptance = self.bundle.acceptance if acceptance == "bundle" else acceptance
-        if self.acceptance is not None and not isinstance(self.acceptance, AcceptanceRule):
-            raise ConfigError(f"acceptance must be 'bundle', None or an AcceptanceRule, got {acceptance!r}")
+        if isinstance(acceptance_rule, str) and acceptance_rule == "bundle":
+            on = self.settings.acceptance is AcceptanceMode.BUNDLE
+            acceptance_rule = self.bundle.acceptance if on else None
+        if acceptance_rule is not None and not isinstance(acceptance_rule, AcceptanceRule):
+            raise ConfigError(f"acceptance_rule must be 'bundle', None or an AcceptanceRule, got {acceptance_rule!r}")
+        self.acceptance = acceptance_rule
         self.threads = int(threads)
         self.spec = RuntimeModelSpec.from_config(self.bundle.config)
         self.icp = IcpSettings.for_model(
             self.spec.acceptance_radius, self.spec.positive_radius, self.spec.pyramid.voxel_size
         )
-        self.max_points = max_points
+        self.max_points = self.settings.max_points
         # every RGB-D frame gets a dense cloud (the ICP's and tracking's, and the model scale's count)
         self._dense_voxel = self.icp.cloud_voxel_m or self.spec.pyramid.voxel_size
         self._superpoint_voxel = self.spec.pyramid.stage_voxel(self.spec.pyramid.num_stages - 1)
@@ -874,7 +874,7 @@ class StreamRegistrar:
     def __init__(self, registrar: Registrar, capacity: int = 4, tracking: str = "off") -> None:
         self.registrar = registrar
         self.capacity = max(2, int(capacity))
-        self.tracking = check_tracking_mode(tracking)
+        self.tracking = parse_mode("tracking", tracking)
         self.frames: dict[Any, PreparedFrame] = {}
         self.pinned: set[Any] = set()
 

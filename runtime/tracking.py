@@ -34,8 +34,6 @@ from dinoreg_edge.runtime.acceptance import ViewRule
 from dinoreg_edge.runtime.icp import IcpSettings, IcpTarget, cap_points, nearest_partners, point_to_plane_icp
 from dinoreg_edge.runtime.view_check import DepthView, ViewAgreement, view_agreement
 
-TRACKING_MODES = ("icp", "off")
-
 
 @dataclass(frozen=True)
 class TrackingSettings:
@@ -120,13 +118,6 @@ class TrackOutcome:
             "view": None if self.agreement is None else self.agreement.to_json(),
             "ms": round(self.ms, 3),
         }
-
-
-def check_tracking_mode(mode: str) -> str:
-    """``mode`` if it is one of :data:`TRACKING_MODES`, else a clear error."""
-    if mode not in TRACKING_MODES:
-        raise InputError(f"tracking: expected one of {', '.join(TRACKING_MODES)}, got {mode!r}")
-    return mode
 
 
 def track_with_icp(

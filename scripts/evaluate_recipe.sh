@@ -30,7 +30,7 @@ for scene in redkitchen tum apc; do
     pairs=$RUN/pairs/$scene-val.json
     [[ -f $BASE/$scene.json ]] || "$EDGE" bench "$pairs" --root "$DATA" --baseline fpfh_icp \
         --bin 3DMatch --bin 3DLoMatch --threads "$THREADS" --json-out "$BASE/$scene.json" >/dev/null
-    "$EDGE" bench "$pairs" --root "$DATA" --bundle "$RUN/bundle" --refine icp --refine none \
+    "$EDGE" bench "$pairs" --root "$DATA" --bundle "$RUN/bundle" --refine icp --refine off \
         --bin 3DMatch --bin 3DLoMatch --threads "$THREADS" --json-out "$RUN/eval/$scene.json" >/dev/null
 done
 "$PY" -m dinoreg_edge.bench.scene_table --run "$RUN" --baselines "$BASE"

@@ -13,7 +13,8 @@ from realdata import DATA, REDKITCHEN, load_rgbd, require
 
 from dinoreg_edge.data.locations import MODELS_DIR
 from dinoreg_edge.errors import ConfigError
-from dinoreg_edge.runtime.acceptance import AcceptanceRule, ViewRule, acceptance_for, free_space_violation
+from dinoreg_edge.runtime.acceptance import AcceptanceRule, ViewRule, free_space_violation
+from dinoreg_edge.runtime.settings import AcceptanceMode, parse_mode
 from dinoreg_edge.runtime.view_check import ViewAgreement
 
 RULE = AcceptanceRule(min_inliers=3, min_inlier_ratio=0.39, min_verified_ratio=0.19, max_free_space=0.09)
@@ -84,9 +85,9 @@ def test_view_rule_decisions_and_reasons() -> None:
     assert rule.rejection(400, 1000, lambda: 1.0, lambda: None) is None
     assert "below 0.37" in rule.rejection(100, 1000, lambda: 0.0, lambda: None)
     assert AcceptanceRule.from_json(rule.to_json()) == rule
-    assert acceptance_for("off") is None and acceptance_for("bundle") == "bundle"
-    with pytest.raises(ConfigError, match="acceptance must be one of bundle, off, got 'on'"):
-        acceptance_for("on")
+    assert parse_mode("acceptance", "off") is AcceptanceMode.OFF and parse_mode("acceptance", "bundle") == "bundle"
+    with pytest.raises(ConfigError, match="acceptance: expected one of bundle, off, got .on."):
+        parse_mode("acceptance", "on")
 
 
 def test_calibration_of_the_view_rule() -> None:
@@ -155,7 +156,7 @@ def test_item4_unrelated_frames_come_back_failed_and_a_true_pair_ok(registrar) -
     from dinoreg_edge.runtime.pipeline import Registrar
 
     # the view is built only for a rule that reads it: not on the hot path of an unchecked registrar
-    unchecked = Registrar(registrar.bundle, threads=2, acceptance=None)
+    unchecked = Registrar(registrar.bundle, threads=2, acceptance="off")
     assert unchecked.prepare_rgbd(color, depth, K).view is None
     assert registrar.prepare_rgbd(color, depth, K).view is not None
     shelf = require(DATA / "apc-shelf" / "seq-A")

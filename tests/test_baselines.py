@@ -175,11 +175,11 @@ def test_bench_command_inputs(tiny_pairs, tmp_path, capsys):
 
 def test_bench_refine_modes_give_a_row_each(tiny_pairs, tiny_bundle, tmp_path):
     bundle, _ = tiny_bundle
-    with pytest.raises(InputError, match="refine: expected one of icp, none, got 'fast'"):
+    with pytest.raises(InputError, match="refine: expected one of icp, off, got 'fast'"):
         bench_command(tiny_pairs, bundle=bundle, refine="fast")
-    bench_command(tiny_pairs, bundle=bundle, refine=["icp", "none"], limit=1, json_out=tmp_path / "r.json")
+    bench_command(tiny_pairs, bundle=bundle, refine=["icp", "off"], limit=1, json_out=tmp_path / "r.json")
     runs = json.loads((tmp_path / "r.json").read_text())["runs"]
-    assert [r["method"] for r in runs] == [f"bundle:{bundle} refine=icp", f"bundle:{bundle} refine=none"]
+    assert [r["method"] for r in runs] == [f"bundle:{bundle} refine=icp", f"bundle:{bundle} refine=off"]
     assert len({r["per_pair_csv"] for r in runs}) == 2
     with pytest.raises(InputError, match=r"\('bundle', dir\[, refine\[, acceptance\[, model_scale\]\]\]\)"):
         E.run_benchmark(tiny_pairs, method=("baseline", "sift", "icp"))
@@ -196,7 +196,7 @@ def test_bench_model_scales_give_a_row_each(tiny_pairs, tiny_bundle, tmp_path):
 
 def test_bench_can_apply_the_bundles_acceptance_rule(tiny_pairs, tiny_bundle, tmp_path):
     bundle, _ = tiny_bundle
-    with pytest.raises(InputError, match="acceptance must be one of bundle, off, got 'on'"):
+    with pytest.raises(InputError, match="acceptance: expected one of bundle, off, got 'on'"):
         bench_command(tiny_pairs, bundle=bundle, acceptance="on")
     bench_command(tiny_pairs, bundle=bundle, acceptance="bundle", limit=1, json_out=tmp_path / "a.json")
     assert json.loads((tmp_path / "a.json").read_text())["method"] == f"bundle:{bundle} refine=icp acceptance=bundle"

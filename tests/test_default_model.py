@@ -1,5 +1,5 @@
 """The committed trained default (models/default-int8) on the demo's own synthetic pairs: the M5 acceptance
-(every pair RRE < 2 deg, RTE < 5 cm) as a test, and what the LGR estimate alone reaches (``--refine none``)."""
+(every pair RRE < 2 deg, RTE < 5 cm) as a test, and what the LGR estimate alone reaches (``--refine off``)."""
 
 from __future__ import annotations
 
@@ -38,9 +38,9 @@ def test_default_bundle_passes_every_demo_pair(default_bundle, tmp_path):
             assert (r["RRE"], r["RTE"]) == (r["RRE_lgr"], r["RTE_lgr"])
 
 
-def test_refine_none_reports_the_lgr_estimate(default_bundle, tmp_path):
-    _, summary = _demo(tmp_path, "--refine", "none", "--count", "2")
-    assert summary["refine"] == "none" and len(summary["pairs"]) == 2
+def test_refine_off_reports_the_lgr_estimate(default_bundle, tmp_path):
+    _, summary = _demo(tmp_path, "--refine", "off", "--count", "2")
+    assert summary["refine"] == "off" and len(summary["pairs"]) == 2
     for r in summary["pairs"]:
         assert r["refinement"] is None and "icp" not in r["timings_ms"]
         assert r["registered"] == (r["RMSE"] < 0.2)  # RR, core.metrics.is_registered
@@ -55,7 +55,7 @@ def test_refine_none_reports_the_lgr_estimate(default_bundle, tmp_path):
     # rule decides (a refusal names the rule)
     assert second["status"] == "ok" or second["reason"].startswith("not accepted")
     # with the rule off, both estimates come back 'ok' as LGR found them: pair 1 registered, pair 0 not
-    _, unchecked = _demo(tmp_path, "--refine", "none", "--count", "2", "--acceptance", "off")
+    _, unchecked = _demo(tmp_path, "--refine", "off", "--count", "2", "--acceptance", "off")
     wrong, right = unchecked["pairs"]
     assert unchecked["acceptance"] == "off" and wrong["status"] == right["status"] == "ok"
     assert wrong["RRE"] == first["RRE_lgr"] and not wrong["registered"]
@@ -69,4 +69,4 @@ def test_refine_none_reports_the_lgr_estimate(default_bundle, tmp_path):
 def test_bad_refine_mode_is_one_line_exit_2(tmp_path):
     result = CliRunner().invoke(app, ["demo", "--refine", "fast", "--figure", str(tmp_path / "x.png")])
     assert result.exit_code == 2
-    assert result.stderr.strip().splitlines()[-1].startswith("error: refine: expected one of icp, none")
+    assert result.stderr.strip().splitlines()[-1].startswith("error: refine: expected one of icp, off")

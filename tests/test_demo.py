@@ -92,13 +92,13 @@ def test_demo_seed_picks_other_scenes(tiny_bundle, tmp_path):
             "5",
             "--json",
             "--refine",
-            "none",
+            "off",
             "--figure",
             str(tmp_path / "d.png"),
         ]
     )
     summary = _summary(result)
-    assert summary["data"].endswith("scene seeds 5..5)") and summary["refine"] == "none"
+    assert summary["data"].endswith("scene seeds 5..5)") and summary["refine"] == "off"
     T_gt = demo_module.synthetic_pairs(1, seed=5)[0].T
     np.testing.assert_allclose(summary["pairs"][0]["T_gt"], T_gt, atol=1e-12)
     assert not np.allclose(T_gt, demo_module.synthetic_pairs(1, seed=0)[0].T, atol=1e-3)

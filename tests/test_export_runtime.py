@@ -52,7 +52,7 @@ def test_runtime_matches_pytorch_end_to_end_on_real_pairs(tiny_bundle, scale):
     cfg = build_preset("tiny")
     model = build_model(cfg, seed=SEED)
     # the PyTorch model has no ICP stage
-    registrar = Registrar(out, threads=2, refine="none", model_scale=scale)
+    registrar = Registrar(out, threads=2, refine="off", model_scale=scale)
     same_pairs, rot_err, trans_err = [], [], []
     for i, j in PAIRS:
         c0, d0, K, _ = load_rgbd(REDKITCHEN, i)

@@ -66,9 +66,9 @@ class _FakeRegistrar:
     seen: dict = {}
     status = "ok"
 
-    def __init__(self, bundle, threads=2, refine="icp", acceptance="bundle", model_scale="auto") -> None:
-        _FakeRegistrar.acceptance = acceptance
-        _FakeRegistrar.model_scale = model_scale
+    def __init__(self, bundle, settings) -> None:
+        _FakeRegistrar.acceptance = settings.acceptance
+        _FakeRegistrar.model_scale = settings.model_scale
 
     def register_rgbd(self, rc, rd, sc, sd, K):
         from dinoreg_edge.runtime.pipeline import RegistrationResult
@@ -183,9 +183,9 @@ def test_item7a_register_exits_1_when_the_result_failed(monkeypatch, tmp_path):
     assert _register(monkeypatch, *_frame_args(0, 20), "--intrinsics", intr).exit_code == 0
     assert _FakeRegistrar.acceptance == "bundle"  # the bundle's calibrated acceptance rule, by default
     assert _register(monkeypatch, *_frame_args(0, 20), "--intrinsics", intr, "--acceptance", "off").exit_code == 0
-    assert _FakeRegistrar.acceptance is None
+    assert _FakeRegistrar.acceptance == "off"
     refused = _register(monkeypatch, *_frame_args(0, 20), "--intrinsics", intr, "--acceptance", "on")
-    assert refused.exit_code == 2 and "acceptance must be one of bundle, off, got 'on'" in refused.output
+    assert refused.exit_code == 2 and "acceptance: expected one of bundle, off, got 'on'" in refused.output
 
     # The real runtime: an empty source depth image gives a 'failed' result, exit 1.
     if not (DEFAULT_BUNDLE / "manifest.json").is_file():

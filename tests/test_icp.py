@@ -14,8 +14,9 @@ from dinoreg_edge.core.depth import depth_to_points
 from dinoreg_edge.core.transforms import relative_rotation_error_deg, relative_translation_error
 from dinoreg_edge.core.voxel import voxel_subsample
 from dinoreg_edge.errors import InputError
-from dinoreg_edge.runtime.icp import IcpSettings, check_refine_mode, refine_with_icp
+from dinoreg_edge.runtime.icp import IcpSettings, refine_with_icp
 from dinoreg_edge.runtime.lgr import inlier_mask
+from dinoreg_edge.runtime.settings import parse_mode
 
 SETTINGS = IcpSettings.for_model(acceptance_radius=0.1, positive_radius=0.05)
 
@@ -136,8 +137,8 @@ def test_bad_settings_are_clear_errors(kwargs, needle):
 
 
 def test_bad_clouds_and_modes_are_clear_errors():
-    with pytest.raises(InputError, match="refine: expected one of icp, none, got 'fast'"):
-        check_refine_mode("fast")
+    with pytest.raises(InputError, match="refine: expected one of icp, off, got .fast."):
+        parse_mode("refine", "fast")
     with pytest.raises(InputError, match=r"ICP src_cloud: expected an \(N >= 3, 3\) array"):
         refine_with_icp(np.zeros((10, 3)), np.zeros((2, 3)), np.eye(4), np.zeros((3, 3)), np.zeros((3, 3)), SETTINGS)
 
@@ -151,12 +152,12 @@ def test_registrar_refine_modes_on_a_real_pair(tiny_bundle):
     rc, rd, K, pose_r = load_rgbd(scan, 0)
     sc, sd, _, _ = load_rgbd(scan, 10)
     results = {}
-    for mode in ("none", "icp"):
-        # one model scale for both (with refine 'none', 'auto' keeps scale 1; with ICP it may coarsen)
+    for mode in ("off", "icp"):
+        # one model scale for both (with refine off, auto keeps scale 1; with ICP it may coarsen)
         reg = Registrar(bundle, threads=2, refine=mode, model_scale=1.0)
         results[mode] = reg.register_rgbd(rc, rd, sc, sd, K)
         assert reg.spec.positive_radius == pytest.approx(0.05)
-    none, icp = results["none"], results["icp"]
+    none, icp = results["off"], results["icp"]
     if not none.ok:
         pytest.skip(f"the random-weight tiny bundle did not register this pair ({none.reason})")
     assert none.refinement is None and "icp" not in none.timings_ms
@@ -184,7 +185,7 @@ def test_registrar_refine_modes_on_a_real_pair(tiny_bundle):
     again = reg.register(ref, src)
     assert ref.icp_target is target
     np.testing.assert_array_equal(again.T, first.T)
-    with pytest.raises(InputError, match="refine: expected one of icp, none"):
+    with pytest.raises(InputError, match="refine: expected one of icp, off"):
         Registrar(bundle, refine="ransac")
 
 

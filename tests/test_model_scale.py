@@ -146,9 +146,9 @@ def test_without_icp_auto_keeps_scale_1_and_a_fixed_scale_stays():
     unverified = ModelScaleRule().unverified()
     assert unverified.label == "auto" and unverified.frame_limit(big, SUPERPOINT_VOXEL) == 1.0
     assert ModelScaleRule(fixed=2.0).unverified().frame_limit(big, SUPERPOINT_VOXEL) == 2.0
-    lgr_only = Registrar(MODELS_DIR / "default-int8", threads=1, refine="none")
+    lgr_only = Registrar(MODELS_DIR / "default-int8", threads=1, refine="off")
     assert lgr_only.model_scale == unverified
-    assert Registrar(lgr_only.bundle, threads=1, refine="none", model_scale=1.5).model_scale.fixed == 1.5
+    assert Registrar(lgr_only.bundle, threads=1, refine="off", model_scale=1.5).model_scale.fixed == 1.5
 
 
 def test_a_coarse_estimate_icp_refuses_is_registered_again_at_scale_1():
@@ -160,10 +160,10 @@ def test_a_coarse_estimate_icp_refuses_is_registered_again_at_scale_1():
     c0, d0, K, p0 = load_rgbd(REDKITCHEN, 410)
     c1, d1, _, p1 = load_rgbd(REDKITCHEN, 490)
     T_gt = np.linalg.solve(p0, p1)
-    coarse = Registrar(MODELS_DIR / "default-int8", threads=2, acceptance=None, model_scale=1.5)
+    coarse = Registrar(MODELS_DIR / "default-int8", threads=2, acceptance="off", model_scale=1.5)
     first = coarse.register(*coarse.prepare_rgbd_pair(c0, d0, c1, d1, K))
     assert first.model_scale == 1.5 and first.refinement["accepted"] is False and first.first_model_scale is None
-    auto = Registrar(coarse.bundle, threads=2, acceptance=None)
+    auto = Registrar(coarse.bundle, threads=2, acceptance="off")
     ref, src = auto.prepare_rgbd_pair(c0, d0, c1, d1, K)
     assert auto.pair_scale(ref, src) == 1.5
     result = auto.register(ref, src)

@@ -136,7 +136,7 @@ def test_runtime_feeds_carry_the_registry_names():
     require(REDKITCHEN)
     _manifest(COMMITTED[0])
     bundle = RecordingBundle(COMMITTED[0])
-    registrar = Registrar(bundle, refine="none")
+    registrar = Registrar(bundle, refine="off")
     c0, d0, K, _ = load_rgbd(REDKITCHEN, 0)
     c1, d1, _, _ = load_rgbd(REDKITCHEN, 20)
     assert registrar.register_rgbd(c0, d0, c1, d1, K).ok

@@ -11,7 +11,8 @@ from dinoreg_edge.core.trajectory_metrics import rigid_alignment, trajectory_err
 from dinoreg_edge.core.transforms import relative_rotation_error_deg
 from dinoreg_edge.data.locations import MODELS_DIR
 from dinoreg_edge.errors import InputError
-from dinoreg_edge.runtime.tracking import TrackingSettings, check_tracking_mode
+from dinoreg_edge.runtime.settings import parse_mode
+from dinoreg_edge.runtime.tracking import TrackingSettings
 
 BUNDLE = MODELS_DIR / "default-int8"
 
@@ -68,7 +69,7 @@ def test_ate_and_rpe_of_known_errors():
 
 def test_tracking_settings_and_mode_checks():
     with pytest.raises(InputError, match="tracking: expected one of icp, off"):
-        check_tracking_mode("on")
+        parse_mode("tracking", "on")
     with pytest.raises(InputError, match="min_fitness"):
         TrackingSettings(distances_m=(0.05,), min_fitness=0.0)
 
