@@ -29,8 +29,13 @@ from dinoreg_edge.version import __version__  # noqa: E402
 # public name -> module that defines it
 _EXPORTS = {
     "Registrar": "dinoreg_edge.runtime.pipeline",
-    "StreamRegistrar": "dinoreg_edge.runtime.pipeline",
-    "RegistrationResult": "dinoreg_edge.runtime.pipeline",
+    "RegistrationSettings": "dinoreg_edge.runtime.settings",
+    "RegistrationResult": "dinoreg_edge.runtime.result",
+    "RgbdInput": "dinoreg_edge.runtime.frames",
+    "CloudInput": "dinoreg_edge.runtime.frames",
+    "LidarInput": "dinoreg_edge.runtime.frames",
+    "StreamRegistrar": "dinoreg_edge.runtime.stream",
+    "KeyframePolicy": "dinoreg_edge.runtime.stream",
     "Bundle": "dinoreg_edge.runtime.bundle",
     "Frame": "dinoreg_edge.devices.base",
     "FrameSource": "dinoreg_edge.devices.base",

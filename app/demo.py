@@ -105,6 +105,27 @@ def describe_model(manifest) -> tuple[str, bool]:
     return f"{base}, {origin}", False
 
 
+def _register_pairs(
+    registrar: Any, pairs: Any, total: int, with_figure: bool, progress: Callable[[int, int], None] | None
+) -> tuple[list[dict[str, Any]], list[Any]]:
+    """Each pair registered end to end: its row (errors, timings) and, for the figure, its panel."""
+    from dinoreg_edge.app.demo_figure import MAX_FIGURE_ROWS, figure_panel
+
+    if progress is not None:
+        progress(0, total)
+    rows: list[dict[str, Any]] = []
+    panels = []
+    for pair in pairs:
+        t0 = time.perf_counter()
+        result = registrar.register_rgbd(pair.ref_color, pair.ref_depth, pair.src_color, pair.src_depth, pair.K)
+        rows.append(_pair_row(pair, result, (time.perf_counter() - t0) * 1e3))
+        if with_figure and len(panels) < MAX_FIGURE_ROWS:
+            panels.append(figure_panel(pair, result, rows[-1]))
+        if progress is not None:
+            progress(len(rows), total)
+    return rows, panels
+
+
 def _median(values: list[float]) -> float:
     return float(np.median(values)) if values else float("nan")
 
@@ -132,11 +153,11 @@ def run_demo(
         figure: PNG to write (None: none).
         say: sink for progress messages (stderr in the CLI).
         progress: called with (pairs done, pairs in all) before the first pair and after each one.
-        refine: 'icp' (verified ICP after LGR, :mod:`runtime.icp`) or 'none' (LGR only). Each row also
+        refine: 'icp' (verified ICP after LGR, :mod:`runtime.icp`) or 'off' (LGR only). Each row also
             gives the LGR estimate's own errors (``RRE_lgr``, ``RTE_lgr``).
         acceptance: 'bundle' (the bundle's calibrated acceptance rule, :mod:`runtime.acceptance`) or 'off'.
     """
-    from dinoreg_edge.app.demo_figure import MAX_FIGURE_ROWS, figure_panel, write_figure
+    from dinoreg_edge.app.demo_figure import write_figure
     from dinoreg_edge.runtime.pipeline import Registrar
 
     if figure is not None:  # checked before any pair is computed
@@ -145,25 +166,14 @@ def run_demo(
     registrar = Registrar(path, threads=threads, refine=refine, acceptance=acceptance)
     model, random_weights = describe_model(registrar.bundle.manifest)
     total, pairs, data = _demo_pairs(count, pairs_file, root, limit, seed, say)
-    if progress is not None:
-        progress(0, total)
-    rows: list[dict[str, Any]] = []
-    panels = []
-    for pair in pairs:
-        t0 = time.perf_counter()
-        result = registrar.register_rgbd(pair.ref_color, pair.ref_depth, pair.src_color, pair.src_depth, pair.K)
-        rows.append(_pair_row(pair, result, (time.perf_counter() - t0) * 1e3))
-        if figure is not None and len(panels) < MAX_FIGURE_ROWS:
-            panels.append(figure_panel(pair, result, rows[-1]))
-        if progress is not None:
-            progress(len(rows), total)
+    rows, panels = _register_pairs(registrar, pairs, total, figure is not None, progress)
     written = None
     if figure is not None:
         written = write_figure(panels, figure, title=f"{model} on {data}", total=len(rows), say=say)
     return {
         "bundle": str(path),
         "model": model,
-        "refine": refine,
+        "refine": str(registrar.settings.refine),
         "acceptance": acceptance if registrar.acceptance is not None else "off",
         "random_weights": random_weights,
         "data": data,

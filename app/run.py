@@ -31,6 +31,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -192,6 +193,19 @@ def _stop_on_signals(stop: threading.Event, stats: RunStats) -> Iterator[None]:
             signal.signal(sig, handler)
 
 
+@dataclass
+class _Run:
+    """One run's open parts: the source, the outputs, the recorder and the stream session."""
+
+    bundle: Any
+    out: Path
+    source: Any
+    outputs: RunOutputs
+    recorder: Any
+    session: StreamSession
+    stats: RunStats
+
+
 def run_stream(
     config: DeployConfig,
     max_frames: int | None = None,
@@ -211,15 +225,34 @@ def run_stream(
         InputError for bad input, before any output is touched. Once the stream has started,
         failures (source lost, disk full, no frame processed) end in the summary (``ok: false``).
     """
-    from dinoreg_edge.runtime.pipeline import Registrar, StreamRegistrar
-    from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
-
     out = out_dir if out_dir is not None else config.resolve(config.outputs.dir)
     check_out_dir(out, "--out" if out_dir is not None else "outputs.dir", overwrite)
+    run = _start(config, out, overwrite, say)
+    stop = threading.Event()
+    with _stop_on_signals(stop, run.stats):
+        t_start = time.perf_counter()
+        feeder = LatestFrameFeeder(run.source, stop) if _keep_latest(config) else None
+        drops = SourceDrops(run.source, feeder)
+        outputs_ok = True
+        try:
+            outputs_ok = _stream_frames(run, feeder, drops, stop, max_frames, on_frame)
+        finally:
+            stop.set()
+            run.stats.wall_s = time.perf_counter() - t_start
+            _close(run, feeder, drops, outputs_ok)
+    return _summary(run, config, say)
+
+
+def _start(config: DeployConfig, out: Path, overwrite: bool, say: Callable[[str], None]) -> _Run:
+    """Load the bundle, open the source, then the outputs; anything raised here (bad input, Ctrl-C)
+    closes what was opened and leaves the output folder as it was."""
+    from dinoreg_edge.runtime.pipeline import Registrar
+    from dinoreg_edge.runtime.stream import KeyframePolicy, StreamRegistrar
+
     source_type = get_source_type(config.source.type)
     source = make_source(config)
     outputs = recorder = None
-    try:  # start-up: anything raised here (bad input, Ctrl-C) leaves the output folder as it was
+    try:
         bundle = resolve_bundle(config, say)
         registrar = Registrar(bundle, config.runtime)
         _check_source_fits_bundle(config, source_type, registrar, bundle)
@@ -227,15 +260,8 @@ def run_stream(
         source.open()
         outputs = RunOutputs(out, config.outputs, overwrite)  # only now: an earlier run's files are replaced
         recorder = _make_recorder(config, out)
-        stream = StreamRegistrar(registrar, capacity=3, tracking=config.runtime.tracking)
-        session = StreamSession(
-            stream,
-            KeyframePolicy.from_config(config.keyframe),
-            stats,
-            config.runtime.latency_budget_ms,
-            calibration,
-            recorder,
-        )
+        stream = StreamRegistrar(registrar, KeyframePolicy.from_config(config.keyframe), capacity=3)
+        session = StreamSession(stream, stats, config.runtime.latency_budget_ms, calibration, recorder)
     except BaseException:
         try:
             source.close()
@@ -246,63 +272,84 @@ def run_stream(
                 with contextlib.suppress(OutputError):
                     outputs.close()
         raise
-    stop = threading.Event()
-    outputs_ok = True
-    with _stop_on_signals(stop, stats):
-        t_start = time.perf_counter()
-        trim = _release_freed_memory()
-        feeder = LatestFrameFeeder(source, stop) if _keep_latest(config) else None
-        drops = SourceDrops(source, feeder)
-        try:
-            frames = iter(feeder if feeder is not None else source)
-            while not stop.is_set() and (max_frames is None or stats.frames_in < max_frames):
-                try:
-                    frame = next(frames)
-                except StopIteration:
-                    break
-                except Exception as exc:  # a reconnect gave up, a recording broke: the stream ends here
-                    stats.fail(f"source lost: {type(exc).__name__}: {exc}")
-                    break
-                if stop.is_set():
-                    break
-                before, poses, dropped = stats.snapshot(), [], drops.records()  # drops before this frame came
-                try:
-                    record = session.process(frame, lambda ts, T: poses.append((ts, T)))  # noqa: B023 (called within this iteration)
-                    outputs.write_frame(dropped + [record], poses[-1] if poses else None)
-                except OutputError as exc:  # disk full: nothing of this frame landed; stop with a summary
-                    stats.restore(before)
-                    stats.frames_in, stats.unwritten = stats.frames_in + 1, stats.unwritten + 1
-                    stats.fail(f"output error: {exc}")
-                    outputs_ok = False
-                    break
-                trim()
-                if on_frame is not None:
-                    on_frame(stats.frames_in)
-            if feeder is not None and feeder.error is not None and not isinstance(feeder.error, GeneratorExit):
-                stats.fail(f"source lost: {type(feeder.error).__name__}: {feeder.error}")
-        finally:
-            stop.set()
-            stats.wall_s = time.perf_counter() - t_start
-            if feeder is not None:
-                stats.skipped_latest = feeder.skipped
-            try:
-                source.close()
-            finally:
-                stats.source_stats = dict(getattr(source, "stats", lambda: {})())
-                try:
-                    last_drops = drops.final_records()  # the drops after the last frame
-                    if outputs_ok:
-                        outputs.write_frame(last_drops)
-                    outputs.close()
-                except OutputError as exc:
-                    if stats.failure is None:
-                        stats.fail(f"output error: {exc}")
-                finally:
-                    if recorder is not None and hasattr(recorder, "close"):
-                        recorder.close()
-    summary = {"bundle": str(bundle), "source": config.source.type, "out": str(out), **stats.to_json()}
+    return _Run(bundle, out, source, outputs, recorder, session, stats)
+
+
+def _stream_frames(run: _Run, feeder, drops, stop: threading.Event, max_frames, on_frame) -> bool:
+    """Each frame through the session into the outputs until the source ends, ``stop`` is set or
+    ``max_frames`` came in; False when an output could not be written (the run stopped there)."""
+    stats, trim, written = run.stats, _release_freed_memory(), True
+    frames = iter(feeder if feeder is not None else run.source)
+    while not stop.is_set() and (max_frames is None or stats.frames_in < max_frames):
+        frame = _next_frame(frames, stats)
+        if frame is None or stop.is_set():
+            break
+        written = _process_frame(run, frame, drops)
+        if not written:
+            break
+        trim()
+        if on_frame is not None:
+            on_frame(stats.frames_in)
+    if feeder is not None and feeder.error is not None and not isinstance(feeder.error, GeneratorExit):
+        stats.fail(f"source lost: {type(feeder.error).__name__}: {feeder.error}")
+    return written
+
+
+def _next_frame(frames: Iterator[Any], stats: RunStats) -> Any:
+    """The source's next frame, or None when it ended or was lost (a reconnect gave up, a recording broke)."""
     try:
-        write_summary(out / config.outputs.summary, summary)
+        return next(frames)
+    except StopIteration:
+        return None
+    except Exception as exc:
+        stats.fail(f"source lost: {type(exc).__name__}: {exc}")
+        return None
+
+
+def _process_frame(run: _Run, frame: Any, drops: SourceDrops) -> bool:
+    """One frame registered and written with the drops before it; False on an output error (disk
+    full: nothing of this frame landed, its counts are undone)."""
+    stats = run.stats
+    before, poses, dropped = stats.snapshot(), [], drops.records()  # drops before this frame came
+    try:
+        record = run.session.process(frame, lambda ts, T: poses.append((ts, T)))
+        run.outputs.write_frame(dropped + [record], poses[-1] if poses else None)
+    except OutputError as exc:
+        stats.restore(before)
+        stats.frames_in, stats.unwritten = stats.frames_in + 1, stats.unwritten + 1
+        stats.fail(f"output error: {exc}")
+        return False
+    return True
+
+
+def _close(run: _Run, feeder, drops: SourceDrops, outputs_ok: bool) -> None:
+    """Close the source, write the last drops, close the outputs and the recorder (each even when
+    the one before fails)."""
+    stats = run.stats
+    if feeder is not None:
+        stats.skipped_latest = feeder.skipped
+    try:
+        run.source.close()
+    finally:
+        stats.source_stats = dict(getattr(run.source, "stats", lambda: {})())
+        try:
+            last_drops = drops.final_records()  # the drops after the last frame
+            if outputs_ok:
+                run.outputs.write_frame(last_drops)
+            run.outputs.close()
+        except OutputError as exc:
+            if stats.failure is None:
+                stats.fail(f"output error: {exc}")
+        finally:
+            if run.recorder is not None and hasattr(run.recorder, "close"):
+                run.recorder.close()
+
+
+def _summary(run: _Run, config: DeployConfig, say: Callable[[str], None]) -> dict[str, Any]:
+    """The run's summary, written to ``outputs.summary`` (a write error is said, the summary still returned)."""
+    summary = {"bundle": str(run.bundle), "source": config.source.type, "out": str(run.out), **run.stats.to_json()}
+    try:
+        write_summary(run.out / config.outputs.summary, summary)
     except OutputError as exc:  # the stream's outputs are in place; say why the summary is not
         summary.update(ok=False, failure=summary["failure"] or f"output error: {exc}")
         say(f"summary not written: {exc}")

@@ -1,4 +1,4 @@
-"""One stream's registration state: the stream cache, the current keyframe and the world poses.
+"""A run's frames through the stream: the source's frame in, one ``frames.jsonl`` record out.
 
 :meth:`StreamSession.process` turns one frame into one ``frames.jsonl`` record and (unless the frame is
 bad) one trajectory pose. A bad frame (an ``InputError``) is counted and skipped, any other error is
@@ -20,32 +20,27 @@ import numpy as np
 from dinoreg_edge.app.run_outputs import OutputError
 from dinoreg_edge.app.run_stats import RunStats
 from dinoreg_edge.errors import InputError
-from dinoreg_edge.runtime.stream_tracker import KeyframePolicy, StreamTracker
+from dinoreg_edge.runtime.frames import FrameInput, LidarInput, RgbdInput
+from dinoreg_edge.runtime.stream import StreamRegistrar, StreamStep
 
 log = logging.getLogger("dinoreg_edge.app.run")
 
 
 class StreamSession:
-    """Registers each frame against the current keyframe of a ``StreamRegistrar`` (``stream``).
-
-    The poses and keyframes are a :class:`~dinoreg_edge.runtime.stream_tracker.StreamTracker`'s:
-    the first frame is the world origin and the first keyframe; a registered frame's pose is the
-    keyframe's pose times its registration; a failed one holds the last pose (tracking lost) and, as
-    the :class:`KeyframePolicy` asks, re-anchors there as the new keyframe. With tracking on
-    (``runtime.tracking: icp``) most frames are registered by verifying the predicted motion with ICP.
+    """Feeds each frame of a source to a :class:`~dinoreg_edge.runtime.stream.StreamRegistrar`
+    (``stream``, which owns the keyframes, tracking and world poses) and turns its outcome into one
+    ``frames.jsonl`` record and the run's counts.
     """
 
     def __init__(
         self,
-        stream: Any,
-        policy: KeyframePolicy,
+        stream: StreamRegistrar,
         stats: RunStats,
         latency_budget_ms: float,
         calibration: Any = None,
         recorder: Any = None,
     ) -> None:
-        self.stream, self.registrar = stream, stream.registrar
-        self.tracker = StreamTracker(stream, policy)
+        self.stream = stream
         self.stats, self.latency_budget_ms = stats, latency_budget_ms
         self.calibration, self.recorder = calibration, recorder
 
@@ -76,26 +71,37 @@ class StreamSession:
             stats.over_budget += 1
         return record
 
-    def _prepare(self, frame: Any) -> Any:
-        if self.recorder is not None and frame.is_rgbd:
-            try:
-                self.recorder.write(frame)
-            except OSError as exc:  # disk full: the recorder keeps its folder consistent, the stream stops
-                raise OutputError(f"recording {getattr(self.recorder, 'folder', '')}: {exc.strerror or exc}") from None
+    def _record(self, frame: Any) -> None:
+        """Write the frame to the recording, if one is kept (a full disk stops the stream)."""
+        if self.recorder is None or not frame.is_rgbd:
+            return
+        try:
+            self.recorder.write(frame)
+        except OSError as exc:  # disk full: the recorder keeps its folder consistent, the stream stops
+            raise OutputError(f"recording {getattr(self.recorder, 'folder', '')}: {exc.strerror or exc}") from None
+
+    def _inputs(self, frame: Any) -> FrameInput:
+        """The source's frame as the runtime's input, with deploy.yaml's calibration where it has one."""
         calibration = self.calibration
         camera = calibration.camera if hasattr(calibration, "camera") else calibration
         camera = camera or frame.camera
         if camera is None:
             raise InputError("frame has no camera calibration (set 'calibration' in deploy.yaml)")
         if frame.is_rgbd:
-            return self.registrar.prepare_rgbd(frame.color, frame.depth, camera.K, lazy=self.stream.tracking != "off")
+            return RgbdInput(frame.color, frame.depth, camera.K)
         T_cl = getattr(calibration, "T_cam_lidar", None)
         T_cl = T_cl if T_cl is not None else frame.T_cam_lidar
-        return self.registrar.prepare_lidar(frame.color, frame.points, camera.K, T_cl, (camera.height, camera.width))
+        return LidarInput(frame.color, frame.points, camera.K, T_cl, (camera.height, camera.width))
 
     def _track(self, frame: Any, record: dict[str, Any]) -> np.ndarray:
         """The frame's world pose; fills the record's registration fields."""
-        step = self.tracker.step(frame.index, self._prepare(frame))
+        self._record(frame)
+        step = self.stream.register_frame(self._inputs(frame), key=frame.index)
+        self._fill_record(record, step)
+        return step.T_world
+
+    def _fill_record(self, record: dict[str, Any], step: StreamStep) -> None:
+        """The record's registration fields and the run's counts for one frame's outcome."""
         result = step.result
         if result is None:
             record.update(status="keyframe", keyframe=int(step.keyframe))
@@ -125,4 +131,3 @@ class StreamSession:
                 record["new_keyframe"] = True
         if step.new_keyframe:
             self.stats.keyframes += 1
-        return step.T_world

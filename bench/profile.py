@@ -42,7 +42,7 @@ of registering two fresh frames. The two frames are prepared side by side
 frame's; the stages minus it add up to the end-to-end time. ``stream`` (with ``--stream``, reported in addition to pairwise):
 the per-frame cost of ``dinoreg-edge run``: ``--stream-frames`` consecutive frames of a real scan
 (default: redkitchen frames 0, 1, 2, ...; synthetic frames when it is absent) go through ``run``'s
-own loop (:class:`~dinoreg_edge.runtime.stream_tracker.StreamTracker` over a ``StreamRegistrar``,
+own loop (:class:`~dinoreg_edge.runtime.stream.StreamRegistrar`,
 the deploy file's ``runtime.tracking`` and ``keyframe`` settings), and one sample = one frame after
 the first: prepared once and registered against its keyframe, by tracking (``tracking`` stage:
 the frame's ICP cloud and the verified ICP, :mod:`runtime.tracking`) or, when tracking refuses it,
@@ -363,23 +363,28 @@ class _Side:
         model_scale: str | float = "auto",
     ) -> None:
         from dinoreg_edge.runtime.pipeline import Registrar
-        from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
+        from dinoreg_edge.runtime.stream import KeyframePolicy
 
         self.rss_added_mb: float | None = 0.0
         rss0 = current_rss_mb()
         self.bundle = Path(bundle)
         self.label = label
         self.registrar: Registrar = Registrar(
-            self.bundle, threads=threads, max_points=max_points, refine=refine, model_scale=model_scale
+            self.bundle,
+            threads=threads,
+            max_points=max_points,
+            refine=refine,
+            tracking=tracking,
+            model_scale=model_scale,
         )
         self.model_scale = self.registrar.model_scale.label
-        self.tracking = tracking
+        self.tracking = str(self.registrar.settings.tracking)
         if keyframe is None:  # no deploy file: its keyframe defaults
             from dinoreg_edge.app.deploy_config import KeyframeConfig
 
             keyframe = KeyframeConfig()
         self.policy = KeyframePolicy.from_config(keyframe)
-        self.tracker = None
+        self.stream = None
         self.preset = str(self.registrar.bundle.manifest.model.get("preset", "?"))
         self.samples: dict[str, list[Sample]] = {"pairwise": [], "stream": []}
         self._grew(rss0)
@@ -423,30 +428,26 @@ class _Side:
 
     def restart_stream(self) -> None:
         """A fresh stream (``run``'s loop): the next :meth:`run_stream` frame is its first keyframe."""
-        from dinoreg_edge.runtime.pipeline import StreamRegistrar
-        from dinoreg_edge.runtime.stream_tracker import StreamTracker
+        from dinoreg_edge.runtime.stream import StreamRegistrar
 
-        self.tracker = StreamTracker(StreamRegistrar(self.registrar, capacity=3, tracking=self.tracking), self.policy)
+        self.stream = StreamRegistrar(self.registrar, self.policy, capacity=3)
 
     def run_stream(self, index: int, frames: StreamFrames) -> Sample | None:
         """Frame ``index`` into the stream; its sample (None for the stream's first frame, the keyframe)."""
         rss0 = current_rss_mb()
         c0, t0 = time.process_time(), time.perf_counter()
+        from dinoreg_edge.runtime.frames import RgbdInput
+
         try:
-            frame = self.registrar.prepare_rgbd(
-                frames.colors[index], frames.depths[index], frames.K, lazy=self.tracking != "off"
-            )
+            step = self.stream.register_frame(RgbdInput(frames.colors[index], frames.depths[index], frames.K), index)
         except InputError as exc:
             raise InputError(f"stream frame {index} with bundle {self.bundle}: {exc}") from None
-        step = self.tracker.step(index, frame)
         wall, cpu = (time.perf_counter() - t0) * 1e3, time.process_time() - c0
         self._grew(rss0)
         if step.result is None:
             return None
-        result: RegistrationResult = step.result
-        # the frame's own stages (paid when it was added) and the pair's (the stream's result keeps only those)
-        timings = {**{f"src_{k}": v for k, v in frame.timings_ms.items()}, **result.timings_ms}
-        return Sample(wall, cpu, merge_stage_timings(timings), result.status, result.reason, result.tracked)
+        result: RegistrationResult = step.result  # the frame's own stages, the pair's and the keyframe's run now
+        return Sample(wall, cpu, merge_stage_timings(result.timings_ms), result.status, result.reason, result.tracked)
 
     def block(self, mode: str, threads: int) -> dict[str, Any]:
         """The JSON summary of one mode (see the module docstring for each key)."""

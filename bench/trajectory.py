@@ -8,7 +8,7 @@ Every tracker sees the same frames (read once, in memory, by the replay source `
 gives a camera-to-world pose per frame, the first frame at the origin; a frame a tracker cannot
 register holds its last pose, as ``run`` does. Trackers (:data:`TRACKERS`, a registry):
 
-* ``dinoreg``: ``run``'s own loop (:class:`~dinoreg_edge.runtime.stream_tracker.StreamTracker`)
+* ``dinoreg``: ``run``'s own loop (:class:`~dinoreg_edge.runtime.stream.StreamRegistrar`)
   with tracking on (``runtime.tracking: icp``, :mod:`runtime.tracking`): each frame's predicted
   pose verified by ICP, the model when that fails; the acceptance rule of the bundle.
 * ``dinoreg-model``: the same with tracking off: the model registers every frame against its
@@ -98,18 +98,17 @@ def load_replay(scan: Path, fmt: str | None, start: int, frames: int) -> Replay:
 
 def _dinoreg(replay: Replay, bundle: Path, threads: int, tracking: str) -> tuple[np.ndarray, np.ndarray, dict]:
     from dinoreg_edge.app.deploy_config import KeyframeConfig
-    from dinoreg_edge.runtime.pipeline import Registrar, StreamRegistrar
-    from dinoreg_edge.runtime.stream_tracker import KeyframePolicy, StreamTracker
+    from dinoreg_edge.runtime.frames import RgbdInput
+    from dinoreg_edge.runtime.pipeline import Registrar
+    from dinoreg_edge.runtime.stream import KeyframePolicy, StreamRegistrar
 
-    registrar = Registrar(bundle, threads=threads, bounded_memory=True)
-    stream = StreamRegistrar(registrar, capacity=3, tracking=tracking)
-    tracker = StreamTracker(stream, KeyframePolicy.from_config(KeyframeConfig()))  # deploy.yaml's defaults
+    registrar = Registrar(bundle, threads=threads, tracking=tracking, bounded_memory=True)
+    stream = StreamRegistrar(registrar, KeyframePolicy.from_config(KeyframeConfig()))  # deploy.yaml's defaults
     poses, latency = [], []
     counts = {"tracked": 0, "model": 0, "failed": 0, "keyframes": 0, "rekeyed": 0}
     for i, (color, depth) in enumerate(zip(replay.colors, replay.depths)):
         t0 = time.perf_counter()
-        frame = registrar.prepare_rgbd(color, depth, replay.K, lazy=tracking != "off")
-        step = tracker.step(i, frame)
+        step = stream.register_frame(RgbdInput(color, depth, replay.K), key=i)
         latency.append((time.perf_counter() - t0) * 1e3)
         poses.append(step.T_world)
         counts["keyframes"] += int(step.new_keyframe)

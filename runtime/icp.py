@@ -34,6 +34,7 @@ import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -364,20 +365,7 @@ def refine_with_icp(
     )
     src = cap_points(np.asarray(src_cloud, dtype=np.float64), settings.max_source_points)
     T_init = np.asarray(T_init, dtype=np.float64)
-    T = T_init
-    fitness, rmse = 0.0, 0.0
-    for dist in settings.distances_m:
-        T, fitness, rmse = point_to_plane_icp(
-            target.points,
-            src,
-            T,
-            float(dist),
-            settings.iterations,
-            target.normals,
-            target.tree,
-            threads,
-            settings.min_step,
-        )
+    T, fitness, rmse = coarse_to_fine_icp(target, src, T_init, settings, threads)
     before = int(inlier_mask(T_init, ref_points, src_points, settings.verify_radius_m).sum())
     after = int(inlier_mask(T, ref_points, src_points, settings.verify_radius_m).sum())
     reason = _veto(T_init, T, before, after, settings)
@@ -393,6 +381,28 @@ def refine_with_icp(
         inlier_rmse=float(rmse),
         ms=(time.perf_counter() - t0) * 1e3,
     )
+
+
+def coarse_to_fine_icp(
+    target: IcpTarget, src: np.ndarray, T: np.ndarray, settings: Any, threads: int
+) -> tuple[np.ndarray, float, float]:
+    """Point-to-plane ICP of ``src`` (N, 3) metres onto ``target`` from ``T`` (4, 4), at each of
+    ``settings.distances_m`` in turn (coarse to fine; ``settings.iterations`` and ``min_step`` each):
+    (T (4, 4), fitness, RMSE m) of the last round. ``settings``: :class:`IcpSettings` or tracking's."""
+    fitness, rmse = 0.0, 0.0
+    for dist in settings.distances_m:
+        T, fitness, rmse = point_to_plane_icp(
+            target.points,
+            src,
+            T,
+            float(dist),
+            settings.iterations,
+            target.normals,
+            target.tree,
+            threads,
+            settings.min_step,
+        )
+    return T, fitness, rmse
 
 
 def _veto(T_init: np.ndarray, T: np.ndarray, before: int, after: int, settings: IcpSettings) -> str:

@@ -77,6 +77,26 @@ def weighted_kabsch(
         RegistrationError: bad shapes / NaN / negative weights; and, for a single unbatched (C, 3)
         problem without ``return_valid``, fewer than 3 points with non-zero weight.
     """
+    src, ref, w = _kabsch_inputs(src, ref, weights)
+    num_support = np.count_nonzero(w > 0, axis=-1)
+    valid = num_support >= 3
+    if src.ndim == 2 and not return_valid and not valid:
+        raise RegistrationError(
+            f"weighted_kabsch: needs at least 3 points with non-zero weight, got {int(num_support)} (of {src.shape[0]})"
+        )
+    R, t = _kabsch_solve(src, ref, w)
+    if not np.all(valid):
+        R = np.where(valid[..., None, None], R, np.eye(3))
+        t = np.where(valid[..., None], t, 0.0)
+    if return_valid:
+        return R, t, np.asarray(valid)
+    return R, t
+
+
+def _kabsch_inputs(
+    src: np.ndarray, ref: np.ndarray, weights: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``src``, ``ref`` (..., C, 3) and the weights (..., C) as float64, checked (shapes, NaN, sign)."""
     src = _float_array(src, "src")
     ref = _float_array(ref, "ref")
     if src.ndim < 2 or src.shape[-1] != 3:
@@ -84,21 +104,17 @@ def weighted_kabsch(
     if ref.shape != src.shape:
         raise RegistrationError(f"ref: expected the same shape as src {src.shape}, got {ref.shape}")
     if weights is None:
-        w = np.ones(src.shape[:-1], dtype=np.float64)
-    else:
-        w = _float_array(weights, "weights")
-        if w.shape != src.shape[:-1]:
-            raise RegistrationError(f"weights: expected shape {src.shape[:-1]}, got {w.shape}")
-        if (w < 0).any():
-            raise RegistrationError(f"weights: must be >= 0, got {int((w < 0).sum())} negative values")
+        return src, ref, np.ones(src.shape[:-1], dtype=np.float64)
+    w = _float_array(weights, "weights")
+    if w.shape != src.shape[:-1]:
+        raise RegistrationError(f"weights: expected shape {src.shape[:-1]}, got {w.shape}")
+    if (w < 0).any():
+        raise RegistrationError(f"weights: must be >= 0, got {int((w < 0).sum())} negative values")
+    return src, ref, w
 
-    num_support = np.count_nonzero(w > 0, axis=-1)
-    valid = num_support >= 3
-    if src.ndim == 2 and not return_valid and not valid:
-        raise RegistrationError(
-            f"weighted_kabsch: needs at least 3 points with non-zero weight, got {int(num_support)} (of {src.shape[0]})"
-        )
 
+def _kabsch_solve(src: np.ndarray, ref: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R (..., 3, 3), t (..., 3) from the SVD of the weighted cross-covariance, reflection fixed."""
     # Normalise the weights per problem (better conditioned, and a zero total stays harmless).
     w_sum = w.sum(axis=-1, keepdims=True)
     wn = np.divide(w, w_sum, out=np.zeros_like(w), where=w_sum > 0)[..., None]  # (..., C, 1)
@@ -118,12 +134,6 @@ def weighted_kabsch(
     D[..., 2, 2] = d
     R = V @ D @ Ut
     t = ref_c - (R @ src_c[..., None])[..., 0]
-
-    if not np.all(valid):
-        R = np.where(valid[..., None, None], R, np.eye(3))
-        t = np.where(valid[..., None], t, 0.0)
-    if return_valid:
-        return R, t, np.asarray(valid)
     return R, t
 
 
@@ -303,58 +313,33 @@ def local_to_global_registration(
        over all correspondences (the top ``correspondence_limit`` by score, if given); the first
        best one wins.
     3. Refinement: ``num_refinement_steps`` times, weighted Kabsch on the inliers of the current
-       estimate (weights = scores); stops early once the inlier set no longer changes (further steps
-       would reproduce the same transform).
+       estimate (weights = scores); stops early once the inlier set no longer changes.
 
     Args:
         corr: :class:`Correspondences`, or a tuple ``(ref_points (C, 3), src_points (C, 3)[, scores
             (C,)[, patch_index (C,)]])`` (scores default to 1, patch_index to a single patch).
-        acceptance_radius: inlier radius in metres (GeoTransformer 3DMatch: 0.1).
-        correspondence_threshold: minimum correspondences for a patch pair to give a hypothesis.
+        acceptance_radius: inlier radius in metres (GeoTransformer 3DMatch: 0.1); correspondence_threshold:
+            minimum correspondences for a patch pair to give a hypothesis.
         num_refinement_steps: maximum refinement iterations (0 = keep the best hypothesis).
         correspondence_limit: optional cap on the verification set (highest scores kept).
         raise_on_failure: raise :class:`RegistrationError` when fewer than 3 correspondences (or
             weighted ones) are available; with False, return ``success=False`` and T = identity.
 
-    Returns:
-        :class:`LGRResult`; ``inlier_mask`` refers to all C input correspondences.
+    Returns :class:`LGRResult`; its ``inlier_mask`` refers to all C input correspondences.
     """
     ref, src, scores, patch = _unpack_correspondences(corr)
     _check_lgr_settings(acceptance_radius, correspondence_threshold, num_refinement_steps, correspondence_limit)
     c = ref.shape[0]
     num_support = int(np.count_nonzero(scores > 0))
     if num_support < 3:
-        message = (
-            f"local_to_global_registration: needs at least 3 correspondences with a positive score, "
-            f"got {num_support} (of {c})"
-        )
-        if raise_on_failure:
-            raise RegistrationError(message)
-        return LGRResult(
-            T=np.eye(4),
-            success=False,
-            inlier_count=0,
-            inlier_mask=np.zeros(c, dtype=bool),
-            inlier_ratio=0.0,
-            num_correspondences=c,
-            num_hypotheses=0,
-            message=message,
-        )
+        return _too_few_correspondences(num_support, c, raise_on_failure)
 
     verif = _verification_set(scores, correspondence_limit)
     v_ref, v_src, v_scores = ref[verif], src[verif], scores[verif]
     R_h, t_h, hyp_patch, used_fallback = _hypotheses(ref, src, scores, patch, int(correspondence_threshold))
     best, hyp_counts, inliers = _best_hypothesis(R_h, t_h, v_src, v_ref, acceptance_radius)
-    T, inliers, steps_run, degenerate = _refine(
-        to_transform(R_h[best], t_h[best]),
-        inliers,
-        v_src,
-        v_ref,
-        v_scores,
-        acceptance_radius,
-        int(num_refinement_steps),
-    )
-
+    T0, steps = to_transform(R_h[best], t_h[best]), int(num_refinement_steps)
+    T, inliers, steps_run, degenerate = _refine(T0, inliers, v_src, v_ref, v_scores, acceptance_radius, steps)
     final_mask = _inlier_masks(T[None, :3, :3], T[None, :3, 3], src, ref, acceptance_radius)[0]
     count = int(final_mask.sum())
     return LGRResult(
@@ -370,6 +355,26 @@ def local_to_global_registration(
         used_fallback=used_fallback,
         refinement_steps=steps_run,
         message=_status_message(count, c, degenerate, int(np.count_nonzero(v_scores * inliers)), acceptance_radius),
+    )
+
+
+def _too_few_correspondences(num_support: int, c: int, raise_on_failure: bool) -> LGRResult:
+    """The unsuccessful :class:`LGRResult` (T the identity) for fewer than 3 scored correspondences."""
+    message = (
+        f"local_to_global_registration: needs at least 3 correspondences with a positive score, "
+        f"got {num_support} (of {c})"
+    )
+    if raise_on_failure:
+        raise RegistrationError(message)
+    return LGRResult(
+        T=np.eye(4),
+        success=False,
+        inlier_count=0,
+        inlier_mask=np.zeros(c, dtype=bool),
+        inlier_ratio=0.0,
+        num_correspondences=c,
+        num_hypotheses=0,
+        message=message,
     )
 
 

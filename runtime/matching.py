@@ -295,27 +295,50 @@ def extract_correspondences(
     row, from the src side if in the top-k of its column; kept if both (``mutual``) or either holds
     and its probability is > ``threshold``.
 
-    Masked entries are zeroed *before* the top-k (GeoTransformer masks after it and relies on the
-    Sinkhorn having pushed padded entries to -inf); this way a fine subgraph that does not mask its
-    padding cannot steal top-k slots from real points.
+    Masked entries are zeroed *before* the top-k (GeoTransformer masks after it, trusting the Sinkhorn
+    to push padding to -inf): a fine subgraph that does not mask padding cannot steal top-k slots.
 
     Args:
         log_scores: (P, K+1, L+1) Sinkhorn log-probabilities incl. dustbin (or (P, K, L) with
             ``has_dustbin=False``).
         ref_knn_points: (P, K, 3) reference patch points, metres.
         src_knn_points: (P, L, 3) source patch points, metres.
-        ref_knn_masks: (P, K) bool, True for real points; None = all real.
-        src_knn_masks: (P, L) bool, True for real points; None = all real.
-        topk: k of the row / column top-k (GeoTransformer: 3).
-        threshold: minimum probability (strict), GeoTransformer: 0.05.
-        mutual: AND (True) or OR (False) of the row and column candidates.
+        ref_knn_masks, src_knn_masks: (P, K), (P, L) bool, True for real points; None = all real.
+        topk, threshold: k of the row / column top-k and the minimum probability (strict);
+            GeoTransformer: 3 and 0.05. mutual: AND (True) or OR (False) of the row and column candidates.
         has_dustbin: whether ``log_scores`` carries the dustbin row and column.
-        ref_knn_indices: optional (P, K) int point indices, to report ``ref_indices``.
-        src_knn_indices: optional (P, L) int point indices, to report ``src_indices``.
+        ref_knn_indices, src_knn_indices: optional (P, K), (P, L) int point indices, to report
+            ``ref_indices`` / ``src_indices``.
 
     Returns:
         :class:`Correspondences` in row-major (patch, ref, src) order.
     """
+    log_scores, topk = _check_log_scores(log_scores), _positive_int(topk, "topk")
+    if not np.isfinite(threshold) or threshold < 0:
+        raise MatchingError(f"threshold: expected a finite probability >= 0, got {threshold!r}")
+    ref_knn_points, src_knn_points = _check_patch_points(ref_knn_points, src_knn_points, log_scores, has_dustbin)
+    p, k_ref, k_src = ref_knn_points.shape[0], ref_knn_points.shape[1], src_knn_points.shape[1]
+    ref_knn_masks = _bool_mask(ref_knn_masks, "ref_knn_masks", (p, k_ref))
+    src_knn_masks = _bool_mask(src_knn_masks, "src_knn_masks", (p, k_src))
+    log_p = log_scores[:, :k_ref, :k_src] if has_dustbin else log_scores
+    b, i, j, values = _kept_entries(log_p, ref_knn_masks, src_knn_masks, topk, threshold, mutual)
+    ref_idx = src_idx = None
+    if ref_knn_indices is not None:
+        ref_idx = _index_array(ref_knn_indices, "ref_knn_indices", (p, k_ref))[b, i]
+    if src_knn_indices is not None:
+        src_idx = _index_array(src_knn_indices, "src_knn_indices", (p, k_src))[b, j]
+    return Correspondences(
+        ref_points=ref_knn_points[b, i],
+        src_points=src_knn_points[b, j],
+        scores=values,
+        patch_index=b.astype(np.int64),
+        ref_indices=ref_idx,
+        src_indices=src_idx,
+    )
+
+
+def _check_log_scores(log_scores: np.ndarray) -> np.ndarray:
+    """``log_scores`` as a (P, K', L') float array with only finite values or -inf."""
     log_scores = np.asarray(log_scores)
     if log_scores.ndim != 3:
         raise MatchingError(f"log_scores: expected a (P, K+1, L+1) array, got shape {log_scores.shape}")
@@ -325,10 +348,13 @@ def extract_correspondences(
     if np.isnan(top) or top == np.inf:
         # -inf is legitimate (log of a zero probability, e.g. masked padding); NaN and +inf are not.
         raise MatchingError("log_scores: contains NaN or +inf (only finite values or -inf are allowed)")
-    topk = _positive_int(topk, "topk")
-    if not np.isfinite(threshold) or threshold < 0:
-        raise MatchingError(f"threshold: expected a finite probability >= 0, got {threshold!r}")
+    return log_scores
 
+
+def _check_patch_points(
+    ref_knn_points: np.ndarray, src_knn_points: np.ndarray, log_scores: np.ndarray, has_dustbin: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """The (P, K, 3) and (P, L, 3) patch points, checked finite and against ``log_scores``' shape."""
     ref_knn_points = _finite_array(ref_knn_points, "ref_knn_points", 3, 3)
     src_knn_points = _finite_array(src_knn_points, "src_knn_points", 3, 3)
     p, k_ref, k_src = ref_knn_points.shape[0], ref_knn_points.shape[1], src_knn_points.shape[1]
@@ -343,18 +369,22 @@ def extract_correspondences(
             f"log_scores: expected shape {want} for {p} patch pairs of {k_ref} x {k_src} points"
             f"{' plus the dustbin row/column' if has_dustbin else ''}, got {log_scores.shape}"
         )
-    ref_knn_masks = _bool_mask(ref_knn_masks, "ref_knn_masks", (p, k_ref))
-    src_knn_masks = _bool_mask(src_knn_masks, "src_knn_masks", (p, k_src))
+    return ref_knn_points, src_knn_points
 
-    log_p = log_scores[:, :k_ref, :k_src] if has_dustbin else log_scores
+
+def _kept_entries(
+    log_p: np.ndarray, ref_masks: np.ndarray, src_masks: np.ndarray, topk: int, threshold: float, mutual: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(patch, ref row, src column, probability) of the entries kept, each (C,), row-major order."""
+    k_ref, k_src = log_p.shape[1], log_p.shape[2]
     # Only real entries above the threshold can be kept, and whether such an entry is in the top-k of
     # its row (column) depends only on the entries at least as large, which are above the threshold
     # too: the top-k tests run on the candidates alone (a few per row) instead of the (P, K, L)
     # tensor. Candidates are found in the log domain with a margin, then tested exactly on exp.
     floor = np.log(threshold) - 1e-3 if threshold > 0 else -np.inf
     candidate = log_p > floor
-    candidate &= ref_knn_masks[:, :, None]
-    candidate &= src_knn_masks[:, None, :]
+    candidate &= ref_masks[:, :, None]
+    candidate &= src_masks[:, None, :]
     b, i, j = np.nonzero(candidate)
     values = np.exp(log_p[b, i, j])
     above = values > threshold
@@ -364,21 +394,7 @@ def extract_correspondences(
         from_src = _in_group_topk(b * k_src + j, values, i, topk)  # best ref points of each src point
         keep = (from_ref & from_src) if mutual else (from_ref | from_src)
         b, i, j, values = b[keep], i[keep], j[keep], values[keep]
-    ref_idx = src_idx = None
-    if ref_knn_indices is not None:
-        ref_knn_indices = _index_array(ref_knn_indices, "ref_knn_indices", (p, k_ref))
-        ref_idx = ref_knn_indices[b, i]
-    if src_knn_indices is not None:
-        src_knn_indices = _index_array(src_knn_indices, "src_knn_indices", (p, k_src))
-        src_idx = src_knn_indices[b, j]
-    return Correspondences(
-        ref_points=ref_knn_points[b, i],
-        src_points=src_knn_points[b, j],
-        scores=values,
-        patch_index=b.astype(np.int64),
-        ref_indices=ref_idx,
-        src_indices=src_idx,
-    )
+    return b, i, j, values
 
 
 def _index_array(arr: np.ndarray, name: str, shape: tuple[int, ...]) -> np.ndarray:

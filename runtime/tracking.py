@@ -2,7 +2,7 @@
 
 A camera streaming at 10-30 frames a second moves a few centimetres and degrees between frames, so
 the pose of a new frame against its keyframe is predicted well by the stream's recent motion
-(:class:`runtime.stream_tracker.StreamTracker`). This module checks such a prediction: dense
+(:class:`runtime.stream.StreamRegistrar`). This module checks such a prediction: dense
 point-to-plane ICP (:func:`runtime.icp.point_to_plane_icp`, the refinement's own ICP and clouds)
 from the predicted pose, coarse to fine, then three tests that a wrong start would fail:
 
@@ -31,7 +31,7 @@ import numpy as np
 from dinoreg_edge.core.transforms import relative_rotation_error_deg
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.runtime.acceptance import ViewRule
-from dinoreg_edge.runtime.icp import IcpSettings, IcpTarget, cap_points, nearest_partners, point_to_plane_icp
+from dinoreg_edge.runtime.icp import IcpSettings, IcpTarget, cap_points, coarse_to_fine_icp, nearest_partners
 from dinoreg_edge.runtime.view_check import DepthView, ViewAgreement, view_agreement
 
 
@@ -136,19 +136,7 @@ def track_with_icp(
     if src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
         raise InputError(f"tracking src_cloud: expected an (N >= 3, 3) array of points, got shape {src.shape}")
     T_prior = np.asarray(T_prior, dtype=np.float64)
-    T = T_prior
-    for dist in settings.distances_m:
-        T, _, _ = point_to_plane_icp(
-            target.points,
-            src,
-            T,
-            float(dist),
-            settings.iterations,
-            target.normals,
-            target.tree,
-            threads,
-            settings.min_step,
-        )
+    T, _, _ = coarse_to_fine_icp(target, src, T_prior, settings, threads)
     fit = nearest_partners(target.tree, src @ T[:3, :3].T + T[:3, 3], settings.fitness_radius_m, threads)
     correction_deg = relative_rotation_error_deg(T[:3, :3], T_prior[:3, :3])
     correction_m = float(np.linalg.norm(T[:3, 3] - T_prior[:3, 3]))

@@ -172,8 +172,7 @@ def test_item4_a_refused_frame_does_not_move_the_trajectory(registrar, tracking)
     from dinoreg_edge.app.run_stats import RunStats
     from dinoreg_edge.app.stream_session import StreamSession
     from dinoreg_edge.calib.camera import Camera
-    from dinoreg_edge.runtime.pipeline import StreamRegistrar
-    from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
+    from dinoreg_edge.runtime.stream import KeyframePolicy, StreamRegistrar
 
     scan = require(REDKITCHEN)
     color, depth, K, _ = load_rgbd(scan, 0)
@@ -188,7 +187,7 @@ def test_item4_a_refused_frame_does_not_move_the_trajectory(registrar, tracking)
     # with tracking on, the mirror image is first tried as a tracked frame: tracking must refuse it
     # too, and the model's answer then goes through the same rule
     session = StreamSession(
-        StreamRegistrar(registrar, capacity=3, tracking=tracking), KeyframePolicy(30, 0.05, 30), RunStats(), 1e9
+        StreamRegistrar(registrar, KeyframePolicy(30, 0.05, 30), capacity=3, tracking=tracking), RunStats(), 1e9
     )
     poses = []
     records = [session.process(f, lambda ts, T: poses.append(T.copy())) for f in frames]

@@ -23,7 +23,8 @@ from dinoreg_edge.model.dinoreg import build_model
 from dinoreg_edge.model.inputs import frame_from_rgbd
 from dinoreg_edge.runtime.bundle import Bundle, BundleError
 from dinoreg_edge.runtime.model_scale import pose_to_metres
-from dinoreg_edge.runtime.pipeline import Registrar, StreamRegistrar
+from dinoreg_edge.runtime.pipeline import Registrar
+from dinoreg_edge.runtime.stream import KeyframePolicy, StreamRegistrar
 
 torch.set_num_threads(2)
 PAIRS = [(0, 20), (100, 120), (200, 220), (300, 330), (400, 420)]
@@ -97,23 +98,24 @@ def test_same_bundle_runs_2k_10k_30k_points(tiny_bundle):
 
 
 def test_stream_caches_per_frame_work_and_matches_pairwise(tiny_bundle):
+    from dinoreg_edge.runtime.frames import RgbdInput
+
     out, _ = tiny_bundle
-    registrar = Registrar(out, threads=2)
-    stream = StreamRegistrar(registrar, capacity=3)
-    assert stream.caches_backbone
-    frames = {i: load_rgbd(REDKITCHEN, i) for i in (0, 10, 20)}
-    for i, (c, d, K, _) in frames.items():
-        stream.add_rgbd(i, c, d, K)
-    stream.pin(0)
-    a = stream.register(0, 10)
+    registrar = Registrar(out, threads=2, tracking="off")
+    stream = StreamRegistrar(registrar, KeyframePolicy(0, 0.0, 30), capacity=3)
+    frames = {i: load_rgbd(REDKITCHEN, i) for i in (0, 10, 20, 30)}
+    steps = {i: stream.register_frame(RgbdInput(c, d, K), key=i) for i, (c, d, K, _) in frames.items()}
     b = registrar.register_rgbd(frames[0][0], frames[0][1], frames[10][0], frames[10][1], frames[0][2])
-    assert np.allclose(a.T, b.T, atol=1e-9)
-    assert not any(k.startswith(("ref_", "src_")) for k in a.timings_ms)
+    a = steps[10].result
+    assert np.allclose(a.T, b.T, atol=1e-9) and a.status == b.status
+    # the stream's result: the new frame's stages and the pair's; the keyframe's were paid when it came in
+    assert not any(k.startswith("ref_") for k in a.timings_ms) and "src_geometric" in a.timings_ms
     assert "fusion" in a.timings_ms and "ref_geometric" in b.timings_ms
-    stream.add_rgbd(30, *load_rgbd(REDKITCHEN, 30)[:3])
-    assert 0 in stream.frames and 10 not in stream.frames  # pinned keyframe kept, oldest dropped
+    # the cache: the 3 newest frames, the keyframe always among them
+    assert len(stream.frames) == 3 and stream.key_id in stream.frames and 30 in stream.frames
+    gone = next(k for k in (0, 10, 20) if k not in stream.frames)
     with pytest.raises(InputError, match="not in the stream cache"):
-        stream.register(0, 10)
+        stream.register_pair(stream.key_id, gone)
 
 
 def test_pair_prepared_side_by_side_equals_one_frame_after_the_other(tiny_bundle):

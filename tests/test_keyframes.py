@@ -3,6 +3,7 @@ bookkeeping with a fake stream registrar (no bundle, no I/O)."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import FrozenInstanceError
 from types import SimpleNamespace
 
@@ -13,7 +14,9 @@ from dinoreg_edge.app.deploy_config import KeyframeConfig
 from dinoreg_edge.app.run_outputs import tum_line
 from dinoreg_edge.app.run_stats import RunStats
 from dinoreg_edge.app.stream_session import StreamSession
-from dinoreg_edge.runtime.stream_tracker import KeyframePolicy
+from dinoreg_edge.runtime.frames import PreparedFrame
+from dinoreg_edge.runtime.result import RegistrationResult
+from dinoreg_edge.runtime.stream import KeyframePolicy, StreamRegistrar
 
 POLICY = KeyframePolicy(min_inliers=30, min_confidence=0.05, max_interval=5)
 
@@ -42,48 +45,53 @@ def test_policy_decides_from_plain_values(ok, inliers, confidence, since, expect
     assert POLICY.new_keyframe(ok, inliers, confidence, since) is expected
 
 
-class _FakeStream:
-    """A StreamRegistrar stand-in: each registration result is scripted."""
+class _FakeRegistrar:
+    """A Registrar stand-in for the real StreamRegistrar: frames are prepared as their inputs only."""
 
-    tracking = "off"
+    def __init__(self, tracking="off"):
+        self.settings = SimpleNamespace(tracking=tracking)
+        self.seen_K = []
 
-    def __init__(self, results):
-        self.results = list(results)
-        self.pins, self.added, self.pairs, self.priors = [], [], [], []
-        self.registrar = SimpleNamespace(
-            prepare_rgbd=lambda color, depth, K, lazy=False: ("prepared", float(depth.mean()))
-        )
+    def prepare(self, inputs, lazy=False):
+        self.seen_K.append(inputs.K)
+        return PreparedFrame(inputs)
 
-    def add_prepared(self, key, prepared):
-        self.added.append(key)
 
-    def pin(self, key):
-        self.pins.append(key)
+def _stream(results, tracking="off", policy=POLICY):
+    """A real StreamRegistrar whose pair registrations are scripted (``results`` in order); it records
+    each pair (ref key, src key, model allowed), each prior asked for and each keyframe taken."""
+    stream = StreamRegistrar(_FakeRegistrar(tracking), policy, capacity=3)
+    stream.pairs, stream.priors, stream.keyframes = [], [], []
+    results = list(results)
+    prior, take = stream.prior, stream._take_keyframe
 
-    @property
-    def frames(self):
-        return set(self.added)
+    def register_pair(ref, src, T_prior=None, model=True):
+        stream.pairs.append((ref, src, model))
+        return results.pop(0)
 
-    def register(self, ref, src, T_prior=None, model=True):
-        self.pairs.append((ref, src))
-        self.priors.append(None if T_prior is None else float(T_prior[0, 3]))
-        return self.results.pop(0)
+    def spy_prior():
+        value = prior()
+        stream.priors.append(None if value is None else float(value[0, 3]))
+        return value
+
+    def spy_take(key, T_world):
+        stream.keyframes.append(key)
+        take(key, T_world)
+
+    stream.register_pair, stream.prior, stream._take_keyframe = register_pair, spy_prior, spy_take
+    return stream
 
 
 def _result(ok, inliers, dx, first_model_scale=None):
     T = np.eye(4)
     T[0, 3] = dx
-    return SimpleNamespace(
-        ok=ok,
+    failed = RegistrationResult.failed("" if ok else "too few inliers", pair_ms={"fine": 1.234}, model_scale=1.5)
+    return dataclasses.replace(
+        failed,
         status="ok" if ok else "failed",
-        reason="" if ok else "too few inliers",
+        T=T if ok else np.eye(4),
         inliers=inliers,
         confidence=0.5 if ok else 0.0,
-        T=T,
-        timings_ms={"fine": 1.234},
-        tracked=False,
-        tracking=None,
-        model_scale=1.5,
         first_model_scale=first_model_scale,
     )
 
@@ -100,7 +108,7 @@ def _frame(i, camera=True, depth=1.0):
 
 
 def test_session_chains_poses_through_keyframes_and_holds_the_pose_when_lost():
-    stream = _FakeStream(
+    stream = _stream(
         [
             _result(True, 100, 0.1),
             _result(True, 10, 0.2, first_model_scale=2.0),
@@ -110,13 +118,13 @@ def test_session_chains_poses_through_keyframes_and_holds_the_pose_when_lost():
         ]
     )
     stats = RunStats()
-    session = StreamSession(stream, POLICY, stats, latency_budget_ms=1e9)
+    session = StreamSession(stream, stats, latency_budget_ms=1e9)
     poses = []
     records = [session.process(_frame(i), lambda ts, T: poses.append((ts, T[0, 3]))) for i in range(6)]
     assert [r["status"] for r in records] == ["keyframe", "ok", "ok", "ok", "failed", "ok"]
     # frame 2 is weak (10 inliers) -> new keyframe; frame 4 fails -> holds frame 3's pose and re-anchors
-    assert stream.pairs == [(0, 1), (0, 2), (2, 3), (2, 4), (4, 5)]
-    assert stream.pins == [0, 2, 4]
+    assert stream.pairs == [(0, 1, True), (0, 2, True), (2, 3, True), (2, 4, True), (4, 5, True)]
+    assert stream.keyframes == [0, 2, 4]
     assert [r.get("new_keyframe", False) for r in records] == [False, False, True, False, True, False]
     assert [round(x, 6) for _, x in poses] == [0.0, 0.1, 0.2, 0.3, 0.3, 0.8]
     assert [ts for ts, _ in poses] == pytest.approx([0.1 * i for i in range(6)])
@@ -151,9 +159,9 @@ def test_session_chains_poses_through_keyframes_and_holds_the_pose_when_lost():
 
 
 def test_session_counts_and_skips_a_bad_frame_and_an_error():
-    stream = _FakeStream([_result(True, 100, 0.1)])
+    stream = _stream([_result(True, 100, 0.1)])
     stats = RunStats()
-    session = StreamSession(stream, POLICY, stats, latency_budget_ms=0.0)  # every frame is over budget
+    session = StreamSession(stream, stats, latency_budget_ms=0.0)  # every frame is over budget
     poses = []
     skipped = session.process(_frame(0, camera=False), lambda ts, T: poses.append(ts))
     assert skipped["status"] == "skipped" and "no camera calibration" in skipped["reason"]
@@ -169,14 +177,12 @@ def test_session_counts_and_skips_a_bad_frame_and_an_error():
 
 
 def test_session_uses_the_deploy_calibration_over_the_frame_camera():
-    seen = []
-    stream = _FakeStream([])
-    stream.registrar = SimpleNamespace(prepare_rgbd=lambda color, depth, K, lazy=False: seen.append(K))
+    stream = _stream([])
     K = np.diag([500.0, 500.0, 1.0])
-    StreamSession(stream, POLICY, RunStats(), 1e9, calibration=SimpleNamespace(camera=SimpleNamespace(K=K))).process(
+    StreamSession(stream, RunStats(), 1e9, calibration=SimpleNamespace(camera=SimpleNamespace(K=K))).process(
         _frame(0), lambda ts, T: None
     )
-    assert seen[0] is K
+    assert stream.registrar.seen_K[0] is K
 
 
 def test_tum_line_format():
@@ -185,40 +191,24 @@ def test_tum_line_format():
     assert tum_line(1.5, T) == "1.500000 1.000000 2.000000 3.000000 0.00000000 0.00000000 0.00000000 1.00000000\n"
 
 
-def test_tracker_moves_the_keyframe_to_the_last_frame_when_tracking_refuses_a_prediction():
-    from dinoreg_edge.runtime.stream_tracker import StreamTracker
+def test_stream_moves_the_keyframe_to_the_last_frame_when_tracking_refuses_a_prediction():
+    from dinoreg_edge.runtime.frames import RgbdInput
 
     def tracked(dx, overlap=0.9):
-        r = _result(True, 5000, dx)
-        r.confidence, r.tracked, r.tracking = overlap, True, {"accepted": True}
-        return r
+        return dataclasses.replace(_result(True, 5000, dx), confidence=overlap, tracking={"accepted": True})
 
-    refused = SimpleNamespace(
-        ok=False,
-        status="failed",
-        reason="tracking refused the predicted pose: overlap",
-        inliers=0,
-        confidence=0.0,
-        T=np.eye(4),
-        timings_ms={},
-        tracked=False,
+    refused = dataclasses.replace(
+        RegistrationResult.failed("tracking refused the predicted pose: overlap"),
         tracking={"accepted": False, "reason": "overlap"},
     )
-    stream = _FakeStream([tracked(0.1), tracked(0.2), refused, tracked(0.1)])
-    stream.tracking = "icp"
-    calls = []
-    register = stream.register
-
-    def spy(ref, src, T_prior=None, model=True):
-        calls.append((ref, src, model))
-        return register(ref, src, T_prior, model)
-
-    stream.register = spy
-    tracker = StreamTracker(stream, KeyframePolicy(30, 0.05, 30, 0.5))
-    steps = [tracker.step(i, ("frame", i)) for i in range(4)]
+    stream = _stream(
+        [tracked(0.1), tracked(0.2), refused, tracked(0.1)], tracking="icp", policy=KeyframePolicy(30, 0.05, 30, 0.5)
+    )
+    frame = RgbdInput(None, np.ones((2, 2), np.float32), np.eye(3))
+    steps = [stream.register_frame(frame, key=i) for i in range(4)]
     # frame 1 is tracked against key 0 with the model allowed (the last frame is the keyframe); frame 2
     # too; frame 3 first against key 0 without the model, refused, then against frame 2 (model allowed)
-    assert calls == [(0, 1, True), (0, 2, False), (0, 3, False), (2, 3, True)]
+    assert stream.pairs == [(0, 1, True), (0, 2, False), (0, 3, False), (2, 3, True)]
     assert [s.rekeyed for s in steps] == [False, False, False, True]
-    assert steps[3].keyframe == 2 and stream.pins[-1] == 2
+    assert steps[3].keyframe == 2 and stream.keyframes[-1] == 2
     assert [round(float(s.T_world[0, 3]), 6) for s in steps] == [0.0, 0.1, 0.2, 0.3]

@@ -125,7 +125,7 @@ def test_a_pair_registers_at_the_finer_frames_scale_and_frames_are_prepared_agai
     cloud = reg.prepare_cloud(
         voxel_subsample(to_metres(ref.geometry.pyramid.points[0], ref.scale), 0.03), c0, K, d0.shape
     )
-    assert cloud.scale == 1.0 and cloud.inputs is None
+    assert cloud.scale == 1.0 and not cloud.can_prepare_again
     assert reg.register(cloud, src).model_scale == 1.0 and src.scale == 1.0
     with pytest.raises(InputError, match="ready-made cloud at model scale 1"):
         reg.complete(cloud, 1.5)

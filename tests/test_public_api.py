@@ -14,10 +14,19 @@ def test_public_names_resolve_to_their_implementations() -> None:
     from dinoreg_edge.calib.formats import load_calibration
     from dinoreg_edge.devices.base import Frame, FrameSource
     from dinoreg_edge.runtime.bundle import Bundle
-    from dinoreg_edge.runtime.pipeline import Registrar, RegistrationResult, StreamRegistrar
+    from dinoreg_edge.runtime.frames import CloudInput, LidarInput, RgbdInput
+    from dinoreg_edge.runtime.pipeline import Registrar
+    from dinoreg_edge.runtime.result import RegistrationResult
+    from dinoreg_edge.runtime.settings import RegistrationSettings
+    from dinoreg_edge.runtime.stream import KeyframePolicy, StreamRegistrar
 
-    assert dinoreg_edge.Registrar is Registrar
-    assert dinoreg_edge.StreamRegistrar is StreamRegistrar
+    assert dinoreg_edge.Registrar is Registrar and dinoreg_edge.RegistrationSettings is RegistrationSettings
+    assert dinoreg_edge.StreamRegistrar is StreamRegistrar and dinoreg_edge.KeyframePolicy is KeyframePolicy
+    assert (dinoreg_edge.RgbdInput, dinoreg_edge.CloudInput, dinoreg_edge.LidarInput) == (
+        RgbdInput,
+        CloudInput,
+        LidarInput,
+    )
     assert dinoreg_edge.RegistrationResult is RegistrationResult
     assert dinoreg_edge.Bundle is Bundle
     assert dinoreg_edge.Frame is Frame and dinoreg_edge.FrameSource is FrameSource

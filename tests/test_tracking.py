@@ -131,49 +131,56 @@ def test_a_lazy_frame_registers_exactly_as_a_fully_prepared_one(registrar):
     full = registrar.register(registrar.prepare_rgbd(c0, d0, K), registrar.prepare_rgbd(c1, d1, K))
     lazy_ref, lazy_src = registrar.prepare_rgbd(c0, d0, K, lazy=True), registrar.prepare_rgbd(c1, d1, K, lazy=True)
     lazy = registrar.register(lazy_ref, lazy_src)
-    assert lazy_ref.complete and lazy_src.complete and lazy_ref.inputs is not None
+    assert lazy_ref.complete and lazy_src.complete and lazy_ref.can_prepare_again
     assert lazy.status == full.status == "ok"
     assert np.allclose(lazy.T, full.T, atol=1e-9)
     assert {"ref_geometry", "src_geometric", "fusion"} <= set(lazy.timings_ms)
 
 
 def test_stream_tracks_with_a_prior_and_falls_back_to_the_model(registrar):
-    from dinoreg_edge.runtime.pipeline import StreamRegistrar
+    from dinoreg_edge.runtime.frames import RgbdInput
+    from dinoreg_edge.runtime.stream import KeyframePolicy, StreamRegistrar
 
     scan = require(REDKITCHEN)
     c0, d0, K, p0 = load_rgbd(scan, 0)
     c1, d1, _, p1 = load_rgbd(scan, 5)
-    stream = StreamRegistrar(registrar, capacity=3, tracking="icp")
-    stream.add_rgbd("key", c0, d0, K)
-    stream.add_rgbd("new", c1, d1, K)
-    tracked = stream.register("key", "new", np.eye(4))
+    stream = StreamRegistrar(registrar, KeyframePolicy(30, 0.05, 30), capacity=3, tracking="icp")
+    first = stream.register_frame(RgbdInput(c0, d0, K), key="key")
+    assert first.result is None and first.new_keyframe and not first.frame.complete
+    step = stream.register_frame(RgbdInput(c1, d1, K), key="new")  # prior: identity (one pose known)
+    tracked = step.result
     assert tracked.ok and tracked.tracked and tracked.tracking["method"] == "tracked"
-    assert set(tracked.timings_ms) == {"tracking"} and not stream.frames["new"].complete
+    # the frame's own preparation and the tracking: no model stage ran for either frame
+    assert set(tracked.timings_ms) == {"src_dense_cloud", "src_model_scale", "src_view", "tracking"}
+    assert not stream.frames["new"].complete and not stream.frames["key"].complete
     T_gt = _gt_relative(p0, p1)
     assert np.linalg.norm(tracked.T[:3, 3] - T_gt[:3, 3]) < 0.03
+    np.testing.assert_allclose(step.T_world, tracked.T)
     # no prior (a new stream, a lost track): the model registers it, and runs the frames' stages now
-    model = stream.register("key", "new")
+    model = stream.register_pair("key", "new")
     assert model.ok and not model.tracked and model.tracking is None
-    assert "fusion" in model.timings_ms and "src_geometric" in model.timings_ms
+    assert {"fusion", "src_geometric", "ref_geometric"} <= set(model.timings_ms)
     # a refused prediction falls back to the model and says why tracking refused it
     far = np.eye(4)
     far[:3, 3] = [0.5, 0.0, 0.0]
-    fallback = stream.register("key", "new", far)
+    fallback = stream.register_pair("key", "new", far)
     assert fallback.ok and not fallback.tracked and fallback.tracking["accepted"] is False
-    assert "src_geometric" not in fallback.timings_ms  # paid by the call before
+    assert "ref_geometric" not in fallback.timings_ms  # the keyframe's stages were paid by the call before
     assert np.linalg.norm(fallback.T[:3, 3] - T_gt[:3, 3]) < 0.05
+    with pytest.raises(InputError, match="not in the stream cache"):
+        stream.register_pair("key", "gone")
 
 
-def test_stream_tracker_on_a_real_sequence_tracks_most_frames_near_the_ground_truth(registrar):
-    from dinoreg_edge.runtime.pipeline import StreamRegistrar
-    from dinoreg_edge.runtime.stream_tracker import KeyframePolicy, StreamTracker
+def test_stream_on_a_real_sequence_tracks_most_frames_near_the_ground_truth(registrar):
+    from dinoreg_edge.runtime.frames import RgbdInput
+    from dinoreg_edge.runtime.stream import KeyframePolicy, StreamRegistrar
 
     scan = require(REDKITCHEN)
-    tracker = StreamTracker(StreamRegistrar(registrar, capacity=3, tracking="icp"), KeyframePolicy(30, 0.05, 30))
+    stream = StreamRegistrar(registrar, KeyframePolicy(30, 0.05, 30), capacity=3, tracking="icp")
     est, gt, tracked = [], [], 0
     for i in range(0, 24, 2):
         color, depth, K, pose = load_rgbd(scan, i)
-        step = tracker.step(i, registrar.prepare_rgbd(color, depth, K, lazy=True))
+        step = stream.register_frame(RgbdInput(color, depth, K), key=i)
         est.append(step.T_world)
         gt.append(pose)
         tracked += int(step.result is not None and step.result.tracked)
@@ -266,7 +273,7 @@ def test_run_on_a_real_tum_replay_tracks_and_follows_the_ground_truth(tmp_path):
 
 
 def test_completing_a_lazy_frame_reuses_its_dense_cloud(registrar, monkeypatch):
-    from dinoreg_edge.runtime import pipeline, preprocess
+    from dinoreg_edge.runtime import frame_preparer, preprocess
 
     scan = require(REDKITCHEN)
     c0, d0, K, _ = load_rgbd(scan, 0)
@@ -277,7 +284,7 @@ def test_completing_a_lazy_frame_reuses_its_dense_cloud(registrar, monkeypatch):
         calls.append(1)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(pipeline, "dense_cloud", counting)
+    monkeypatch.setattr(frame_preparer, "dense_cloud", counting)
     monkeypatch.setattr(preprocess, "dense_cloud", counting)
     frame = registrar.prepare_rgbd(c0, d0, K, lazy=True)
     full = registrar.prepare_rgbd(c0, d0, K)

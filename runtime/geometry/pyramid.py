@@ -107,55 +107,52 @@ def build_pyramid(
     """
     if not clouds:
         raise GeometryError("build_pyramid: no point cloud given")
-    per_cloud_points: list[list[np.ndarray]] = []
-    for b, cloud in enumerate(clouds):
-        pts = check_points(cloud, name=f"cloud {b}")
-        stages = [pts]
-        for i in range(1, config.num_stages):
-            stages.append(voxel_subsample(stages[-1], config.stage_voxel(i)))
-        if stages[-1].shape[0] < min_superpoints:
-            raise GeometryError(
-                f"cloud {b}: {pts.shape[0]} points leave only {stages[-1].shape[0]} superpoints at "
-                f"stage {config.num_stages - 1} ({config.stage_voxel(config.num_stages - 1):.3g} m voxels); "
-                f"at least {min_superpoints} are needed — the cloud is too small or too sparse"
-            )
-        per_cloud_points.append(stages)
-
-    points, lengths, neighbors, subsampling, upsampling = [], [], [], [], []
-    for i in range(config.num_stages):
-        sizes = [c[i].shape[0] for c in per_cloud_points]
-        points.append(np.concatenate([c[i] for c in per_cloud_points], axis=0))
-        lengths.append(np.asarray(sizes, dtype=np.int64))
-
+    per_cloud_points = [_cloud_stages(cloud, b, config, min_superpoints) for b, cloud in enumerate(clouds)]
+    points = [np.concatenate([c[i] for c in per_cloud_points], axis=0) for i in range(config.num_stages)]
+    lengths = [np.asarray([c[i].shape[0] for c in per_cloud_points], dtype=np.int64) for i in range(config.num_stages)]
     # one KD-tree per cloud and stage: its points are the supports of that stage's neighbours, of
     # the next stage's subsampling and of the previous stage's upsampling
     trees = [[cKDTree(stage) for stage in c] for c in per_cloud_points]
-    for i in range(config.num_stages):
-        radius = config.stage_radius(i)
-        sizes = lengths[i].tolist()
+
+    def stacked(queries: int, supports: int, radius: float, limit: int, stage: int) -> np.ndarray:
+        """Radius neighbours of stage ``queries`` in stage ``supports``, per cloud, stacked with offsets."""
+        sizes = lengths[stage].tolist()
         offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).tolist()
         local = [
-            radius_neighbors(c[i], c[i], radius, config.neighbor_limits[i], workers, t[i])
+            radius_neighbors(c[queries], c[supports], radius, limit, workers, t[supports])
             for c, t in zip(per_cloud_points, trees)
         ]
-        neighbors.append(_stack(local, offsets, points[i].shape[0], sizes))
-        if i < config.num_stages - 1:
-            local = [
-                radius_neighbors(c[i + 1], c[i], radius, config.neighbor_limits[i], workers, t[i])
-                for c, t in zip(per_cloud_points, trees)
-            ]
-            subsampling.append(_stack(local, offsets, points[i].shape[0], sizes))
-            if i == 0:
-                upsampling.append(np.zeros((0, config.neighbor_limits[1]), dtype=np.int64))
-                continue
-            sub_sizes = lengths[i + 1].tolist()
-            sub_offsets = np.concatenate([[0], np.cumsum(sub_sizes)[:-1]]).tolist()
-            local = [
-                radius_neighbors(c[i], c[i + 1], 2 * radius, config.neighbor_limits[i + 1], workers, t[i + 1])
-                for c, t in zip(per_cloud_points, trees)
-            ]
-            upsampling.append(_stack(local, sub_offsets, points[i + 1].shape[0], sub_sizes))
+        return _stack(local, offsets, points[stage].shape[0], sizes)
+
+    neighbors, subsampling, upsampling = [], [], []
+    for i in range(config.num_stages):
+        radius, limit = config.stage_radius(i), config.neighbor_limits[i]
+        neighbors.append(stacked(i, i, radius, limit, i))
+        if i == config.num_stages - 1:
+            continue
+        subsampling.append(stacked(i + 1, i, radius, limit, i))
+        upsampling.append(
+            np.zeros((0, config.neighbor_limits[1]), dtype=np.int64)
+            if i == 0
+            else stacked(i, i + 1, 2 * radius, config.neighbor_limits[i + 1], i + 1)
+        )
     return Pyramid(points, lengths, neighbors, subsampling, upsampling)
+
+
+def _cloud_stages(cloud: np.ndarray, b: int, config: PyramidConfig, min_superpoints: int) -> list[np.ndarray]:
+    """Cloud ``b``'s points at every stage (stage 0 as given, then voxelised); too few superpoints
+    -> :class:`GeometryError`."""
+    pts = check_points(cloud, name=f"cloud {b}")
+    stages = [pts]
+    for i in range(1, config.num_stages):
+        stages.append(voxel_subsample(stages[-1], config.stage_voxel(i)))
+    if stages[-1].shape[0] < min_superpoints:
+        raise GeometryError(
+            f"cloud {b}: {pts.shape[0]} points leave only {stages[-1].shape[0]} superpoints at "
+            f"stage {config.num_stages - 1} ({config.stage_voxel(config.num_stages - 1):.3g} m voxels); "
+            f"at least {min_superpoints} are needed — the cloud is too small or too sparse"
+        )
+    return stages
 
 
 def calibrate_neighbor_limits(

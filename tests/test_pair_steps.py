@@ -1,0 +1,109 @@
+"""The pair core as named steps (runtime/pipeline.py, frames.py, frame_preparer.py, stage_timer.py,
+result.py): the stage timer, explicit frame states, preparation by input kind, and the failed-``T``
+contract (a failed result's ``T`` is the identity; the estimate it did not return is kept in ``T_lgr``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+from realdata import REDKITCHEN, load_rgbd, require
+
+from dinoreg_edge.data.locations import MODELS_DIR
+from dinoreg_edge.errors import InputError
+from dinoreg_edge.runtime import pipeline
+from dinoreg_edge.runtime.frames import CloudInput, RgbdInput
+from dinoreg_edge.runtime.pipeline import Registrar
+from dinoreg_edge.runtime.stage_timer import StageTimer, pair_timings
+
+BUNDLE = MODELS_DIR / "default-int8"
+
+
+def test_stage_timer_accumulates_and_reports_what_ran_since_a_mark():
+    timer = StageTimer()
+    with timer.stage("a"):
+        time.sleep(0.002)
+    mark = timer.mark()
+    with timer.stage("b"):
+        time.sleep(0.001)
+    timer.add("a", 5.0)
+    with pytest.raises(RuntimeError), timer.stage("c"):  # a stage that raised still spent its time
+        raise RuntimeError("boom")
+    assert list(timer.ms) == ["a", "b", "c"] and timer.ms["a"] >= 7.0 and timer.ms["b"] >= 1.0
+    assert set(timer.since(mark)) == {"b", "a", "c"} and timer.since(mark)["a"] == 5.0
+    assert timer.since(timer.mark()) == {}
+    flat = pair_timings({"fusion": 1.0}, {"geometry": 2.0}, {"geometry": 3.0})
+    assert flat == {"ref_geometry": 2.0, "src_geometry": 3.0, "fusion": 1.0}
+
+
+@pytest.fixture(scope="module")
+def registrar() -> Registrar:
+    return Registrar(require(BUNDLE), threads=2)
+
+
+@pytest.fixture(scope="module")
+def kitchen():
+    require(REDKITCHEN)
+    c0, d0, K, _ = load_rgbd(REDKITCHEN, 0)
+    c1, d1, _, _ = load_rgbd(REDKITCHEN, 20)
+    return c0, d0, c1, d1, K
+
+
+def test_a_lazy_frame_says_what_it_lacks_and_a_completed_one_has_its_stages(registrar, kitchen):
+    c0, d0, _, _, K = kitchen
+    frame = registrar.prepare(RgbdInput(c0, d0, K), lazy=True)
+    assert frame.model is None and not frame.complete and frame.icp_cloud is not None
+    assert frame.can_prepare_again and set(frame.timings_ms) >= {"dense_cloud", "model_scale"}
+    with pytest.raises(InputError, match="lazily prepared frame has no model stages"):
+        _ = frame.geometry
+    registrar.complete(frame)
+    assert frame.complete and frame.scale == frame.scale_limit == frame.model.scale
+    assert {"geometry", "visual", "mapping"} <= set(frame.timings_ms)
+
+
+def test_prepare_dispatches_on_the_input_kind(registrar, kitchen):
+    c0, d0, _, _, K = kitchen
+    rgbd = registrar.prepare(RgbdInput(c0, d0, K), scale=1.0)
+    points = registrar.preparer.fixed_scale * rgbd.fine_points_m
+    cloud = registrar.prepare(CloudInput(points, c0, K, d0.shape))
+    same = registrar.prepare_cloud(points, c0, K, d0.shape)
+    np.testing.assert_array_equal(cloud.geometry.superpoints, same.geometry.superpoints)
+    assert not cloud.can_prepare_again and cloud.complete
+    with pytest.raises(InputError, match="cannot prepare a dict: expected one of RgbdInput, CloudInput, LidarInput"):
+        registrar.prepare({"depth": d0})
+
+
+def test_a_failed_estimate_returns_the_identity_and_keeps_the_estimate(registrar, kitchen, monkeypatch):
+    """LGR without enough inliers: 'failed' with LGR's message, ``T`` the identity, the estimate in ``T_lgr``."""
+    real = pipeline.local_to_global_registration
+
+    def unsuccessful(*args, **kwargs):
+        return dataclasses.replace(real(*args, **kwargs), success=False, message="too few inliers (test)")
+
+    good = registrar.register_rgbd(*kitchen)
+    assert good.ok and not np.allclose(good.T, np.eye(4), atol=1e-3)
+    monkeypatch.setattr(pipeline, "local_to_global_registration", unsuccessful)
+    failed = registrar.register_rgbd(*kitchen)
+    assert failed.status == "failed" and failed.reason == "too few inliers (test)"
+    np.testing.assert_array_equal(failed.T, np.eye(4))
+    np.testing.assert_allclose(failed.T_lgr, good.T_lgr, atol=1e-9)  # the estimate, kept for diagnosis
+    assert failed.refinement is None and failed.num_correspondences == good.num_correspondences
+    assert failed.confidence == 0.0 and failed.inliers == int(failed.inlier_mask.sum()) > 0
+    assert {"lgr", "fusion", "ref_geometry", "src_geometry"} <= set(failed.timings_ms)
+    assert "icp" not in failed.timings_ms and "acceptance" not in failed.timings_ms
+
+
+def test_a_refused_estimate_returns_the_identity_and_keeps_the_estimate(registrar, kitchen):
+    """The acceptance rule's refusal: the same contract (its own test of the rule is test_acceptance)."""
+    rule = registrar.acceptance
+    view = None if rule.view is None else dataclasses.replace(rule.view, min_inlier_ratio=1.0)
+    strict_rule = dataclasses.replace(
+        rule, min_inlier_ratio=1.0, view=view
+    )  # only a pair with every correspondence an inlier passes
+    strict = Registrar(registrar.bundle, registrar.settings, acceptance_rule=strict_rule)
+    refused = strict.register_rgbd(*kitchen)
+    assert refused.status == "failed" and refused.reason.startswith("not accepted")
+    np.testing.assert_array_equal(refused.T, np.eye(4))
+    assert refused.T_lgr is not None and refused.refinement is not None and refused.inliers > 0
