@@ -378,8 +378,10 @@ def test_frame_mode_is_partner_independent():
         for other in names[1:]
     }
     print("cloud A features, max abs diff vs stacked with B:", {k: f"{v:.3g}" for k, v in diffs.items()})
+    # float32 rounding only: a lone cloud runs other kernel shapes than a stacked pair (3.8e-6 measured
+    # with torch 2.16), five orders of magnitude below the partner leak of shared statistics
     for other in ("AC", "CA", "A"):
-        assert diffs[f"frame/{other}"] <= 1e-6
+        assert diffs[f"frame/{other}"] <= 1e-5
     # GeoTransformer's shared statistics leak the partner into cloud A's features.
     assert diffs["pair/AC"] > 1e-3 and diffs["pair/A"] > 1e-3
     # One cloud: the two modes coincide.
