@@ -1,6 +1,6 @@
 """Calibrate and measure the runtime's acceptance rule on real pairs that overlap and pairs that do not.
 
-    python -m dinoreg_edge.bench.acceptance [--bundle models/default-int8] [--data ../shared/data]
+    dinoreg-edge bench acceptance [--bundle models/default-int8] [--data ../shared/data]
         [--per-split 60] [--threads 2] [--json-out OUT.json] [--write-bundle]
 
 **Pairs.** Two splits of disjoint frames (``calibration`` picks the rule, ``test`` measures it):
@@ -27,7 +27,6 @@ bundle's manifest, where the runtime applies it by default.
 
 from __future__ import annotations
 
-import argparse
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
@@ -36,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from dinoreg_edge.bench.common import emit
+from dinoreg_edge.bench.common import emit, forward_to_cli
 from dinoreg_edge.core import metrics as M
 from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.locations import MODELS_DIR, SHARED_DATA
@@ -446,67 +445,52 @@ def choose_rule(rows: list[dict[str, Any]], must_accept: list[dict[str, Any]] = 
     )
 
 
-def write_rule(bundle: Path, rule: AcceptanceRule, result: dict[str, Any], argv: list[str] | None) -> None:
+def write_rule(bundle: Path, rule: AcceptanceRule, result: dict[str, Any], command: str) -> None:
     """Store ``rule`` in ``bundle``'s manifest (field ``acceptance``), with the rates it was chosen and
-    tested with; the subgraph files and their hashes are untouched."""
+    tested with and the ``command`` that chose it; the subgraph files and their hashes are untouched."""
     import json
-    import sys
 
     path = bundle / "manifest.json"
     manifest = json.loads(path.read_text())
-    args = sys.argv[1:] if argv is None else argv
     manifest["acceptance"] = dict(
         rule.to_json(),
-        calibration={
-            "command": "python -m dinoreg_edge.bench.acceptance " + " ".join(args),
-            "calibration": result["calibration"],
-            "test": result["test"],
-        },
+        calibration={"command": command, "calibration": result["calibration"], "test": result["test"]},
     )
     path.write_text(json.dumps(manifest, indent=2) + "\n")
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--bundle", type=Path, default=MODELS_DIR / "default-int8")
-    parser.add_argument("--data", type=Path, default=SHARED_DATA)
-    parser.add_argument("--per-split", type=int, default=60, help="true pairs (and as many unrelated) per split")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--rows-out", type=Path, default=None, help="also write every pair's features (JSON)")
-    parser.add_argument(
-        "--rows-in",
-        type=Path,
-        default=None,
-        help="choose the rule on features measured before (a --rows-out file) instead of registering the pairs again",
-    )
-    parser.add_argument("--json-out", type=Path, default=None)
-    parser.add_argument(
-        "--write-bundle",
-        action="store_true",
-        help="store the chosen rule (and its measured rates) in the bundle's manifest, where "
-        "Registrar(acceptance='bundle'), i.e. register, run and demo, apply it",
-    )
-    args = parser.parse_args(argv)
-    pin_threads(args.threads)
+def calibrate_acceptance(
+    bundle: Path = MODELS_DIR / "default-int8",
+    data: Path = SHARED_DATA,
+    per_split: int = 60,
+    threads: int = 2,
+    seed: int = 0,
+    rows_out: Path | None = None,
+    rows_in: Path | None = None,
+    json_out: Path | None = None,
+    write_bundle: bool = False,
+) -> dict[str, Any]:
+    """Measure the features on the candidate pairs (or read them, ``rows_in``), choose the rule on the
+    calibration split, rate it on both splits, print JSON and a table; ``write_bundle`` stores it."""
+    pin_threads(threads)
     import json
 
-    if args.rows_in is not None:
-        rows = json.loads(args.rows_in.read_text())
+    if rows_in is not None:
+        rows = json.loads(rows_in.read_text())
     else:
-        candidates = build_candidates(args.data, args.per_split, args.seed)
+        candidates = build_candidates(data, per_split, seed)
         print(
             f"{len(candidates)} pairs: {sum(c.related for c in candidates)} true, "
             f"{sum(not c.related for c in candidates)} unrelated",
             flush=True,
         )
-        rows = measure(candidates, args.bundle, args.threads, progress=lambda m: print(m, flush=True))
-    if args.rows_out is not None:
-        args.rows_out.write_text(json.dumps(rows, indent=1) + "\n")
+        rows = measure(candidates, bundle, threads, progress=lambda m: print(m, flush=True))
+    if rows_out is not None:
+        rows_out.write_text(json.dumps(rows, indent=1) + "\n")
     calibration = [r for r in rows if r["split"] == "calibration"]
     rule = choose_rule(calibration)
     result = {
-        "bundle": str(args.bundle),
+        "bundle": str(bundle),
         "rule": asdict(rule),
         "calibration": rates(calibration, rule),
         "test": rates([r for r in rows if r["split"] == "test"], rule),
@@ -524,9 +508,12 @@ def main(argv: list[str] | None = None) -> None:
         for split in ("calibration", "test")
     ]
     print(f"rule: {rule}")
-    if args.write_bundle:
-        write_rule(args.bundle, rule, result, argv)
-        print(f"wrote the rule into {args.bundle / 'manifest.json'} (field 'acceptance')")
+    if write_bundle:
+        source = (
+            f"--rows-in {rows_in}" if rows_in is not None else f"--data {data} --per-split {per_split} --seed {seed}"
+        )
+        write_rule(bundle, rule, result, f"dinoreg-edge bench acceptance --bundle {bundle} {source} --write-bundle")
+        print(f"wrote the rule into {bundle / 'manifest.json'} (field 'acceptance')")
     emit(
         result,
         table,
@@ -539,9 +526,10 @@ def main(argv: list[str] | None = None) -> None:
             "wrong accepted / misregistered",
             "false reject % of fine (RRE < 2 deg, RTE < 5 cm)",
         ),
-        args.json_out,
+        json_out,
     )
+    return result
 
 
 if __name__ == "__main__":
-    main()
+    forward_to_cli("acceptance")

@@ -1,6 +1,6 @@
 """What a cheaper architecture would cost: pairwise latency of random-weight variants of a preset.
 
-    python -m dinoreg_edge.bench.architecture_latency [--preset tiny] [--variant base --variant angle_k=1
+    dinoreg-edge bench architecture-latency [--preset tiny] [--variant base --variant angle_k=1
         --variant sinkhorn=20 --variant voxel=0.04 --variant kernel=8 ...] [--num-pairs 3] [--repeats 2]
         [--threads 2] [--json-out OUT.json] [--checkpoint CKPT.pt] [--keep DIR]
 
@@ -26,13 +26,11 @@ Prints the JSON and a table of p50 ms per stage (random or the checkpoint's weig
 
 from __future__ import annotations
 
-import argparse
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from dinoreg_edge.bench.common import exit_bad_input
-from dinoreg_edge.errors import InputError
+from dinoreg_edge.bench.common import emit, forward_to_cli
 
 STAGES = ("preprocess+geometry", "visual", "geometric", "fusion+transformer", "fine_matching")
 
@@ -105,31 +103,27 @@ def measure(
     }
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--preset", default="tiny")
-    parser.add_argument("--variant", action="append", default=None)
-    parser.add_argument("--num-pairs", type=int, default=3)
-    parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--json-out", type=Path, default=None)
-    parser.add_argument("--checkpoint", type=Path, default=None, help="trained weights instead of random ones")
-    parser.add_argument("--keep", type=Path, default=None, help="keep the bundles in this folder")
-    args = parser.parse_args(argv)
-    variants = args.variant or ["base"]
-    try:
-        from dinoreg_edge.model.overrides import check_loadable
+def architecture_latency(
+    preset: str = "tiny",
+    variants: list[str] | None = None,
+    num_pairs: int = 3,
+    repeats: int = 2,
+    threads: int = 2,
+    json_out: Path | None = None,
+    checkpoint: Path | None = None,
+    keep: Path | None = None,
+) -> dict[str, Any]:
+    """Check every variant (and, with ``checkpoint``, that its weights load) before any export, then
+    measure them all; print the JSON and the table of p50 ms per stage."""
+    from dinoreg_edge.model.overrides import check_loadable
 
-        base = _base_config(args.preset, args.checkpoint)
-        for spec in variants:
-            variant_config(base, spec)  # bad overrides fail before any export
-            if args.checkpoint is not None:
-                check_loadable(spec, args.checkpoint)
-        report = measure(args.preset, variants, args.num_pairs, args.repeats, args.threads, args.checkpoint, args.keep)
-    except InputError as exc:
-        exit_bad_input("bench.architecture_latency", exc)
-    from dinoreg_edge.bench.common import emit
-
+    variants = variants or ["base"]
+    base = _base_config(preset, checkpoint)
+    for spec in variants:
+        variant_config(base, spec)  # bad overrides fail before any export
+        if checkpoint is not None:
+            check_loadable(spec, checkpoint)
+    report = measure(preset, variants, num_pairs, repeats, threads, checkpoint, keep)
     rows = [
         (
             r["variant"],
@@ -139,8 +133,9 @@ def main(argv: list[str] | None = None) -> None:
         )
         for r in report["rows"]
     ]
-    emit(report, rows, ("variant", *STAGES, "sum", "end to end"), args.json_out)
+    emit(report, rows, ("variant", *STAGES, "sum", "end to end"), json_out)
+    return report
 
 
 if __name__ == "__main__":
-    main()
+    forward_to_cli("architecture-latency")

@@ -1,6 +1,6 @@
 """Calibrate KPConv neighbour limits on real frames (prints JSON and a table).
 
-    python -m dinoreg_edge.bench.calibrate_neighbors [--data ../shared/data]
+    dinoreg-edge bench calibrate-neighbors [--data ../shared/data]
 
 Indoor: redkitchen depth frames 0-380 (every 20th), at 2.5 cm voxels (``INDOOR_PYRAMID``) and at the
 tiny preset's 3 cm voxels (``TINY_INDOOR_PYRAMID``). Outdoor: KITTI velodyne scans, 30 cm voxels.
@@ -9,10 +9,10 @@ The results are the limits written in ``runtime/geometry/config.py``.
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
+from dinoreg_edge.bench.common import forward_to_cli
 from dinoreg_edge.core.depth import depth_to_points
 from dinoreg_edge.core.voxel import voxel_subsample
 from dinoreg_edge.data.locations import SHARED_DATA
@@ -22,18 +22,16 @@ from dinoreg_edge.runtime.geometry.config import INDOOR_PYRAMID, OUTDOOR_PYRAMID
 from dinoreg_edge.runtime.geometry.pyramid import calibrate_neighbor_limits
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, default=SHARED_DATA)
-    args = parser.parse_args()
-    scan = args.data / "redkitchen"
+def calibrate_neighbors(data: Path = SHARED_DATA) -> dict:
+    """The neighbour limits of the indoor, tiny indoor and outdoor pyramids on ``data``'s frames (printed)."""
+    scan = data / "redkitchen"
     K = read_scene_intrinsics(scan)
     depth_points = [depth_to_points(read_scan_rgbd(scan, i)[1], K) for i in range(0, 400, 20)]
     indoor = [voxel_subsample(p, INDOOR_PYRAMID.voxel_size) for p in depth_points]
     tiny = [voxel_subsample(p, TINY_INDOOR_PYRAMID.voxel_size) for p in depth_points]
     outdoor = [
         voxel_subsample(read_velodyne_bin(f)[:, :3], OUTDOOR_PYRAMID.voxel_size)
-        for f in sorted((args.data / "kitti-object" / "velodyne").glob("*.bin"))
+        for f in sorted((data / "kitti-object" / "velodyne").glob("*.bin"))
     ]
     wide = 128
     result = {
@@ -54,7 +52,8 @@ def main() -> None:
     print(f"{'indoor':8s} {len(indoor):6d}  {result['indoor']}")
     print(f"{'tiny':8s} {len(tiny):6d}  {result['indoor_tiny']}")
     print(f"{'outdoor':8s} {len(outdoor):6d}  {result['outdoor']}")
+    return result
 
 
 if __name__ == "__main__":
-    main()
+    forward_to_cli("calibrate-neighbors")

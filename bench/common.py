@@ -1,43 +1,31 @@
-"""Shared helpers for benchmark scripts: thread pinning, peak memory, JSON + table output."""
+"""Shared helpers of the benchmarks: thread pinning, timing summaries, JSON + table output, the old entry points."""
 
 from __future__ import annotations
 
-import argparse
 import json
+import os
 import statistics
 import sys
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn
 
 from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.locations import SHARED_DATA
+from dinoreg_edge.errors import InputError
 
 DEFAULT_DATA = SHARED_DATA
 
 
-def pairs_benchmark_args(
-    doc: str, argv: list[str] | None, extra: Callable[[argparse.ArgumentParser], None] | None = None
-):
-    """Parse the options shared by the PyTorch-side pair benchmarks (--preset, --threads, --pairs,
-    --repeats, --data, --json), pin the threads (PyTorch included) and return ``(args, scan_dir)``."""
-    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
-    parser.add_argument("--preset", default="standard")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--pairs", type=int, default=3)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    parser.add_argument("--json-out", type=Path, default=None)
-    if extra is not None:
-        extra(parser)
-    args = parser.parse_args(argv)
+def pairs_benchmark_setup(threads: int, data: Path) -> Path:
+    """Set up a PyTorch-side pair benchmark: pin the threads (PyTorch's included) and return the
+    redkitchen scan folder of ``data``."""
     import torch  # noqa: F401  (imported first so pin_threads pins it too)
 
-    pin_threads(args.threads)
-    scan = args.data / "redkitchen"
+    pin_threads(threads)
+    scan = Path(data) / "redkitchen"
     if not scan.is_dir():
-        raise SystemExit(f"{parser.prog}: real data not found at {scan}")
-    return args, scan
+        raise InputError(f"real data not found at {scan}")
+    return scan
 
 
 def summarize(samples: list[float]) -> dict[str, float]:
@@ -58,7 +46,7 @@ def emit(result: dict[str, Any], rows: list[tuple[str, ...]], header: tuple[str,
         print("  ".join(str(c).ljust(w) for c, w in zip(r, widths)))
 
 
-def exit_bad_input(prog: str, exc: Exception) -> NoReturn:
-    """End a bench script on bad input the project's way: one line on stderr, exit code 2."""
-    print(f"{prog}: error: {exc}", file=sys.stderr)
-    raise SystemExit(2)
+def forward_to_cli(name: str) -> NoReturn:
+    """``python -m dinoreg_edge.bench.<module> ARGS``, the older form: run ``dinoreg-edge bench <name> ARGS``
+    in this process's place (by ``exec``: the bench layer does not import the command line above it)."""
+    os.execv(sys.executable, [sys.executable, "-m", "dinoreg_edge.cli", "bench", name, *sys.argv[1:]])

@@ -352,20 +352,47 @@ CSV_COLUMNS = (
 )
 
 
-def write_outputs(summary: dict[str, Any], rows: Sequence[dict[str, Any]], json_out: str | Path) -> tuple[Path, Path]:
-    """Write the summary JSON to ``json_out`` and the per-pair rows to ``<json stem>.csv`` beside it."""
+def _run_tag(summary: dict[str, Any]) -> str:
+    """``<method>.<bin>`` of a run, safe in a file name (the per-pair CSV of one of several runs)."""
+    tag = f"{summary['method']}.{summary['bin'] or 'all'}"
+    return tag.replace("/", "_").replace(" ", "_").replace(":", "-")
+
+
+def write_outputs(
+    runs: Sequence[tuple[dict[str, Any], Sequence[dict[str, Any]]]], json_out: str | Path
+) -> tuple[Path, list[Path]]:
+    """Write ``{"runs": [summary, ...]}`` to ``json_out`` (one run too) and each run's per-pair rows to a
+    CSV beside it: ``<json stem>.csv`` for one run, ``<json stem>.<method>.<bin>.csv`` for several
+    (each summary names its file, ``per_pair_csv``). Returns the JSON path and the CSV paths."""
     json_out = Path(json_out)
     json_out.parent.mkdir(parents=True, exist_ok=True)
-    csv_out = json_out.with_name(json_out.stem + ".csv")
-    doc = dict(summary)
-    doc["per_pair_csv"] = csv_out.name
-    json_out.write_text(json.dumps(doc, indent=2) + "\n")
-    with csv_out.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(CSV_COLUMNS), extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in CSV_COLUMNS})
-    return json_out, csv_out
+    docs, csvs = [], []
+    for summary, rows in runs:
+        stem = json_out.stem if len(runs) == 1 else f"{json_out.stem}.{_run_tag(summary)}"
+        csv_out = json_out.with_name(stem + ".csv")
+        with csv_out.open("w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(CSV_COLUMNS), extrasaction="ignore")
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in CSV_COLUMNS})
+        docs.append(dict(summary, per_pair_csv=csv_out.name))
+        csvs.append(csv_out)
+    json_out.write_text(json.dumps({"runs": docs}, indent=2) + "\n")
+    return json_out, csvs
+
+
+def read_runs(path: str | Path) -> list[dict[str, Any]]:
+    """The run summaries of a ``bench registration`` JSON file: ``{"runs": [...]}``, or one flat summary
+    (the single-run files written before every file held ``runs``)."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path}: not a readable bench result ({exc})") from None
+    runs = doc.get("runs", [doc]) if isinstance(doc, dict) else None
+    if not isinstance(runs, list) or not all(isinstance(r, dict) and "method" in r for r in runs):
+        raise InputError(f"{path}: not a bench result (no run summaries with a 'method')")
+    return runs
 
 
 def _pct(v: Any) -> str:

@@ -1,6 +1,6 @@
 """Time and peak memory of one PyTorch reference forward pass on real RGB-D pairs.
 
-    python -m dinoreg_edge.bench.forward_pass [--preset standard] [--threads 2] [--pairs 3]
+    dinoreg-edge bench forward-pass [--preset standard] [--threads 2] [--pairs 3]
         [--repeats 3] [--data ../shared/data] [--json-out OUT]
 
 Random weights (fixed seed): this measures cost, not accuracy. Pairs are redkitchen frames
@@ -10,13 +10,23 @@ Random weights (fixed seed): this measures cost, not accuracy. Pairs are redkitc
 from __future__ import annotations
 
 import time
+from pathlib import Path
+from typing import Any
 
-from dinoreg_edge.bench.common import emit, pairs_benchmark_args, summarize
+from dinoreg_edge.bench.common import DEFAULT_DATA, emit, forward_to_cli, pairs_benchmark_setup, summarize
 from dinoreg_edge.core.memory import peak_rss_mb
 
 
-def main(argv: list[str] | None = None) -> None:
-    args, scan = pairs_benchmark_args(__doc__, argv)
+def forward_pass(
+    preset: str = "standard",
+    threads: int = 2,
+    pairs: int = 3,
+    repeats: int = 3,
+    data: Path = DEFAULT_DATA,
+    json_out: Path | None = None,
+) -> dict[str, Any]:
+    """Time ``repeats`` forward passes (after a warm-up) on each of ``pairs`` pairs; print JSON and a table."""
+    scan = pairs_benchmark_setup(threads, data)
     import numpy as np
     import torch
 
@@ -30,12 +40,12 @@ def main(argv: list[str] | None = None) -> None:
     def load(i: int):
         return read_scan_rgbd(scan, i)
 
-    cfg = build_preset(args.preset)
+    cfg = build_preset(preset)
     model = build_model(cfg, seed=0)
     rss_model = peak_rss_mb()
     stage_samples: dict[str, list[float]] = {}
     totals, prep, points, superpoints = [], [], [], []
-    for p in range(args.pairs):
+    for p in range(pairs):
         i = 40 * p
         (c0, d0, _), (c1, d1, _) = load(i), load(i + 20)
         t0 = time.perf_counter()
@@ -43,7 +53,7 @@ def main(argv: list[str] | None = None) -> None:
         prep.append((time.perf_counter() - t0) * 1e3 / 2)
         points.append(int(ref.geometry.pyramid.points[0].shape[0]))
         superpoints.append(ref.geometry.num_superpoints)
-        for r in range(args.repeats + 1):  # first run is a warm-up
+        for r in range(repeats + 1):  # first run is a warm-up
             with torch.inference_mode():
                 t0 = time.perf_counter()
                 out = model(ref, src, transform=None)
@@ -55,10 +65,10 @@ def main(argv: list[str] | None = None) -> None:
                 stage_samples.setdefault(k, []).append(v)
     stages = {k: summarize(v) for k, v in stage_samples.items()}
     result = {
-        "preset": args.preset,
-        "threads": args.threads,
-        "pairs": args.pairs,
-        "repeats": args.repeats,
+        "preset": preset,
+        "threads": threads,
+        "pairs": pairs,
+        "repeats": repeats,
         "params": describe(model),
         "points_per_cloud_median": float(np.median(points)),
         "superpoints_per_cloud_median": float(np.median(superpoints)),
@@ -79,8 +89,9 @@ def main(argv: list[str] | None = None) -> None:
     )
     rows.append(("preprocess / frame", f"{result['preprocess_ms_per_frame']['median']:.1f}", "", ""))
     rows.append(("peak RSS (MiB)", f"{result['peak_rss_mb']:.0f}", "", ""))
-    emit(result, rows, ("stage", "median ms", "min", "max"), args.json_out)
+    emit(result, rows, ("stage", "median ms", "min", "max"), json_out)
+    return result
 
 
 if __name__ == "__main__":
-    main()
+    forward_to_cli("forward-pass")

@@ -1,6 +1,6 @@
 """Geometry preprocessing speed (torch-free) for 2k / 10k / 30k-point clouds on pinned threads.
 
-    python -m dinoreg_edge.bench.geometry_speed [--threads 2] [--repeats 5] [--json-out OUT]
+    dinoreg-edge bench geometry-speed [--threads 2] [--repeats 5] [--json-out OUT]
 
 Per size: a real redkitchen frame back-projected, voxelised at the voxel size that gives about
 that many points, then the 4-stage KPConv pyramid, the superpoint mapping and the patch partition
@@ -9,22 +9,19 @@ that many points, then the 4-stage KPConv pyramid, the superpoint mapping and th
 
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
+from typing import Any
 
-from dinoreg_edge.bench.common import DEFAULT_DATA, emit, summarize
+from dinoreg_edge.bench.common import DEFAULT_DATA, emit, forward_to_cli, summarize
 from dinoreg_edge.core.threads import pin_threads
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    parser.add_argument("--json-out", type=Path, default=None)
-    args = parser.parse_args(argv)
-    pin_threads(args.threads)
+def geometry_speed(
+    threads: int = 2, repeats: int = 5, data: Path = DEFAULT_DATA, json_out: Path | None = None
+) -> dict[str, Any]:
+    """Median times of back-projection, voxelisation and the pyramid per cloud size; print JSON and a table."""
+    pin_threads(threads)
     import numpy as np
 
     from dinoreg_edge.core.depth import depth_to_points
@@ -33,11 +30,11 @@ def main(argv: list[str] | None = None) -> None:
     from dinoreg_edge.runtime.frame_geometry import prepare_frame_geometry
     from dinoreg_edge.runtime.geometry.config import INDOOR_PYRAMID
 
-    scan = args.data / "redkitchen"
+    scan = data / "redkitchen"
     K = read_scene_intrinsics(scan)
     depth = read_scan_rgbd(scan, 0)[1]
     dense = depth_to_points(depth, K)
-    result = {"threads": args.threads, "sizes": {}}
+    result = {"threads": threads, "sizes": {}}
     rows = []
     for target in (2000, 10000, 30000):
         # choose the voxel whose cloud is closest to the target size (the pyramid keeps 2.5 cm radii)
@@ -45,13 +42,13 @@ def main(argv: list[str] | None = None) -> None:
         counts = np.array([voxel_subsample(dense, v).shape[0] for v in voxels])
         voxel = float(voxels[np.argmin(np.abs(counts - target))])
         backproject, vox, geom = [], [], []
-        for _ in range(args.repeats):
+        for _ in range(repeats):
             t0 = time.perf_counter()
             pts = depth_to_points(depth, K)
             t1 = time.perf_counter()
             cloud = voxel_subsample(pts, voxel)
             t2 = time.perf_counter()
-            g = prepare_frame_geometry(cloud, INDOOR_PYRAMID, 64, 8, K, depth.shape, (24, 32), 3, workers=args.threads)
+            g = prepare_frame_geometry(cloud, INDOOR_PYRAMID, 64, 8, K, depth.shape, (24, 32), 3, workers=threads)
             t3 = time.perf_counter()
             backproject.append((t1 - t0) * 1e3)
             vox.append((t2 - t1) * 1e3)
@@ -79,9 +76,10 @@ def main(argv: list[str] | None = None) -> None:
         result,
         rows,
         ("points", "voxel cm", "back-project ms", "voxelise ms", "pyramid+map+partition ms", "total ms"),
-        args.json_out,
+        json_out,
     )
+    return result
 
 
 if __name__ == "__main__":
-    main()
+    forward_to_cli("geometry-speed")

@@ -1,6 +1,6 @@
 """How far ICP moves away from the ground truth: does a dataset's depth agree with its poses?
 
-    python -m dinoreg_edge.bench.icp_from_ground_truth PAIRS.json [--root DIR] [--threads 2] [--json-out OUT]
+    dinoreg-edge bench icp-from-ground-truth PAIRS.json [--root DIR] [--threads 2] [--json-out OUT]
 
 Per pair of a pairs file, both depth images are back-projected and voxelised at 5 cm (about the
 tiny preset's fine level, which the runtime's ICP aligns), then the runtime's point-to-plane ICP
@@ -12,24 +12,21 @@ truth that any depth-fitting refinement gives up. Prints JSON and a table of med
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
+from typing import Any
 
-from dinoreg_edge.bench.common import emit
+from dinoreg_edge.bench.common import emit, forward_to_cli
 from dinoreg_edge.core.threads import pin_threads
 
 VOXEL_M = 0.05
 DISTANCES_M = (0.1, 0.05)
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("pairs", type=Path)
-    parser.add_argument("--root", type=Path, default=None)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--json-out", type=Path, default=None)
-    args = parser.parse_args(argv)
-    pin_threads(args.threads)
+def icp_from_ground_truth(
+    pairs_file: Path, root: Path | None = None, threads: int = 2, json_out: Path | None = None
+) -> dict[str, Any]:
+    """ICP started at each pair's ground truth, and how far it moved; print JSON and a table per bin."""
+    pin_threads(threads)
     import numpy as np
     from scipy.spatial.transform import Rotation
 
@@ -40,7 +37,7 @@ def main(argv: list[str] | None = None) -> None:
     from dinoreg_edge.data.pairs import load_pairs
     from dinoreg_edge.runtime.icp import estimate_normals, point_to_plane_icp
 
-    doc = load_pairs(args.pairs, args.root)
+    doc = load_pairs(pairs_file, root)
     per_bin: dict[str, list[tuple[float, float, float]]] = {}
     pairs = []
     for p in doc.pairs:
@@ -49,10 +46,10 @@ def main(argv: list[str] | None = None) -> None:
         T_gt = np.array(p.T, dtype=np.float64)
         # pose files hold rotations orthonormal to ~1e-5 only, which alone reads as ~0.2 deg near zero
         T_gt[:3, :3] = Rotation.from_matrix(T_gt[:3, :3]).as_matrix()
-        normals = estimate_normals(ref, DISTANCES_M[0], workers=args.threads)
+        normals = estimate_normals(ref, DISTANCES_M[0], workers=threads)
         T, fitness = T_gt, 0.0
         for dist in DISTANCES_M:
-            T, fitness, _ = point_to_plane_icp(ref, src, T, dist, ref_normals=normals, workers=args.threads)
+            T, fitness, _ = point_to_plane_icp(ref, src, T, dist, ref_normals=normals, workers=threads)
         rre = float(relative_rotation_error_deg(T[:3, :3], T_gt[:3, :3]))
         rte = float(relative_translation_error(T[:3, 3], T_gt[:3, 3]))
         per_bin.setdefault(p.bin or "unbinned", []).append((rre, rte, fitness))
@@ -82,10 +79,10 @@ def main(argv: list[str] | None = None) -> None:
             )
         )
     result = {
-        "pairs_file": str(args.pairs),
+        "pairs_file": str(pairs_file),
         "voxel_m": VOXEL_M,
         "distances_m": list(DISTANCES_M),
-        "threads": args.threads,
+        "threads": threads,
         "bins": summary,
         "pairs": pairs,
     }
@@ -93,9 +90,10 @@ def main(argv: list[str] | None = None) -> None:
         result,
         rows,
         ("bin", "n", "ICP-vs-GT RRE median (deg)", "RTE median (m)", "RRE max (deg)", "fitness"),
-        args.json_out,
+        json_out,
     )
+    return result
 
 
 if __name__ == "__main__":
-    main()
+    forward_to_cli("icp-from-ground-truth")

@@ -1,7 +1,7 @@
 """Which ICP refinement rule gives the sharper pose: the first one (fine points, kept only with at
 least LGR's learned support) or the runtime's (dense clouds, learned support as a veto).
 
-    python -m dinoreg_edge.bench.icp_rules PAIRS [PAIRS ...] --bundle models/default-int8 --root DATA \
+    dinoreg-edge bench icp-rules PAIRS [PAIRS ...] --bundle models/default-int8 --root DATA \
         [--per-file 40] [--threads 2] [--json-out out.json]
 
 For every binned pair (``--per-file`` spread evenly over each file) it registers once with the
@@ -13,7 +13,6 @@ each rule kept its ICP pose. Ground truth: the pairs file's T.
 
 from __future__ import annotations
 
-import argparse
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -21,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from dinoreg_edge.bench.common import forward_to_cli
 from dinoreg_edge.core.metrics import (
     is_registered,
     passes,
@@ -126,23 +126,24 @@ def table(summary: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("pairs", type=Path, nargs="+")
-    parser.add_argument("--bundle", type=Path, required=True)
-    parser.add_argument("--root", type=Path, default=None)
-    parser.add_argument("--per-file", type=int, default=40)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--json-out", type=Path, default=None)
-    args = parser.parse_args(argv)
-    pin_threads(args.threads)
-    rows = evaluate(args.pairs, args.bundle, args.root, args.per_file, args.threads)
+def compare_icp_rules(
+    pairs_files: list[Path],
+    bundle: Path,
+    root: Path | None = None,
+    per_file: int = 40,
+    threads: int = 2,
+    json_out: Path | None = None,
+) -> dict[str, Any]:
+    """Register the pairs, apply both rules, print the summary (JSON) and its table; ``json_out`` adds every pair's row."""
+    pin_threads(threads)
+    rows = evaluate(pairs_files, bundle, root, per_file, threads)
     summary = summarise(rows)
     print(json.dumps({"summary": summary}))
     print(table(summary))
-    if args.json_out is not None:
-        args.json_out.write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+    if json_out is not None:
+        json_out.write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+    return {"summary": summary, "rows": rows}
 
 
 if __name__ == "__main__":
-    main()
+    forward_to_cli("icp-rules")

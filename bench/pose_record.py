@@ -94,3 +94,32 @@ def compare_streams(before: Path, after: Path, tolerance: float = 1e-6) -> dict[
             changed.append({"index": ra.get("index"), "status": [ra.get("status"), rb.get("status")], "T_key": gap})
     tracked = sum(r.get("method") == "tracked" for r in fb)
     return {"frames": len(fa), "tracked": tracked, "changed": changed, "max_abs_T_key": worst}
+
+
+def read_record(path: Path) -> dict[str, Any]:
+    """A :func:`record_poses` file (``{"pairs": {name: record}}``)."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path}: not a readable pose record ({exc})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("pairs"), dict):
+        raise InputError(f"{path}: not a pose record (no 'pairs' object; `bench poses record` writes one)")
+    return doc
+
+
+def compare_records(
+    before: Path,
+    after: Path,
+    stream_a: Path | None = None,
+    stream_b: Path | None = None,
+    tolerance: float = 1e-6,
+) -> dict[str, Any]:
+    """Two pose records compared pair by pair (and two streams' ``frames.jsonl`` frame by frame):
+    ``{"pairs": ..., "streams": ... (with streams), "changed": whether anything changed}``."""
+    if (stream_a is None) != (stream_b is None):
+        raise InputError("--stream-a and --stream-b go together (the two runs' frames.jsonl)")
+    doc: dict[str, Any] = {"pairs": compare_pairs(read_record(before), read_record(after), tolerance)}
+    if stream_a is not None:
+        doc["streams"] = compare_streams(stream_a, stream_b, tolerance)
+    doc["changed"] = bool(doc["pairs"]["changed"] or doc.get("streams", {}).get("changed"))
+    return doc

@@ -1,7 +1,7 @@
 """Soak test of ``dinoreg-edge run`` on the synthetic source: frames/s, skipped frames, memory growth.
 
-    python -m dinoreg_edge.bench.run_soak [--frames 10000] [--fps 30] [--size 160x120] [--threads 2]
-        [--bundle DIR | --deploy deploy.yaml] [--out DIR] [--json-out OUT]
+    dinoreg-edge bench soak [--frames 10000] [--fps 30] [--size 160x120] [--threads 2]
+        [--bundle DIR] [--out DIR] [--json-out OUT]
 
 The synthetic camera delivers frames in real time at ``--fps``; the run loop keeps only the newest
 frame when it falls behind (and counts the rest). RSS is sampled every second; growth is measured
@@ -10,14 +10,15 @@ from the end of a warm-up (the first 2 % of the run, at least 30 s) to the end. 
 
 from __future__ import annotations
 
-import argparse
 import os
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
-from dinoreg_edge.bench.common import emit
+from dinoreg_edge.bench.common import emit, forward_to_cli
 from dinoreg_edge.core.threads import pin_threads
+from dinoreg_edge.errors import InputError
 
 
 def _rss_mb() -> float:
@@ -25,38 +26,47 @@ def _rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=10000)
-    parser.add_argument("--fps", type=float, default=30.0)
-    parser.add_argument("--size", default="160x120")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--bundle", default="untrained:tiny")
-    parser.add_argument("--out", type=Path, default=Path("out/soak"))
-    parser.add_argument("--json-out", type=Path, default=None)
-    args = parser.parse_args(argv)
-    pin_threads(args.threads)
+def parse_size(size: str) -> tuple[int, int]:
+    """``WxH`` (``160x120``) -> (width, height)."""
+    try:
+        w, h = (int(v) for v in size.lower().split("x"))
+    except ValueError:
+        raise InputError(f"--size: expected WIDTHxHEIGHT such as 160x120, got {size!r}") from None
+    return w, h
+
+
+def soak(
+    frames: int = 10000,
+    fps: float = 30.0,
+    size: str = "160x120",
+    threads: int = 2,
+    bundle: str = "untrained:tiny",
+    out: Path = Path("out/soak"),
+    json_out: Path | None = None,
+) -> dict[str, Any]:
+    """``run`` on ``frames`` synthetic frames delivered in real time; print JSON and a table."""
+    w, h = parse_size(size)
+    pin_threads(threads)
     from dinoreg_edge.app.deploy_config import DeployConfig
     from dinoreg_edge.app.run import run_stream
 
-    w, h = (int(v) for v in args.size.lower().split("x"))
     config = DeployConfig.model_validate(
         {
-            "bundle": args.bundle,
+            "bundle": bundle,
             "base_dir": Path.cwd(),
             "source": {
                 "type": "synthetic",
                 "options": {
-                    "num_frames": args.frames,
+                    "num_frames": frames,
                     "seed": 0,
                     "width": w,
                     "height": h,
-                    "fps": args.fps,
+                    "fps": fps,
                     "realtime": True,
                 },
             },
-            "runtime": {"threads": args.threads, "keep_latest_only": "always"},
-            "outputs": {"dir": str(args.out)},
+            "runtime": {"threads": threads, "keep_latest_only": "always"},
+            "outputs": {"dir": str(out)},
         }
     )
     samples: list[tuple[float, float]] = []
@@ -76,12 +86,12 @@ def main(argv: list[str] | None = None) -> None:
     duration = samples[-1][0] if samples else 0.0
     warm = max(30.0, 0.02 * duration)
     after = [r for t, r in samples if t >= warm] or [r for _, r in samples]
-    traj_lines = sum(1 for _ in open(args.out / "trajectory.txt"))
+    traj_lines = sum(1 for _ in open(out / "trajectory.txt"))
     result = {
-        "frames_source": args.frames,
-        "fps_source": args.fps,
+        "frames_source": frames,
+        "fps_source": fps,
         "size": [w, h],
-        "threads": args.threads,
+        "threads": threads,
         "frames_in": summary["frames_in"],
         "processed": summary["processed"],
         "registered": summary["registered"],
@@ -100,8 +110,9 @@ def main(argv: list[str] | None = None) -> None:
         "stopped_by": summary["stopped_by"],
     }
     rows = [(k, f"{v:.2f}" if isinstance(v, float) else str(v)) for k, v in result.items()]
-    emit(result, rows, ("metric", "value"), args.json_out)
+    emit(result, rows, ("metric", "value"), json_out)
+    return result
 
 
 if __name__ == "__main__":
-    main()
+    forward_to_cli("soak")

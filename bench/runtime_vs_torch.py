@@ -1,6 +1,6 @@
 """FP32 ONNX runtime vs PyTorch eager, end to end and per stage, on the same real RGB-D pairs.
 
-    python -m dinoreg_edge.bench.runtime_vs_torch [--preset standard] [--bundle DIR] [--threads 2]
+    dinoreg-edge bench runtime-vs-torch [--preset standard] [--bundle DIR] [--threads 2]
         [--pairs 3] [--repeats 3] [--data ../shared/data] [--json-out OUT]
 
 Without ``--bundle`` a random-init bundle of ``--preset`` (seed 0) is exported to a temporary folder
@@ -14,8 +14,9 @@ from __future__ import annotations
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
-from dinoreg_edge.bench.common import emit, pairs_benchmark_args
+from dinoreg_edge.bench.common import DEFAULT_DATA, emit, forward_to_cli, pairs_benchmark_setup
 from dinoreg_edge.core.memory import peak_rss_mb
 from dinoreg_edge.data.scans import read_scan_rgbd, read_scene_intrinsics
 
@@ -31,8 +32,18 @@ STAGES = {
 }
 
 
-def main(argv: list[str] | None = None) -> None:
-    args, scan = pairs_benchmark_args(__doc__, argv, lambda p: p.add_argument("--bundle", type=Path, default=None))
+def runtime_vs_torch(
+    preset: str = "standard",
+    bundle: Path | None = None,
+    threads: int = 2,
+    pairs: int = 3,
+    repeats: int = 3,
+    data: Path = DEFAULT_DATA,
+    json_out: Path | None = None,
+) -> dict[str, Any]:
+    """Time both sides alternately on ``pairs`` pairs (``repeats`` rounds after a warm-up); print JSON and a table."""
+    scan = pairs_benchmark_setup(threads, data)
+    given = bundle
     import numpy as np
     import torch
 
@@ -44,13 +55,12 @@ def main(argv: list[str] | None = None) -> None:
     from dinoreg_edge.runtime.pipeline import Registrar
 
     tmp = None
-    if args.bundle is None:
+    if bundle is None:
         tmp = tempfile.TemporaryDirectory()
         bundle = Path(tmp.name) / "bundle"
-        run_export(None, bundle, args.preset, None, True, 0, scan, 1)
-        model = build_model(build_preset(args.preset), seed=0)
+        run_export(None, bundle, preset, None, True, 0, scan, 1)
+        model = build_model(build_preset(preset), seed=0)
     else:
-        bundle = args.bundle
         import json
 
         manifest = json.loads((bundle / "manifest.json").read_text())
@@ -60,7 +70,7 @@ def main(argv: list[str] | None = None) -> None:
         else:
             model, _ = load_model(ckpt)
     # the same stages as the PyTorch model: no ICP, and the network in metres (model scale 1)
-    registrar = Registrar(bundle, threads=args.threads, refine="off", model_scale=1.0)
+    registrar = Registrar(bundle, threads=threads, refine="off", model_scale=1.0)
     cfg = model.config
     K = read_scene_intrinsics(scan)
 
@@ -70,9 +80,9 @@ def main(argv: list[str] | None = None) -> None:
     rt_stage: dict[str, list[float]] = {k: [] for k in STAGES}
     pt_stage: dict[str, list[float]] = {k: [] for k in STAGES}
     rt_total, pt_total = [], []
-    for p in range(args.pairs):
+    for p in range(pairs):
         (c0, d0), (c1, d1) = load(60 * p), load(60 * p + 20)
-        for r in range(args.repeats + 1):  # the first round warms up both
+        for r in range(repeats + 1):  # the first round warms up both
             t0 = time.perf_counter()
             with torch.inference_mode():
                 ref, src = frame_from_rgbd(c0, d0, K, cfg), frame_from_rgbd(c1, d1, K, cfg)
@@ -101,10 +111,10 @@ def main(argv: list[str] | None = None) -> None:
     }
     result_json = {
         "preset": cfg.name,
-        "threads": args.threads,
-        "pairs": args.pairs,
-        "repeats": args.repeats,
-        "bundle": str(args.bundle) if args.bundle else "random-init export (seed 0)",
+        "threads": threads,
+        "pairs": pairs,
+        "repeats": repeats,
+        "bundle": str(given) if given else "random-init export (seed 0)",
         "end_to_end": {
             "runtime_ms": med(rt_total),
             "pytorch_ms": med(pt_total),
@@ -116,10 +126,11 @@ def main(argv: list[str] | None = None) -> None:
     rows = [(s, f"{v['pytorch_ms']:.1f}", f"{v['runtime_ms']:.1f}", f"{v['ratio']:.2f}x") for s, v in stages.items()]
     e = result_json["end_to_end"]
     rows.append(("END TO END", f"{e['pytorch_ms']:.1f}", f"{e['runtime_ms']:.1f}", f"{e['speedup']:.2f}x"))
-    emit(result_json, rows, ("stage", "PyTorch ms", "runtime ms", "PyTorch/runtime"), args.json_out)
+    emit(result_json, rows, ("stage", "PyTorch ms", "runtime ms", "PyTorch/runtime"), json_out)
     if tmp is not None:
         tmp.cleanup()
+    return result_json
 
 
 if __name__ == "__main__":
-    main()
+    forward_to_cli("runtime-vs-torch")

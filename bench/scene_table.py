@@ -1,9 +1,9 @@
 """The per-scene table of a training recipe's runs beside the classical pipeline (models/README.md).
 
-    python -m dinoreg_edge.bench.scene_table --run RUN [--run RUN2 ...] --baselines BASE [--json-out F]
+    dinoreg-edge bench scene-table --run RUN [--run RUN2 ...] --baselines BASE [--json-out F]
 
 Reads each run's ``RUN/eval/<scene>.json`` and the baselines' ``BASE/<scene>.json`` (both written
-by ``dinoreg-edge bench`` through ``scripts/evaluate_recipe.sh``) and prints, per scene and
+by ``dinoreg-edge bench registration`` through ``scripts/evaluate_recipe.sh``) and prints, per scene and
 overlap bin, RR (RMSE < 0.2 m) and fine RR (RRE < 2 deg and RTE < 5 cm: ``core.metrics.passes``)
 of the run's bundle with and without the ICP refinement, next to Open3D FPFH + RANSAC + ICP on the
 same pairs. A run's ``fold.txt`` names the scenes it trained on, so each row says whether the scene was
@@ -14,12 +14,12 @@ FPFH + RANSAC + ICP's) for each leave-one-scene-out fold (a run trained on all s
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
+from dinoreg_edge.bench.common import forward_to_cli
+from dinoreg_edge.bench.evaluate import read_runs
 from dinoreg_edge.errors import InputError
 
 SCENES = ("redkitchen", "tum", "apc")
@@ -27,19 +27,16 @@ BINS = ("3DMatch", "3DLoMatch")
 
 
 def _runs(path: Path) -> dict[tuple[str, str], dict[str, Any]]:
-    """(method, bin) -> the bench run's pair-averaged metrics."""
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise InputError(f"{path}: not a readable bench result ({exc})") from None
-    runs = doc.get("runs", [doc])
-    return {(r["method"], r["bin"]): {**r.get("pair_mean", r), "n": r["n"]} for r in runs}
+    """(method, bin) -> the bench run's pair-averaged metrics (a ``{"runs": [...]}`` file or an old flat one)."""
+    return {(r["method"], r["bin"]): {**r.get("pair_mean", r), "n": r["n"]} for r in read_runs(path)}
 
 
-def _pick(runs: dict[tuple[str, str], dict[str, Any]], needle: str, bin_: str) -> dict[str, Any] | None:
-    for (method, b), row in runs.items():
-        if b == bin_ and needle in method:
-            return row
+def _pick(runs: dict[tuple[str, str], dict[str, Any]], needle: str, bin_: str, *also: str) -> dict[str, Any] | None:
+    """The first run of ``bin_`` whose method names ``needle`` (or one of ``also``, older spellings)."""
+    for n in (needle, *also):
+        for (method, b), row in runs.items():
+            if b == bin_ and n in method:
+                return row
     return None
 
 
@@ -66,7 +63,7 @@ def scene_rows(run: Path, baselines: Path) -> list[dict[str, Any]]:
         for bin_ in BINS:
             icp, none, fpfh = (
                 _pick(ours, "refine=icp", bin_),
-                _pick(ours, "refine=none", bin_),
+                _pick(ours, "refine=off", bin_, "refine=none"),  # 'none': results written before 'off'
                 _pick(base, "fpfh_icp", bin_),
             )
             if icp is None:
@@ -185,19 +182,11 @@ def leave_one_out(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return cells
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", type=Path, action="append", required=True, help="a run folder (repeatable)")
-    parser.add_argument("--baselines", type=Path, required=True, help="the folder of the baseline bench results")
-    parser.add_argument("--json-out", type=Path, default=None)
-    args = parser.parse_args(argv)
-    try:
-        rows = [row for run in args.run for row in scene_rows(run, args.baselines)]
-    except InputError as exc:  # a run or baseline folder that is not what evaluate_recipe.sh writes
-        print(f"scene_table: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
+def scene_table(runs: list[Path], baselines: Path, json_out: Path | None = None) -> dict[str, Any]:
+    """Print the table of ``runs`` beside the ``baselines`` (JSON first), the release bar and item 4."""
+    rows = [row for run in runs for row in scene_rows(run, baselines)]
     if not rows:
-        raise SystemExit("no evaluated scene found (RUN/eval/<scene>.json): run scripts/evaluate_recipe.sh first")
+        raise InputError("no evaluated scene found (RUN/eval/<scene>.json): run scripts/evaluate_recipe.sh first")
     cells, unseen = release_bar(rows), leave_one_out(rows)
     doc = {"rows": rows, "release_bar": cells, "leave_one_out": unseen}
     print(json.dumps(doc))
@@ -222,9 +211,10 @@ def main(argv: list[str] | None = None) -> None:
                 f"| {c['run']} | {c['scene']} | {c['bin']} | {100 * c['value']:.1f} | {100 * c['target']:.1f} "
                 f"| {'met' if c['pass'] else '**not met**'} |"
             )
-    if args.json_out is not None:
-        args.json_out.write_text(json.dumps(doc, indent=1))
+    if json_out is not None:
+        json_out.write_text(json.dumps(doc, indent=1))
+    return doc
 
 
 if __name__ == "__main__":
-    main()
+    forward_to_cli("scene-table")

@@ -1,6 +1,6 @@
 """Where a subgraph's time goes, by ONNX operator: ONNX Runtime's profiler on a real pair's inputs.
 
-    python -m dinoreg_edge.bench.subgraph_ops --bundle models/default-int8 --subgraph fusion [--runs 5]
+    dinoreg-edge bench subgraph-ops --bundle models/default-int8 --subgraph fusion [--runs 5]
         [--threads 2] [--json-out OUT.json]
 
 The pair (redkitchen frames 0 and 20 when the shared data is there, else a synthetic pair) is
@@ -12,14 +12,13 @@ own overhead included, so the total is a little above ``profile``'s stage time).
 
 from __future__ import annotations
 
-import argparse
 import collections
 import json
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from dinoreg_edge.bench.common import exit_bad_input
+from dinoreg_edge.bench.common import emit, forward_to_cli
 from dinoreg_edge.core.threads import pin_process
 from dinoreg_edge.errors import InputError
 
@@ -105,23 +104,15 @@ def profile_ops(bundle: Path, subgraph: str, runs: int = 5, threads: int = 2) ->
     }
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--bundle", type=Path, required=True)
-    parser.add_argument("--subgraph", default="fusion")
-    parser.add_argument("--runs", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--json-out", type=Path, default=None)
-    args = parser.parse_args(argv)
-    try:
-        report = profile_ops(args.bundle, args.subgraph, args.runs, args.threads)
-    except InputError as exc:
-        exit_bad_input("bench.subgraph_ops", exc)
-    from dinoreg_edge.bench.common import emit
-
+def subgraph_ops(
+    bundle: Path, subgraph: str = "fusion", runs: int = 5, threads: int = 2, json_out: Path | None = None
+) -> dict[str, Any]:
+    """:func:`profile_ops`, printed: the JSON and a table of the 15 costliest operator types."""
+    report = profile_ops(bundle, subgraph, runs, threads)
     rows = [(row["op"], f"{row['ms']:.1f}", f"{100 * row['share']:.1f} %") for row in report["ops"][:15]]
-    emit(report, rows, ("operator", "ms per run", "share"), args.json_out)
+    emit(report, rows, ("operator", "ms per run", "share"), json_out)
+    return report
 
 
 if __name__ == "__main__":
-    main()
+    forward_to_cli("subgraph-ops")

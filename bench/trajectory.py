@@ -1,6 +1,6 @@
 """Trajectory benchmark: track a real RGB-D replay with ground truth, ATE / RPE and latency per tracker.
 
-    python -m dinoreg_edge.bench.trajectory SCAN [--format 3dmatch|tum] [--start 0] [--frames 200]
+    dinoreg-edge bench trajectory SCAN [--format 3dmatch|tum] [--start 0] [--frames 200]
         [--bundle models/default-int8] [--tracker dinoreg --tracker dinoreg-model --tracker open3d-multiscale
         --tracker open3d-legacy] [--threads 2] [--json-out OUT.json] [--plot OUT.png]
 
@@ -25,7 +25,6 @@ TUM's motion capture) is tracked but left out of both. The JSON has every number
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from collections.abc import Callable
@@ -35,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from dinoreg_edge.bench.common import exit_bad_input
+from dinoreg_edge.bench.common import forward_to_cli
 from dinoreg_edge.core.threads import pin_process
 from dinoreg_edge.core.trajectory_metrics import trajectory_error
 from dinoreg_edge.errors import InputError
@@ -274,36 +273,33 @@ def plot_trajectories(report: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("scan", type=Path, help="3DMatch or TUM replay folder with ground-truth poses")
-    parser.add_argument("--format", choices=RGBD_FORMATS, default=None)
-    parser.add_argument("--start", type=int, default=0)
-    parser.add_argument("--frames", type=int, default=200)
-    parser.add_argument("--bundle", type=Path, default=DEFAULT_BUNDLE)
-    parser.add_argument("--tracker", action="append", choices=list(TRACKERS), default=None)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--json-out", type=Path, default=None)
-    parser.add_argument("--plot", type=Path, default=None)
-    args = parser.parse_args(argv)
-    try:
-        report = run_trajectory(
-            args.scan, args.tracker or list(TRACKERS), args.bundle, args.threads, args.start, args.frames, args.format
-        )
-    except InputError as exc:
-        exit_bad_input("bench.trajectory", exc)
+def trajectory_report(
+    scan: Path,
+    fmt: str | None = None,
+    start: int = 0,
+    frames: int = 200,
+    bundle: Path = DEFAULT_BUNDLE,
+    trackers: list[str] | None = None,
+    threads: int = 2,
+    json_out: Path | None = None,
+    plot: Path | None = None,
+) -> dict[str, Any]:
+    """:func:`run_trajectory` (every tracker when ``trackers`` is empty), printed as a table and JSON
+    (without the poses); ``json_out`` gets everything, ``plot`` a top view."""
+    report = run_trajectory(scan, trackers or list(TRACKERS), bundle, threads, start, frames, fmt)
     print_table(report)
     slim = {
         **{k: v for k, v in report.items() if k != "ground_truth"},
         "rows": [{k: v for k, v in r.items() if k != "poses"} for r in report["rows"]],
     }
     print(json.dumps(slim, indent=2))
-    if args.json_out is not None:
-        args.json_out.parent.mkdir(parents=True, exist_ok=True)
-        args.json_out.write_text(json.dumps(report, indent=1) + "\n")
-    if args.plot is not None:
-        plot_trajectories(report, args.plot)
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(report, indent=1) + "\n")
+    if plot is not None:
+        plot_trajectories(report, plot)
+    return report
 
 
 if __name__ == "__main__":
-    main()
+    forward_to_cli("trajectory")

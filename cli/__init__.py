@@ -1,7 +1,7 @@
 """The ``dinoreg-edge`` console command.
 
 One module per command (``cli/<module>.py``, each with a ``command`` function whose docstring is its
-help), shared options in :mod:`cli.options`, and :data:`COMMANDS`, the registry: adding a command is
+help; a command with subcommands, ``bench``, is a package ``cli/<module>/`` with an ``app``), shared options in :mod:`cli.options`, and :data:`COMMANDS`, the registry: adding a command is
 one new module plus one line there. Every command turns bad input (any
 :class:`~dinoreg_edge.errors.InputError`) into one line on stderr and exit code 2, never a traceback.
 """
@@ -41,7 +41,11 @@ def _root() -> None:
 
 
 for _name, _module in COMMANDS.items():
-    app.command(_name)(clean_errors(importlib.import_module(f"dinoreg_edge.cli.{_module}").command))
+    _mod = importlib.import_module(f"dinoreg_edge.cli.{_module}")
+    if isinstance(getattr(_mod, "app", None), typer.Typer):  # a command with subcommands (``bench``)
+        app.add_typer(_mod.app, name=_name)
+    else:
+        app.command(_name)(clean_errors(_mod.command))
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:

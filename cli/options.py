@@ -7,6 +7,7 @@
 * ``--refine icp|off``: what runs after LGR.
 * ``--acceptance bundle|off``: the acceptance rule stored in the bundle (README "Acceptance"), or none.
 * ``--model-scale auto|S``: the network's unit of length (README "Model scale").
+* ``--bundle``, ``--data``, ``--preset``, ``--repeats``, ``--pairs N``: the benchmarks' (``bench ...``).
 """
 
 from __future__ import annotations
@@ -45,3 +46,14 @@ MODEL_SCALE_HELP = (
     "depth) or a number >= 1 (the network sees lengths divided by it; 1: metres)."
 )
 ModelScale = Annotated[str, typer.Option("--model-scale", help=MODEL_SCALE_HELP)]
+
+# the benchmarks' (`dinoreg-edge bench ...`) shared options
+BundleDir = Annotated[Path, typer.Option("--bundle", help="Exported bundle folder.")]
+DataDir = Annotated[
+    Path, typer.Option("--data", help="The shared data folder (redkitchen, apc-shelf, tum-fr1-xyz, kitti-object).")
+]
+Preset = Annotated[str, typer.Option("--preset", help="Model preset (random weights, seed 0, unless said otherwise).")]
+Repeats = Annotated[int, typer.Option("--repeats", min=1, help="Timed repeats (after an untimed warm-up where noted).")]
+RedkitchenPairs = Annotated[
+    int, typer.Option("--pairs", min=1, help="Number of real redkitchen pairs (frames i, i + 20).")
+]

@@ -14,7 +14,7 @@ from realdata import load_rgbd
 
 from dinoreg_edge.bench import baselines as B
 from dinoreg_edge.bench import evaluate as E
-from dinoreg_edge.cli.bench import command as bench_command
+from dinoreg_edge.cli.bench.registration import command as bench_command
 from dinoreg_edge.core.metrics import rotation_translation_error
 from dinoreg_edge.data.pairs import write_pairs
 from dinoreg_edge.errors import ConfigError, InputError
@@ -135,10 +135,11 @@ def test_run_benchmark_sift_writes_json_and_csv(tiny_pairs, tmp_path):
     assert 0 <= summary["IR"] <= 1 and 0 <= summary["FMR"] <= 1 and 0 <= summary["RR"] <= 1
     # the two 10-frame pairs register (see test above), so at least 2/3
     assert summary["RR"] >= 2 / 3 and summary["RRE"] < 5 and summary["ms_per_pair"] > 0
-    j, c = E.write_outputs(summary, rows, tmp_path / "out" / "sift.json")
+    j, (c,) = E.write_outputs([(summary, rows)], tmp_path / "out" / "sift.json")
     assert c == tmp_path / "out" / "sift.csv"
-    loaded = json.loads(j.read_text())
-    assert all(k in loaded for k in REQUIRED)
+    (loaded,) = json.loads(j.read_text())["runs"]  # one run: the same {"runs": [...]} shape as several
+    assert all(k in loaded for k in REQUIRED) and loaded["per_pair_csv"] == "sift.csv"
+    assert E.read_runs(j) == [loaded]
     with c.open() as fh:
         table = list(csv.DictReader(fh))
     assert len(table) == 3 and table[0]["name"] == "redkitchen:0-10" and table[0]["PIR"] == ""
@@ -162,7 +163,7 @@ def test_bench_command_inputs(tiny_pairs, tmp_path, capsys):
     with pytest.raises(InputError, match="bundle folder not found"):
         bench_command(tiny_pairs, bundle=tmp_path / "absent")
     bench_command(tiny_pairs, baseline="sift", limit=1, json_out=tmp_path / "b.json")
-    assert json.loads((tmp_path / "b.json").read_text())["n"] == 1 and (tmp_path / "b.csv").is_file()
+    assert json.loads((tmp_path / "b.json").read_text())["runs"][0]["n"] == 1 and (tmp_path / "b.csv").is_file()
     assert "baseline:sift" in capsys.readouterr().out
     # several methods in one run: one table, one combined JSON, a CSV per (method, bin)
     bench_command(tiny_pairs, baseline=["sift", "fpfh"], limit=1, json_out=tmp_path / "both.json")
@@ -199,4 +200,4 @@ def test_bench_can_apply_the_bundles_acceptance_rule(tiny_pairs, tiny_bundle, tm
     with pytest.raises(InputError, match="acceptance: expected one of bundle, off, got 'on'"):
         bench_command(tiny_pairs, bundle=bundle, acceptance="on")
     bench_command(tiny_pairs, bundle=bundle, acceptance="bundle", limit=1, json_out=tmp_path / "a.json")
-    assert json.loads((tmp_path / "a.json").read_text())["method"] == f"bundle:{bundle} refine=icp acceptance=bundle"
+    assert E.read_runs(tmp_path / "a.json")[0]["method"] == f"bundle:{bundle} refine=icp acceptance=bundle"

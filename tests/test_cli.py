@@ -23,14 +23,28 @@ def _invoke(*args: str):
     return CliRunner().invoke(app, list(args), env={"COLUMNS": "240"})
 
 
+def _leaves(group, prefix: str = "") -> dict:
+    """Every command that runs something, by its full name (``bench registration``), subcommands included."""
+    found = {}
+    for name, cmd in group.commands.items():
+        full = f"{prefix}{name}"
+        found.update(_leaves(cmd, full + " ") if hasattr(cmd, "commands") else {full: cmd})
+    return found
+
+
+LEAVES = _leaves(GROUP)
+
+
 def _options(name: str) -> dict:
-    return {opt: p for p in GROUP.commands[name].params for opt in getattr(p, "opts", [])}
+    cmd = LEAVES.get(name) or GROUP.commands[name]
+    return {opt: p for p in cmd.params for opt in getattr(p, "opts", [])}
 
 
 def test_registry_is_what_the_console_command_offers() -> None:
     assert sorted(GROUP.commands) == sorted(COMMANDS)
     for module in COMMANDS.values():
-        assert (ROOT / "cli" / f"{module}.py").is_file(), f"cli/{module}.py: a command is one module"
+        one = (ROOT / "cli" / f"{module}.py").is_file() or (ROOT / "cli" / module / "__init__.py").is_file()
+        assert one, f"cli/{module}.py: a command is one module (with subcommands, one package)"
     listed = _invoke("--help")
     assert listed.exit_code == 0
     for name in COMMANDS:
@@ -52,7 +66,7 @@ def test_every_command_has_help(name: str) -> None:
 def test_shared_options_mean_the_same_everywhere() -> None:
     """--json prints to stdout (a flag), --json-out takes a file, --root is a folder, --threads an int >= 1."""
     seen: dict[str, set[str]] = {}
-    for name in COMMANDS:
+    for name in LEAVES:
         opts = _options(name)
         assert "--pairs-root" not in opts, f"{name}: the image root option is --root"
         for opt, param in opts.items():
@@ -73,7 +87,7 @@ def test_shared_options_mean_the_same_everywhere() -> None:
         }
         assert len(helps) <= 1 or opt == "--root", f"{opt} is declared with different help texts: {helps}"
     # every command that measures writes JSON a script can read
-    for name in ("bench", "stress", "profile", "quantize"):
+    for name in ("bench registration", "stress", "profile", "quantize"):
         assert "--json-out" in _options(name), name
     for name in ("demo", "register", "run"):
         assert "--json" in _options(name), name

@@ -251,9 +251,7 @@ def test_icp_from_ground_truth_bench_stays_put_on_identical_frames(tmp_path, cap
     }
     pairs = tmp_path / "pairs.json"
     pairs.write_text(json.dumps(doc))
-    icp_from_ground_truth.main(
-        [str(pairs), "--root", str(scan), "--threads", "1", "--json-out", str(tmp_path / "o.json")]
-    )
+    icp_from_ground_truth.icp_from_ground_truth(pairs, root=scan, threads=1, json_out=tmp_path / "o.json")
     out = capsys.readouterr().out.splitlines()
     result = json.loads(out[0])
     assert result == json.loads((tmp_path / "o.json").read_text())

@@ -124,9 +124,14 @@ def test_leave_one_out_cells_only_for_folds_that_leave_one_scene_out(tmp_path):
     assert scene_table.leave_one_out(runs["all"]) == []
 
 
-def test_scene_table_command_reports_a_run_without_fold_txt_in_one_line(tmp_path, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        scene_table.main(["--run", str(tmp_path / "nowhere"), "--baselines", str(tmp_path)])
-    assert exit_info.value.code == 2
-    err = capsys.readouterr().err
-    assert err.startswith("scene_table: ") and "fold.txt not found" in err and "Traceback" not in err
+def test_scene_table_command_reports_a_run_without_fold_txt_in_one_line(tmp_path):
+    from typer.testing import CliRunner
+
+    from dinoreg_edge.cli import app
+
+    result = CliRunner().invoke(
+        app, ["bench", "scene-table", "--run", str(tmp_path / "nowhere"), "--baselines", str(tmp_path)]
+    )
+    assert result.exit_code == 2
+    err = result.stderr
+    assert err.startswith("error: ") and "fold.txt not found" in err and len(err.splitlines()) == 1

@@ -183,11 +183,16 @@ def test_stream_tracker_on_a_real_sequence_tracks_most_frames_near_the_ground_tr
 
 
 def test_trajectory_bench_on_real_frames(tmp_path):
-    from dinoreg_edge.bench.trajectory import main
+    from typer.testing import CliRunner
+
+    from dinoreg_edge.cli import app
+
+    def main(args: list[str]):
+        return CliRunner().invoke(app, ["bench", "trajectory", *args])
 
     scan = require(REDKITCHEN)
     out = tmp_path / "t.json"
-    main(
+    ran = main(
         [
             str(scan),
             "--frames",
@@ -204,6 +209,7 @@ def test_trajectory_bench_on_real_frames(tmp_path):
             str(tmp_path / "t.png"),
         ]
     )
+    assert ran.exit_code == 0, ran.output
     import json
 
     report = json.loads(out.read_text())
@@ -217,9 +223,8 @@ def test_trajectory_bench_on_real_frames(tmp_path):
     with pytest.raises(InputError, match="unknown tracker"):
         run_trajectory(scan, ["kalman"])
     # bad input on the command line: one line and exit code 2 (a LiDAR recording has no depth images)
-    with pytest.raises(SystemExit) as exit_info:
-        main([str(require(DATA / "kitti-object"))])
-    assert exit_info.value.code == 2
+    bad = main([str(require(DATA / "kitti-object"))])
+    assert bad.exit_code == 2 and bad.output.startswith("error: ") and len(bad.output.splitlines()) == 1, bad.output
 
 
 def test_run_on_a_real_tum_replay_tracks_and_follows_the_ground_truth(tmp_path):

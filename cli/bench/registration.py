@@ -1,8 +1,8 @@
-"""``dinoreg-edge bench``: registration metrics of bundles, checkpoints and baselines on a pairs file."""
+"""``dinoreg-edge bench registration`` (also ``dinoreg-edge bench PAIRS.json ...``): registration metrics of
+bundles, checkpoints and baselines on a pairs file."""
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Annotated, Any
@@ -55,11 +55,11 @@ def command(
     threads: Threads = 2,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the --limit sample.")] = 0,
 ) -> None:
-    """Benchmark bundles, checkpoints and classical baselines on a pairs file (3DMatch-protocol metrics).
+    """Registration metrics of bundles, checkpoints and baselines on a pairs file (3DMatch protocol).
 
-    Several methods and bins are compared in one run, on the same pairs, and printed in one table;
-    with more than one (method, bin) the JSON holds ``{"runs": [summary, ...]}`` and each run's
-    per-pair rows go to ``<stem>.<method>.<bin>.csv`` (one run: ``<stem>.csv``) beside --json-out.
+    Several methods and bins are compared in one run, on the same pairs, and printed in one table.
+    The JSON holds ``{"runs": [summary, ...]}`` (one run too) and each run's per-pair rows go to
+    ``<stem>.<method>.<bin>.csv`` (one run: ``<stem>.csv``) beside --json-out.
     """
     from rich.console import Console
     from rich.markup import escape
@@ -93,19 +93,7 @@ def command(
     console = Console(width=None if sys.stdout.isatty() else 200)
     title = runs[0][0]["method"] if len(runs) == 1 else f"{len(chosen)} method(s) x {len(bins)} bin(s)"
     console.print(format_table([r[0] for r in runs], title=escape(f"{title} on {pairs}")))
-    if json_out is None:
-        return
-    if len(runs) == 1:
-        j, c = write_outputs(runs[0][0], runs[0][1], json_out)
-        console.print(f"summary written to {j}, per-pair rows to {c}")
-        return
-    json_out = Path(json_out)
-    docs = []
-    for summary, rows in runs:
-        tag = f"{summary['method']}.{summary['bin'] or 'all'}".replace("/", "_").replace(" ", "_").replace(":", "-")
-        part = json_out.with_name(f"{json_out.stem}.{tag}.json")
-        _, c = write_outputs(summary, rows, part)
-        part.unlink()  # the combined JSON below holds every summary
-        docs.append(dict(summary, per_pair_csv=c.name))
-    json_out.write_text(json.dumps({"runs": docs}, indent=2) + "\n")
-    console.print(f"summaries written to {json_out}, per-pair rows beside it ({len(docs)} csv files)")
+    if json_out is not None:
+        j, csvs = write_outputs(runs, json_out)
+        where = csvs[0] if len(csvs) == 1 else f"beside it ({len(csvs)} csv files)"
+        console.print(f"{'summary' if len(runs) == 1 else 'summaries'} written to {j}, per-pair rows {where}")
