@@ -24,6 +24,7 @@ COMMANDS: dict[str, str] = {
     "export": "export",
     "quantize": "quantize",
     "train": "train",
+    "release": "release",
     "pairs": "pairs",
     "bench": "bench",
     "stress": "stress",

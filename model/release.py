@@ -1,6 +1,6 @@
 """Turn a training checkpoint into a release checkpoint: weights in float16, a compact training summary.
 
-    python -m dinoreg_edge.model.release RUN/best.pt models/default-fp32/checkpoint.pt
+    dinoreg-edge release RUN/best.pt models/default-fp32/checkpoint.pt
 
 A run's ``best.pt`` / ``last.pt`` carries the whole per-step history (and ``last.pt`` the optimizer);
 the release keeps the model config, the weights rounded to float16 (half the size; loading casts
@@ -11,7 +11,8 @@ validation results over time and the final losses.
 
 from __future__ import annotations
 
-import argparse
+import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -61,14 +62,5 @@ def write_release(src: str | Path, dst: str | Path, extra: dict[str, Any] | None
     return dst
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("src", type=Path, help="training checkpoint (best.pt / last.pt)")
-    parser.add_argument("dst", type=Path, help="release checkpoint to write")
-    args = parser.parse_args()
-    path = write_release(args.src, args.dst)
-    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
-
-
-if __name__ == "__main__":
-    main()
+if __name__ == "__main__":  # the older form: the same as `dinoreg-edge release SRC DST` (exec: model sits below cli)
+    os.execv(sys.executable, [sys.executable, "-m", "dinoreg_edge.cli", "release", *sys.argv[1:]])
