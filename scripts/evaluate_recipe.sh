@@ -8,7 +8,7 @@
 #            RANSAC + ICP is run there once per validation file and reused by every fold.
 # Writes RUN/release.pt (float16, the final step: no model selection), RUN/bundle/ (FP32 export),
 # RUN/eval/<scene>.json (the bundle with and without ICP, both bins) and prints the table of
-# python -m dinoreg_edge.bench.scene_table.
+# dinoreg-edge bench scene-table.
 set -euo pipefail
 
 if [[ $# -lt 1 ]]; then
@@ -19,18 +19,17 @@ RUN=$1
 BASE=${2:-$(dirname "$RUN")/baselines}
 HERE=$(cd "$(dirname "$0")/.." && pwd)
 DATA=${DINOREG_DATA:-$HERE/../shared/data}
-PY=${DINOREG_PYTHON:-$HERE/.venv/bin/python}
 EDGE=${DINOREG_EDGE:-$HERE/.venv/bin/dinoreg-edge}
 THREADS=${DINOREG_THREADS:-2}
 mkdir -p "$RUN/eval" "$BASE"
 
-[[ -f $RUN/release.pt ]] || "$PY" -m dinoreg_edge.model.release "$RUN/last.pt" "$RUN/release.pt"
+[[ -f $RUN/release.pt ]] || "$EDGE" release "$RUN/last.pt" "$RUN/release.pt"
 [[ -f $RUN/bundle/manifest.json ]] || "$EDGE" export "$RUN/release.pt" --out "$RUN/bundle" >/dev/null
 for scene in redkitchen tum apc; do
     pairs=$RUN/pairs/$scene-val.json
-    [[ -f $BASE/$scene.json ]] || "$EDGE" bench "$pairs" --root "$DATA" --baseline fpfh_icp \
+    [[ -f $BASE/$scene.json ]] || "$EDGE" bench registration "$pairs" --root "$DATA" --baseline fpfh_icp \
         --bin 3DMatch --bin 3DLoMatch --threads "$THREADS" --json-out "$BASE/$scene.json" >/dev/null
-    "$EDGE" bench "$pairs" --root "$DATA" --bundle "$RUN/bundle" --refine icp --refine off \
+    "$EDGE" bench registration "$pairs" --root "$DATA" --bundle "$RUN/bundle" --refine icp --refine off \
         --bin 3DMatch --bin 3DLoMatch --threads "$THREADS" --json-out "$RUN/eval/$scene.json" >/dev/null
 done
-"$PY" -m dinoreg_edge.bench.scene_table --run "$RUN" --baselines "$BASE"
+"$EDGE" bench scene-table --run "$RUN" --baselines "$BASE"
