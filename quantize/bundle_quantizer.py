@@ -103,7 +103,7 @@ def quantize_bundle(
             )
     doc = json.loads((src / "manifest.json").read_text())
     # an acceptance rule is calibrated on one bundle's outputs: the INT8 bundle needs its own
-    # (python -m dinoreg_edge.bench.acceptance --bundle OUT --write-bundle)
+    # (dinoreg-edge bench acceptance --bundle OUT --write-bundle)
     doc.pop("acceptance", None)
     for entry in doc["subgraphs"]:
         r = results[entry["name"]]
