@@ -20,16 +20,16 @@ source:
 runtime:
   threads: 2                 # CPU budget (ONNX Runtime intra-op threads)
   latency_budget_ms: 88      # per frame; frames over it are counted in the summary (the measured stream
-                             # p90 with tracking, README "Latency")
+                             # p90 with tracking, docs/latency.md)
   max_points: 30000
   keep_latest_only: auto     # auto: drop stale frames for live / real-time sources
   refine: icp                # after LGR: icp (kept only when the learned matches verify it) | off
   acceptance: bundle         # bundle: frames the bundle's calibrated rule does not trust come back
-                             # failed and do not move the trajectory (README "Acceptance") | off
+                             # failed and do not move the trajectory (docs/acceptance.md) | off
   tracking: icp              # icp: verify each frame's predicted motion by ICP and run the model only
-                             # when that fails (README "Latency") | off: the model on every frame
+                             # when that fails (docs/latency.md) | off: the model on every frame
   model_scale: auto          # the network's unit of length: auto (coarser for room-scale frames, chosen
-                             # per pair from the depth; README "Model scale") | a number >= 1 | 1: metres
+                             # per pair from the depth; docs/accuracy.md) | a number >= 1 | 1: metres
 
 keyframe:
   min_inliers: 30            # below this against the keyframe, the frame becomes the new keyframe

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from dinoreg_edge.bench.common import emit, forward_to_cli
+from dinoreg_edge.bench.common import emit, moved_to_cli
 from dinoreg_edge.core import metrics as M
 from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.locations import MODELS_DIR, SHARED_DATA
@@ -532,4 +532,4 @@ def calibrate_acceptance(
 
 
 if __name__ == "__main__":
-    forward_to_cli("acceptance")
+    moved_to_cli("acceptance")

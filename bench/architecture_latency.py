@@ -30,7 +30,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from dinoreg_edge.bench.common import emit, forward_to_cli
+from dinoreg_edge.bench.common import emit, moved_to_cli
 
 STAGES = ("preprocess+geometry", "visual", "geometric", "fusion+transformer", "fine_matching")
 
@@ -138,4 +138,4 @@ def architecture_latency(
 
 
 if __name__ == "__main__":
-    forward_to_cli("architecture-latency")
+    moved_to_cli("architecture-latency")

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from dinoreg_edge.bench.common import forward_to_cli
+from dinoreg_edge.bench.common import moved_to_cli
 from dinoreg_edge.core.depth import depth_to_points
 from dinoreg_edge.core.voxel import voxel_subsample
 from dinoreg_edge.data.locations import SHARED_DATA
@@ -56,4 +56,4 @@ def calibrate_neighbors(data: Path = SHARED_DATA) -> dict:
 
 
 if __name__ == "__main__":
-    forward_to_cli("calibrate-neighbors")
+    moved_to_cli("calibrate-neighbors")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import statistics
 import sys
 from pathlib import Path
@@ -46,7 +45,8 @@ def emit(result: dict[str, Any], rows: list[tuple[str, ...]], header: tuple[str,
         print("  ".join(str(c).ljust(w) for c, w in zip(r, widths)))
 
 
-def forward_to_cli(name: str) -> NoReturn:
-    """``python -m dinoreg_edge.bench.<module> ARGS``, the older form: run ``dinoreg-edge bench <name> ARGS``
-    in this process's place (by ``exec``: the bench layer does not import the command line above it)."""
-    os.execv(sys.executable, [sys.executable, "-m", "dinoreg_edge.cli", "bench", name, *sys.argv[1:]])
+def moved_to_cli(name: str) -> NoReturn:
+    """``python -m dinoreg_edge.bench.<module>``, the older form: say which command it is now and exit 2
+    (the bench layer sits below the command line, so it does not start the command itself)."""
+    print(f"error: this benchmark is now a command: dinoreg-edge bench {name} (the same options)", file=sys.stderr)
+    raise SystemExit(2)

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from dinoreg_edge.bench.common import DEFAULT_DATA, emit, forward_to_cli, pairs_benchmark_setup, summarize
+from dinoreg_edge.bench.common import DEFAULT_DATA, emit, moved_to_cli, pairs_benchmark_setup, summarize
 from dinoreg_edge.core.memory import peak_rss_mb
 
 
@@ -94,4 +94,4 @@ def forward_pass(
 
 
 if __name__ == "__main__":
-    forward_to_cli("forward-pass")
+    moved_to_cli("forward-pass")

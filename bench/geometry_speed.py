@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from dinoreg_edge.bench.common import DEFAULT_DATA, emit, forward_to_cli, summarize
+from dinoreg_edge.bench.common import DEFAULT_DATA, emit, moved_to_cli, summarize
 from dinoreg_edge.core.threads import pin_threads
 
 
@@ -82,4 +82,4 @@ def geometry_speed(
 
 
 if __name__ == "__main__":
-    forward_to_cli("geometry-speed")
+    moved_to_cli("geometry-speed")

@@ -15,7 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from dinoreg_edge.bench.common import emit, forward_to_cli
+from dinoreg_edge.bench.common import emit, moved_to_cli
 from dinoreg_edge.core.threads import pin_threads
 
 VOXEL_M = 0.05
@@ -96,4 +96,4 @@ def icp_from_ground_truth(
 
 
 if __name__ == "__main__":
-    forward_to_cli("icp-from-ground-truth")
+    moved_to_cli("icp-from-ground-truth")

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from dinoreg_edge.bench.common import forward_to_cli
+from dinoreg_edge.bench.common import moved_to_cli
 from dinoreg_edge.core.metrics import (
     is_registered,
     passes,
@@ -146,4 +146,4 @@ def compare_icp_rules(
 
 
 if __name__ == "__main__":
-    forward_to_cli("icp-rules")
+    moved_to_cli("icp-rules")

@@ -78,7 +78,7 @@ the latency budget). The deploy file also gives ``runtime.max_points``, ``runtim
 refinement is timed as the ``icp`` stage when it is on) and, when ``--threads`` is not given,
 ``runtime.threads``.
 
-**Data.** ``--pairs``: a pairs file (``shared/DESIGN.md``, read by :func:`dinoreg_edge.data.pairs.load_pairs`
+**Data.** ``--pairs``: a pairs file (docs/design.md, "File formats"; read by :func:`dinoreg_edge.data.pairs.load_pairs`
 with its ``depth_scale``; ``--root`` as there). Otherwise real redkitchen pairs (frames
 i, i + 20 for i = 0, 40, 80, ...) from ``shared/data/redkitchen`` when present, else synthetic pairs
 (``SyntheticScene(seed).sample_pair(overlap=0.5)``, seeds 0, 1, ...). ``--warmup`` untimed runs of

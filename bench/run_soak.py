@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from dinoreg_edge.bench.common import emit, forward_to_cli
+from dinoreg_edge.bench.common import emit, moved_to_cli
 from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.errors import InputError
 
@@ -115,4 +115,4 @@ def soak(
 
 
 if __name__ == "__main__":
-    forward_to_cli("soak")
+    moved_to_cli("soak")

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from dinoreg_edge.bench.common import DEFAULT_DATA, emit, forward_to_cli, pairs_benchmark_setup
+from dinoreg_edge.bench.common import DEFAULT_DATA, emit, moved_to_cli, pairs_benchmark_setup
 from dinoreg_edge.core.memory import peak_rss_mb
 from dinoreg_edge.data.scans import read_scan_rgbd, read_scene_intrinsics
 
@@ -133,4 +133,4 @@ def runtime_vs_torch(
 
 
 if __name__ == "__main__":
-    forward_to_cli("runtime-vs-torch")
+    moved_to_cli("runtime-vs-torch")

@@ -18,7 +18,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from dinoreg_edge.bench.common import forward_to_cli
+from dinoreg_edge.bench.common import moved_to_cli
 from dinoreg_edge.bench.evaluate import read_runs
 from dinoreg_edge.errors import InputError
 
@@ -217,4 +217,4 @@ def scene_table(runs: list[Path], baselines: Path, json_out: Path | None = None)
 
 
 if __name__ == "__main__":
-    forward_to_cli("scene-table")
+    moved_to_cli("scene-table")

@@ -18,7 +18,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from dinoreg_edge.bench.common import emit, forward_to_cli
+from dinoreg_edge.bench.common import emit, moved_to_cli
 from dinoreg_edge.core.threads import pin_process
 from dinoreg_edge.errors import InputError
 
@@ -115,4 +115,4 @@ def subgraph_ops(
 
 
 if __name__ == "__main__":
-    forward_to_cli("subgraph-ops")
+    moved_to_cli("subgraph-ops")

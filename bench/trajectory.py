@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from dinoreg_edge.bench.common import forward_to_cli
+from dinoreg_edge.bench.common import moved_to_cli
 from dinoreg_edge.core.threads import pin_process
 from dinoreg_edge.core.trajectory_metrics import trajectory_error
 from dinoreg_edge.errors import InputError
@@ -301,4 +301,4 @@ def trajectory_report(
 
 
 if __name__ == "__main__":
-    forward_to_cli("trajectory")
+    moved_to_cli("trajectory")

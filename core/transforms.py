@@ -1,6 +1,6 @@
 """Rigid transforms: the one place that maps points, composes and inverts poses and measures pose errors.
 
-Convention (DESIGN.md): a transform T is (4, 4), float64, and maps source points into the reference
+Convention (docs/design.md, step 12): a transform T is (4, 4), float64, and maps source points into the reference
 frame, ``p_ref = R @ p_src + t`` with ``R = T[:3, :3]`` and ``t = T[:3, 3]`` (metres).
 """
 

@@ -1,4 +1,4 @@
-"""The pairs file (DESIGN.md, "Files users bring or get"): schema, reader, writer, overlap bins.
+"""The pairs file (docs/design.md, "File formats"): schema, reader, writer, overlap bins.
 
 ::
 

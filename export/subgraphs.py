@@ -1,4 +1,4 @@
-"""The torch wrappers of the exportable subgraphs of a DINOReg model (DESIGN.md "Bundle").
+"""The torch wrappers of the exportable subgraphs of a DINOReg model (docs/design.md, "Bundle").
 
 The subgraphs, their input and output names and their order are the runtime's registry
 (:mod:`runtime.subgraphs`); each wrapper here takes its inputs positionally in that order, and its

@@ -1,7 +1,7 @@
 """Tabulated geometric structure embedding for export.
 
 The distance and angle embeddings of the geometric structure embedding are each a function of one
-scalar (a sinusoidal code followed by a linear map, DESIGN.md "Where the time goes"), so the
+scalar (a sinusoidal code followed by a linear map, docs/design.md, "Where the time goes"), so the
 exported fusion graph replaces the N x N (x k) x D x D matrix products by a lookup in a table
 sampled over the scalar's range, with linear interpolation between rows. The sinusoid's highest
 frequency is 1 rad per index unit, so with step h the interpolation error is below h^2 / 8 per

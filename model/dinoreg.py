@@ -1,7 +1,7 @@
 """The DINOReg reference model (PyTorch): visual + geometric backbones, patch fusion, the
 visual-geometric transformer, coarse-to-fine matching and LGR.
 
-Data flow for a pair (DESIGN.md steps 3-9): ViT feature maps of both images; KPConv-FPN coarse and
+Data flow for a pair (docs/design.md, steps 3-9): ViT feature maps of both images; KPConv-FPN coarse and
 fine features of both clouds; superpoints in the image get a K x K window of visual features, fused
 with their geometric feature; the transformer refines the fused features; superpoint matching
 (numpy, from ``runtime``) picks patch pairs; per pair, fine features are scored and normalised by

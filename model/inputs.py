@@ -1,6 +1,6 @@
 """Model-side preparation of one frame: the runtime's preprocessing with the model's settings.
 
-The model imports the runtime's torch-free preprocessing (DESIGN: one implementation serves
+The model imports the runtime's torch-free preprocessing (docs/design.md: one implementation serves
 training, export verification and the runtime, so they cannot drift).
 """
 

@@ -11,7 +11,6 @@ validation results over time and the final losses.
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -62,5 +61,6 @@ def write_release(src: str | Path, dst: str | Path, extra: dict[str, Any] | None
     return dst
 
 
-if __name__ == "__main__":  # the older form: the same as `dinoreg-edge release SRC DST` (exec: model sits below cli)
-    os.execv(sys.executable, [sys.executable, "-m", "dinoreg_edge.cli", "release", *sys.argv[1:]])
+if __name__ == "__main__":  # the older form (model sits below the command line: it says where to go)
+    print("error: this is now a command: dinoreg-edge release CHECKPOINT OUT", file=sys.stderr)
+    raise SystemExit(2)

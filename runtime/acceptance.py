@@ -13,7 +13,7 @@ the final pose, and then
   ``min_inlier_ratio``, or at least ``min_verified_ratio`` with at most ``max_free_space`` of
   either cloud's fine points in the other's free space (:func:`free_space_violation`).
 
-``python -m dinoreg_edge.bench.acceptance`` calibrates both on real pairs that overlap and real
+``dinoreg-edge bench acceptance`` calibrates both on real pairs that overlap and real
 pairs that do not (different scenes, different shelf bins, frames of one scene with no overlap,
 mirrored frames), measures their false-accept and false-reject rates on held-out frames, and with
 ``--write-bundle`` stores the rule in the bundle's manifest (``acceptance``), where

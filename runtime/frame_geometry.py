@@ -1,4 +1,4 @@
-"""Per-frame geometric inputs of the network (DESIGN steps 2 and 5, everything before a network).
+"""Per-frame geometric inputs of the network (docs/design.md, steps 3-4: everything before a network).
 
 For one cloud: the KPConv pyramid, the spatial mapping of its superpoints into the image (dropping
 superpoints that fall outside it), and the partition of the fine points into patches around the

@@ -1,6 +1,6 @@
 """What goes into a registration (one input type per kind of frame) and what a prepared frame holds.
 
-Input kinds (docs/design.md, "Frame preparation"):
+Input kinds (docs/design.md, "The pair and the stream"):
 
 * :class:`RgbdInput`: a colour image and a depth image on the same pixel grid (RGB-D cameras, replays).
 * :class:`CloudInput`: a ready-made camera-frame cloud with its colour image.

@@ -1,4 +1,4 @@
-"""Verified ICP refinement of a learned estimate (DESIGN.md step 9, after LGR).
+"""Verified ICP refinement of a learned estimate (docs/design.md, step 10, after LGR).
 
 LGR picks the best of its per-patch hypotheses by inlier count at the acceptance radius (0.1 m
 indoors), from correspondences between *fine points* (6 cm apart with the default model): its
@@ -10,9 +10,8 @@ themselves.
 Why not verify ICP by the learned correspondences alone (the first rule: keep ICP only when at
 least as many learned correspondences lie within the positive radius under it as under LGR)?
 LGR's pose is, by construction, the one that maximises exactly that count over the same
-correspondences, so the rule kept LGR on 82 of 90 real pairs (redkitchen, TUM fr1/xyz and
-APC-shelf validation pairs), including the pairs where dense ICP was 3-10x closer to the ground
-truth (measured in M10, models/README.md). The learned correspondences are now a *veto*: ICP is
+correspondences, so that rule nearly always kept LGR, also where dense ICP was several times closer
+to the ground truth (docs/accuracy.md). The learned correspondences are therefore a *veto*: ICP is
 kept unless it loses more than half of their support (it slid to another surface), or moves
 further from the LGR pose than a registration error LGR can make (30 deg, 3 x the acceptance
 radius), or is not finite. Either way :class:`IcpOutcome` records what happened and why.

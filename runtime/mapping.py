@@ -1,4 +1,4 @@
-"""Spatial mapping of superpoints to DINOv2 patch cells and K x K window gather (DESIGN step 5).
+"""Spatial mapping of superpoints to DINOv2 patch cells and K x K window gather (docs/design.md, step 4).
 
 A superpoint at pixel (u, v) of an H x W image falls in feature-grid cell
 (row, col) = (floor((v + 1/2) * H' / H), floor((u + 1/2) * W' / W)) of the H' x W' patch-feature map:

@@ -20,8 +20,8 @@ dense grid (half the model voxel) and is built from it.
 only as good as the geometry confirms. ``auto`` registers a pair again at scale 1, the unit the
 network was trained in, when ICP does not verify the coarse estimate (the learned correspondences
 lose their support under the ICP pose, or ICP moves too far from it: :mod:`runtime.icp`): the scale-1
-result is the one returned (:meth:`ModelScaleRule.second_opinion_scale`). On the validation pairs
-this is 3 of 140 kitchen pairs, all at 10-30 % overlap; the pairs ICP verifies (the rest) pay nothing.
+result is the one returned (:meth:`ModelScaleRule.second_opinion_scale`); a pair ICP verifies pays
+nothing (how often it happens: docs/accuracy.md).
 Without ICP (``refine='off'``) nothing can verify a coarse estimate, so ``auto`` keeps every pair at
 scale 1 (:meth:`ModelScaleRule.unverified`). A fixed scale is never changed.
 """

@@ -191,7 +191,7 @@ class Registrar:
         return self.register_at(ref, src, again).after_first_try(first)
 
     def register_at(self, ref: PreparedFrame, src: PreparedFrame, scale: float) -> RegistrationResult:
-        """One try at model ``scale``, step by step (docs/design.md, steps 6-12)."""
+        """One try at model ``scale``, step by step (docs/design.md, steps 5-12)."""
         self._prepare_step(ref, src, scale)
         timer, frames = StageTimer(), FrameStages(ref.timer.ms, src.timer.ms)
         try:

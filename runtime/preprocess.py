@@ -1,7 +1,7 @@
 """Frame preprocessing shared by training, export verification and the runtime.
 
 Image: BGR uint8 -> RGB, resized to the model's input size (a multiple of the 14-pixel patch),
-ImageNet-normalised, CHW float32 (DESIGN step 3). Depth: metres -> voxelised camera-frame points
+ImageNet-normalised, CHW float32 (docs/design.md, step 4). Depth: metres -> voxelised camera-frame points
 (step 2).
 """
 

@@ -3,7 +3,7 @@
 ``registered`` (an accepted estimate), ``failed`` (no estimate, or one the acceptance rule refused) and
 ``from_tracking`` (a verified motion prediction). A failed result's ``T`` is always the identity; the
 estimate it refused, if any, is kept in ``T_lgr`` and ``refinement`` for diagnosis (docs/design.md,
-"Results").
+"The pair and the stream").
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The registry of a bundle's subgraphs (DESIGN.md "Bundle"): names, input and output names (no torch).
+"""The registry of a bundle's subgraphs (docs/design.md, "Bundle"): names, input and output names (no torch).
 
 One entry per ONNX subgraph, in pipeline order. The runtime validates manifests against it
 (:func:`runtime.bundle.read_manifest`), builds its feeds in its input order (:mod:`runtime.feeds`),

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The multi-scene training recipe (models/README.md, "Multi-scene recipe"), as one command.
+# The multi-scene training recipe (models/README.md, "Recipe"; the splits and folds: docs/experiments.md), as one command.
 #
 #   scripts/train_recipe.sh FOLD OUT [extra train options...]
 #

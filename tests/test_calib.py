@@ -584,7 +584,7 @@ def _listed(text: str, start: str, end: str) -> list[str]:
 
 def test_format_registry_matches_formats_and_the_docs(tmp_path):
     """One registry (calib/formats/registry.py) serves detect / load / save and FORMATS, and the docs
-    agree with it: DESIGN.md's list of calibration files, README.md's extension table (and its list
+    agree with it: docs/design.md's list of calibration files, README.md's extension table (and its list
     of formats wherever it gives one)."""
     from dinoreg_edge.calib.formats import FORMATS
     from dinoreg_edge.calib.formats.registry import DETECTION_ORDER, REGISTRY
@@ -599,10 +599,8 @@ def test_format_registry_matches_formats_and_the_docs(tmp_path):
     assert "`calib/formats/registry.py` `REGISTRY`" in readme  # "Where an extension goes"
     for line in (line for line in readme.splitlines() if "readers/writers for " in line):
         assert _listed(line, "readers/writers for ", " files") == titles, line
-    design = root.parent / "shared" / "DESIGN.md"
-    if design.is_file():
-        items = _listed(design.read_text(), "**Calibration**:", ";")
-        assert len(items) == len(titles) and all(i.startswith(t) for i, t in zip(items, titles)), items
+    items = _listed((root / "docs" / "design.md").read_text(), "**Calibration**:", ";")
+    assert len(items) == len(titles) and all(i.startswith(t) for i, t in zip(items, titles)), items
 
     # every registered format that writes reads back through detection, and its detector claims it
     lidar = CameraLidarCalibration(

@@ -136,17 +136,17 @@ def test_scene_table_reads_old_flat_files_and_new_runs_files(tmp_path: Path) -> 
     assert bad.exit_code == 2 and "not a bench result" in bad.stderr
 
 
-def test_older_module_form_runs_the_subcommand(tmp_path: Path) -> None:
-    """``python -m dinoreg_edge.bench.scene_table ...`` is ``dinoreg-edge bench scene-table ...``."""
+def test_older_module_form_names_the_subcommand(tmp_path: Path) -> None:
+    """``python -m dinoreg_edge.bench.scene_table ...`` says it is ``dinoreg-edge bench scene-table`` now."""
     done = subprocess.run(
-        [sys.executable, "-m", "dinoreg_edge.bench.scene_table", "--run", str(tmp_path), "--baselines", str(tmp_path)],
+        [sys.executable, "-m", "dinoreg_edge.bench.scene_table", "--run", str(tmp_path)],
         capture_output=True,
         text=True,
         env=os.environ,
         timeout=120,
     )
-    assert done.returncode == 2, done.stderr
-    assert done.stderr.startswith("error: ") and "fold.txt not found" in done.stderr
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr == "error: this benchmark is now a command: dinoreg-edge bench scene-table (the same options)\n"
 
 
 def _record(path: Path, T: list, status: str = "ok") -> Path:

@@ -1,4 +1,4 @@
-"""The package's layers as a per-package allow-list (README "Architecture", DESIGN "Layers").
+"""The package's layers as a per-package allow-list (README "Architecture", docs/design.md "Layers").
 
 :data:`ALLOWED` says, for every package, which other ``dinoreg_edge`` packages it may import. An AST
 walk reads every ``import`` / ``from ... import`` of every module at any depth (an import inside a
@@ -596,10 +596,11 @@ def test_registry_strings_name_modules_that_exist_and_are_allowed() -> None:
     # the finder sees the registries it is meant to see (the command, source and public API maps)
     found = {(r.module, r.attribute) for r in s.strings}
     for expected in [
-        ("dinoreg_edge.cli.demo", "command"),
+        ("dinoreg_edge.cli.demo", None),  # the module (its ``command``, or ``app`` for a command group)
+        ("dinoreg_edge.cli.bench.trajectory", None),
         ("dinoreg_edge.devices.replay.tum", "TUMSource"),
         ("dinoreg_edge.devices.oak", "OakSource"),
-        ("dinoreg_edge.runtime.pipeline", "StreamRegistrar"),
+        ("dinoreg_edge.runtime.stream", "StreamRegistrar"),
         ("dinoreg_edge.calib.formats", "load_calibration"),
     ]:
         assert expected in found, f"{expected} not found among {sorted(found, key=str)}"

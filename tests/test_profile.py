@@ -242,7 +242,7 @@ def _check_block(b: dict, mode: str, samples: int, stages: set[str] | None = Non
 
 @pytest.fixture(scope="module")
 def real_pairs_file(tmp_path_factory) -> Path:
-    """A DESIGN.md pairs file of two real redkitchen pairs (frames 0/20, 40/60), absolute paths."""
+    """A pairs file (docs/design.md) of two real redkitchen pairs (frames 0/20, 40/60), absolute paths."""
     scan = require(REDKITCHEN)
     K = np.loadtxt(scan / "camera-intrinsics.txt").tolist()
     pose = {i: np.loadtxt(scan / f"frame-{i:06d}.pose.txt") for i in (0, 20, 40, 60)}

@@ -1,4 +1,4 @@
-"""The package's public API: the names README and DESIGN promise, importable from ``dinoreg_edge``."""
+"""The package's public API: the names README and docs/design.md promise, importable from ``dinoreg_edge``."""
 
 from __future__ import annotations
 

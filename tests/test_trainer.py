@@ -294,15 +294,15 @@ def test_release_checkpoint_is_half_size_and_loads_as_float32(tmp_path):
     assert read_checkpoint(tmp_path / "cli.pt")["extra"] == extra
     bad = CliRunner().invoke(app, ["release", str(tmp_path / "absent.pt"), str(tmp_path / "x.pt")])
     assert bad.exit_code == 2 and bad.stderr.startswith("error: ") and len(bad.stderr.splitlines()) == 1, bad.output
-    # the older form, `python -m dinoreg_edge.model.release`, runs the command
+    # the older form, `python -m dinoreg_edge.model.release`, names the command
     import os
     import subprocess
     import sys
 
     old = [sys.executable, "-m", "dinoreg_edge.model.release", str(full), str(tmp_path / "old.pt")]
     done = subprocess.run(old, capture_output=True, text=True, env=os.environ, timeout=300)
-    assert done.returncode == 0 and done.stdout.startswith("wrote "), done.stderr
-    assert read_checkpoint(tmp_path / "old.pt")["extra"] == extra
+    assert done.returncode == 2 and "dinoreg-edge release CHECKPOINT OUT" in done.stderr
+    assert not (tmp_path / "old.pt").exists()
 
 
 def test_frozen_vit_stays_put_while_the_rest_trains(kitchen_pairs, tmp_path):

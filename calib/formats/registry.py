@@ -65,7 +65,7 @@ class CalibrationFormat:
 
     Attributes:
         name: the ``format`` argument and :data:`FORMATS` entry.
-        title: the format as the README's layout table and DESIGN.md's file list name it
+        title: the format as the README's layout table and docs/design.md's file list name it
             (e.g. "ROS camera_info").
         description: the title with the file kind and what identifies a file, for the
             unknown-format message.
