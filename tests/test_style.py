@@ -32,3 +32,38 @@ def _ruff() -> list[str]:
 def test_ruff(args: list[str]) -> None:
     run = subprocess.run([*_ruff(), *args, "."], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, f"ruff {args[0]} found problems:\n{run.stdout}\n{run.stderr}"
+
+
+# The pair and stream core reads as named steps, each a short function (docs/design.md, "The pair and
+# the stream"): a function that grows past this is split, not waved through.
+MAX_FUNCTION_LINES = 60
+SHORT_FUNCTION_PACKAGES = ("runtime", "app")
+
+
+def long_functions(root: Path, packages: tuple[str, ...], limit: int) -> list[str]:
+    """``path:line name (N lines)`` for every function (with its docstring) longer than ``limit`` lines."""
+    import ast
+
+    found = []
+    for package in packages:
+        for path in sorted((root / package).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    lines = node.end_lineno - node.lineno + 1
+                    if lines > limit:
+                        found.append(f"{path.relative_to(root)}:{node.lineno} {node.name} ({lines} lines)")
+    return found
+
+
+def test_no_long_function_in_the_core() -> None:
+    too_long = long_functions(ROOT, SHORT_FUNCTION_PACKAGES, MAX_FUNCTION_LINES)
+    assert not too_long, f"functions over {MAX_FUNCTION_LINES} lines (split them into named steps):\n" + "\n".join(
+        too_long
+    )
+
+
+def test_the_length_check_can_fail(tmp_path: Path) -> None:
+    (tmp_path / "runtime").mkdir()
+    body = "\n".join(f"    x{i} = {i}" for i in range(60))
+    (tmp_path / "runtime" / "long.py").write_text(f"def short():\n    return 1\n\n\ndef long():\n{body}\n")
+    assert long_functions(tmp_path, ("runtime",), MAX_FUNCTION_LINES) == ["runtime/long.py:5 long (61 lines)"]
