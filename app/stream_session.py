@@ -25,6 +25,9 @@ from dinoreg_edge.runtime.stream import StreamRegistrar, StreamStep
 
 log = logging.getLogger("dinoreg_edge.app.run")
 
+# frames.jsonl's name for where a pose came from (RegistrationResult.method): the model is "model"
+RECORD_METHODS = {"learned": "model", "tracked": "tracked", "classical": "classical"}
+
 
 class StreamSession:
     """Feeds each frame of a source to a :class:`~dinoreg_edge.runtime.stream.StreamRegistrar`
@@ -110,7 +113,7 @@ class StreamSession:
                 status=result.status,
                 reason=result.reason,
                 keyframe=int(step.keyframe),
-                method="tracked" if result.tracked else "model",
+                method=RECORD_METHODS.get(result.method, result.method),
                 inliers=int(result.inliers),
                 confidence=round(result.confidence, 4),
                 T_key=np.round(result.T, 6).tolist(),

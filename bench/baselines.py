@@ -41,6 +41,7 @@ import numpy as np
 
 from dinoreg_edge.core.depth import depth_to_points
 from dinoreg_edge.errors import InputError
+from dinoreg_edge.runtime.classical import ClassicalSettings, FpfhCloud, fpfh_cloud, fpfh_ransac, open3d
 from dinoreg_edge.runtime.lgr import weighted_kabsch
 
 DEFAULT_VOXEL = 0.025
@@ -66,9 +67,7 @@ class BaselineResult:
 
 
 def _o3d():
-    import open3d as o3d  # lazily, so the benchmark can pin OMP_NUM_THREADS first
-
-    return o3d
+    return open3d()  # lazily, so the benchmark can pin OMP_NUM_THREADS first
 
 
 def _check_pair(ref_depth: np.ndarray, src_depth: np.ndarray, K: np.ndarray) -> None:
@@ -83,24 +82,14 @@ def _check_pair(ref_depth: np.ndarray, src_depth: np.ndarray, K: np.ndarray) -> 
 # FPFH
 
 
-@dataclass
-class _FPFHCloud:
-    pcd: Any
-    points: np.ndarray  # (N, 3) float64
-    feats: np.ndarray  # (N, 33) float64
-    feature: Any
+def _fpfh_cloud(depth: np.ndarray, K: np.ndarray, voxel: float) -> FpfhCloud:
+    """The depth image back-projected, voxelised, with normals and FPFH (the runtime's own recipe)."""
+    return fpfh_cloud(depth_to_points(depth, K), voxel)
 
 
-def _fpfh_cloud(depth: np.ndarray, K: np.ndarray, voxel: float) -> _FPFHCloud:
-    o3d = _o3d()
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(depth_to_points(depth, K).astype(np.float64)))
-    pcd = pcd.voxel_down_sample(voxel)
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0 * voxel, max_nn=30))
-    pcd.orient_normals_towards_camera_location(np.zeros(3))
-    feature = o3d.pipelines.registration.compute_fpfh_feature(
-        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel, max_nn=100)
-    )
-    return _FPFHCloud(pcd, np.asarray(pcd.points), np.asarray(feature.data).T.copy(), feature)
+def _feats(cloud: FpfhCloud) -> np.ndarray:
+    """(N, 33) float64 FPFH features of ``cloud``."""
+    return np.asarray(cloud.feature.data).T.copy()
 
 
 def feature_matches(ref_feats: np.ndarray, src_feats: np.ndarray, mutual: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -120,29 +109,14 @@ def feature_matches(ref_feats: np.ndarray, src_feats: np.ndarray, mutual: bool =
 
 
 def _fpfh_register(ref_depth, src_depth, K, voxel, mutual_filter, seed, max_iterations, confidence):
-    o3d = _o3d()
-    reg = o3d.pipelines.registration
     ref = _fpfh_cloud(ref_depth, K, voxel)
     src = _fpfh_cloud(src_depth, K, voxel)
-    o3d.utility.random.seed(int(seed))
-    dist = 1.5 * voxel
-    result = reg.registration_ransac_based_on_feature_matching(
-        src.pcd,
-        ref.pcd,
-        src.feature,
-        ref.feature,
-        mutual_filter,
-        dist,
-        reg.TransformationEstimationPointToPoint(False),
-        3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
-        reg.RANSACConvergenceCriteria(max_iterations, confidence),
-    )
-    return ref, src, result
+    settings = ClassicalSettings(voxel, max_iterations, confidence, seed)
+    return ref, src, fpfh_ransac(ref, src, settings, mutual_filter)
 
 
-def _fpfh_corr(ref: _FPFHCloud, src: _FPFHCloud, mutual: bool) -> tuple[np.ndarray, np.ndarray]:
-    ri, si = feature_matches(ref.feats, src.feats, mutual)
+def _fpfh_corr(ref: FpfhCloud, src: FpfhCloud, mutual: bool) -> tuple[np.ndarray, np.ndarray]:
+    ri, si = feature_matches(_feats(ref), _feats(src), mutual)
     return ref.points[ri], src.points[si]
 
 
@@ -164,19 +138,17 @@ def fpfh(
     ref, src, result = _fpfh_register(ref_depth, src_depth, K, voxel, mutual_filter, seed, max_iterations, confidence)
     ms = (time.perf_counter() - t0) * 1e3
     corr = _fpfh_corr(ref, src, mutual_filter)
-    T = np.asarray(result.transformation, dtype=np.float64).copy()
-    ok = len(result.correspondence_set) >= 3
     return BaselineResult(
-        T,
+        result.T,
         corr,
         ms,
-        "ok" if ok else "failed",
-        "" if ok else "RANSAC found fewer than 3 inliers",
+        "ok" if result.found else "failed",
+        "" if result.found else "RANSAC found fewer than 3 inliers",
         {
-            "fitness": float(result.fitness),
-            "inlier_rmse": float(result.inlier_rmse),
-            "ransac_inliers": len(result.correspondence_set),
-            "points": [int(ref.points.shape[0]), int(src.points.shape[0])],
+            "fitness": result.fitness,
+            "inlier_rmse": result.inlier_rmse,
+            "ransac_inliers": result.inliers,
+            "points": list(result.points),
         },
     )
 
@@ -206,22 +178,21 @@ def fpfh_icp(
         src.pcd,
         ref.pcd,
         dist,
-        result.transformation,
+        result.T,
         reg.TransformationEstimationPointToPlane(),
         reg.ICPConvergenceCriteria(max_iteration=int(icp_iterations)),
     )
     ms = (time.perf_counter() - t0) * 1e3
     corr = _fpfh_corr(ref, src, mutual_filter)
     T = np.asarray(icp.transformation, dtype=np.float64).copy()
-    ok = len(result.correspondence_set) >= 3
     return BaselineResult(
         T,
         corr,
         ms,
-        "ok" if ok else "failed",
-        "" if ok else "RANSAC found fewer than 3 inliers",
+        "ok" if result.found else "failed",
+        "" if result.found else "RANSAC found fewer than 3 inliers",
         {
-            "ransac_fitness": float(result.fitness),
+            "ransac_fitness": result.fitness,
             "icp_fitness": float(icp.fitness),
             "icp_inlier_rmse": float(icp.inlier_rmse),
             "icp_distance": dist,

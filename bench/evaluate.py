@@ -55,14 +55,21 @@ def _baseline_method(name: str) -> MethodFn:
 
 
 def _bundle_method(
-    bundle_dir: Path, threads: int, refine: str = "icp", acceptance: str = "off", model_scale: str | float = "auto"
+    bundle_dir: Path,
+    threads: int,
+    refine: str = "icp",
+    acceptance: str = "off",
+    model_scale: str | float = "auto",
+    fallback: str = "off",
 ) -> MethodFn:
     from dinoreg_edge.runtime.pipeline import Registrar
 
     # by default the registration itself, every estimate kept: RR counts how often the pose is
     # right (the acceptance rule's own false-accept / false-reject rates are bench/acceptance.py's
     # job); acceptance 'bundle' measures what register / run return, a refused pair counting as missed
-    registrar = Registrar(bundle_dir, threads=threads, refine=refine, acceptance=acceptance, model_scale=model_scale)
+    registrar = Registrar(
+        bundle_dir, threads=threads, refine=refine, acceptance=acceptance, model_scale=model_scale, fallback=fallback
+    )
 
     def run(rc, rd, sc, sd, K, T_gt):
         t0 = time.perf_counter()
@@ -136,10 +143,10 @@ def _checkpoint_method(path: Path, threads: int) -> MethodFn:
 
 def _make_method(method: tuple[str, Any] | tuple[str, Any, str], threads: int) -> tuple[str, MethodFn]:
     if not isinstance(method, (tuple, list)) or not (
-        len(method) == 2 or (len(method) in (3, 4, 5) and method[0] == "bundle")
+        len(method) == 2 or (len(method) in (3, 4, 5, 6) and method[0] == "bundle")
     ):
         raise InputError(
-            "method must be ('bundle', dir[, refine[, acceptance[, model_scale]]]), ('checkpoint', path) "
+            "method must be ('bundle', dir[, refine[, acceptance[, model_scale[, fallback]]]]), ('checkpoint', path) "
             f"or ('baseline', name), got {method!r}"
         )
     kind, arg = method[0], method[1]
@@ -150,13 +157,15 @@ def _make_method(method: tuple[str, Any] | tuple[str, Any, str], threads: int) -
             raise InputError(f"bundle folder not found: {arg}")
         refine = parse_mode("refine", method[2] if len(method) >= 3 else "icp").value
         acceptance = method[3] if len(method) >= 4 else "off"
-        scale = ModelScaleRule.parse(method[4] if len(method) == 5 else "auto")
+        scale = ModelScaleRule.parse(method[4] if len(method) >= 5 else "auto")
+        fallback = parse_mode("fallback", method[5] if len(method) == 6 else "off").value
         label = (
             f"bundle:{arg} refine={refine}"
             + ("" if acceptance == "off" else f" acceptance={acceptance}")
             + ("" if scale.fixed is None else f" model_scale={scale.label}")
+            + ("" if fallback == "off" else f" fallback={fallback}")
         )
-        return label, _bundle_method(Path(arg), threads, refine, acceptance, scale)
+        return label, _bundle_method(Path(arg), threads, refine, acceptance, scale, fallback)
     if kind == "checkpoint":
         if not Path(arg).is_file():
             raise InputError(f"checkpoint not found: {arg}")

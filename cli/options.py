@@ -46,6 +46,14 @@ MODEL_SCALE_HELP = (
     "depth) or a number >= 1 (the network sees lengths divided by it; 1: metres)."
 )
 ModelScale = Annotated[str, typer.Option("--model-scale", help=MODEL_SCALE_HELP)]
+FALLBACK_HELP = (
+    "When the learned estimate is refused: classical (FPFH + RANSAC on the dense clouds, refined by ICP "
+    "and judged by the dense view check; its pose is returned when verified) or off (default)."
+)
+Fallback = Annotated[str, typer.Option("--fallback", help=FALLBACK_HELP)]
+FallbackModes = Annotated[
+    list[str] | None, typer.Option("--fallback", help=FALLBACK_HELP + " Repeatable: one row per mode (bundles only).")
+]
 
 # the benchmarks' (`dinoreg-edge bench ...`) shared options
 BundleDir = Annotated[Path, typer.Option("--bundle", help="Exported bundle folder.")]

@@ -9,7 +9,7 @@ from pathlib import Path
 import typer
 
 from dinoreg_edge.cli.errors import EXIT_FAILED
-from dinoreg_edge.cli.options import Acceptance, JsonStdout, ModelScale, Refine, Threads
+from dinoreg_edge.cli.options import Acceptance, Fallback, JsonStdout, ModelScale, Refine, Threads
 
 
 def command(
@@ -25,6 +25,7 @@ def command(
     refine: Refine = "icp",
     acceptance: Acceptance = "bundle",
     model_scale: ModelScale = "auto",
+    fallback: Fallback = "off",
 ) -> None:
     """Register one RGB-D pair: the transform mapping source points into the reference frame.
 
@@ -45,7 +46,7 @@ def command(
 
     # checked before the images are read
     settings = RegistrationSettings.build(
-        threads=threads, refine=refine, acceptance=acceptance, model_scale=model_scale
+        threads=threads, refine=refine, acceptance=acceptance, model_scale=model_scale, fallback=fallback
     )
     if not intrinsics.is_file():
         raise InputError(f"intrinsics file not found: {intrinsics}")

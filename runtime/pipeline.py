@@ -24,16 +24,17 @@ import numpy as np
 from dinoreg_edge.errors import ConfigError, GeometryError, InputError
 from dinoreg_edge.runtime.acceptance import AcceptanceRule, free_space_violation
 from dinoreg_edge.runtime.bundle import Bundle
+from dinoreg_edge.runtime.classical import MIN_RANSAC_INLIERS, ClassicalSettings, classical_estimate
 from dinoreg_edge.runtime.feeds import fine_feeds, fusion_feeds, patch_points
 from dinoreg_edge.runtime.frame_preparer import FramePreparer, ViewNeeds
 from dinoreg_edge.runtime.frames import CloudInput, FrameInput, LidarInput, PreparedFrame, RgbdInput
-from dinoreg_edge.runtime.icp import IcpSettings, IcpTarget, refine_with_icp
+from dinoreg_edge.runtime.icp import IcpSettings, IcpTarget, cap_points, coarse_to_fine_icp, refine_with_icp
 from dinoreg_edge.runtime.lgr import inlier_mask, local_to_global_registration
 from dinoreg_edge.runtime.matching import Correspondences, extract_correspondences, superpoint_matching
 from dinoreg_edge.runtime.model_scale import pose_to_metres, to_metres
 from dinoreg_edge.runtime.model_spec import RuntimeModelSpec
 from dinoreg_edge.runtime.result import FrameStages, PairEstimate, RegistrationResult
-from dinoreg_edge.runtime.settings import AcceptanceMode, RefineMode, RegistrationSettings
+from dinoreg_edge.runtime.settings import AcceptanceMode, FallbackMode, RefineMode, RegistrationSettings
 from dinoreg_edge.runtime.stage_timer import StageTimer
 from dinoreg_edge.runtime.tracking import TrackingSettings, TrackOutcome, track_with_icp
 from dinoreg_edge.runtime.view_check import view_agreement
@@ -107,6 +108,7 @@ class Registrar:
             self.max_points,
             ViewNeeds(view_rule is not None, view_rule is not None and view_rule.min_detail_correlation > -1.0),
         )
+        self.classical = ClassicalSettings()
         self._pair_pool: ThreadPoolExecutor | None = None  # prepare_rgbd_pair's two workers, made on first use
 
     def _acceptance_rule(self, rule: AcceptanceRule | None | str) -> AcceptanceRule | None:
@@ -181,8 +183,18 @@ class Registrar:
         Both frames run the model at the pair's model scale (:meth:`pair_scale`); the network's output
         is in model units, the pose, the correspondences, ICP and the acceptance rule in metres. When
         ICP does not verify an estimate of a coarse automatic scale, the pair is registered again at
-        scale 1 and that result is returned (``first_model_scale`` says so).
+        scale 1 and that result is returned (``first_model_scale`` says so). When the learned answer is
+        refused and ``fallback`` is 'classical', the classical second opinion runs
+        (:meth:`_classical_step`); its pose, when verified, is returned instead (``method='classical'``).
         """
+        learned = self._learned(ref, src)
+        if learned.ok or self.settings.fallback is FallbackMode.OFF:
+            return learned
+        return self._classical_step(ref, src, learned)
+
+    def _learned(self, ref: PreparedFrame, src: PreparedFrame) -> RegistrationResult:
+        """The model's answer: at the pair's model scale, and again at scale 1 when ICP does not verify
+        a coarse automatic estimate."""
         first = self.register_at(ref, src, self.pair_scale(ref, src))
         again = self._second_opinion_scale(first, ref, src)
         if again is None:
@@ -355,6 +367,57 @@ class Registrar:
             lambda: free_space_violation(ref.fine_points_m, src.fine_points_m, T),
             lambda: None if ref.view is None or src.view is None else view_agreement(ref.view, src.view, T),
         )
+
+    def _classical_step(
+        self, ref: PreparedFrame, src: PreparedFrame, learned: RegistrationResult
+    ) -> RegistrationResult:
+        """The classical second opinion (docs/design.md, step 11): FPFH + RANSAC on the frames' dense
+        clouds (:mod:`runtime.classical`), refined by ICP, judged by the dense view check; its pose
+        when verified, else ``learned`` with both candidates' verdicts."""
+        timer, verdicts = StageTimer(), {"learned": {"status": learned.status, "reason": learned.reason}}
+        with timer.stage("classical"):
+            estimate = classical_estimate(self._dense_points(ref), self._dense_points(src), self.classical)
+        verdict: dict[str, Any] = estimate.to_json()
+        T, fitness = estimate.T, 0.0
+        if estimate.found:
+            with timer.stage("classical_icp"):
+                T, fitness = self._classical_icp(ref, src, estimate.T)
+            with timer.stage("classical_verify"):
+                refused = self._classical_rejection(ref, src, T)
+        else:
+            refused = f"RANSAC found {estimate.inliers} inliers (need {MIN_RANSAC_INLIERS})"
+        verdicts["classical"] = {
+            **verdict,
+            "status": "failed" if refused else "ok",
+            "reason": refused or "",
+            "T": np.round(T, 6).tolist(),
+        }
+        learned = learned.with_timings(learned.frame_ms, timer.ms)
+        if refused is not None:
+            return dataclasses.replace(learned, candidates=verdicts)
+        return RegistrationResult.classical(T, estimate.inliers, fitness, learned, verdicts)
+
+    def _dense_points(self, frame: PreparedFrame) -> np.ndarray:
+        """(N, 3) metres: the frame's densest cloud (an RGB-D frame's dense cloud, else its ICP cloud,
+        else its fine points)."""
+        if frame.dense is not None:
+            return frame.dense.points
+        return frame.fine_points_m if frame.icp_cloud is None else frame.icp_cloud
+
+    def _classical_icp(self, ref: PreparedFrame, src: PreparedFrame, T: np.ndarray) -> tuple[np.ndarray, float]:
+        """RANSAC's pose refined by the runtime's ICP, coarse to fine (its own when ICP diverges), and the fitness."""
+        cloud = cap_points(np.asarray(self._dense_points(src), np.float64), self.icp.max_source_points)
+        T_icp, fitness, _ = coarse_to_fine_icp(self._icp_target(ref), cloud, T, self.icp, self.threads)
+        return (T_icp, float(fitness)) if np.isfinite(T_icp).all() else (T, 0.0)
+
+    def _classical_rejection(self, ref: PreparedFrame, src: PreparedFrame, T: np.ndarray) -> str | None:
+        """Why the classical pose is not trusted, or None: the dense view check of the acceptance rule
+        (a pose without learned support is judged as a tracked one is); every pose with the rule off."""
+        if self.acceptance is None:
+            return None
+        if self.acceptance.view is None or ref.view is None or src.view is None:
+            return "no depth view of both frames to verify a classical pose"
+        return self.acceptance.view.view_rejection(view_agreement(ref.view, src.view, T))
 
     def _second_opinion_scale(self, first: RegistrationResult, ref: PreparedFrame, src: PreparedFrame) -> float | None:
         """The scale to register again at (:meth:`ModelScaleRule.second_opinion_scale`), or None; a

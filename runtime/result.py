@@ -66,6 +66,10 @@ class RegistrationResult:
         first_model_scale: the coarser scale tried first when ICP did not verify its estimate and the
             pair was registered again at ``model_scale`` (its pair stage timings are added to
             ``pair_ms``); None when the pair ran at one scale.
+        method: where ``T`` came from: 'learned' (the model), 'classical' (the FPFH + RANSAC second
+            opinion, :mod:`runtime.classical`) or 'tracked' (a verified motion prediction).
+        candidates: when the classical second opinion ran, each candidate's verdict
+            (``{"learned": {...}, "classical": {...}}``); None otherwise.
     """
 
     status: str
@@ -87,6 +91,8 @@ class RegistrationResult:
     tracking: dict[str, Any] | None = None
     model_scale: float = 1.0
     first_model_scale: float | None = None
+    method: str = "learned"
+    candidates: dict[str, Any] | None = None
 
     @property
     def ok(self) -> bool:
@@ -203,6 +209,32 @@ class RegistrationResult:
             superpoint_pairs=np.zeros((0, 2), np.int64),
             pair_ms=dict(pair_ms),
             tracking=outcome.to_json(),
+            method="tracked",
+        )
+
+    @classmethod
+    def classical(
+        cls, T: np.ndarray, inliers: int, fitness: float, learned: RegistrationResult, candidates: dict[str, Any]
+    ) -> RegistrationResult:
+        """The classical candidate ``T`` (4, 4), verified, returned in place of the refused ``learned``
+        result: ``inliers`` = RANSAC's inliers, ``confidence`` = the ICP fitness; the learned estimate
+        stays in ``T_lgr`` / ``refinement``, its timings and model scale are kept."""
+        z3 = np.zeros((0, 3))
+        return dataclasses.replace(
+            learned,
+            status="ok",
+            reason="",
+            T=T,
+            ref_points=z3,
+            src_points=z3,
+            scores=np.zeros(0),
+            inlier_mask=np.zeros(0, bool),
+            inliers=int(inliers),
+            num_correspondences=0,
+            confidence=float(fitness),
+            patch_index=None,
+            method="classical",
+            candidates=candidates,
         )
 
     # ------------------------------------------------------------------ derived results
@@ -241,4 +273,6 @@ class RegistrationResult:
             "model_scale": float(self.model_scale),
             **({} if self.first_model_scale is None else {"first_model_scale": float(self.first_model_scale)}),
             **({} if self.tracking is None else {"tracking": self.tracking}),
+            "method": self.method,
+            **({} if self.candidates is None else {"candidates": self.candidates}),
         }

@@ -1,7 +1,7 @@
 """The registration settings: one typed object that ``deploy.yaml``, the commands and Python callers build.
 
 :class:`RegistrationSettings` holds what a :class:`~dinoreg_edge.runtime.pipeline.Registrar` and a
-stream need (threads, point budget, refine / acceptance / tracking modes, model scale, arena).
+stream need (threads, point budget, refine / acceptance / tracking / fallback modes, model scale, arena).
 ``deploy.yaml``'s ``runtime:`` section is this object plus the stream's budgets
 (:class:`app.deploy_config.RuntimeConfig` extends it), and every command builds it through
 :func:`cli.options` helpers, so a default or a check lives in one place (docs/design.md, "Settings").
@@ -55,7 +55,20 @@ class TrackingMode(_Mode):
     OFF = "off"
 
 
-MODE_ENUMS: dict[str, type[enum.Enum]] = {"refine": RefineMode, "acceptance": AcceptanceMode, "tracking": TrackingMode}
+class FallbackMode(_Mode):
+    """When the learned estimate is refused: a classical second opinion (FPFH + RANSAC on the dense
+    clouds, refined by ICP, judged by the dense view check), or nothing."""
+
+    CLASSICAL = "classical"
+    OFF = "off"
+
+
+MODE_ENUMS: dict[str, type[enum.Enum]] = {
+    "refine": RefineMode,
+    "acceptance": AcceptanceMode,
+    "tracking": TrackingMode,
+    "fallback": FallbackMode,
+}
 # older spellings of "off", accepted with a deprecation warning
 DEPRECATED_OFF = ("none",)
 
@@ -99,6 +112,7 @@ class RegistrationSettings(BaseModel):
         refine: what runs after LGR (:class:`RefineMode`).
         acceptance: whether the bundle's acceptance rule turns untrusted estimates into ``failed``.
         tracking: whether a stream verifies predicted motion by ICP before running the model.
+        fallback: what runs when the learned estimate is refused (:class:`FallbackMode`).
         model_scale: the network's unit of length: 'auto' (per pair) or a number >= 1
             (:mod:`runtime.model_scale`).
         bounded_memory: no ONNX Runtime memory arena (long-running streams: memory must not grow).
@@ -111,10 +125,11 @@ class RegistrationSettings(BaseModel):
     refine: RefineMode = RefineMode.ICP
     acceptance: AcceptanceMode = AcceptanceMode.BUNDLE
     tracking: TrackingMode = TrackingMode.ICP
+    fallback: FallbackMode = FallbackMode.OFF  # on once the verifier keeps right classical poses (docs/accuracy.md)
     model_scale: str | float = "auto"
     bounded_memory: bool = False
 
-    @field_validator("refine", "acceptance", "tracking", mode="before")
+    @field_validator("refine", "acceptance", "tracking", "fallback", mode="before")
     @classmethod
     def _mode(cls, value: Any, info: Any) -> Any:
         try:

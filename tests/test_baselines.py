@@ -182,7 +182,9 @@ def test_bench_refine_modes_give_a_row_each(tiny_pairs, tiny_bundle, tmp_path):
     runs = json.loads((tmp_path / "r.json").read_text())["runs"]
     assert [r["method"] for r in runs] == [f"bundle:{bundle} refine=icp", f"bundle:{bundle} refine=off"]
     assert len({r["per_pair_csv"] for r in runs}) == 2
-    with pytest.raises(InputError, match=r"\('bundle', dir\[, refine\[, acceptance\[, model_scale\]\]\]\)"):
+    with pytest.raises(
+        InputError, match=r"\('bundle', dir\[, refine\[, acceptance\[, model_scale\[, fallback\]\]\]\]\)"
+    ):
         E.run_benchmark(tiny_pairs, method=("baseline", "sift", "icp"))
 
 

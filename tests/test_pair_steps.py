@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -107,3 +108,67 @@ def test_a_refused_estimate_returns_the_identity_and_keeps_the_estimate(registra
     assert refused.status == "failed" and refused.reason.startswith("not accepted")
     np.testing.assert_array_equal(refused.T, np.eye(4))
     assert refused.T_lgr is not None and refused.refinement is not None and refused.inliers > 0
+
+
+def test_the_classical_second_opinion_returns_a_verified_pose_when_the_learned_one_fails(
+    registrar, kitchen, monkeypatch
+):
+    """runtime/classical.py: with the learned path failing (LGR made unsuccessful) and the rule off,
+    the FPFH + RANSAC candidate, refined by ICP, is returned (method 'classical'), near the ground truth."""
+    require(REDKITCHEN)
+    _, _, _, p0 = load_rgbd(REDKITCHEN, 0)
+    _, _, _, p1 = load_rgbd(REDKITCHEN, 20)
+    T_gt = np.linalg.solve(p0, p1)
+    real = pipeline.local_to_global_registration
+    monkeypatch.setattr(
+        pipeline,
+        "local_to_global_registration",
+        lambda *a, **k: dataclasses.replace(real(*a, **k), success=False, message="too few inliers (test)"),
+    )
+    unchecked = Registrar(registrar.bundle, registrar.settings, acceptance_rule=None, fallback="classical")
+    result = unchecked.register_rgbd(*kitchen)
+    assert result.ok and result.method == "classical" and result.to_json()["method"] == "classical"
+    rre = np.degrees(np.arccos(np.clip((np.trace(result.T[:3, :3].T @ T_gt[:3, :3]) - 1) / 2, -1, 1)))
+    assert rre < 3.0 and np.linalg.norm(result.T[:3, 3] - T_gt[:3, 3]) < 0.08, (rre, result.T, T_gt)
+    learned, classical = result.candidates["learned"], result.candidates["classical"]
+    assert learned == {"status": "failed", "reason": "too few inliers (test)"} and classical["status"] == "ok"
+    assert classical["ransac_inliers"] >= 3 and {"classical", "classical_icp", "lgr"} <= set(result.timings_ms)
+    assert result.T_lgr is not None  # the learned estimate, kept for diagnosis
+    off = Registrar(registrar.bundle, registrar.settings, acceptance_rule=None).register_rgbd(*kitchen)
+    assert off.status == "failed" and off.method == "learned" and off.candidates is None  # fallback off: as before
+
+
+def test_the_classical_pose_of_another_place_is_refused(registrar, kitchen):
+    """Two frames of different places: the learned answer is refused and so is the classical one (the
+    dense view check judges it); the result names both verdicts and returns the identity."""
+    shelf = require(REDKITCHEN.parent / "apc-shelf" / "seq-A")
+    c2, d2, K2, _ = load_rgbd(shelf, 0)
+    c0, d0, _, _, K = kitchen
+    with_fallback = Registrar(registrar.bundle, registrar.settings, fallback="classical")
+    ref = with_fallback.prepare_rgbd(c0, d0, K, lazy=True)
+    src = with_fallback.prepare_rgbd(c2, d2, K2, lazy=True)
+    result = with_fallback.register(ref, src)
+    assert result.status == "failed" and result.method == "learned"
+    np.testing.assert_array_equal(result.T, np.eye(4))
+    assert result.candidates["classical"]["status"] == "failed" and result.candidates["classical"]["reason"]
+
+
+def test_open3d_loads_only_on_the_classical_path():
+    """A pair the learned path settles never imports Open3D (the edge process's memory)."""
+    import subprocess
+    import sys
+
+    require(REDKITCHEN)
+    probe = (
+        "import sys\n"
+        "from realdata import REDKITCHEN, load_rgbd\n"
+        "from dinoreg_edge.data.locations import MODELS_DIR\n"
+        "from dinoreg_edge.runtime.pipeline import Registrar\n"
+        "c0, d0, K, _ = load_rgbd(REDKITCHEN, 0); c1, d1, _, _ = load_rgbd(REDKITCHEN, 20)\n"
+        "r = Registrar(MODELS_DIR / 'default-int8', fallback='classical').register_rgbd(c0, d0, c1, d1, K)\n"
+        "assert r.ok and r.method == 'learned', (r.status, r.reason)\n"
+        "assert 'open3d' not in sys.modules\n"
+    )
+    tests = str(Path(__file__).resolve().parent)
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300, cwd=tests)
+    assert done.returncode == 0, done.stderr

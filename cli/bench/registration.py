@@ -9,7 +9,7 @@ from typing import Annotated, Any
 
 import typer
 
-from dinoreg_edge.cli.options import MODEL_SCALE_HELP, JsonOut, PairsRoot, RefineModes, Threads
+from dinoreg_edge.cli.options import MODEL_SCALE_HELP, FallbackModes, JsonOut, PairsRoot, RefineModes, Threads
 from dinoreg_edge.cli.progress import progress
 from dinoreg_edge.core.paths import check_output_file
 from dinoreg_edge.errors import InputError
@@ -44,6 +44,7 @@ def command(
             "--model-scale", help=MODEL_SCALE_HELP + " Repeatable: one row per scale (bundles only; default auto)."
         ),
     ] = None,
+    fallback: FallbackModes = None,
     bin: Annotated[
         list[str] | None,
         typer.Option("--bin", help="Only pairs of this overlap bin (3DMatch, 3DLoMatch); repeat for a row per bin."),
@@ -76,8 +77,9 @@ def command(
     modes = [parse_mode("refine", m).value for m in as_list(refine)] or ["icp"]
     acceptance = parse_mode("acceptance", acceptance).value  # checked before any pair is registered
     scales = [ModelScaleRule.parse(x).label for x in as_list(model_scale)] or ["auto"]
+    fallbacks = [parse_mode("fallback", f).value for f in as_list(fallback)] or ["off"]
     chosen = (
-        [("bundle", v, m, acceptance, x) for v in as_list(bundle) for m in modes for x in scales]
+        [("bundle", v, m, acceptance, x, f) for v in as_list(bundle) for m in modes for x in scales for f in fallbacks]
         + [("checkpoint", v) for v in as_list(checkpoint)]
         + [("baseline", v) for v in as_list(baseline)]
     )
