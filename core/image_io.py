@@ -1,12 +1,21 @@
 """Reading colour and depth images with clear errors (OpenCV decoding), shared by every package.
 
-Truncated PNG / JPEG files are refused: OpenCV decodes a truncated JPEG to a half-grey image
-without complaint, which would be a silent wrong answer. A file cut short and then given an
-end-of-image marker passes the marker check, so the decoded image is checked too: libjpeg fills the
-MCUs (8x8 or 16x16 pixel blocks) it has no data for with exactly (128, 128, 128), and a last MCU of
-pure 128 grey is refused. (A genuine photo never ends in an exactly uniform 128 block; a synthetic
-image with a flat 128 grey corner would, and is refused with a message that says why.) A
-progressive JPEG cut in a later scan decodes blurred rather than grey and is not detected.
+Truncated and corrupt PNG / JPEG files are refused: OpenCV decodes a damaged JPEG without complaint
+(random bytes in its middle leave ~40 % of the pixels wrong; a cut file comes out half grey), which
+would be a silent wrong answer.
+
+* A JPEG the decoder warns about is refused with the decoder's words. libjpeg reports the damage it
+  decodes around ("Corrupt JPEG data: premature end of data segment", "... bad Huffman code",
+  "Premature end of JPEG file", ...) only as a line on stderr, and OpenCV has no hook for it (nor
+  does Pillow, whose decoder drops these warnings: it misses a file cut and given an end marker), so
+  a JPEG decode listens on file descriptor 2 (:func:`_jpeg_warnings`): the decoder's warning lines are
+  kept for the error, anything else written there meanwhile (another thread's log) is passed on.
+* A JPEG without an end-of-image marker, a PNG without IEND: refused before decoding.
+* A JPEG cut short and given an end marker whose last MCU (8x8 or 16x16 pixel block) decodes to
+  exactly (128, 128, 128), libjpeg's fill for missing data, is refused too (the second line of
+  defence, for a process without a stderr to listen on). A genuine photo never ends in an exactly
+  uniform 128 block; a synthetic image with a flat 128 grey corner would, and is refused with a
+  message that says why.
 
 Limits, checked before anything is decoded (a FIFO would block the read forever, ``/dev/zero``
 would fill the memory, a small PNG can declare a 100 000 x 100 000 image):
@@ -19,7 +28,12 @@ would fill the memory, a small PNG can declare a 100 000 x 100 000 image):
 
 from __future__ import annotations
 
+import contextlib
+import os
 import struct
+import tempfile
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -44,6 +58,20 @@ MAX_IMAGE_PIXELS = 100_000_000
 _JPEG_FILL = 128
 # JPEG start-of-frame markers (SOF0..SOF15 without DHT C4, JPG C8, DAC CC): they carry the size.
 _JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+# How libjpeg(-turbo)'s warnings begin (jerror.h, the JWRN_* messages): it decodes on after each and
+# prints only the first of a file on stderr. Any of them means the pixels are not the file's.
+_LIBJPEG_WARNINGS = (
+    "Corrupt JPEG data",  # extraneous bytes, premature end of data segment, bad Huffman / arithmetic code, ...
+    "Premature end of JPEG file",
+    "Inconsistent progression sequence",
+    "Invalid SOS parameters for sequential JPEG",
+    "Unknown Adobe color transform code",
+    "Warning: unknown JFIF revision number",
+    "Application transferred too many scanlines",
+)
+_STDERR = 2
+# One decode at a time listens on stderr (two would restore each other's descriptor wrongly).
+_stderr_lock = threading.Lock()
 
 
 class ImageReadError(InputError):
@@ -145,13 +173,47 @@ def _check_pixels(path: Path, width: int, height: int) -> None:
         )
 
 
+@contextlib.contextmanager
+def _jpeg_warnings() -> Iterator[list[str]]:
+    """The libjpeg warnings written on stderr (fd 2) while the block runs; other text there is passed on.
+
+    Without a stderr (fd 2 closed) nothing is listened to: the decoder has nowhere to say anything.
+    """
+    said: list[str] = []
+    with _stderr_lock:
+        try:
+            saved = os.dup(_STDERR)
+        except OSError:
+            yield said
+            return
+        with tempfile.TemporaryFile() as sink:
+            os.dup2(sink.fileno(), _STDERR)
+            try:
+                yield said
+            finally:
+                os.dup2(saved, _STDERR)
+                os.close(saved)
+                sink.seek(0)
+                for line in sink.read().decode("utf-8", "replace").splitlines(keepends=True):
+                    if line.startswith(_LIBJPEG_WARNINGS):
+                        said.append(line.strip())
+                    else:
+                        os.write(_STDERR, line.encode())
+
+
 def _decode(path: Path, data: bytes, flags: int) -> np.ndarray:
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    jpeg = data.startswith(_JPEG_SOI)
+    with _jpeg_warnings() if jpeg else contextlib.nullcontext([]) as warnings:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    if image is not None and jpeg:
+        _check_jpeg_tail(path, data, image)  # first: "truncated" says more than the decoder's warning
+    if warnings:
+        raise ImageReadError(
+            f"{path}: corrupt JPEG (the decoder says: {warnings[0]}): its pixels are not the picture's"
+        )
     if image is None:
         raise ImageReadError(f"{path}: OpenCV cannot decode it as an image")
     _check_pixels(path, image.shape[1], image.shape[0])  # formats whose header is not read above
-    if data.startswith(_JPEG_SOI):
-        _check_jpeg_tail(path, data, image)
     return image
 
 

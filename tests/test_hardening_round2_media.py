@@ -1,0 +1,84 @@
+"""M14 "Hardening, second round", media inputs: items 10 (corrupt JPEGs), 19 (the cache folder without a
+usable HOME), 20 (a serial LiDAR at the wrong baud rate) and 21e (a huge image against a small calibration)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from realdata import REDKITCHEN, require
+from test_hardening_inputs import _frame_args, _register
+
+from dinoreg_edge.core.image_io import ImageReadError, read_color, read_depth
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ---------------------------------------------------------------------------------------------- item 10
+def _corrupt_copies(folder: Path) -> dict[str, Path]:
+    """A real frame with 300 random bytes in the middle (three seeds), and cut at 97 / 99 % with an end marker."""
+    data = (require(REDKITCHEN) / "frame-000000.color.jpg").read_bytes()
+    out = {}
+    for seed in range(3):
+        noise = np.random.default_rng(seed).integers(0, 256, 300, dtype=np.uint8).tobytes()
+        middle = len(data) // 2
+        out[f"noise{seed}"] = data[:middle] + noise + data[middle + 300 :]
+    for percent in (97, 99):
+        out[f"cut{percent}"] = data[: len(data) * percent // 100] + b"\xff\xd9"
+    paths = {}
+    for name, body in out.items():
+        paths[name] = folder / f"{name}.jpg"
+        paths[name].write_bytes(body)
+    return paths
+
+
+def test_item10_a_jpeg_the_decoder_warns_about_is_refused_quietly(tmp_path, capfd):
+    for name, path in _corrupt_copies(tmp_path).items():
+        # the cut files, and noise2, decoded without a word before; noise0 / noise1 end in libjpeg's grey
+        said = r"truncated JPEG \(its last 16x16 block" if name in ("noise0", "noise1") else r"corrupt JPEG"
+        with pytest.raises(ImageReadError, match=rf"{name}.jpg: {said}"):
+            read_color(path)
+    # libjpeg's own warning text does not reach stderr raw (the message above carries it).
+    err = capfd.readouterr().err
+    assert "Corrupt JPEG" not in err and "Premature end" not in err, err
+
+
+def test_item10_register_refuses_a_corrupt_jpeg_with_one_line(tmp_path, monkeypatch, capfd):
+    noisy = _corrupt_copies(tmp_path)["noise2"]
+    args = _frame_args(0, 20)
+    args[args.index("--src-color") + 1] = str(noisy)
+    result = _register(monkeypatch, *args, "--intrinsics", str(REDKITCHEN / "camera-intrinsics.txt"))
+    assert result.exit_code == 2, result.output
+    assert result.stderr.startswith("error: ") and result.stderr.count("\n") == 1, result.stderr
+    assert "noise2.jpg: corrupt JPEG (the decoder says: Corrupt JPEG data" in result.stderr
+    assert "Corrupt JPEG" not in capfd.readouterr().err
+
+
+def test_item10_correct_images_decode_exactly_as_cv2_imread(capfd):
+    scan = require(REDKITCHEN)
+    for k in range(0, 500, 50):
+        color = scan / f"frame-{k:06d}.color.jpg"
+        np.testing.assert_array_equal(read_color(color), cv2.imread(str(color), cv2.IMREAD_COLOR))
+        depth = scan / f"frame-{k:06d}.depth.png"
+        raw = cv2.imread(str(depth), cv2.IMREAD_UNCHANGED)
+        expected = np.where(np.isin(raw, (0, 65535)), 0.0, raw.astype(np.float32) / np.float32(1000.0))
+        np.testing.assert_array_equal(read_depth(depth), expected)
+    assert capfd.readouterr().err == ""
+
+
+def test_item10_other_stderr_text_written_during_a_decode_is_kept(tmp_path, capfd, monkeypatch):
+    """The decoder's warnings are listened for on stderr; text that is not the decoder's goes through."""
+    import dinoreg_edge.core.image_io as image_io
+
+    real = cv2.imdecode
+
+    def chatty(buf, flags):
+        os.write(2, b"another thread says hello\n")
+        return real(buf, flags)
+
+    monkeypatch.setattr(image_io.cv2, "imdecode", chatty)
+    assert read_color(REDKITCHEN / "frame-000000.color.jpg").shape == (480, 640, 3)
+    assert "another thread says hello" in capfd.readouterr().err
