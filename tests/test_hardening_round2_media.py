@@ -4,6 +4,9 @@ usable HOME), 20 (a serial LiDAR at the wrong baud rate) and 21e (a huge image a
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
+import tempfile
 from pathlib import Path
 
 import cv2
@@ -82,3 +85,55 @@ def test_item10_other_stderr_text_written_during_a_decode_is_kept(tmp_path, capf
     monkeypatch.setattr(image_io.cv2, "imdecode", chatty)
     assert read_color(REDKITCHEN / "frame-000000.color.jpg").shape == (480, 640, 3)
     assert "another thread says hello" in capfd.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------- item 19
+def _no_cache_env(monkeypatch) -> None:
+    for name in ("DINOREG_CACHE_DIR", "XDG_CACHE_HOME", "MPLCONFIGDIR"):
+        monkeypatch.delenv(name, raising=False)
+
+
+@pytest.mark.parametrize("home", ["", None, "file"])
+def test_item19_cache_folder_without_a_usable_home_is_a_private_temporary_one(tmp_path, monkeypatch, home):
+    from dinoreg_edge.core.plotting import project_cache_dir
+
+    _no_cache_env(monkeypatch)
+    if home is None:
+        monkeypatch.delenv("HOME", raising=False)
+    elif home == "file":  # HOME is not a folder: ~/.cache cannot be made (as on a read-only filesystem)
+        (tmp_path / "home").write_text("")
+        monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    else:
+        monkeypatch.setenv("HOME", home)
+    cache = project_cache_dir()
+    assert cache.parent == Path(tempfile.gettempdir()) and "dinoreg-edge" in cache.name, cache
+    assert cache.is_dir() and cache.stat().st_uid == os.getuid() and cache.stat().st_mode & 0o077 == 0
+    assert not Path("/.cache/dinoreg-edge").exists()
+
+
+def test_item19_cache_folder_order_is_kept(tmp_path, monkeypatch):
+    from dinoreg_edge.core.plotting import project_cache_dir
+
+    _no_cache_env(monkeypatch)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert project_cache_dir() == tmp_path / ".cache" / "dinoreg-edge"
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert project_cache_dir() == tmp_path / "xdg" / "dinoreg-edge"
+    monkeypatch.setenv("DINOREG_CACHE_DIR", str(tmp_path / "mine"))
+    assert project_cache_dir() == tmp_path / "mine"
+
+
+def test_item19_a_figure_with_an_unwritable_home_says_nothing(tmp_path):
+    home = tmp_path / "home"
+    home.write_text("")  # not a folder: nothing can be made under it
+    env = {k: v for k, v in os.environ.items() if k not in ("DINOREG_CACHE_DIR", "XDG_CACHE_HOME", "MPLCONFIGDIR")}
+    env.update(HOME=str(home), PYTHONPATH=os.environ.get("PYTHONPATH", ""))
+    script = (
+        "import os\nfrom dinoreg_edge.core.plotting import headless_pyplot\nplt = headless_pyplot()\n"
+        f"plt.figure(); plt.plot([0, 1]); plt.savefig({str(tmp_path / 'f.png')!r})\nprint(os.environ['MPLCONFIGDIR'])"
+    )
+    run = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+    # matplotlib's own "building the font cache" note (after 5 s on a first run) is the one line allowed
+    said = [line for line in run.stderr.splitlines() if "building the font cache" not in line]
+    assert run.returncode == 0 and said == [], run.stderr
+    assert Path(run.stdout.strip()).parent.parent == Path(tempfile.gettempdir()), run.stdout
