@@ -3,6 +3,7 @@ usable HOME), 20 (a serial LiDAR at the wrong baud rate) and 21e (a huge image a
 
 from __future__ import annotations
 
+import logging
 import os
 import subprocess
 import sys
@@ -14,6 +15,7 @@ import numpy as np
 import pytest
 from realdata import REDKITCHEN, require
 from test_hardening_inputs import _frame_args, _register
+from test_serial_lidar import FakePort, LD06Stream, port_sequence
 
 from dinoreg_edge.core.image_io import ImageReadError, read_color, read_depth
 
@@ -137,3 +139,52 @@ def test_item19_a_figure_with_an_unwritable_home_says_nothing(tmp_path):
     said = [line for line in run.stderr.splitlines() if "building the font cache" not in line]
     assert run.returncode == 0 and said == [], run.stderr
     assert Path(run.stdout.strip()).parent.parent == Path(tempfile.gettempdir()), run.stdout
+
+
+# ---------------------------------------------------------------------------------------------- item 20
+def _lidar(chunks: list[bytes], ticks, baudrate: int | None = None):
+    from dinoreg_edge.devices.lidar import SerialLidarSource
+
+    clock = iter(ticks)
+    return SerialLidarSource(
+        port_factory=port_sequence([FakePort(chunks)]),
+        baudrate=baudrate,
+        initial_backoff_s=0.0,
+        max_reconnect_attempts=1,
+        idle_timeout_s=1e9,
+        clock=lambda: float(next(clock)),
+        sleep=lambda s: None,
+    )
+
+
+def _run_out(src) -> None:
+    from dinoreg_edge.devices.lidar import LidarError
+
+    with pytest.raises(LidarError, match="did not come back"):
+        for _ in src:
+            pass
+
+
+def test_item20_bytes_without_a_packet_warn_with_the_baud_rates_to_try(caplog):
+    rng = np.random.default_rng(20)
+    noise = [rng.integers(0, 256, 512, dtype=np.uint8).tobytes() for _ in range(1500)]  # 0.1 s per read: 150 s
+    src = _lidar(noise, np.arange(0, 1000, 0.1), baudrate=115200)
+    with caplog.at_level(logging.WARNING, logger="dinoreg_edge.devices"):
+        _run_out(src)
+    warned = [r for r in caplog.records if "no packet" in r.getMessage()]
+    assert warned, caplog.text
+    first = warned[0].getMessage()
+    assert all(w in first for w in ("115200", "ld06", "230400", "unitree_l2", "4000000")), first
+    assert "wrong baud rate" in first
+    # once after a few seconds, then at most once a minute: 150 s of noise -> 3 warnings, not 1500
+    assert len(warned) == 3, [r.getMessage() for r in warned]
+    assert src.stats()["decoder_packets"] == 0
+
+
+def test_item20_a_good_stream_does_not_warn(caplog):
+    gen = LD06Stream(21)
+    data = [gen.next()[0] for _ in range(600)]
+    src = _lidar(data, np.arange(0, 1000, 0.1))
+    with caplog.at_level(logging.WARNING, logger="dinoreg_edge.devices"):
+        _run_out(src)
+    assert not [r for r in caplog.records if "no packet" in r.getMessage()], caplog.text

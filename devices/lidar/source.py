@@ -22,6 +22,10 @@ Unplugging: a read error (``serial.SerialException`` / ``OSError``) or no bytes 
 and the decoder's partial packet, and reopens the port with exponential backoff
 (``initial_backoff_s`` doubling up to ``max_backoff_s``). Packet-level counters (bad CRCs,
 discarded bytes, lost packets) are in :meth:`SerialLidarSource.stats`.
+
+Wrong baud rate: bytes that keep arriving for :data:`NO_PACKET_WARN_S` without one valid packet (what
+a port at another rate, or a sensor of another protocol, sends) are logged as a warning naming the
+port's rate and the supported sensors' rates, repeated at most every :data:`NO_PACKET_REPEAT_S`.
 """
 
 from __future__ import annotations
@@ -51,6 +55,23 @@ _DECODERS: dict[str, Callable[[], PacketDecoder]] = {
     "unitree_l2": UnitreeL2Decoder,
     "l2": UnitreeL2Decoder,
 }
+
+
+#: Seconds of bytes without one valid packet before the source says so: an LD06 sends ~450 packets a
+#: second and the L2 hundreds, so a few seconds of undecodable bytes is a wrong baud rate or
+#: protocol, not a burst of line noise.
+NO_PACKET_WARN_S = 3.0
+#: The warning is repeated at most this often (a port left at the wrong rate for hours would
+#: otherwise fill the log with it).
+NO_PACKET_REPEAT_S = 60.0
+
+
+def _supported_rates() -> str:
+    """'ld06 / ld19 / ldrobot 230400, unitree_l2 / l2 4000000': each protocol's names and baud rate."""
+    names: dict[Callable[[], PacketDecoder], list[str]] = {}
+    for name, factory in _DECODERS.items():
+        names.setdefault(factory, []).append(name)
+    return ", ".join(f"{' / '.join(n)} {getattr(f, 'default_baudrate', '?')}" for f, n in names.items())
 
 
 class LidarError(InputError):
@@ -270,6 +291,8 @@ class SerialLidarSource(FrameSource):
         self._index = 0
         self.reconnects = 0
         self.bytes_received = 0
+        self._packets_seen, self._bytes_at_packet = 0, 0
+        self._last_packet = self._last_warned = None  # host times (clock) of the last packet / warning
         self.name = f"serial-lidar[{getattr(self.decoder, 'name', 'custom')}]"
 
     # ------------------------------------------------------------------ configuration
@@ -306,7 +329,8 @@ class SerialLidarSource(FrameSource):
         if self.on_open_write:
             ser.write(self.on_open_write)
         self._ser = ser
-        self._last_data = self._clock()
+        self._last_data = self._last_packet = self._clock()
+        self._bytes_at_packet = self.bytes_received
 
     def _open(self) -> None:
         try:
@@ -378,11 +402,35 @@ class SerialLidarSource(FrameSource):
                 continue
             self._last_data = now
             self.bytes_received += len(data)
-            for pkt in self.decoder.feed(data):
+            packets = self.decoder.feed(data)
+            self._check_decoding(now)
+            for pkt in packets:
                 for done in self._assembler.add(pkt, now):
                     frame = self._make_frame(done)
                     if frame is not None:
                         yield frame
+
+    def _check_decoding(self, now: float) -> None:
+        """Warn when bytes keep coming but no packet decodes (see NO_PACKET_WARN_S)."""
+        packets = getattr(self.decoder, "packets", None)  # a custom decoder may not count them
+        if packets is None or packets != self._packets_seen:
+            self._packets_seen, self._last_packet, self._bytes_at_packet = packets, now, self.bytes_received
+            return
+        if now - self._last_packet < NO_PACKET_WARN_S:
+            return
+        if self._last_warned is not None and now - self._last_warned < NO_PACKET_REPEAT_S:
+            return
+        self._last_warned = now
+        log.warning(
+            "%s: %d bytes in %.0f s but no packet decoded: wrong baud rate or protocol? This port runs at %d "
+            "baud as %s; the supported LiDARs' rates: %s",
+            self.name,
+            self.bytes_received - self._bytes_at_packet,
+            now - self._last_packet,
+            self.baudrate,
+            getattr(self.decoder, "name", "custom"),
+            _supported_rates(),
+        )
 
     def _make_frame(self, done: dict[str, Any]) -> Frame | None:
         pts = done["points"]
