@@ -39,7 +39,7 @@ def command(
     from dinoreg_edge.calib.undistort import undistort_rgbd
     from dinoreg_edge.data.pairs import read_rgbd
     from dinoreg_edge.errors import InputError
-    from dinoreg_edge.runtime.intrinsics import camera_for_images
+    from dinoreg_edge.runtime.intrinsics import camera_for_images, check_image_files
     from dinoreg_edge.runtime.pipeline import Registrar
     from dinoreg_edge.runtime.settings import RegistrationSettings
 
@@ -49,6 +49,7 @@ def command(
     )
     if not intrinsics.is_file():
         raise InputError(f"intrinsics file not found: {intrinsics}")
+    check_image_files(intrinsics, (ref_depth, ref_color, src_depth, src_color))  # from the headers: no decoding
     (rc, rd), (sc, sd) = read_rgbd(ref_color, ref_depth, depth_scale), read_rgbd(src_color, src_depth, depth_scale)
     if rd.shape != sd.shape:
         raise InputError(

@@ -22,8 +22,11 @@ would fill the memory, a small PNG can declare a 100 000 x 100 000 image):
 
 * only regular files are read (not FIFOs, devices, directories);
 * at most :data:`MAX_IMAGE_BYTES` (256 MiB) per file;
-* at most :data:`MAX_IMAGE_PIXELS` (100 megapixels) per image, read from the PNG / JPEG / TIFF
+* at most :data:`MAX_IMAGE_PIXELS` (50 megapixels) per image, read from the PNG / JPEG / TIFF
   header before decoding (other formats: checked after decoding, the byte limit bounds them).
+
+:func:`image_size` reads that header alone, so that a caller can refuse an image that does not fit
+(its calibration, its partner) before paying for the decode (a 9000x9000 JPEG takes ~14 s here).
 """
 
 from __future__ import annotations
@@ -52,8 +55,10 @@ _JPEG_TAIL = 64
 INVALID_DEPTH_RAW = (0, 65535)
 #: Largest image file read, in bytes (a 100-megapixel 16-bit PNG is ~200 MB at worst).
 MAX_IMAGE_BYTES = 256 * 1024 * 1024
-#: Largest image decoded, in pixels (width x height): 10x a 4000x3000 photo, 330x a 640x480 frame.
-MAX_IMAGE_PIXELS = 100_000_000
+#: Largest image decoded, in pixels (width x height): a 48-megapixel 8000x6000 sensor fits, 160x a
+#: 640x480 frame. Its decode takes ~9 s on a 2-core box and 150 MB (colour) / 200 MB (float depth):
+#: more is no camera the runtime serves, only a stall or an out-of-memory on the edge box.
+MAX_IMAGE_PIXELS = 50_000_000
 # libjpeg's fill value for the MCUs of a truncated scan (zero DCT coefficients -> level 128).
 _JPEG_FILL = 128
 # JPEG start-of-frame markers (SOF0..SOF15 without DHT C4, JPG C8, DAC CC): they carry the size.
@@ -163,6 +168,14 @@ def _header_size(data: bytes) -> tuple[int, int, int, int] | None:
         return _jpeg_frame(data)
     tiff = _tiff_size(data)
     return None if tiff is None else (*tiff, 0, 0)
+
+
+def image_size(path: str | Path, what: str = "image") -> tuple[int, int] | None:
+    """(width, height) that a PNG / JPEG / TIFF file's header declares, without decoding it; None for
+    another format. The file gets the checks of a read first (a regular file, not truncated, not over
+    the byte or pixel limits), which raise :class:`ImageReadError` naming it."""
+    size = _header_size(_read_bytes(Path(path), what))
+    return None if size is None else (size[0], size[1])
 
 
 def _check_pixels(path: Path, width: int, height: int) -> None:

@@ -9,15 +9,20 @@
   size, and its principal point must lie near the images' centre (within
   :data:`CENTRE_TOLERANCE` of the width / height): a K of 640x480 images used for 4000x3000 ones
   puts it at (320, 240), far from (1999.5, 1499.5), and is refused instead of silently used.
+
+:func:`check_image_files` applies the same rule to image files from their headers, before they are
+decoded.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 
 from dinoreg_edge.calib.camera import CalibrationError, Camera
+from dinoreg_edge.core.image_io import image_size
 from dinoreg_edge.errors import InputError
 
 #: Largest offset of the principal point from the image centre, as a fraction of the width / height,
@@ -65,6 +70,24 @@ def camera_for_images(path: str | Path, image_size: tuple[int, int]) -> Camera:
         f"not a resize of it by one factor (x {width / fw:.4g}, y {height / fh:.4g}); use a calibration of "
         "this resolution"
     )
+
+
+def check_image_files(path: str | Path, images: Iterable[str | Path]) -> None:
+    """Refuse a calibration that cannot be for these image files, from the sizes their headers declare
+    (:func:`camera_for_images`), before anything is decoded. Files of a format whose header is not
+    read are left to the check after decoding.
+
+    Raises:
+        CalibrationError naming the image file, the calibration file and both sizes.
+    """
+    for image in images:
+        size = image_size(image)
+        if size is None:
+            continue
+        try:
+            camera_for_images(path, size)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{exc} ({image} is {size[0]}x{size[1]})") from None
 
 
 def read_intrinsics(path: str | Path, image_size: tuple[int, int] | None = None) -> np.ndarray:

@@ -266,7 +266,7 @@ def test_item9_image_reads_refuse_special_files_and_oversized_images(tmp_path):
     # A 200-byte PNG declaring 20000x20000 pixels: refused from its header, before decoding.
     bomb = tmp_path / "bomb.png"
     bomb.write_bytes(_png_header(20000, 20000))
-    with pytest.raises(ImageReadError, match=r"20000x20000 image \(400 megapixels\) is larger than the 100"):
+    with pytest.raises(ImageReadError, match=r"20000x20000 image \(400 megapixels\) is larger than the 50"):
         read_depth(bomb)
     # A small JPEG whose frame header declares 12000x10000 (120 megapixels).
     _, enc = cv2.imencode(".jpg", np.full((16, 16, 3), 90, np.uint8))

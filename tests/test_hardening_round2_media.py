@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 from realdata import REDKITCHEN, require
-from test_hardening_inputs import _frame_args, _register
+from test_hardening_inputs import _frame_args, _png_header, _register, _ros_yaml
 from test_serial_lidar import FakePort, LD06Stream, port_sequence
 
 from dinoreg_edge.core.image_io import ImageReadError, read_color, read_depth
@@ -188,3 +188,32 @@ def test_item20_a_good_stream_does_not_warn(caplog):
     with caplog.at_level(logging.WARNING, logger="dinoreg_edge.devices"):
         _run_out(src)
     assert not [r for r in caplog.records if "no packet" in r.getMessage()], caplog.text
+
+
+# ---------------------------------------------------------------------------------------------- item 21e
+def test_item21e_a_calibration_that_does_not_fit_is_refused_before_decoding(tmp_path, monkeypatch):
+    import dinoreg_edge.core.image_io as image_io
+
+    def no_decoding(*_a, **_k):
+        raise AssertionError("an image was decoded before the calibration was checked")
+
+    monkeypatch.setattr(image_io, "_decode", no_decoding)
+    big = tmp_path / "big.png"
+    big.write_bytes(_png_header(3000, 2000))  # 3:2, not a resize of 640x480
+    K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+    calibration = _ros_yaml(tmp_path / "cam.yaml", K, (640, 480))
+    args = ["--ref-color", big, "--ref-depth", big, "--src-color", big, "--src-depth", big]
+    result = _register(monkeypatch, *map(str, args), "--intrinsics", str(calibration))
+    assert result.exit_code == 2, result.output
+    assert result.stderr.startswith("error: ") and "big.png" in result.stderr, result.stderr
+    assert "calibration is for 640x480 images but the images are 3000x2000" in result.stderr
+
+
+def test_item21e_decoded_images_are_bounded_to_50_megapixels(tmp_path):
+    from dinoreg_edge.core.image_io import MAX_IMAGE_PIXELS
+
+    assert MAX_IMAGE_PIXELS == 50_000_000
+    bomb = tmp_path / "huge.png"
+    bomb.write_bytes(_png_header(9000, 9000))
+    with pytest.raises(ImageReadError, match=r"huge.png: a 9000x9000 image \(81 megapixels\) is larger than the 50"):
+        read_depth(bomb)
