@@ -1,6 +1,6 @@
 """Calibration file readers and writers (3DMatch, ROS camera_info, OpenCV FileStorage, Kalibr, KITTI).
 
-YAML is parsed with ``yaml.safe_load`` only; OpenCV files with ``cv2.FileStorage``.
+YAML is parsed with PyYAML's safe loader only, within bounds (:mod:`core.documents`); OpenCV files with ``cv2.FileStorage``.
 """
 
 from __future__ import annotations

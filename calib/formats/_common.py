@@ -9,8 +9,11 @@ from typing import Any, TypeVar
 import numpy as np
 
 from dinoreg_edge.calib.camera import CalibrationError
+from dinoreg_edge.core import documents
 
 T = TypeVar("T")
+# A calibration file holds a camera or a few (a Kalibr camchain): kilobytes. 1 MiB is far more.
+MAX_CALIBRATION_BYTES = 1024 * 1024
 
 
 def fail(fmt: str, path: Any, message: str) -> CalibrationError:
@@ -39,19 +42,19 @@ def numbers(value: Any, fmt: str, path: Any, key: str, count: int | None = None)
     try:
         arr = np.array(value, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
-        raise fail(fmt, path, f"key {key!r}: expected a list of numbers, got {value!r}") from None
+        raise fail(fmt, path, f"key {key!r}: expected a list of numbers, got {value!r:.80}") from None
     if count is not None and arr.size != count:
         raise fail(fmt, path, f"key {key!r}: expected {count} numbers, got {arr.size}")
     if not np.isfinite(arr).all():
-        raise fail(fmt, path, f"key {key!r}: contains non-finite values: {arr.tolist()}")
+        raise fail(fmt, path, f"key {key!r}: contains non-finite values: {arr.tolist()!s:.120}")
     return arr
 
 
 def integer(value: Any, fmt: str, path: Any, key: str) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise fail(fmt, path, f"key {key!r}: expected an integer, got {value!r}")
+        raise fail(fmt, path, f"key {key!r}: expected an integer, got {value!r:.80}")
     if not np.isfinite(value) or float(value) != int(value):
-        raise fail(fmt, path, f"key {key!r}: expected an integer, got {value!r}")
+        raise fail(fmt, path, f"key {key!r}: expected an integer, got {value!r:.80}")
     return int(value)
 
 
@@ -61,14 +64,16 @@ def floats(values: np.ndarray) -> list[float]:
 
 
 def load_yaml(path: Path, fmt: str) -> Any:
-    """Parse a YAML file with ``yaml.safe_load`` (never the full loader: files come from users)."""
-    import yaml
+    """Parse a YAML file with the bounded safe loader (:mod:`core.documents`: files come from users)."""
+    return parse_yaml(read_text(path, fmt), path, fmt)
 
-    text = read_text(path, fmt)
+
+def parse_yaml(text: str, path: Path, fmt: str) -> Any:
+    """The YAML document of a calibration file's text; a bad one is a CalibrationError naming the file."""
     try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise fail(fmt, path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
+        return documents.parse_yaml(text, path)
+    except documents.DocumentError as exc:
+        raise fail(fmt, path, exc.detail) from None
 
 
 def dump_yaml(path: Path, data: Any, header: str = "") -> None:
@@ -80,18 +85,11 @@ def dump_yaml(path: Path, data: Any, header: str = "") -> None:
 
 
 def read_text(path: Path, fmt: str) -> str:
-    """The file as UTF-8 text (every calibration format is text; ASCII is UTF-8)."""
+    """The file as UTF-8 text (every calibration format is text; ASCII is UTF-8), of bounded size."""
     try:
-        return Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise fail(fmt, path, f"cannot read file ({exc.strerror or exc})") from None
-    except UnicodeDecodeError as exc:
-        raise fail(
-            fmt,
-            path,
-            f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start}); "
-            "a calibration file is a text file (binary or another encoding?)",
-        ) from None
+        return documents.read_text(path, MAX_CALIBRATION_BYTES)
+    except documents.DocumentError as exc:
+        raise fail(fmt, path, exc.detail) from None
 
 
 def num_str(value: float) -> str:

@@ -109,16 +109,18 @@ def _parse_entry(cam: str, entry: Any, path: Any) -> KalibrCamera:
         raise fail(FORMAT, path, f"{cam!r}: expected a mapping, got {type(entry).__name__}")
     model = str(require_key(entry, "camera_model", FORMAT, path, cam))
     if model != "pinhole":
-        raise fail(FORMAT, path, f"{cam}.camera_model: only 'pinhole' is supported, got {model!r}")
+        raise fail(FORMAT, path, f"{cam}.camera_model: only 'pinhole' is supported, got {model!r:.80}")
     fu, fv, pu, pv = numbers(require_key(entry, "intrinsics", FORMAT, path, cam), FORMAT, path, f"{cam}.intrinsics", 4)
     res = require_key(entry, "resolution", FORMAT, path, cam)
     if not isinstance(res, (list, tuple)) or len(res) != 2:
-        raise fail(FORMAT, path, f"key '{cam}.resolution': expected [width, height], got {res!r}")
+        raise fail(FORMAT, path, f"key '{cam}.resolution': expected [width, height], got {res!r:.80}")
     width = integer(res[0], FORMAT, path, f"{cam}.resolution")
     height = integer(res[1], FORMAT, path, f"{cam}.resolution")
     dist_model = str(require_key(entry, "distortion_model", FORMAT, path, cam))
     if dist_model not in ("radtan", "equidistant", "none"):
-        raise fail(FORMAT, path, f"{cam}.distortion_model: expected radtan, equidistant or none, got {dist_model!r}")
+        raise fail(
+            FORMAT, path, f"{cam}.distortion_model: expected radtan, equidistant or none, got {dist_model!r:.80}"
+        )
     if dist_model == "none":
         coeffs = np.zeros(4)
         if "distortion_coeffs" in entry and np.any(
@@ -224,6 +226,6 @@ def write_kalibr_camchain(
     data = {}
     for cam, entry in cameras.items():
         if not CAMERA_KEY.match(cam):
-            raise fail(FORMAT, path, f"camera keys must look like cam0, cam1, ...; got {cam!r}")
+            raise fail(FORMAT, path, f"camera keys must look like cam0, cam1, ...; got {cam!r:.80}")
         data[cam] = _entry_dict(entry, path, cam)
     dump_yaml(Path(path), data)

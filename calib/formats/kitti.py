@@ -139,7 +139,7 @@ def _matrix(values: Mapping[str, np.ndarray], key: str, shape: tuple[int, int], 
             FORMAT, path, f"key {key!r}: expected {shape[0] * shape[1]} numbers ({shape[0]}x{shape[1]}), got {arr.size}"
         )
     if not np.isfinite(arr).all():
-        raise fail(FORMAT, path, f"key {key!r}: contains non-finite values: {arr.tolist()}")
+        raise fail(FORMAT, path, f"key {key!r}: contains non-finite values: {arr.tolist()!s:.120}")
     return arr.reshape(shape)
 
 

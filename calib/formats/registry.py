@@ -27,6 +27,7 @@ from dinoreg_edge.calib.camera import CalibrationError, Camera
 from dinoreg_edge.calib.extrinsics import CameraLidarCalibration
 from dinoreg_edge.calib.formats import kalibr, kitti, opencv, ros, threedmatch
 from dinoreg_edge.calib.formats._common import fail, read_text
+from dinoreg_edge.core import documents
 
 Calibration = Camera | CameraLidarCalibration
 Size = tuple[int, int] | None
@@ -50,13 +51,14 @@ class Probe:
 
     @cached_property
     def yaml(self) -> Any:
-        """``yaml.safe_load`` of the text, or None when it is not YAML."""
-        import yaml
-
+        """The YAML document of the text, or None when it is not YAML. A document past the loader's
+        bounds (too deep, an alias bomb, a duplicate key) is refused here, naming the file."""
         try:
-            return yaml.safe_load(self.text)
-        except yaml.YAMLError:
-            return None
+            return documents.parse_yaml(self.text, self.path)
+        except documents.DocumentError as exc:
+            if exc.kind == "syntax":
+                return None
+            raise fail("calibration file", self.path, exc.detail) from None
 
 
 @dataclass(frozen=True)

@@ -52,7 +52,7 @@ ROS_KEYS = (
 def _ros_matrix(data: Mapping[str, Any], key: str, path: Any, shape: tuple[int, int] | None) -> np.ndarray:
     node = require_key(data, key, FORMAT, path)
     if not isinstance(node, Mapping):
-        raise fail(FORMAT, path, f"key {key!r}: expected a mapping with rows, cols, data; got {node!r}")
+        raise fail(FORMAT, path, f"key {key!r}: expected a mapping with rows, cols, data; got {node!r:.80}")
     rows = integer(require_key(node, "rows", FORMAT, path, key), FORMAT, path, f"{key}.rows")
     cols = integer(require_key(node, "cols", FORMAT, path, key), FORMAT, path, f"{key}.cols")
     if shape is not None and (rows, cols) != shape:
