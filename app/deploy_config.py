@@ -1,7 +1,8 @@
 """``deploy.yaml``: the deployment (bundle, frame source, calibration, runtime budget, keyframing,
 outputs), validated with pydantic so an error names the field.
 
-Relative paths are relative to the YAML file's folder. Read with ``yaml.safe_load`` only.
+Relative paths are relative to the YAML file's folder. Read with PyYAML's safe loader only, within
+the bounds of :mod:`core.documents` (size, depth, aliases, duplicate keys).
 """
 
 from __future__ import annotations
@@ -10,10 +11,10 @@ import os
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 from pydantic_core import PydanticCustomError
 
+from dinoreg_edge.core.documents import load_yaml
 from dinoreg_edge.devices.registry import UnknownSourceError, get_source_type
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.runtime.settings import RegistrationSettings
@@ -113,10 +114,7 @@ def load_deploy_config(path: str | Path) -> DeployConfig:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"deploy config not found: {path}")
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise InputError(f"{path}: not valid YAML ({exc})") from None
+    raw = load_yaml(path)  # a DocumentError (an InputError) names the file and what is wrong
     if not isinstance(raw, dict):
         raise InputError(f"{path}: expected a mapping at the top level")
     try:
