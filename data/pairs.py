@@ -28,9 +28,13 @@ from typing import Any
 import numpy as np
 
 from dinoreg_edge.core.depth import check_intrinsics
+from dinoreg_edge.core.documents import load_json
 from dinoreg_edge.core.image_io import read_color, read_depth
 from dinoreg_edge.errors import InputError
 
+# A pairs file takes ~500 bytes a pair: 128 MiB is ~250 000 pairs, far more than a benchmark lists
+# (3DMatch's test set has 1 623), yet a bound on what is read into memory.
+MAX_PAIRS_BYTES = 128 * 1024 * 1024
 DEFAULT_BINS: dict[str, tuple[float, float]] = {"3DMatch": (0.3, 0.7), "3DLoMatch": (0.1, 0.3)}
 
 
@@ -223,12 +227,7 @@ def load_pairs(path: str | Path, root: str | Path | None = None, check_files: bo
     path = Path(path)
     if not path.is_file():
         raise InputError(f"pairs file not found: {path}")
-    try:
-        doc = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot be read ({exc})") from None
+    doc = load_json(path, MAX_PAIRS_BYTES)  # a DocumentError (an InputError) names the file and the problem
     if not isinstance(doc, dict):
         raise InputError(f"{path}: expected a JSON object with keys 'K' and 'pairs', got a {type(doc).__name__}")
     for key in ("K", "pairs"):

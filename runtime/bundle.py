@@ -19,7 +19,6 @@ so a swapped subgraph is named before the first pair instead of failing inside i
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import re
 from collections import Counter
@@ -28,6 +27,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from dinoreg_edge.core.documents import DocumentError, load_json
 from dinoreg_edge.core.files import FileProblem, read_regular_file
 from dinoreg_edge.errors import ConfigError, InputError
 from dinoreg_edge.runtime.acceptance import AcceptanceRule
@@ -148,9 +148,9 @@ def read_manifest(bundle_dir: str | Path) -> Manifest:
     if not path.is_file():
         raise BundleError(f"{bundle_dir} is not a bundle: manifest.json is missing")
     try:
-        raw = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise BundleError(f"{path}: not valid JSON ({exc})") from None
+        raw = load_json(path)
+    except DocumentError as exc:
+        raise BundleError(str(exc)) from None
     try:
         manifest = Manifest.model_validate(raw)
     except ValidationError as exc:
