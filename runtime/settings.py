@@ -106,8 +106,9 @@ class RegistrationSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    threads: int = Field(2, ge=1)
-    max_points: int | None = Field(30000, ge=100)
+    # strict: an int, never a bool (YAML's ``threads: true`` would otherwise be read as 1) nor "2"
+    threads: int = Field(2, ge=1, strict=True)
+    max_points: int | None = Field(30000, ge=100, strict=True)
     refine: RefineMode = RefineMode.ICP
     acceptance: AcceptanceMode = AcceptanceMode.BUNDLE
     tracking: TrackingMode = TrackingMode.ICP
