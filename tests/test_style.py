@@ -67,3 +67,13 @@ def test_the_length_check_can_fail(tmp_path: Path) -> None:
     body = "\n".join(f"    x{i} = {i}" for i in range(60))
     (tmp_path / "runtime" / "long.py").write_text(f"def short():\n    return 1\n\n\ndef long():\n{body}\n")
     assert long_functions(tmp_path, ("runtime",), MAX_FUNCTION_LINES) == ["runtime/long.py:5 long (61 lines)"]
+
+
+def test_the_readme_stays_a_users_page() -> None:
+    """README.md: what it is, quick start, commands, config, API, architecture, links; measurements and
+    their history live in docs/ (a README that grows past this has taken some back)."""
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) <= 250, f"README.md has {len(lines)} lines (at most 250: move measurements to docs/)"
+    links = [part.split(")", 1)[0] for part in " ".join(lines).split("](")[1:]]
+    missing = [link for link in links if not link.startswith("http") and not (ROOT / link.split("#")[0]).exists()]
+    assert not missing, f"README.md links to files that do not exist: {missing}"
