@@ -89,9 +89,9 @@ def resolve_bundle(config: DeployConfig, say: Callable[[str], None] = print) -> 
 def make_source(config: DeployConfig):
     """Build the configured :class:`~dinoreg_edge.devices.base.FrameSource` (unopened) from the source registry.
 
-    ``source.options`` are checked against the source's constructor first (an unknown key is an
-    :class:`InputError` naming ``source.options.<key>`` and listing the accepted ones); a value the
-    constructor refuses is an InputError naming the source. ``calibration`` is handed to a replay
+    ``source.options`` are validated by the source type's options model first (an unknown key or a
+    value of the wrong type is an :class:`InputError` naming ``source.options.<key>`` and what was
+    expected); a value the constructor refuses is an InputError naming the source. ``calibration`` is handed to a replay
     reader through its camera keyword (:attr:`SourceType.camera_option`), so it overrides the
     recording's own intrinsics for every source type (live ones get it per frame).
     """
@@ -99,8 +99,7 @@ def make_source(config: DeployConfig):
     source_type = get_source_type(s.type)
     if source_type.needs_path and s.path is None:
         raise InputError(f"source.path is required for source type '{s.type}'")
-    source_type.check_options(s.options)
-    options = dict(s.options)
+    options = source_type.check_options(s.options)
     if config.calibration is not None and source_type.camera_option is not None:
         if source_type.camera_option in options:
             raise InputError(

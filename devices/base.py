@@ -15,10 +15,21 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict
 
 from dinoreg_edge.calib.camera import Camera
 
 log = logging.getLogger("dinoreg_edge.devices")
+
+
+class SourceOptions(BaseModel):
+    """The ``source.options`` a source type accepts from ``deploy.yaml``, typed (a subclass per source
+    type, named by its :class:`~dinoreg_edge.devices.registry.SourceType`). Only keywords that a
+    YAML file can give are fields; each field's default is the constructor's (tests check both). Ints
+    and booleans are ``Strict*``: ``true`` is not 1 and ``"yes"`` is not a boolean. Value ranges stay
+    the constructor's to check, with its own messages."""
+
+    model_config = ConfigDict(extra="forbid")
 
 
 @dataclass

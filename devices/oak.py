@@ -31,12 +31,13 @@ import math
 import time
 from collections.abc import Callable, Iterator
 from datetime import timedelta
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import StrictBool, StrictFloat, StrictInt, StrictStr
 
 from dinoreg_edge.calib.camera import Camera
-from dinoreg_edge.devices.base import Frame, FrameSource, reconnect_with_backoff
+from dinoreg_edge.devices.base import Frame, FrameSource, SourceOptions, reconnect_with_backoff
 from dinoreg_edge.errors import InputError
 
 __all__ = [
@@ -397,6 +398,27 @@ def open_oak_session(source: OakSource) -> OakSession:
 
 
 # ---------------------------------------------------------------------------------------------- source
+class OakOptions(SourceOptions):
+    """``source.options`` of ``oak`` (``device_factory`` and ``sleep`` are for code only)."""
+
+    width: StrictInt = 640
+    height: StrictInt = 400
+    fps: StrictFloat = 15.0
+    device_id: StrictStr | None = None
+    reconnect: StrictBool = True
+    max_backoff_s: StrictFloat = 8.0
+    initial_backoff_s: StrictFloat = 0.5
+    max_reconnect_attempts: StrictInt | None = None
+    frame_timeout_s: StrictFloat | None = None
+    socket: StrictStr = "CAM_A"
+    mono_size: tuple[StrictInt, StrictInt] = (640, 400)
+    stereo_preset: StrictStr = "DEFAULT"
+    undistort: StrictBool = True
+    intrinsics: Literal["calibration", "frame"] = "calibration"
+    sync_threshold_s: StrictFloat | None = None
+    queue_size: StrictInt = 4
+
+
 class OakSource(FrameSource):
     """RGB-D frames from a Luxonis OAK (depthai 3.x). See the module docstring.
 

@@ -28,9 +28,10 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
+from pydantic import StrictBool, StrictFloat, StrictInt, StrictStr
 
 from dinoreg_edge.calib.camera import Camera
-from dinoreg_edge.devices.base import Frame, FrameSource, reconnect_with_backoff
+from dinoreg_edge.devices.base import Frame, FrameSource, SourceOptions, reconnect_with_backoff
 from dinoreg_edge.errors import InputError
 
 __all__ = ["RealSenseError", "RealSenseSource", "camera_from_rs_intrinsics"]
@@ -127,6 +128,20 @@ def _convert(
         source=source,
         meta=meta,
     )
+
+
+class RealSenseOptions(SourceOptions):
+    """``source.options`` of ``realsense`` (``rs_module`` and ``sleep`` are for code only)."""
+
+    width: StrictInt = 640
+    height: StrictInt = 480
+    fps: StrictInt = 30
+    serial: StrictStr | None = None
+    timeout_ms: StrictInt = 5000
+    reconnect: StrictBool = True
+    initial_backoff_s: StrictFloat = 0.5
+    max_backoff_s: StrictFloat = 8.0
+    max_reconnect_attempts: StrictInt | None = None
 
 
 class RealSenseSource(FrameSource):

@@ -6,7 +6,8 @@ that falls behind drops stale frames), whether it reads a recording folder (``so
 its frames carry colour images and their own camera calibration, and a one-line description.
 Replay types also declare the replay formats they read (the names
 :func:`dinoreg_edge.devices.replay.detect_format` returns and ``open_source``'s ``format:`` prefixes).
-:meth:`SourceType.check_options` checks ``source.options`` against the factory's signature.
+Each type names its typed ``source.options`` model (a :class:`~dinoreg_edge.devices.base.SourceOptions`
+beside its factory); :meth:`SourceType.check_options` validates ``deploy.yaml``'s options with it.
 
 Adding a source is one new module plus one line in :data:`SOURCES`.
 """
@@ -15,11 +16,14 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import reprlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
+
+from pydantic import ValidationError
 
 from dinoreg_edge.errors import InputError
 
@@ -44,11 +48,16 @@ class SourceType:
     # the factory keyword that takes a calibration (a file or a Camera): deploy.yaml's `calibration:`
     # is passed through it, so a recording without its own intrinsics opens with the given ones
     camera_option: str | None = None
+    # "module:attribute" of the SourceOptions model of the options deploy.yaml may give
+    options: str = field(kw_only=True)
 
     def load(self) -> Callable[..., Any]:
         """The factory (imports its module now)."""
-        module, _, attribute = self.factory.partition(":")
-        return getattr(importlib.import_module(module), attribute)
+        return _import(self.factory)
+
+    def options_model(self) -> Any:
+        """The :class:`~dinoreg_edge.devices.base.SourceOptions` subclass of this type (imports its module now)."""
+        return _import(self.options)
 
     def create(self, path: str | Path | None = None, /, **options: Any) -> Any:
         """An unopened source: ``factory(path, **options)`` for a path source, ``factory(**options)`` otherwise."""
@@ -56,7 +65,7 @@ class SourceType:
         return factory(path, **options) if self.needs_path else factory(**options)
 
     def option_names(self) -> tuple[str, ...] | None:
-        """The keyword arguments the factory takes (``source.options`` keys), or None when it takes any.
+        """The keyword arguments the factory takes (its options model names only these), or None when it takes any.
 
         A class's ``__init__`` that forwards ``**kw`` to its base (the replay readers to
         :class:`ReplaySource`) takes the base's keywords too, so the walk follows the MRO while the
@@ -79,16 +88,27 @@ class SourceType:
                 return tuple(names)
         return None
 
-    def check_options(self, options: Mapping[str, Any], where: str = "source.options") -> None:
-        """:class:`InputError` naming ``<where>.<key>`` for a key the factory does not take (listing those it takes)."""
-        accepted = self.option_names()
-        if accepted is None:
-            return
-        for key in options:
-            if key not in accepted:
+    def check_options(self, options: Mapping[str, Any], where: str = "source.options") -> dict[str, Any]:
+        """The options given, validated by :meth:`options_model` (typed; only the keys given, so the
+        factory's defaults apply to the rest).
+
+        Raises:
+            InputError naming ``<where>.<key>`` and what was expected (for an unknown key: the accepted ones).
+        """
+        model = self.options_model()
+        try:
+            parsed = model.model_validate(dict(options))
+        except ValidationError as exc:
+            error = exc.errors()[0]
+            key = ".".join(str(p) for p in error["loc"])
+            if error["type"] == "extra_forbidden":
+                accepted = ", ".join(model.model_fields)
                 raise InputError(
-                    f"{where}.{key}: not an option of source type '{self.name}'; accepted: {', '.join(accepted)}"
-                )
+                    f"{where}.{key}: not an option of source type '{self.name}'; accepted: {accepted}"
+                ) from None
+            message = error["msg"].replace("Input should be ", "expected ", 1).replace("Value error, ", "", 1)
+            raise InputError(f"{where}.{key}: {message}, got {reprlib.repr(error['input'])}") from None
+        return {name: getattr(parsed, name) for name in parsed.model_fields_set}
 
     def replay_formats(self) -> Mapping[str, Mapping[str, Any]]:
         if self.formats is not None:
@@ -106,11 +126,13 @@ SOURCES: Mapping[str, SourceType] = MappingProxyType(
                 "synthetic",
                 "dinoreg_edge.devices.synthetic:SyntheticSource",
                 "ray-cast textured rooms with exact depth and ground-truth poses",
+                options="dinoreg_edge.devices.synthetic.source:SyntheticOptions",
             ),
             SourceType(
                 "3dmatch",
                 f"{_REPLAY}.threedmatch:ThreeDMatchSource",
                 "replay of a 3DMatch / 7-Scenes scan folder (also the recorder's output)",
+                options=f"{_REPLAY}._base:RgbdFolderOptions",
                 needs_path=True,
                 aliases={"7scenes": "3dmatch"},
                 camera_option="camera",
@@ -119,6 +141,7 @@ SOURCES: Mapping[str, SourceType] = MappingProxyType(
                 "tum",
                 f"{_REPLAY}.tum:TUMSource",
                 "replay of a TUM RGB-D sequence (rgb.txt + depth.txt)",
+                options=f"{_REPLAY}.tum:TUMOptions",
                 needs_path=True,
                 camera_option="K",
             ),
@@ -126,6 +149,7 @@ SOURCES: Mapping[str, SourceType] = MappingProxyType(
                 "kitti",
                 f"{_REPLAY}.kitti:KittiSource",
                 "replay of KITTI camera + Velodyne (object split, or odometry with split=odometry)",
+                options=f"{_REPLAY}.kitti:KittiOptions",
                 needs_path=True,
                 formats={"kitti-object": {"split": "object"}, "kitti-odometry": {"split": "odometry"}},
                 aliases={"kitti": "kitti-object"},
@@ -134,6 +158,7 @@ SOURCES: Mapping[str, SourceType] = MappingProxyType(
                 "redwood",
                 f"{_REPLAY}.redwood:RedwoodSource",
                 "replay of a Redwood / Open3D RGB-D folder",
+                options=f"{_REPLAY}._base:RgbdFolderOptions",
                 needs_path=True,
                 camera_option="camera",
             ),
@@ -141,18 +166,21 @@ SOURCES: Mapping[str, SourceType] = MappingProxyType(
                 "oak",
                 "dinoreg_edge.devices.oak:OakSource",
                 "live Luxonis OAK stereo RGB-D camera (depthai v3)",
+                options="dinoreg_edge.devices.oak:OakOptions",
                 live=True,
             ),
             SourceType(
                 "realsense",
                 "dinoreg_edge.devices.realsense:RealSenseSource",
                 "live Intel RealSense RGB-D camera",
+                options="dinoreg_edge.devices.realsense:RealSenseOptions",
                 live=True,
             ),
             SourceType(
                 "serial_lidar",
                 "dinoreg_edge.devices.lidar:SerialLidarSource",
                 "live serial LiDAR (LD06 / LD19, Unitree L2) with a camera",
+                options="dinoreg_edge.devices.lidar.source:SerialLidarOptions",
                 live=True,
                 color=False,
                 camera=False,
@@ -160,6 +188,11 @@ SOURCES: Mapping[str, SourceType] = MappingProxyType(
         )
     }
 )
+
+
+def _import(target: str) -> Any:
+    module, _, attribute = target.partition(":")
+    return getattr(importlib.import_module(module), attribute)
 
 
 def source_names() -> tuple[str, ...]:

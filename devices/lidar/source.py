@@ -33,8 +33,9 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
+from pydantic import StrictBool, StrictBytes, StrictFloat, StrictInt, StrictStr
 
-from dinoreg_edge.devices.base import Frame, FrameSource, reconnect_with_backoff
+from dinoreg_edge.devices.base import Frame, FrameSource, SourceOptions, reconnect_with_backoff
 from dinoreg_edge.devices.lidar.ldrobot import LD06Decoder
 from dinoreg_edge.devices.lidar.packets import LidarPacket, PacketDecoder
 from dinoreg_edge.devices.lidar.unitree import UnitreeL2Decoder
@@ -186,6 +187,28 @@ class _FrameAssembler:
             pkt.points[n_before:], pkt.intensities[n_before:], pkt, now, count_packet=True, count_dropped=wrap == 0
         )
         return done
+
+
+class SerialLidarOptions(SourceOptions):
+    """``source.options`` of ``serial_lidar`` (``T_cam_lidar``: the 4x4 matrix as rows; a port factory,
+    a decoder object, the clock and sleep are for code only)."""
+
+    port: StrictStr | None = None
+    baudrate: StrictInt | None = None
+    decoder: StrictStr = "ld06"
+    points_per_frame: StrictInt | None = None
+    packets_per_frame: StrictInt | None = None
+    frame_period_s: StrictFloat | None = None
+    timeout: StrictFloat = 0.05
+    idle_timeout_s: StrictFloat = 2.0
+    reconnect: StrictBool = True
+    initial_backoff_s: StrictFloat = 0.25
+    max_backoff_s: StrictFloat = 8.0
+    max_reconnect_attempts: StrictInt | None = None
+    min_points: StrictInt = 1
+    T_cam_lidar: list[list[StrictFloat]] | None = None
+    on_open_write: StrictBytes | None = None  # YAML !!binary
+    read_size: StrictInt = 4096
 
 
 class SerialLidarSource(FrameSource):

@@ -18,11 +18,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from pydantic import StrictBool, StrictFloat, StrictInt, StrictStr
 
 from dinoreg_edge.calib.formats.discovery import CALIBRATION_NAMES, find_calibration  # noqa: F401  (re-exported)
 from dinoreg_edge.core import text_rows
 from dinoreg_edge.core.image_io import INVALID_DEPTH_RAW, read_color, read_depth  # noqa: F401  (re-exported)
-from dinoreg_edge.devices.base import Frame, FrameSource
+from dinoreg_edge.devices.base import Frame, FrameSource, SourceOptions
 from dinoreg_edge.errors import InputError
 
 if TYPE_CHECKING:
@@ -115,6 +116,24 @@ def frame_number(name: str) -> int | None:
 # ---------------------------------------------------------------------------------------------
 # Base class
 # ---------------------------------------------------------------------------------------------
+
+
+class ReplayOptions(SourceOptions):
+    """``source.options`` every replay reader takes (:class:`ReplaySource`'s)."""
+
+    start: StrictInt = 0
+    stop: StrictInt | None = None
+    step: StrictInt = 1
+    realtime: StrictBool = False
+    speed: StrictFloat = 1.0
+
+
+class RgbdFolderOptions(ReplayOptions):
+    """``source.options`` of the RGB-D folder readers (3DMatch, Redwood): ``camera`` is a calibration file."""
+
+    depth_scale: StrictFloat = 1000.0
+    camera: StrictStr | None = None
+    fps: StrictFloat = 30.0
 
 
 class ReplaySource(FrameSource):

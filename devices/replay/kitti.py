@@ -27,9 +27,10 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import StrictInt, StrictStr
 
 from dinoreg_edge.calib.extrinsics import CameraLidarCalibration
 from dinoreg_edge.calib.formats import KittiCalib, read_kitti_calib
@@ -37,6 +38,7 @@ from dinoreg_edge.devices.base import Frame
 from dinoreg_edge.devices.replay._base import (
     FrameDecodeError,
     ReplayError,
+    ReplayOptions,
     ReplaySource,
     parse_floats,
     read_color,
@@ -95,6 +97,14 @@ class _Entry:
 
     def __str__(self) -> str:
         return self.frame_id
+
+
+class KittiOptions(ReplayOptions):
+    """``source.options`` of ``kitti``."""
+
+    split: Literal["object", "odometry"] = "object"
+    sequence: StrictInt | StrictStr | None = None
+    camera: StrictInt = 2
 
 
 class KittiSource(ReplaySource):

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import StrictFloat, StrictStr
 
 from dinoreg_edge.calib.camera import Camera
 from dinoreg_edge.data.tum import (
@@ -31,10 +32,18 @@ from dinoreg_edge.data.tum import (
     tum_camera,
 )
 from dinoreg_edge.devices.base import Frame
-from dinoreg_edge.devices.replay._base import ReplayError, ReplaySource, camera_from_spec, require_dir
+from dinoreg_edge.devices.replay._base import ReplayError, ReplayOptions, ReplaySource, camera_from_spec, require_dir
 from dinoreg_edge.errors import InputError
 
 __all__ = ["TUMSource", "associate", "read_tum_list", "read_tum_trajectory", "interpolate_pose"]
+
+
+class TUMOptions(ReplayOptions):
+    """``source.options`` of ``tum`` (``K``: a calibration file, or the 3x3 matrix as rows)."""
+
+    depth_factor: StrictFloat = TUM_DEPTH_FACTOR
+    max_dt: StrictFloat = TUM_MAX_DT
+    K: StrictStr | list[list[StrictFloat]] | None = None
 
 
 class TUMSource(ReplaySource):

@@ -5,13 +5,30 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import numpy as np
+from pydantic import StrictBool, StrictFloat, StrictInt
 
 from dinoreg_edge.calib.camera import Camera
-from dinoreg_edge.devices.base import Frame, FrameSource
+from dinoreg_edge.devices.base import Frame, FrameSource, SourceOptions
 from dinoreg_edge.devices.synthetic.frame import SyntheticFrame
 from dinoreg_edge.devices.synthetic.noise import SensorNoise
 from dinoreg_edge.devices.synthetic.scene import SyntheticScene
 from dinoreg_edge.devices.synthetic.validation import SyntheticError
+
+
+class SyntheticOptions(SourceOptions):
+    """``source.options`` of ``synthetic`` (``noise``: a mapping of :class:`SensorNoise` fields, ``{}``
+    for the defaults; ``scene`` is for code only)."""
+
+    num_frames: StrictInt = 100
+    seed: StrictInt = 0
+    fps: StrictFloat = 30.0
+    noise: SensorNoise | None = None
+    width: StrictInt = 640
+    height: StrictInt = 480
+    scale: StrictFloat = 1.0
+    linear_speed: StrictFloat = 0.25
+    angular_speed: StrictFloat = 20.0
+    realtime: StrictBool = False
 
 
 class SyntheticSource(FrameSource):
