@@ -2,7 +2,7 @@
 #
 # bundle: an exported bundle folder; models/default-int8 is the trained default, INT8-quantized
 # (models/README.md); models/default-fp32 is the same model in float.
-# "untrained:<preset>" exports a fixed-seed RANDOM-WEIGHT bundle once into ~/.cache/dinoreg-edge
+# "untrained:<preset>" exports a fixed-seed RANDOM-WEIGHT bundle once into the cache folder (README "Privacy")
 # (needs the PyTorch extras; for pipeline tests only - its registrations are not meaningful).
 bundle: models/default-int8
 

@@ -26,7 +26,6 @@ bundle with a visual branch, a source without a camera and no ``calibration``), 
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import threading
 import time
@@ -40,6 +39,7 @@ from dinoreg_edge.app.frame_feeder import LatestFrameFeeder
 from dinoreg_edge.app.run_outputs import OutputError, RunOutputs, write_summary
 from dinoreg_edge.app.run_stats import RunStats, SourceDrops
 from dinoreg_edge.app.stream_session import StreamSession
+from dinoreg_edge.core.paths import project_cache_dir
 from dinoreg_edge.devices.registry import SourceType, get_source_type
 from dinoreg_edge.errors import InputError
 
@@ -63,7 +63,8 @@ def _release_freed_memory() -> Callable[[], None]:
 
 def resolve_bundle(config: DeployConfig, say: Callable[[str], None] = print) -> Path:
     """The bundle folder; ``untrained:<preset>`` exports a fixed-seed random-weight bundle once (needs torch)
-    into ``~/.cache/dinoreg-edge`` — a stand-in until a trained default model is committed."""
+    into the project's cache folder (:func:`~dinoreg_edge.core.paths.project_cache_dir`) — a stand-in
+    until a trained default model is committed."""
     spec = config.bundle
     if not spec.startswith(UNTRAINED_PREFIX):
         path = config.resolve(spec)
@@ -71,8 +72,7 @@ def resolve_bundle(config: DeployConfig, say: Callable[[str], None] = print) -> 
             raise InputError(f"bundle: {path} is not a bundle folder (no manifest.json)")
         return path
     preset = spec[len(UNTRAINED_PREFIX) :] or "tiny"
-    cache = Path(os.environ.get("DINOREG_EDGE_CACHE", Path.home() / ".cache" / "dinoreg-edge"))
-    path = cache / f"untrained-{preset}-seed0"
+    path = project_cache_dir() / f"untrained-{preset}-seed0"
     if not (path / "manifest.json").is_file():
         try:
             from dinoreg_edge.export.command import run_export

@@ -1,7 +1,9 @@
-"""Output paths checked before the work that fills them, so a long run never fails at its last step."""
+"""Output paths checked before the work that fills them, so a long run never fails at its last step;
+the project's cache folder."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from dinoreg_edge.errors import InputError
@@ -39,3 +41,15 @@ def check_output_file(path: str | Path, what: str, suffix: str | None = None, cr
     except OSError as exc:
         raise InputError(f"{what} {path}: cannot create its folder ({exc.strerror or exc})") from None
     return path
+
+
+CACHE_ENV = "DINOREG_CACHE_DIR"
+
+
+def project_cache_dir() -> Path:
+    """The project's one cache folder (README "Privacy"): ``$DINOREG_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/dinoreg-edge``, else ``~/.cache/dinoreg-edge``."""
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "dinoreg-edge"

@@ -9,18 +9,9 @@ outside an output folder the project writes to), unless the user set ``MPLCONFIG
 from __future__ import annotations
 
 import os
-from pathlib import Path
 from typing import Any
 
-CACHE_ENV = "DINOREG_CACHE_DIR"
-
-
-def project_cache_dir() -> Path:
-    """``$DINOREG_CACHE_DIR``, else ``$XDG_CACHE_HOME/dinoreg-edge``, else ``~/.cache/dinoreg-edge``."""
-    if os.environ.get(CACHE_ENV):
-        return Path(os.environ[CACHE_ENV])
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "dinoreg-edge"
+from dinoreg_edge.core.paths import project_cache_dir
 
 
 def headless_pyplot() -> Any:
