@@ -70,6 +70,18 @@ class OutputsConfig(_Strict):
 
     @field_validator("trajectory", "frames", "summary")
     @classmethod
+    def _inside_dir(cls, v: str) -> str:
+        # outputs.dir is the run's one output folder: a file outside it would be written where no
+        # --overwrite guards it (a later run with another dir would silently replace it)
+        name = os.path.normpath(v)
+        if os.path.isabs(v) or name == os.pardir or name.startswith(os.pardir + os.sep):
+            raise ValueError(
+                f"{v!r} leaves outputs.dir; expected a file name inside outputs.dir (relative, no '..' out)"
+            )
+        return v
+
+    @field_validator("trajectory", "frames", "summary")
+    @classmethod
     def _distinct_files(cls, v: str, info: ValidationInfo) -> str:
         # Two outputs on one file would interleave (trajectory lines inside frames.jsonl) or overwrite.
         if not v.strip():

@@ -19,7 +19,10 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from dinoreg_edge.app.deploy_config import RECORDING_DIR, OutputsConfig
+from dinoreg_edge.core.paths import check_output_file
 from dinoreg_edge.errors import InputError
+
+OUTPUT_FIELDS = ("trajectory", "frames", "summary")  # the files of outputs.<field>, all in the output folder
 
 
 class OutputError(Exception):
@@ -61,6 +64,7 @@ class RunOutputs:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise InputError(f"outputs.dir {out}: cannot create the folder ({exc.strerror or exc})") from None
+        check_output_paths(out, outputs)
         if overwrite:
             remove_previous_run(out, outputs)
         self.paths = {"trajectory": out / outputs.trajectory, "frames": out / outputs.frames}
@@ -117,6 +121,26 @@ class RunOutputs:
                     f.close()
         if failed:
             raise OutputError(failed)
+
+
+def check_output_paths(out: Path, outputs: OutputsConfig) -> None:
+    """Each output's path, checked before the stream starts (the summary is written only at its end):
+    inside ``out`` also through links, not a folder, its folder created now and writable.
+
+    Raises:
+        InputError naming ``outputs.<field>``.
+    """
+    root = out.resolve()
+    for field in OUTPUT_FIELDS:
+        path = out / getattr(outputs, field)
+        if not path.resolve().is_relative_to(root):
+            raise InputError(
+                f"outputs.{field} {path}: leads out of the output folder {out} (through a link); "
+                "expected a file inside it"
+            )
+        check_output_file(path, f"outputs.{field}")
+        if not os.access(path.parent, os.W_OK):
+            raise InputError(f"outputs.{field} {path}: its folder {path.parent} is not writable")
 
 
 def remove_previous_run(out: Path, outputs: OutputsConfig) -> None:
