@@ -39,7 +39,7 @@ from dinoreg_edge.app.frame_feeder import LatestFrameFeeder
 from dinoreg_edge.app.run_outputs import OutputError, RunOutputs, write_summary
 from dinoreg_edge.app.run_stats import RunStats, SourceDrops
 from dinoreg_edge.app.stream_session import StreamSession
-from dinoreg_edge.core.paths import project_cache_dir
+from dinoreg_edge.core.paths import lock_exclusive, project_cache_dir, unlock
 from dinoreg_edge.devices.registry import SourceType, get_source_type
 from dinoreg_edge.errors import InputError
 
@@ -149,6 +149,23 @@ def check_out_dir(out: Path, what: str, overwrite: bool) -> None:
             )
 
 
+def _lock_out_dir(out: Path, what: str, overwrite: bool) -> int | None:
+    """Create the output folder and lock it for the run's lifetime (the lock's descriptor): a second
+    run into it is refused. Checked again under the lock: another run may have filled it meanwhile."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{what} {out}: cannot create the folder ({exc.strerror or exc})") from None
+    busy = f"{what} {out}: another run is writing to it; wait for it to end or choose another folder"
+    lock = lock_exclusive(out, busy)
+    try:
+        check_out_dir(out, what, overwrite)
+    except BaseException:
+        unlock(lock)
+        raise
+    return lock
+
+
 def _keep_latest(config: DeployConfig) -> bool:
     """Whether only the newest frame is kept when processing falls behind (live or real-time sources)."""
     live = get_source_type(config.source.type).live or bool(config.source.options.get("realtime"))
@@ -203,6 +220,7 @@ class _Run:
     recorder: Any
     session: StreamSession
     stats: RunStats
+    lock: int | None  # the output folder's (run_stream releases it once the summary is written)
 
 
 def run_stream(
@@ -225,38 +243,44 @@ def run_stream(
         failures (source lost, disk full, no frame processed) end in the summary (``ok: false``).
     """
     out = out_dir if out_dir is not None else config.resolve(config.outputs.dir)
-    check_out_dir(out, "--out" if out_dir is not None else "outputs.dir", overwrite)
-    run = _start(config, out, overwrite, say)
-    stop = threading.Event()
-    with _stop_on_signals(stop, run.stats):
-        t_start = time.perf_counter()
-        feeder = LatestFrameFeeder(run.source, stop) if _keep_latest(config) else None
-        drops = SourceDrops(run.source, feeder)
-        outputs_ok = True
-        try:
-            outputs_ok = _stream_frames(run, feeder, drops, stop, max_frames, on_frame)
-        finally:
-            stop.set()
-            run.stats.wall_s = time.perf_counter() - t_start
-            _close(run, feeder, drops, outputs_ok)
-    return _summary(run, config, say)
+    what = "--out" if out_dir is not None else "outputs.dir"
+    check_out_dir(out, what, overwrite)
+    run = _start(config, out, what, overwrite, say)
+    try:
+        stop = threading.Event()
+        with _stop_on_signals(stop, run.stats):
+            t_start = time.perf_counter()
+            feeder = LatestFrameFeeder(run.source, stop) if _keep_latest(config) else None
+            drops = SourceDrops(run.source, feeder)
+            outputs_ok = True
+            try:
+                outputs_ok = _stream_frames(run, feeder, drops, stop, max_frames, on_frame)
+            finally:
+                stop.set()
+                run.stats.wall_s = time.perf_counter() - t_start
+                _close(run, feeder, drops, outputs_ok)
+        return _summary(run, config, say)
+    finally:
+        unlock(run.lock)
 
 
-def _start(config: DeployConfig, out: Path, overwrite: bool, say: Callable[[str], None]) -> _Run:
-    """Load the bundle, open the source, then the outputs; anything raised here (bad input, Ctrl-C)
-    closes what was opened and leaves the output folder as it was."""
+def _start(config: DeployConfig, out: Path, what: str, overwrite: bool, say: Callable[[str], None]) -> _Run:
+    """Load the bundle, open the source, lock the output folder (``what`` names it), then open the
+    outputs; anything raised here (bad input, Ctrl-C) closes what was opened and leaves the output
+    folder as it was."""
     from dinoreg_edge.runtime.pipeline import Registrar
     from dinoreg_edge.runtime.stream import KeyframePolicy, StreamRegistrar
 
     source_type = get_source_type(config.source.type)
     source = make_source(config)
-    outputs = recorder = None
+    outputs = recorder = lock = None
     try:
         bundle = resolve_bundle(config, say)
         registrar = Registrar(bundle, config.runtime)
         _check_source_fits_bundle(config, source_type, registrar, bundle)
         calibration, stats = _load_calibration(config), RunStats()
         source.open()
+        lock = _lock_out_dir(out, what, overwrite)
         outputs = RunOutputs(out, config.outputs, overwrite)  # only now: an earlier run's files are replaced
         recorder = _make_recorder(config, out)
         stream = StreamRegistrar(registrar, KeyframePolicy.from_config(config.keyframe), capacity=3)
@@ -270,8 +294,9 @@ def _start(config: DeployConfig, out: Path, overwrite: bool, say: Callable[[str]
             if outputs is not None:
                 with contextlib.suppress(OutputError):
                     outputs.close()
+            unlock(lock)
         raise
-    return _Run(bundle, out, source, outputs, recorder, session, stats)
+    return _Run(bundle, out, source, outputs, recorder, session, stats, lock)
 
 
 def _stream_frames(run: _Run, feeder, drops, stop: threading.Event, max_frames, on_frame) -> bool:

@@ -1,5 +1,5 @@
 """Output paths checked before the work that fills them, so a long run never fails at its last step;
-the project's cache folder."""
+the project's cache folder; one writer per folder (an advisory lock)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,11 @@ import os
 from pathlib import Path
 
 from dinoreg_edge.errors import InputError
+
+try:  # POSIX only; elsewhere the single-writer rule is the user's job
+    import fcntl
+except ImportError:  # pragma: no cover
+    fcntl = None  # type: ignore[assignment]
 
 
 def check_output_file(path: str | Path, what: str, suffix: str | None = None, create_folder: bool = True) -> Path:
@@ -53,3 +58,28 @@ def project_cache_dir() -> Path:
         return Path(os.environ[CACHE_ENV])
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "dinoreg-edge"
+
+
+def lock_exclusive(path: Path, busy: str, error: type[InputError] = InputError) -> int | None:
+    """An exclusive advisory lock (``fcntl.flock``, not waiting) on ``path``: a folder itself (nothing
+    is written into it) or a lock file, created. Returns its descriptor (release it with :func:`unlock`),
+    None where ``fcntl`` is absent.
+
+    Raises:
+        ``error(busy)`` when another process (or another open in this one) holds the lock.
+    """
+    if fcntl is None:
+        return None
+    fd = os.open(path, os.O_RDONLY if path.is_dir() else os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise error(busy) from None
+    return fd
+
+
+def unlock(fd: int | None) -> None:
+    """Release a :func:`lock_exclusive` lock (closing its descriptor releases the flock)."""
+    if fd is not None:
+        os.close(fd)

@@ -44,6 +44,7 @@ import numpy as np
 from dinoreg_edge.calib.camera import Camera
 from dinoreg_edge.calib.formats import read_ros_camera_info, write_ros_camera_info
 from dinoreg_edge.calib.formats._common import num_str
+from dinoreg_edge.core.paths import lock_exclusive, unlock
 from dinoreg_edge.data.scans import (
     COLOR_EXTENSIONS,
     DEPTH_SUFFIX,
@@ -55,11 +56,6 @@ from dinoreg_edge.data.scans import (
 from dinoreg_edge.devices.base import Frame, FrameSource
 from dinoreg_edge.devices.replay.threedmatch import FRAME_FILE, TIMESTAMPS_FILE, read_timestamps_file
 from dinoreg_edge.errors import InputError
-
-try:  # POSIX only; elsewhere the single-writer rule is the user's job
-    import fcntl
-except ImportError:  # pragma: no cover
-    fcntl = None  # type: ignore[assignment]
 
 __all__ = ["Recorder", "RecorderError", "DEPTH_SCALE", "MAX_DEPTH_M", "depth_to_mm"]
 
@@ -328,20 +324,12 @@ class Recorder:
         self._calib_written = True
 
     def _lock(self) -> None:
-        if fcntl is None:
-            return
-        fd = os.open(self.folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            raise RecorderError(f"recorder folder {self.folder}: another recorder is writing to it") from None
-        self._lock_fd = fd
+        busy = f"recorder folder {self.folder}: another recorder is writing to it"
+        self._lock_fd = lock_exclusive(self.folder / LOCK_FILE, busy, RecorderError)
 
     def _unlock(self) -> None:
-        if self._lock_fd is not None:
-            os.close(self._lock_fd)  # closing releases the flock
-            self._lock_fd = None
+        unlock(self._lock_fd)
+        self._lock_fd = None
 
     def _refuse_foreign_folder(self) -> None:
         if (self.folder / TIMESTAMPS_FILE).is_file():

@@ -251,7 +251,8 @@ def test_item8_two_runs_into_one_folder_one_is_refused(tmp_path, tiny_bundle, mo
 
     def second_run():
         if not seconds:
-            seconds.append(_run(deploy, "--out", out, "--overwrite"))
+            seconds.append(None)  # once: the second run's own start must not start a third
+            seconds[0] = _run(deploy, "--out", out, "--overwrite")
 
     if when == "before the outputs":  # both passed the empty-folder check; the second runs first
         make_source = run_mod.make_source
