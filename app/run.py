@@ -19,8 +19,15 @@ Every dropped frame is counted once, by cause, in the summary's ``dropped`` (see
 (summary ``ok: false``, ``failure`` says why; ``run`` exits 1) when no frame was processed, when
 the source is lost for good, or when an output cannot be written (disk full: ``stopped_by``
 names the file). A configuration whose every frame would be bad (a source without colour for a
-bundle with a visual branch, a source without a camera and no ``calibration``), unknown
-``source.options`` and an output folder that is a file are refused before the stream starts.
+bundle with a visual branch, a source without a camera and no ``calibration``, a ``calibration``
+that cannot be for the frames of a source that knows their size once open), ``source.options`` of
+an unknown name or a wrong type, an output name that leaves the output folder and an output folder
+that is a file or in use by another run are refused before the stream starts.
+
+``calibration`` is matched to the frames' image size as ``register`` matches ``--intrinsics``
+(:class:`~dinoreg_edge.runtime.intrinsics.ImageCalibration`): a file for a uniform resize of the
+frames is scaled, one that cannot be for them is refused at start-up (replays and synthetic know
+their frame size once open) or, for a source that does not, makes each frame that size a bad frame.
 """
 
 from __future__ import annotations
@@ -173,11 +180,20 @@ def _keep_latest(config: DeployConfig) -> bool:
 
 
 def _load_calibration(config: DeployConfig):
+    """deploy.yaml's ``calibration``, matched to each frame's image size (scaled for a uniform resize)."""
     if config.calibration is None:
         return None
-    from dinoreg_edge.calib.formats import load_calibration
+    from dinoreg_edge.runtime.intrinsics import ImageCalibration
 
-    return load_calibration(config.resolve(config.calibration))
+    return ImageCalibration(config.resolve(config.calibration))
+
+
+def _check_calibration_fits(source: Any, calibration: Any) -> None:
+    """Refuse a calibration that cannot be for the opened source's frames, where the source knows their
+    size (replays, synthetic); other sources' frames are matched one by one (a misfit is a bad frame)."""
+    size = getattr(getattr(source, "camera", None), "image_size", None)
+    if calibration is not None and size is not None:
+        calibration.camera_for(size)
 
 
 def _make_recorder(config: DeployConfig, out: Path):
@@ -280,6 +296,7 @@ def _start(config: DeployConfig, out: Path, what: str, overwrite: bool, say: Cal
         _check_source_fits_bundle(config, source_type, registrar, bundle)
         calibration, stats = _load_calibration(config), RunStats()
         source.open()
+        _check_calibration_fits(source, calibration)
         lock = _lock_out_dir(out, what, overwrite)
         outputs = RunOutputs(out, config.outputs, overwrite)  # only now: an earlier run's files are replaced
         recorder = _make_recorder(config, out)

@@ -29,7 +29,9 @@ log = logging.getLogger("dinoreg_edge.app.run")
 class StreamSession:
     """Feeds each frame of a source to a :class:`~dinoreg_edge.runtime.stream.StreamRegistrar`
     (``stream``, which owns the keyframes, tracking and world poses) and turns its outcome into one
-    ``frames.jsonl`` record and the run's counts.
+    ``frames.jsonl`` record and the run's counts. ``calibration`` (deploy.yaml's, an
+    :class:`~dinoreg_edge.runtime.intrinsics.ImageCalibration`) replaces each frame's own camera,
+    matched to the frame's image size: a frame it cannot be for is a bad frame.
     """
 
     def __init__(
@@ -81,10 +83,12 @@ class StreamSession:
             raise OutputError(f"recording {getattr(self.recorder, 'folder', '')}: {exc.strerror or exc}") from None
 
     def _inputs(self, frame: Any) -> FrameInput:
-        """The source's frame as the runtime's input, with deploy.yaml's calibration where it has one."""
-        calibration = self.calibration
-        camera = calibration.camera if hasattr(calibration, "camera") else calibration
-        camera = camera or frame.camera
+        """The source's frame as the runtime's input, with deploy.yaml's calibration where it has one
+        (matched to the frame's image size: scaled for a uniform resize, else the frame is bad)."""
+        calibration, camera = self.calibration, frame.camera
+        if calibration is not None:
+            image = frame.color if frame.color is not None else frame.depth
+            camera = calibration.camera_for(None if image is None else (image.shape[1], image.shape[0]))
         if camera is None:
             raise InputError("frame has no camera calibration (set 'calibration' in deploy.yaml)")
         if frame.is_rgbd:

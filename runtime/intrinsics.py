@@ -9,6 +9,8 @@
   size, and its principal point must lie near the images' centre (within
   :data:`CENTRE_TOLERANCE` of the width / height): a K of 640x480 images used for 4000x3000 ones
   puts it at (320, 240), far from (1999.5, 1499.5), and is refused instead of silently used.
+
+:class:`ImageCalibration` is the same match for a stream (``run``), made once per image size it meets.
 """
 
 from __future__ import annotations
@@ -26,8 +28,9 @@ from dinoreg_edge.errors import InputError
 CENTRE_TOLERANCE = 0.125
 
 
-def camera_for_images(path: str | Path, image_size: tuple[int, int]) -> Camera:
-    """The camera of a calibration file, for images of ``image_size`` = (width, height) pixels.
+def camera_for_images(path: str | Path, image_size: tuple[int, int], what: str = "intrinsics") -> Camera:
+    """The camera of a calibration file, for images of ``image_size`` = (width, height) pixels
+    (``what`` names the option or field that gave the file, for the message).
 
     Raises:
         CalibrationError (an InputError) naming the file and both sizes when the file cannot be
@@ -38,7 +41,7 @@ def camera_for_images(path: str | Path, image_size: tuple[int, int]) -> Camera:
 
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"intrinsics file not found: {path}")
+        raise InputError(f"{what} file not found: {path}")
     width, height = int(image_size[0]), int(image_size[1])
     fmt = detect_format(path)
     if not REGISTRY[fmt].has_image_size:
@@ -47,7 +50,7 @@ def camera_for_images(path: str | Path, image_size: tuple[int, int]) -> Camera:
         offset = np.abs(np.array([camera.cx, camera.cy]) - centre) / np.array([width, height])
         if offset.max() > CENTRE_TOLERANCE:
             raise CalibrationError(
-                f"intrinsics {path}: the file does not state its image size, and its principal point "
+                f"{what} {path}: the file does not state its image size, and its principal point "
                 f"({camera.cx:.6g}, {camera.cy:.6g}) is far from the centre ({centre[0]:g}, {centre[1]:g}) of the "
                 f"{width}x{height} images (allowed: {CENTRE_TOLERANCE:.1%} of the width / height): is it the "
                 "calibration of another resolution?"
@@ -61,10 +64,44 @@ def camera_for_images(path: str | Path, image_size: tuple[int, int]) -> Camera:
     if abs(fh * width / fw - height) <= 1.0 and abs(fw * height / fh - width) <= 1.0:
         return camera.scaled(width, height)
     raise CalibrationError(
-        f"intrinsics {path}: the calibration is for {fw}x{fh} images but the images are {width}x{height}, "
+        f"{what} {path}: the calibration is for {fw}x{fh} images but the images are {width}x{height}, "
         f"not a resize of it by one factor (x {width / fw:.4g}, y {height / fh:.4g}); use a calibration of "
         "this resolution"
     )
+
+
+class ImageCalibration:
+    """A calibration file for a stream's frames: :meth:`camera_for` matches it to each image size met
+    (:func:`camera_for_images`, once per size; a size it cannot be for is refused every time), and
+    ``T_cam_lidar`` holds its camera-LiDAR extrinsics, if it has any."""
+
+    def __init__(self, path: str | Path, what: str = "calibration") -> None:
+        from dinoreg_edge.calib.formats import load_calibration
+
+        self.path, self.what = Path(path), what
+        calibration = load_calibration(self.path)
+        self.camera: Camera = getattr(calibration, "camera", calibration)  # as the file states it
+        self.T_cam_lidar = getattr(calibration, "T_cam_lidar", None)
+        self._by_size: dict[tuple[int, int], Camera | str] = {}  # a size's camera, or why it was refused
+
+    def camera_for(self, image_size: tuple[int, int] | None) -> Camera:
+        """The camera for images of ``image_size`` (width, height); None (no image): the file's own.
+
+        Raises:
+            CalibrationError (an InputError) naming the file and both sizes.
+        """
+        if image_size is None:
+            return self.camera
+        size = (int(image_size[0]), int(image_size[1]))
+        if size not in self._by_size:
+            try:
+                self._by_size[size] = camera_for_images(self.path, size, self.what)
+            except InputError as exc:
+                self._by_size[size] = str(exc)
+        found = self._by_size[size]
+        if isinstance(found, str):
+            raise CalibrationError(found)
+        return found
 
 
 def read_intrinsics(path: str | Path, image_size: tuple[int, int] | None = None) -> np.ndarray:

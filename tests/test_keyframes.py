@@ -179,9 +179,8 @@ def test_session_counts_and_skips_a_bad_frame_and_an_error():
 def test_session_uses_the_deploy_calibration_over_the_frame_camera():
     stream = _stream([])
     K = np.diag([500.0, 500.0, 1.0])
-    StreamSession(stream, RunStats(), 1e9, calibration=SimpleNamespace(camera=SimpleNamespace(K=K))).process(
-        _frame(0), lambda ts, T: None
-    )
+    calibration = SimpleNamespace(camera_for=lambda size: SimpleNamespace(K=K))
+    StreamSession(stream, RunStats(), 1e9, calibration=calibration).process(_frame(0), lambda ts, T: None)
     assert stream.registrar.seen_K[0] is K
 
 
