@@ -14,7 +14,9 @@ Colour and depth are paired by file stem when the two folders use the same names
 sorted order (Open3D's own convention; the counts must then be equal). Without an intrinsics file
 the camera is Open3D's ``PrimeSenseDefault``: fx = fy = 525, cx = 319.5, cy = 239.5 at 640 x 480
 (the Redwood / ICL-NUIM sensor model); images of another size then need ``camera=``.
-Timestamps: ``index / fps`` (default 30 Hz; the layout stores none).
+Timestamps: ``index / fps`` (default 30 Hz; the layout stores none). A TUM RGB-D folder (its
+``rgb/`` and ``depth/`` look alike, but ``rgb.txt`` / ``depth.txt`` mark it, and its depth is 5000 units
+per metre) is refused, naming source type ``tum``.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import numpy as np
 
 from dinoreg_edge.calib.camera import Camera
 from dinoreg_edge.calib.formats import image_size_of
+from dinoreg_edge.data.tum import DEPTH_LIST, RGB_LIST, TUM_DEPTH_FACTOR, is_tum
 from dinoreg_edge.devices.base import Frame
 from dinoreg_edge.devices.replay._base import (
     ReplayError,
@@ -154,6 +157,11 @@ class RedwoodSource(ReplaySource):
 
     def _scan(self) -> list[_Entry]:
         folder = require_dir(self.folder, "Redwood folder")
+        if is_tum(folder):  # its rgb/ + depth/ would pass for this layout, read at the wrong depth scale
+            raise ReplayError(
+                f"Redwood folder {folder}: is a TUM RGB-D sequence ({RGB_LIST} and {DEPTH_LIST}; depth at "
+                f"{TUM_DEPTH_FACTOR:g} units per metre, not {self.depth_scale:g}): use source type 'tum'"
+            )
         color_dir = next((folder / d for d in COLOR_DIRS if (folder / d).is_dir()), None)
         if color_dir is None:
             raise ReplayError(
