@@ -82,7 +82,7 @@ class RunStats:
 class SourceDrops:
     """The frames dropped before they reached the run, as ``frames.jsonl`` records (``status: dropped``).
 
-    ``source.skip_bad(what, why)`` is observed call by call (it runs on the feeder's thread for live
+    ``source.skip_bad(what, why, index)`` is observed call by call (it runs on the feeder's thread for live
     sources: events are queued and written by the run loop); ``source.dropped_frames`` is a counter
     only, so its growth becomes one record with a ``count``; the feeder hands over the index and
     timestamp of every stale frame. :meth:`final_records` adds a ``count`` record for what a counter
@@ -91,15 +91,15 @@ class SourceDrops:
 
     def __init__(self, source: Any, feeder: Any = None) -> None:
         self.source, self.feeder = source, feeder
-        self._skips: collections.deque[tuple[str, str]] = collections.deque()
+        self._skips: collections.deque[tuple[int | None, str]] = collections.deque()  # (index, reason)
         self._written = dict.fromkeys(("source_skipped", "source_lost", "stale"), 0)
         self._observing = False
         original = getattr(source, "skip_bad", None)
         if callable(original):
 
-            def skip_bad(what: str, why: str) -> None:
-                original(what, why)
-                self._skips.append((str(what), str(why)))  # after the count: the counter never lags a record
+            def skip_bad(what: str, why: str, index: int | None = None) -> None:
+                original(what, why, index)
+                self._skips.append((index, f"{what}: {why}"))  # after the count: the counter never lags a record
 
             try:
                 source.skip_bad = skip_bad  # shadows the method for this source only, until final_records
@@ -114,9 +114,9 @@ class SourceDrops:
     def records(self) -> list[dict[str, Any]]:
         """The drops seen since the last call, oldest first."""
         out = []
-        while self._skips:
-            what, why = self._skips.popleft()
-            out.append(self._record("source_skipped", frame=what, reason=why))
+        while self._skips:  # keyed by index like every frame's record (None: a frame the source never numbered)
+            index, reason = self._skips.popleft()
+            out.append(self._record("source_skipped", index=index, reason=reason))
         stale = getattr(self.feeder, "stale", None)
         while stale:
             index, timestamp = stale.popleft()

@@ -117,8 +117,9 @@ class FrameSource(abc.ABC):
     def _frames(self) -> Iterator[Frame]:
         """Yield frames; call :meth:`skip_bad` for a frame that cannot be decoded."""
 
-    def skip_bad(self, what: str, why: str) -> None:
-        """Log and count one undecodable frame."""
+    def skip_bad(self, what: str, why: str, index: int | None = None) -> None:
+        """Log and count one undecodable frame (``index``: the one it would have had, where the source
+        numbers frames whether or not they decode, as a replay does; None for a frame never numbered)."""
         self.bad_frames += 1
         log.warning("%s: skipping %s: %s", self.name, what, why)
 

@@ -303,11 +303,11 @@ class _LossySource(FrameSource):
     def _frames(self):
         yield self.frames[0]
         for k in range(4):
-            self.skip_bad(f"frame {10 + k}", "truncated PNG")
+            self.skip_bad(f"frame {10 + k}", "truncated PNG", 10 + k)
         yield self.frames[1]
         self.dropped_frames += 2  # a sequence-number gap of two frames
         yield _zero_depth(self.frames[2])
-        self.skip_bad("frame 20", "missing depth file")
+        self.skip_bad("frame 20", "missing depth file", 20)
         yield self.frames[3]
 
 
@@ -354,8 +354,8 @@ def test_item14_every_dropped_frame_is_counted_once_by_cause(tmp_path, tiny_bund
     records = _records(tmp_path / "lossy")
     assert _dropped_in_records(records) == {k: v for k, v in summary["dropped"].items() if v}
     skipped = [r for r in records if r.get("dropped") == "source_skipped"]
-    assert [r["frame"] for r in skipped] == ["frame 10", "frame 11", "frame 12", "frame 13", "frame 20"]
-    assert skipped[0]["reason"] == "truncated PNG"
+    assert [r["index"] for r in skipped] == [10, 11, 12, 13, 20]  # one key for every frame (M14 item 21a)
+    assert skipped[0]["reason"] == "frame 10: truncated PNG"
     # in stream order: the four undecodable frames come between frames 0 and 1
     order = [r.get("index") if "dropped" not in r else r["dropped"] for r in records]
     assert order[:6] == [0, "source_skipped", "source_skipped", "source_skipped", "source_skipped", 1]

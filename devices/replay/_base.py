@@ -233,12 +233,16 @@ class ReplaySource(FrameSource):
             try:
                 frame = self._load(pos, entry)
             except (OSError, ValueError) as exc:  # FrameDecodeError / CalibrationError are ValueErrors
-                self.skip_bad(f"frame {pos} ({self._describe(entry)})", str(exc))
+                self.skip_bad(f"frame {pos} ({self._describe(entry)})", str(exc), self._index_of(pos, entry))
                 continue
             yield frame
 
     def _describe(self, entry: Any) -> str:
         return str(entry)
+
+    def _index_of(self, position: int, entry: Any) -> int:
+        """The ``Frame.index`` of a listed frame (its position; a reader numbering frames otherwise overrides it)."""
+        return position
 
 
 # ---------------------------------------------------------------------------------------------

@@ -176,6 +176,9 @@ class ThreeDMatchSource(ReplaySource):
     def _timestamp(self, position: int, entry: _Entry) -> float:
         return entry.timestamp
 
+    def _index_of(self, position: int, entry: _Entry) -> int:
+        return entry.number  # the file's frame number (frame-000012 is frame 12)
+
     def _load(self, position: int, entry: _Entry) -> Frame:
         name = frame_stem(entry.number)
         color = depth = pose = None
@@ -200,7 +203,7 @@ class ThreeDMatchSource(ReplaySource):
                 pose = None
                 meta["pose_invalid"] = True
         return Frame(
-            index=entry.number,
+            index=self._index_of(position, entry),
             timestamp=entry.timestamp,
             color=color,
             depth=depth,
