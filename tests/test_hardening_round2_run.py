@@ -11,42 +11,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 from realdata import DATA, KITTI, REDKITCHEN, require
-from typer.testing import CliRunner
+from test_hardening_run import _deploy, _ListSource, _one_error_line, _records, _run
 
 import dinoreg_edge.app.run as run_mod
 from dinoreg_edge.app.deploy_config import load_deploy_config
-from dinoreg_edge.cli import app
 from dinoreg_edge.cli.errors import EXIT_BAD_INPUT, EXIT_OK
-from dinoreg_edge.devices.base import Frame, FrameSource
+from dinoreg_edge.devices.base import Frame
 from dinoreg_edge.errors import InputError
 
 TUM = DATA / "tum-fr1-xyz"
-SYNTHETIC = {"type": "synthetic", "options": {"num_frames": 3, "seed": 3, "width": 160, "height": 120}}
-
-
-def _deploy(tmp_path: Path, bundle: Path | str, **overrides) -> Path:
-    cfg = {"bundle": str(bundle), "source": SYNTHETIC, "outputs": {"dir": str(tmp_path / "out")}}
-    cfg.update(overrides)
-    path = tmp_path / "deploy.yaml"
-    path.write_text(yaml.safe_dump(cfg))
-    return path
-
-
-def _run(*args) -> object:
-    return CliRunner().invoke(app, ["run", *map(str, args)])
-
-
-def _one_error_line(result, says: str) -> str:
-    assert "Traceback" not in result.output, result.output
-    errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
-    assert len(errors) == 1 and says in errors[0], result.output
-    return errors[0]
-
-
-def _records(out: Path, name: str = "frames.jsonl") -> list[dict]:
-    return [json.loads(line) for line in (out / name).read_text().splitlines()]
 
 
 # -- item 2: source.options are checked by type ------------------------------------------------
@@ -75,12 +49,12 @@ def test_item2_typed_options_reach_the_source():
     from dinoreg_edge.app.run import make_source
     from dinoreg_edge.devices.synthetic.noise import SensorNoise
 
-    config = load_deploy_config_from({"bundle": "b", "source": {"type": "synthetic", "options": {"noise": {}}}})
+    config = _config_from({"bundle": "b", "source": {"type": "synthetic", "options": {"noise": {}}}})
     source = make_source(config)
     assert isinstance(source.noise, SensorNoise) and source.noise.dropout == SensorNoise().dropout
 
 
-def load_deploy_config_from(cfg: dict):
+def _config_from(cfg: dict):
     from dinoreg_edge.app.deploy_config import DeployConfig
 
     return DeployConfig.model_validate(cfg)
@@ -162,19 +136,6 @@ def test_item3_a_calibration_of_another_camera_is_refused_at_start(tmp_path, tin
     assert result.exit_code == EXIT_BAD_INPUT, result.output
     line = _one_error_line(result, "640x400")
     assert "160x120" in line and not (tmp_path / "out").exists()
-
-
-class _ListSource(FrameSource):
-    """Yields the given frames (a source that does not know its frame size before a frame comes)."""
-
-    name = "list"
-
-    def __init__(self, frames: list[Frame]) -> None:
-        super().__init__()
-        self.frames = frames
-
-    def _frames(self):
-        yield from self.frames
 
 
 def test_item3_a_frame_the_calibration_does_not_fit_is_a_bad_frame(tmp_path, tiny_bundle, monkeypatch):
