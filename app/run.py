@@ -19,14 +19,20 @@ Every dropped frame is counted once, by cause, in the summary's ``dropped`` (see
 (summary ``ok: false``, ``failure`` says why; ``run`` exits 1) when no frame was processed, when
 the source is lost for good, or when an output cannot be written (disk full: ``stopped_by``
 names the file). A configuration whose every frame would be bad (a source without colour for a
-bundle with a visual branch, a source without a camera and no ``calibration``), unknown
-``source.options`` and an output folder that is a file are refused before the stream starts.
+bundle with a visual branch, a source without a camera and no ``calibration``, a ``calibration``
+that cannot be for the frames of a source that knows their size once open), ``source.options`` of
+an unknown name or a wrong type, an output name that leaves the output folder and an output folder
+that is a file or in use by another run are refused before the stream starts.
+
+``calibration`` is matched to the frames' image size as ``register`` matches ``--intrinsics``
+(:class:`~dinoreg_edge.runtime.intrinsics.ImageCalibration`): a file for a uniform resize of the
+frames is scaled, one that cannot be for them is refused at start-up (replays and synthetic know
+their frame size once open) or, for a source that does not, makes each frame that size a bad frame.
 """
 
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import threading
 import time
@@ -40,6 +46,7 @@ from dinoreg_edge.app.frame_feeder import LatestFrameFeeder
 from dinoreg_edge.app.run_outputs import OutputError, RunOutputs, write_summary
 from dinoreg_edge.app.run_stats import RunStats, SourceDrops
 from dinoreg_edge.app.stream_session import StreamSession
+from dinoreg_edge.core.paths import lock_exclusive, project_cache_dir, unlock
 from dinoreg_edge.devices.registry import SourceType, get_source_type
 from dinoreg_edge.errors import InputError
 
@@ -63,7 +70,8 @@ def _release_freed_memory() -> Callable[[], None]:
 
 def resolve_bundle(config: DeployConfig, say: Callable[[str], None] = print) -> Path:
     """The bundle folder; ``untrained:<preset>`` exports a fixed-seed random-weight bundle once (needs torch)
-    into ``~/.cache/dinoreg-edge`` — a stand-in until a trained default model is committed."""
+    into the project's cache folder (:func:`~dinoreg_edge.core.paths.project_cache_dir`) — a stand-in
+    until a trained default model is committed."""
     spec = config.bundle
     if not spec.startswith(UNTRAINED_PREFIX):
         path = config.resolve(spec)
@@ -71,8 +79,7 @@ def resolve_bundle(config: DeployConfig, say: Callable[[str], None] = print) -> 
             raise InputError(f"bundle: {path} is not a bundle folder (no manifest.json)")
         return path
     preset = spec[len(UNTRAINED_PREFIX) :] or "tiny"
-    cache = Path(os.environ.get("DINOREG_EDGE_CACHE", Path.home() / ".cache" / "dinoreg-edge"))
-    path = cache / f"untrained-{preset}-seed0"
+    path = project_cache_dir() / f"untrained-{preset}-seed0"
     if not (path / "manifest.json").is_file():
         try:
             from dinoreg_edge.export.command import run_export
@@ -89,9 +96,9 @@ def resolve_bundle(config: DeployConfig, say: Callable[[str], None] = print) -> 
 def make_source(config: DeployConfig):
     """Build the configured :class:`~dinoreg_edge.devices.base.FrameSource` (unopened) from the source registry.
 
-    ``source.options`` are checked against the source's constructor first (an unknown key is an
-    :class:`InputError` naming ``source.options.<key>`` and listing the accepted ones); a value the
-    constructor refuses is an InputError naming the source. ``calibration`` is handed to a replay
+    ``source.options`` are validated by the source type's options model first (an unknown key or a
+    value of the wrong type is an :class:`InputError` naming ``source.options.<key>`` and what was
+    expected); a value the constructor refuses is an InputError naming the source. ``calibration`` is handed to a replay
     reader through its camera keyword (:attr:`SourceType.camera_option`), so it overrides the
     recording's own intrinsics for every source type (live ones get it per frame).
     """
@@ -99,8 +106,7 @@ def make_source(config: DeployConfig):
     source_type = get_source_type(s.type)
     if source_type.needs_path and s.path is None:
         raise InputError(f"source.path is required for source type '{s.type}'")
-    source_type.check_options(s.options)
-    options = dict(s.options)
+    options = source_type.check_options(s.options)
     if config.calibration is not None and source_type.camera_option is not None:
         if source_type.camera_option in options:
             raise InputError(
@@ -150,6 +156,23 @@ def check_out_dir(out: Path, what: str, overwrite: bool) -> None:
             )
 
 
+def _lock_out_dir(out: Path, what: str, overwrite: bool) -> int | None:
+    """Create the output folder and lock it for the run's lifetime (the lock's descriptor): a second
+    run into it is refused. Checked again under the lock: another run may have filled it meanwhile."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{what} {out}: cannot create the folder ({exc.strerror or exc})") from None
+    busy = f"{what} {out}: another run is writing to it; wait for it to end or choose another folder"
+    lock = lock_exclusive(out, busy)
+    try:
+        check_out_dir(out, what, overwrite)
+    except BaseException:
+        unlock(lock)
+        raise
+    return lock
+
+
 def _keep_latest(config: DeployConfig) -> bool:
     """Whether only the newest frame is kept when processing falls behind (live or real-time sources)."""
     live = get_source_type(config.source.type).live or bool(config.source.options.get("realtime"))
@@ -157,11 +180,20 @@ def _keep_latest(config: DeployConfig) -> bool:
 
 
 def _load_calibration(config: DeployConfig):
+    """deploy.yaml's ``calibration``, matched to each frame's image size (scaled for a uniform resize)."""
     if config.calibration is None:
         return None
-    from dinoreg_edge.calib.formats import load_calibration
+    from dinoreg_edge.runtime.intrinsics import ImageCalibration
 
-    return load_calibration(config.resolve(config.calibration))
+    return ImageCalibration(config.resolve(config.calibration))
+
+
+def _check_calibration_fits(source: Any, calibration: Any) -> None:
+    """Refuse a calibration that cannot be for the opened source's frames, where the source knows their
+    size (replays, synthetic); other sources' frames are matched one by one (a misfit is a bad frame)."""
+    size = getattr(getattr(source, "camera", None), "image_size", None)
+    if calibration is not None and size is not None:
+        calibration.camera_for(size)
 
 
 def _make_recorder(config: DeployConfig, out: Path):
@@ -204,6 +236,7 @@ class _Run:
     recorder: Any
     session: StreamSession
     stats: RunStats
+    lock: int | None  # the output folder's (run_stream releases it once the summary is written)
 
 
 def run_stream(
@@ -226,38 +259,45 @@ def run_stream(
         failures (source lost, disk full, no frame processed) end in the summary (``ok: false``).
     """
     out = out_dir if out_dir is not None else config.resolve(config.outputs.dir)
-    check_out_dir(out, "--out" if out_dir is not None else "outputs.dir", overwrite)
-    run = _start(config, out, overwrite, say)
-    stop = threading.Event()
-    with _stop_on_signals(stop, run.stats):
-        t_start = time.perf_counter()
-        feeder = LatestFrameFeeder(run.source, stop) if _keep_latest(config) else None
-        drops = SourceDrops(run.source, feeder)
-        outputs_ok = True
-        try:
-            outputs_ok = _stream_frames(run, feeder, drops, stop, max_frames, on_frame)
-        finally:
-            stop.set()
-            run.stats.wall_s = time.perf_counter() - t_start
-            _close(run, feeder, drops, outputs_ok)
-    return _summary(run, config, say)
+    what = "--out" if out_dir is not None else "outputs.dir"
+    check_out_dir(out, what, overwrite)
+    run = _start(config, out, what, overwrite, say)
+    try:
+        stop = threading.Event()
+        with _stop_on_signals(stop, run.stats):
+            t_start = time.perf_counter()
+            feeder = LatestFrameFeeder(run.source, stop) if _keep_latest(config) else None
+            drops = SourceDrops(run.source, feeder)
+            outputs_ok = True
+            try:
+                outputs_ok = _stream_frames(run, feeder, drops, stop, max_frames, on_frame)
+            finally:
+                stop.set()
+                run.stats.wall_s = time.perf_counter() - t_start
+                _close(run, feeder, drops, outputs_ok)
+        return _summary(run, config, say)
+    finally:
+        unlock(run.lock)
 
 
-def _start(config: DeployConfig, out: Path, overwrite: bool, say: Callable[[str], None]) -> _Run:
-    """Load the bundle, open the source, then the outputs; anything raised here (bad input, Ctrl-C)
-    closes what was opened and leaves the output folder as it was."""
+def _start(config: DeployConfig, out: Path, what: str, overwrite: bool, say: Callable[[str], None]) -> _Run:
+    """Load the bundle, open the source, lock the output folder (``what`` names it), then open the
+    outputs; anything raised here (bad input, Ctrl-C) closes what was opened and leaves the output
+    folder as it was."""
     from dinoreg_edge.runtime.pipeline import Registrar
     from dinoreg_edge.runtime.stream import KeyframePolicy, StreamRegistrar
 
     source_type = get_source_type(config.source.type)
     source = make_source(config)
-    outputs = recorder = None
+    outputs = recorder = lock = None
     try:
         bundle = resolve_bundle(config, say)
         registrar = Registrar(bundle, config.runtime)
         _check_source_fits_bundle(config, source_type, registrar, bundle)
         calibration, stats = _load_calibration(config), RunStats()
         source.open()
+        _check_calibration_fits(source, calibration)
+        lock = _lock_out_dir(out, what, overwrite)
         outputs = RunOutputs(out, config.outputs, overwrite)  # only now: an earlier run's files are replaced
         recorder = _make_recorder(config, out)
         stream = StreamRegistrar(registrar, KeyframePolicy.from_config(config.keyframe), capacity=3)
@@ -271,8 +311,9 @@ def _start(config: DeployConfig, out: Path, overwrite: bool, say: Callable[[str]
             if outputs is not None:
                 with contextlib.suppress(OutputError):
                     outputs.close()
+            unlock(lock)
         raise
-    return _Run(bundle, out, source, outputs, recorder, session, stats)
+    return _Run(bundle, out, source, outputs, recorder, session, stats, lock)
 
 
 def _stream_frames(run: _Run, feeder, drops, stop: threading.Event, max_frames, on_frame) -> bool:

@@ -15,10 +15,21 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict
 
 from dinoreg_edge.calib.camera import Camera
 
 log = logging.getLogger("dinoreg_edge.devices")
+
+
+class SourceOptions(BaseModel):
+    """The ``source.options`` a source type accepts from ``deploy.yaml``, typed (a subclass per source
+    type, named by its :class:`~dinoreg_edge.devices.registry.SourceType`). Only keywords that a
+    YAML file can give are fields; each field's default is the constructor's (tests check both). Ints
+    and booleans are ``Strict*``: ``true`` is not 1 and ``"yes"`` is not a boolean. Value ranges stay
+    the constructor's to check, with its own messages."""
+
+    model_config = ConfigDict(extra="forbid")
 
 
 @dataclass
@@ -106,8 +117,9 @@ class FrameSource(abc.ABC):
     def _frames(self) -> Iterator[Frame]:
         """Yield frames; call :meth:`skip_bad` for a frame that cannot be decoded."""
 
-    def skip_bad(self, what: str, why: str) -> None:
-        """Log and count one undecodable frame."""
+    def skip_bad(self, what: str, why: str, index: int | None = None) -> None:
+        """Log and count one undecodable frame (``index``: the one it would have had, where the source
+        numbers frames whether or not they decode, as a replay does; None for a frame never numbered)."""
         self.bad_frames += 1
         log.warning("%s: skipping %s: %s", self.name, what, why)
 

@@ -97,7 +97,7 @@ def _no_cache_env(monkeypatch) -> None:
 
 @pytest.mark.parametrize("home", ["", None, "file"])
 def test_item19_cache_folder_without_a_usable_home_is_a_private_temporary_one(tmp_path, monkeypatch, home):
-    from dinoreg_edge.core.plotting import project_cache_dir
+    from dinoreg_edge.core.paths import project_cache_dir
 
     _no_cache_env(monkeypatch)
     if home is None:
@@ -114,7 +114,7 @@ def test_item19_cache_folder_without_a_usable_home_is_a_private_temporary_one(tm
 
 
 def test_item19_cache_folder_order_is_kept(tmp_path, monkeypatch):
-    from dinoreg_edge.core.plotting import project_cache_dir
+    from dinoreg_edge.core.paths import project_cache_dir
 
     _no_cache_env(monkeypatch)
     monkeypatch.setenv("HOME", str(tmp_path))
