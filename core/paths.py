@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from dinoreg_edge.errors import InputError
@@ -9,7 +10,7 @@ from dinoreg_edge.errors import InputError
 
 def check_output_file(path: str | Path, what: str, suffix: str | None = None, create_folder: bool = True) -> Path:
     """``path`` as a file the command may write: not an existing folder, with ``suffix``, in a folder that
-    exists or (``create_folder``) is created now.
+    exists or (``create_folder``) is created now, and writable (an existing file, else its folder).
 
     Args:
         path: the file to be written.
@@ -38,4 +39,15 @@ def check_output_file(path: str | Path, what: str, suffix: str | None = None, cr
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(f"{what} {path}: cannot create its folder ({exc.strerror or exc})") from None
+    _check_writable(path, what)
     return path
+
+
+def _check_writable(path: Path, what: str) -> None:
+    """Refuse ``path`` when this process may not write it: an existing file it may not open for writing,
+    or, for a new file, a folder it may not create a file in (the writers open the path directly)."""
+    if path.exists():
+        if not os.access(path, os.W_OK):
+            raise InputError(f"{what} {path}: not writable (the file exists and this user may not replace it)")
+    elif not os.access(path.parent, os.W_OK | os.X_OK):
+        raise InputError(f"{what} {path}: not writable (this user may not create files in {path.parent})")
