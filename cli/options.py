@@ -1,6 +1,6 @@
 """Options shared by several commands, declared once (same flag, type, default and help everywhere).
 
-* ``--threads N``: the CPU thread budget.
+* ``--threads N``: the CPU thread budget, at most the CPUs (more warns once and uses the CPU count).
 * ``--json``: print one JSON object to stdout (progress and messages go to stderr).
 * ``--json-out PATH``: write the command's results as JSON to a file.
 * ``--root DIR``: the folder a pairs file's image paths are relative to (default: the pairs file's folder).
@@ -17,7 +17,17 @@ from typing import Annotated
 
 import typer
 
-Threads = Annotated[int, typer.Option("--threads", min=1, help="CPU thread budget (default: 2).")]
+from dinoreg_edge.core.threads import bounded_threads
+
+
+def _bounded_threads(value: int | None) -> int | None:
+    """Every command's --threads, bounded by the CPUs in one place (None: the command's own default)."""
+    return None if value is None else bounded_threads(value, "--threads")
+
+
+Threads = Annotated[
+    int, typer.Option("--threads", min=1, callback=_bounded_threads, help="CPU thread budget (default: 2).")
+]
 JsonStdout = Annotated[bool, typer.Option("--json", help="Print one JSON object to stdout (progress goes to stderr).")]
 JsonOut = Annotated[Path | None, typer.Option("--json-out", help="Write the results as JSON to this file.")]
 PairsRoot = Annotated[
@@ -30,7 +40,12 @@ REFINE_HELP = "After LGR: icp (point-to-plane ICP, kept when the learned corresp
 Refine = Annotated[str, typer.Option("--refine", help=REFINE_HELP)]
 ThreadsFromDeploy = Annotated[
     int | None,
-    typer.Option("--threads", min=1, help="CPU thread budget (default: deploy.yaml runtime.threads, else 2)."),
+    typer.Option(
+        "--threads",
+        min=1,
+        callback=_bounded_threads,
+        help="CPU thread budget (default: deploy.yaml runtime.threads, else 2).",
+    ),
 ]
 RefineModes = Annotated[
     list[str] | None,

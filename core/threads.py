@@ -12,6 +12,7 @@ import contextlib
 import ctypes
 import os
 import sys
+import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,27 @@ from dinoreg_edge.errors import InputError
 
 # Read by OpenMP (Open3D, PyTorch), OpenBLAS and MKL when they start their pools.
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on: its affinity mask (a container's or ``taskset``'s), else the machine's."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def bounded_threads(threads: int, what: str = "threads") -> int:
+    """``threads``, at most :func:`available_cpus`; more warns once (``what`` names the setting) and uses the CPUs.
+
+    Threads beyond the CPUs only contend: ``--threads 100000`` started 100 000 ONNX Runtime threads
+    (past 120 s and 2 GB for one pair that takes 2 s on 2 threads).
+    """
+    cpus = available_cpus()
+    if threads <= cpus:
+        return threads
+    message = f"{what} {threads} is more than the {cpus} CPU(s) this process may use; using {cpus}"
+    warnings.warn(message, UserWarning, stacklevel=2)
+    return cpus
 
 
 KDTREE_PARALLEL_MIN = 100_000  # query points x neighbours below which one KD-tree thread is faster

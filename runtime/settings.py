@@ -20,6 +20,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from pydantic_core import PydanticCustomError
 
+from dinoreg_edge.core.threads import bounded_threads
 from dinoreg_edge.errors import ConfigError
 from dinoreg_edge.runtime.model_scale import ModelScaleRule
 
@@ -94,7 +95,7 @@ class RegistrationSettings(BaseModel):
 
     Attributes:
         threads: the CPU thread budget (ONNX Runtime intra-op threads, KD-tree query workers, the
-            pair's two preparation workers).
+            pair's two preparation workers); more than the CPUs warns and is the CPU count.
         max_points: cap on a frame's voxelised cloud (a seeded random subset), or None.
         refine: what runs after LGR (:class:`RefineMode`).
         acceptance: whether the bundle's acceptance rule turns untrusted estimates into ``failed``.
@@ -113,6 +114,11 @@ class RegistrationSettings(BaseModel):
     tracking: TrackingMode = TrackingMode.ICP
     model_scale: str | float = "auto"
     bounded_memory: bool = False
+
+    @field_validator("threads")
+    @classmethod
+    def _threads(cls, value: int) -> int:
+        return bounded_threads(value, "threads")
 
     @field_validator("refine", "acceptance", "tracking", mode="before")
     @classmethod
