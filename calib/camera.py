@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from dinoreg_edge.core.depth import MAX_FOCAL_PX, MIN_FOCAL_PX
 from dinoreg_edge.errors import InputError
 
 PLUMB_BOB = "plumb_bob"
@@ -50,6 +51,10 @@ _K_ROW_TOL = 1e-9
 MAX_IMAGE_SIDE = 65535
 #: Largest focal length as a multiple of the larger image side: fx = 1000 W is a ~0.06 degree field of view.
 MAX_FOCAL_PER_SIDE = 1000.0
+#: Smallest focal length as a multiple of the larger image side: fx = W / 100 is a 177.7 degree pinhole field
+#: of view (real wide-angle lenses stay below ~170 degrees, fx > W / 23); a K normalised by the image size
+#: (fx ~ 1) is below it.
+MIN_FOCAL_PER_SIDE = 0.01
 #: Largest |coefficient| of a distortion model. Real lenses have |k| < ~10 (plumb_bob), < ~100 with the
 #: rational model's k1..k6, < 1 for fisheye; 1000 only catches nonsense.
 MAX_DISTORTION_COEFF = 1000.0
@@ -123,6 +128,20 @@ def _first_fold(radius: np.ndarray, distorted: np.ndarray) -> float:
     return float(radius[int(np.argmax(bad))])
 
 
+def _check_focal_lengths(K: np.ndarray, width: int, height: int) -> None:
+    """fx, fy within the image-relative bounds (``MIN/MAX_FOCAL_PER_SIDE``) and core.depth's pixel bounds."""
+    side = max(width, height)
+    low = max(MIN_FOCAL_PX, MIN_FOCAL_PER_SIDE * side)
+    high = min(MAX_FOCAL_PX, MAX_FOCAL_PER_SIDE * side)
+    fx, fy = float(K[0, 0]), float(K[1, 1])
+    if not (low <= fx <= high and low <= fy <= high):
+        raise CalibrationError(
+            f"K: focal lengths fx={fx!r}, fy={fy!r} are implausible for a {width}x{height} image; expected each "
+            f"in [{low:g}, {high:g}] pixels (at least {MIN_FOCAL_PER_SIDE:g} and at most {MAX_FOCAL_PER_SIDE:g} x "
+            "the larger side)"
+        )
+
+
 @dataclass(frozen=True, eq=False)
 class Camera:
     """A pinhole camera with optional lens distortion.
@@ -152,15 +171,6 @@ class Camera:
             raise CalibrationError(f"K: expected a (3, 3) matrix, got shape {K.shape}")
         if not np.isfinite(K).all():
             raise CalibrationError(f"K: contains non-finite values: {K.tolist()}")
-        if K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise CalibrationError(
-                f"K: focal lengths must be positive, got fx={float(K[0, 0])!r}, fy={float(K[1, 1])!r}"
-            )
-        if abs(K[0, 1]) > K[0, 0]:
-            raise CalibrationError(
-                f"K: skew K[0, 1]={float(K[0, 1])!r} is larger than fx={float(K[0, 0])!r} "
-                "(more than a 45 degree shear); expected |skew| <= fx (usually 0)"
-            )
         if abs(K[1, 0]) > _K_ROW_TOL or np.abs(K[2] - [0.0, 0.0, 1.0]).max() > _K_ROW_TOL:
             raise CalibrationError(
                 f"K: expected K[1, 0] = 0 and last row [0, 0, 1], got K[1, 0]={float(K[1, 0])!r}, K[2]={K[2].tolist()}"
@@ -180,11 +190,11 @@ class Camera:
                 f"image_size: ({width}, {height}) is not a camera image size; expected width "
                 f"and height <= {MAX_IMAGE_SIDE} pixels"
             )
-        max_focal = MAX_FOCAL_PER_SIDE * max(width, height)
-        if K[0, 0] > max_focal or K[1, 1] > max_focal:
+        _check_focal_lengths(K, width, height)
+        if abs(K[0, 1]) > K[0, 0]:
             raise CalibrationError(
-                f"K: focal lengths fx={float(K[0, 0])!r}, fy={float(K[1, 1])!r} are implausible for a {width}x{height} "
-                f"image; expected at most {MAX_FOCAL_PER_SIDE:g} x the larger side = {max_focal:g} pixels"
+                f"K: skew K[0, 1]={float(K[0, 1])!r} is larger than fx={float(K[0, 0])!r} "
+                "(more than a 45 degree shear); expected |skew| <= fx (usually 0)"
             )
 
         cx, cy = K[0, 2], K[1, 2]

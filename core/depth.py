@@ -6,19 +6,31 @@ import numpy as np
 
 from dinoreg_edge.errors import GeometryError, InputError
 
+# Focal-length bounds in pixels for any camera matrix (calib.camera.Camera adds bounds relative to its
+# image size). Below 1 pixel a 640-pixel-wide pinhole image would see 179.6 degrees: a focal length in
+# metres or a normalised K, not a pixel K (fx = 1e-9 ended as "points span too large a volume").
+MIN_FOCAL_PX = 1.0
+# Above calib.camera's largest (1000 x a 65535-pixel side, 6.6e7), so the two never disagree; only a
+# corrupted value (1e300) is refused here.
+MAX_FOCAL_PX = 1e8
+
 
 def check_intrinsics(K: np.ndarray, name: str = "intrinsics") -> np.ndarray:
     """Validate a 3x3 pinhole matrix and return it as float64.
 
-    Raises :class:`InputError` for a wrong shape, non-finite entries or non-positive focal lengths.
+    Raises :class:`InputError` for a wrong shape, non-finite entries or focal lengths outside
+    [:data:`MIN_FOCAL_PX`, :data:`MAX_FOCAL_PX`] pixels.
     """
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
         raise InputError(f"{name}: expected a 3x3 camera matrix, got shape {K.shape}")
     if not np.all(np.isfinite(K)):
         raise InputError(f"{name}: camera matrix contains NaN or inf: {K.tolist()}")
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise InputError(f"{name}: focal lengths must be > 0, got fx={K[0, 0]}, fy={K[1, 1]}")
+    fx, fy = float(K[0, 0]), float(K[1, 1])
+    if not (MIN_FOCAL_PX <= fx <= MAX_FOCAL_PX and MIN_FOCAL_PX <= fy <= MAX_FOCAL_PX):
+        raise InputError(
+            f"{name}: focal lengths fx={fx!r}, fy={fy!r}: expected each in [{MIN_FOCAL_PX:g}, {MAX_FOCAL_PX:g}] pixels"
+        )
     return K
 
 

@@ -182,10 +182,10 @@ def test_item12_check_intrinsics_names_an_implausible_focal_length(fx: float) ->
     from dinoreg_edge.core.depth import MAX_FOCAL_PX, MIN_FOCAL_PX, check_intrinsics
 
     K = np.array([[fx, 0, 320], [0, 585.0, 240], [0, 0, 1]])
-    with pytest.raises(
-        InputError, match=rf"K: focal lengths fx={fx!r}, fy=585.0.*\[{MIN_FOCAL_PX:g}, {MAX_FOCAL_PX:g}\]"
-    ):
+    with pytest.raises(InputError) as info:
         check_intrinsics(K, "K")
+    assert f"K: focal lengths fx={fx!r}, fy=585.0" in str(info.value)
+    assert f"[{MIN_FOCAL_PX:g}, {MAX_FOCAL_PX:g}] pixels" in str(info.value)
     check_intrinsics(np.array([[585.0, 0, 320], [0, 585.0, 240], [0, 0, 1]]))
 
 
