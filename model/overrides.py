@@ -18,12 +18,22 @@ from dinoreg_edge.model.config import DINORegConfig
 
 OVERRIDE_KEYS = ("angle_k", "sinkhorn", "voxel", "kernel")
 WEIGHT_SHAPE_KEYS = ("kernel",)  # overrides a trained checkpoint cannot load into
+# The range of each override (inclusive; voxel in metres, the others integers). Beyond them an export
+# or a training run only runs away: sinkhorn=1e9 unrolls 1e9 iterations into the graph (the export
+# still ran at 120 s).
+OVERRIDE_RANGES: dict[str, tuple[float, float]] = {
+    "angle_k": (1, 32),  # angle neighbours of the geometric embedding (default 3); each adds an N x N x k tensor
+    "sinkhorn": (1, 1000),  # Sinkhorn iterations (default 100), unrolled in the exported graph
+    "voxel": (0.005, 5.0),  # input voxel, metres (indoor 0.025, outdoor 0.3); finer needs ~8x points per halving
+    "kernel": (1, 64),  # KPConv kernel points (default 15); the disposition optimisation is K^2 per restart
+}
 
 
 def parse_overrides(spec: str | Iterable[str]) -> list[tuple[str, str]]:
     """'key=value,key=value' (or several such strings) -> [(key, value), ...]; 'base' or '' -> [].
 
-    Raises InputError naming the item for an unknown key or a missing '='.
+    Raises InputError naming the item for an unknown key, a missing '=' or a value outside the key's
+    :data:`OVERRIDE_RANGES`, so a bad override fails before any work.
     """
     items = [spec] if isinstance(spec, str) else list(spec)
     out: list[tuple[str, str]] = []
@@ -34,22 +44,30 @@ def parse_overrides(spec: str | Iterable[str]) -> list[tuple[str, str]]:
         key, eq, value = part.partition("=")
         if key not in OVERRIDE_KEYS or not eq or not value:
             raise InputError(f"override {part!r}: expected key=value with key one of {', '.join(OVERRIDE_KEYS)}")
+        _override_number(key, value)
         out.append((key, value))
     return out
+
+
+def _override_number(key: str, value: str) -> float:
+    """``value`` as the number of override ``key``, within its :data:`OVERRIDE_RANGES`."""
+    try:
+        number = float(value)
+    except ValueError:
+        raise InputError(f"override {key}={value!r}: {key} needs a number") from None
+    low, high = OVERRIDE_RANGES[key]
+    integer = key != "voxel"
+    if not (math.isfinite(number) and low <= number <= high and (not integer or number == int(number))):
+        kind = "integer" if integer else "number (metres)"
+        raise InputError(f"override {key}={value!r}: expected a positive {kind} in {low:g}..{high:g}")
+    return number
 
 
 def apply_overrides(config: DINORegConfig, spec: str | Iterable[str]) -> DINORegConfig:
     """``config`` with the overrides of ``spec`` (see :func:`parse_overrides`) applied in order."""
     cfg = config
     for key, value in parse_overrides(spec):
-        try:
-            number = float(value)
-        except ValueError:
-            raise InputError(f"override {key}={value!r}: {key} needs a number") from None
-        if not math.isfinite(number) or number <= 0 or (key != "voxel" and number != int(number)):
-            raise InputError(
-                f"override {key}={value!r}: expected a positive {'number' if key == 'voxel' else 'integer'}"
-            )
+        number = _override_number(key, value)
         if key == "angle_k":
             cfg = dataclasses.replace(cfg, transformer=dataclasses.replace(cfg.transformer, angle_k=int(number)))
         elif key == "sinkhorn":

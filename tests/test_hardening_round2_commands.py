@@ -227,7 +227,7 @@ def test_item15_parse_overrides_checks_the_ranges() -> None:
 
     assert sorted(OVERRIDE_RANGES) == sorted(["angle_k", "sinkhorn", "voxel", "kernel"])
     assert parse_overrides("sinkhorn=1000,angle_k=32,voxel=0.005,kernel=64")
-    with pytest.raises(InputError, match=r"override sinkhorn='1001': expected an integer in 1..1000"):
+    with pytest.raises(InputError, match=r"override sinkhorn='1001': expected a positive integer in 1..1000"):
         parse_overrides("sinkhorn=1001")
 
 
