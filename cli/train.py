@@ -104,20 +104,14 @@ def command(
     import torch
 
     from dinoreg_edge.model.sensor_augment import SensorAugmentation
-    from dinoreg_edge.model.trainer import Augmentation, TrainConfig, Trainer, plot_history
+    from dinoreg_edge.model.trainer import Augmentation, TrainConfig, Trainer, check_count, plot_history
 
     if not pairs and synthetic <= 0:
         raise InputError("nothing to train on: give --pairs and/or --synthetic N")
-    torch.set_num_threads(int(threads))
-    last = _check_run_folder(out, resume, init)
-    logging.basicConfig(
-        filename=out / "train.log", level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if resume and override:
-        raise InputError("--override changes a new run's model; a resumed run keeps the config it was started with")
-    model = _build_model(preset, seed, last if resume else None, init, vit_weights, override or []).to(device)
+    check_count("--synthetic", synthetic, 0)
+    check_count("--val-count", val_count, 1)
+    check_count("--views", views, 1)
+    # checked before the run folder is made or anything is computed
     train_config = TrainConfig(
         steps=steps,
         lr=lr,
@@ -132,6 +126,16 @@ def command(
         balance_files=balance_files,
         sensor=SensorAugmentation(views=views),
     )
+    torch.set_num_threads(int(threads))
+    last = _check_run_folder(out, resume, init)
+    logging.basicConfig(
+        filename=out / "train.log", level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if resume and override:
+        raise InputError("--override changes a new run's model; a resumed run keeps the config it was started with")
+    model = _build_model(preset, seed, last if resume else None, init, vit_weights, override or []).to(device)
     if resume:
         from dinoreg_edge.model.checkpoint import read_checkpoint
 

@@ -43,6 +43,17 @@ from dinoreg_edge.model.train_data import TrainingPair
 
 log = logging.getLogger(__name__)
 TRAIN_STATE_FORMAT = "dinoreg-edge-train-state/1"
+# The counts of a run and the smallest each may be: fewer than one step trains nothing (and reported
+# checkpoints it never wrote), 0 for decay_steps / checkpoint_every divides by zero; validate_every 0
+# turns validation off.
+MIN_COUNTS = {"steps": 1, "decay_steps": 1, "checkpoint_every": 1, "validate_every": 0}
+
+
+def check_count(name: str, value: Any, low: int) -> int:
+    """``value`` as an integer >= ``low``; InputError naming ``name`` (a field or an option) otherwise."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise InputError(f"{name}: expected an integer >= {low}, got {value!r}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -65,6 +76,10 @@ class TrainConfig:
     # does not crowd out the others (False: one pair uniformly of all, the single-scene recipe).
     balance_files: bool = False
     sensor: SensorAugmentation = field(default_factory=SensorAugmentation)  # views prepared per frame
+
+    def __post_init__(self) -> None:
+        for name, low in MIN_COUNTS.items():
+            check_count(name, getattr(self, name), low)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -234,7 +234,14 @@ def test_item15_parse_overrides_checks_the_ranges() -> None:
 # ---------------------------------------------------------------- item 16: train counts
 @pytest.mark.parametrize(
     "option, value",
-    [("--steps", "-1"), ("--steps", "0"), ("--checkpoint-every", "0"), ("--decay-steps", "0"), ("--val-count", "0")],
+    [
+        ("--steps", "-1"),
+        ("--steps", "0"),
+        ("--checkpoint-every", "0"),
+        ("--decay-steps", "0"),
+        ("--val-count", "0"),
+        ("--views", "0"),
+    ],
 )
 def test_item16_train_refuses_a_non_positive_count_before_writing(tmp_path: Path, option: str, value: str) -> None:
     out = tmp_path / "run"
