@@ -53,9 +53,10 @@ class RuntimeConfig(RegistrationSettings):
 
 
 class KeyframeConfig(_Strict):
-    min_inliers: int = Field(30, ge=3)  # fewer inliers against the keyframe -> new keyframe
+    # strict ints, as runtime.threads: YAML's ``true`` is not a count
+    min_inliers: int = Field(30, ge=3, strict=True)  # fewer inliers against the keyframe -> new keyframe
     min_confidence: float = Field(0.05, ge=0, le=1)  # inlier ratio (an overlap proxy)
-    max_interval: int = Field(30, ge=1)  # frames after which a new keyframe is taken anyway
+    max_interval: int = Field(30, ge=1, strict=True)  # frames after which a new keyframe is taken anyway
     min_tracked_overlap: float = Field(0.7, gt=0, le=1)  # a tracked frame overlapping the keyframe less -> new keyframe
 
 

@@ -75,3 +75,15 @@ def test_deploy_yaml_runtime_section_is_the_same_object(tmp_path):
     deploy.write_text("bundle: b\nsource: {type: synthetic}\nruntime: {refine: fast}\n")
     with pytest.raises(InputError, match=r"deploy.yaml: field 'runtime.refine': expected one of icp, off, got 'fast'"):
         load_deploy_config(deploy)
+
+
+def test_keyframe_counts_are_strict_ints_too(tmp_path):
+    deploy = tmp_path / "deploy.yaml"
+    deploy.write_text("bundle: b\nsource: {type: synthetic}\nkeyframe: {max_interval: true}\n")
+    with pytest.raises(InputError, match=r"field 'keyframe.max_interval': .*integer"):
+        load_deploy_config(deploy)
+    deploy.write_text("bundle: b\nsource: {type: synthetic}\nkeyframe: {min_inliers: 12, max_interval: 7}\n")
+    assert (load_deploy_config(deploy).keyframe.min_inliers, load_deploy_config(deploy).keyframe.max_interval) == (
+        12,
+        7,
+    )
