@@ -270,8 +270,9 @@ def test_register_cli_json_and_exit_codes(tiny_bundle, tmp_path):
         "T_lgr",
         "refinement",
         "model_scale",
+        "method",
     }
-    assert np.array(result["T"]).shape == (4, 4)
+    assert np.array(result["T"]).shape == (4, 4) and result["method"] == "learned"
     small = tmp_path / "small.png"
     cv2.imwrite(str(small), np.zeros((240, 320), np.uint16))
     proc = subprocess.run([*base, *args[:2], "--ref-depth", str(small), *args[4:]], capture_output=True, text=True)

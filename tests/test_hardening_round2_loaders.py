@@ -196,14 +196,14 @@ def test_item21c_a_boolean_is_not_a_thread_count(tmp_path: Path) -> None:
     for field in ("threads", "max_points"):
         with pytest.raises(ValueError, match=field):
             RegistrationSettings(**{field: True})
-    assert RegistrationSettings(threads=3, max_points=None).threads == 3
+    assert RegistrationSettings(threads=1, max_points=None).threads == 1  # within any CPU count (threads are bounded)
     deploy = tmp_path / "deploy.yaml"
     deploy.write_text(f"bundle: x\n{SYNTHETIC}runtime: {{threads: true}}\n")
     assert "field 'runtime.threads'" in _raises(InputError, load_deploy_config, deploy)
     _one_error_line(_invoke("run", deploy, "--out", tmp_path / "out"), "runtime.threads", "integer")
-    deploy.write_text(f"bundle: x\n{SYNTHETIC}runtime: {{threads: 3, max_points: 5000}}\n")
+    deploy.write_text(f"bundle: x\n{SYNTHETIC}runtime: {{threads: 1, max_points: 5000}}\n")
     config = load_deploy_config(deploy)
-    assert (config.runtime.threads, config.runtime.max_points) == (3, 5000)
+    assert (config.runtime.threads, config.runtime.max_points) == (1, 5000)
 
 
 # ---------------------------------------------------------------------------------------------- item 21d
@@ -213,12 +213,12 @@ def test_item21d_a_duplicate_yaml_key_is_refused_naming_key_file_and_line(tmp_pa
     message = _raises(InputError, load_deploy_config, deploy)
     assert "deploy.yaml" in message and "duplicate key 'bundle'" in message and "line 3" in message, message
     _one_error_line(_invoke("run", deploy, "--out", tmp_path / "out"), "deploy.yaml", "duplicate key 'bundle'")
-    deploy.write_text(f"bundle: a\n{SYNTHETIC}runtime:\n  threads: 2\n  threads: 4\n")
+    deploy.write_text(f"bundle: a\n{SYNTHETIC}runtime:\n  threads: 2\n  threads: 1\n")
     assert "duplicate key 'threads'" in _raises(InputError, load_deploy_config, deploy)
     # A merge key's values are overridden by the mapping's own keys: that is no duplicate.
     merged = tmp_path / "merged.yaml"
-    merged.write_text(f"bundle: a\n{SYNTHETIC}runtime:\n  <<: {{threads: 2, max_points: 5000}}\n  threads: 4\n")
-    assert load_deploy_config(merged).runtime.threads == 4
+    merged.write_text(f"bundle: a\n{SYNTHETIC}runtime:\n  <<: {{threads: 2, max_points: 5000}}\n  threads: 1\n")
+    assert load_deploy_config(merged).runtime.threads == 1
 
     camera = _ros_yaml(tmp_path / "camera.yaml", K, (640, 480))
     camera.write_text(camera.read_text() + "image_width: 1280\n")
