@@ -111,7 +111,7 @@ def feature_matches(ref_feats: np.ndarray, src_feats: np.ndarray, mutual: bool =
 def _fpfh_register(ref_depth, src_depth, K, voxel, mutual_filter, seed, max_iterations, confidence):
     ref = _fpfh_cloud(ref_depth, K, voxel)
     src = _fpfh_cloud(src_depth, K, voxel)
-    settings = ClassicalSettings(voxel, max_iterations, confidence, seed)
+    settings = ClassicalSettings(voxel_m=voxel, max_iterations=max_iterations, confidence=confidence, seed=seed)
     return ref, src, fpfh_ransac(ref, src, settings, mutual_filter)
 
 

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from dinoreg_edge.errors import ConfigError
+from dinoreg_edge.runtime.verifier import PoseVerifier
 from dinoreg_edge.runtime.view_check import ViewAgreement
 
 
@@ -114,6 +115,8 @@ class AcceptanceRule:
 
     ``view``: the rule for pairs whose frames both have a depth image (RGB-D); when it is set, such
     pairs are decided by it (after ``min_inliers``) and the sparse thresholds decide the others.
+    ``verifier``: the pose verifier (:mod:`runtime.verifier`); when it is set, it decides every
+    candidate pose of an RGB-D pair instead of the view rule (which then judges tracked poses only).
     """
 
     min_inliers: int
@@ -121,6 +124,7 @@ class AcceptanceRule:
     min_verified_ratio: float | None = None
     max_free_space: float = 0.0
     view: ViewRule | None = None
+    verifier: PoseVerifier | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.min_inliers, bool) or not isinstance(self.min_inliers, int) or self.min_inliers < 3:
@@ -144,6 +148,9 @@ class AcceptanceRule:
             raise ConfigError(f"{where}: unknown field(s) {', '.join(unknown)} (known: {', '.join(sorted(known))})")
         values = {k: v for k, v in data.items() if k in known}
         view = values.pop("view", None)
+        verifier = values.pop("verifier", None)
+        if verifier is not None:
+            verifier = PoseVerifier.from_json(verifier, f"{where}.verifier")
         try:
             if view is not None:
                 if not isinstance(view, dict):
@@ -155,14 +162,18 @@ class AcceptanceRule:
                         f"got {', '.join(sorted(view)) or 'none'}"
                     )
                 view = ViewRule(**view)
-            return cls(**values, view=view)
+            return cls(**values, view=view, verifier=verifier)
         except TypeError as exc:  # a missing required field
             raise ConfigError(f"{where}: {exc}") from None
         except ConfigError as exc:
             raise ConfigError(f"{where}: {exc}") from None
 
     def to_json(self) -> dict[str, Any]:
-        return asdict(self)
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("view", "verifier")}
+        out["view"] = None if self.view is None else asdict(self.view)
+        if self.verifier is not None:
+            out["verifier"] = self.verifier.to_json()
+        return out
 
     def rejection(
         self,

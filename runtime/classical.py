@@ -2,7 +2,9 @@
 
 When the learned estimate is refused, :meth:`runtime.pipeline.Registrar.register` asks this module
 for a candidate from geometry alone (docs/design.md, step 11): the clouds voxelised at
-:attr:`ClassicalSettings.voxel_m`, normals (hybrid search, radius 2 x voxel, 30 neighbours, oriented
+:attr:`ClassicalSettings.voxel_m`, coarser (by factors of 1.25) until neither keeps more than
+:attr:`ClassicalSettings.max_points` (RANSAC's cost grows with the points, and a room-scale frame keeps
+10 000-15 000 at 2.5 cm), normals (hybrid search, radius 2 x voxel, 30 neighbours, oriented
 towards the sensor at the origin: one view knows where its camera is, and consistent orientation
 keeps FPFH comparable across views), FPFH (radius 5 x voxel, 100 neighbours), then RANSAC with
 mutual filtering, max correspondence distance 1.5 x voxel, 3-point samples, the edge-length (0.9)
@@ -19,12 +21,14 @@ thread counts.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from dinoreg_edge.core.voxel import occupied_voxels
 from dinoreg_edge.errors import InputError
 
 MIN_RANSAC_INLIERS = 3
@@ -33,9 +37,11 @@ MIN_RANSAC_INLIERS = 3
 @dataclass(frozen=True)
 class ClassicalSettings:
     """FPFH + RANSAC parameters: ``voxel_m`` metres (2.5 cm: the benchmark baselines' voxel, fine
-    enough for close range and coarse enough for rooms), RANSAC's iteration cap and confidence, its seed."""
+    enough for close range), made coarser until each voxelised cloud keeps at most ``max_points``;
+    RANSAC's iteration cap and confidence, its seed."""
 
     voxel_m: float = 0.025
+    max_points: int = 6000
     max_iterations: int = 100000
     confidence: float = 0.999
     seed: int = 0
@@ -130,11 +136,23 @@ def fpfh_ransac(
     )
 
 
+def classical_voxel(ref_points: np.ndarray, src_points: np.ndarray, settings: ClassicalSettings) -> float:
+    """The voxel (metres) both clouds are voxelised at: ``settings.voxel_m``, times 1.25 until
+    neither cloud (N, 3) keeps more than ``settings.max_points`` occupied voxels (at most 8 steps)."""
+    voxel = float(settings.voxel_m)
+    for _ in range(8):
+        if max(occupied_voxels(p, voxel) for p in (ref_points, src_points)) <= settings.max_points:
+            break
+        voxel *= 1.25
+    return voxel
+
+
 def classical_estimate(ref_points: np.ndarray, src_points: np.ndarray, settings: ClassicalSettings) -> RansacEstimate:
     """FPFH + RANSAC of ``src_points`` onto ``ref_points`` ((N, 3) metres, each in its own sensor frame)."""
     t0 = time.perf_counter()
-    ref, src = fpfh_cloud(ref_points, settings.voxel_m), fpfh_cloud(src_points, settings.voxel_m)
-    estimate = fpfh_ransac(ref, src, settings)
+    voxel = classical_voxel(ref_points, src_points, settings)
+    ref, src = fpfh_cloud(ref_points, voxel), fpfh_cloud(src_points, voxel)
+    estimate = fpfh_ransac(ref, src, dataclasses.replace(settings, voxel_m=voxel))
     return RansacEstimate(
         estimate.T,
         estimate.inliers,

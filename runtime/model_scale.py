@@ -19,8 +19,9 @@ dense grid (half the model voxel) and is built from it.
 **A second opinion at scale 1.** A coarse scale sees fewer, coarser points, so its estimate is
 only as good as the geometry confirms. ``auto`` registers a pair again at scale 1, the unit the
 network was trained in, when ICP does not verify the coarse estimate (the learned correspondences
-lose their support under the ICP pose, or ICP moves too far from it: :mod:`runtime.icp`): the scale-1
-result is the one returned (:meth:`ModelScaleRule.second_opinion_scale`); a pair ICP verifies pays
+lose their support under the ICP pose, or ICP moves too far from it: :mod:`runtime.icp`) or when
+the coarse result is not trusted (the pose verifier, :mod:`runtime.verifier`, or the acceptance rule
+refuses it, or a step failed): the scale-1 result is the one returned (:meth:`ModelScaleRule.second_opinion_scale`); a pair ICP verifies and the verifier trusts pays
 nothing (how often it happens: docs/accuracy.md).
 Without ICP (``refine='off'``) nothing can verify a coarse estimate, so ``auto`` keeps every pair at
 scale 1 (:meth:`ModelScaleRule.unverified`). A fixed scale is never changed.
@@ -96,16 +97,18 @@ class ModelScaleRule:
         scale stays as it is."""
         return self if self.fixed is not None else dataclasses.replace(self, steps=self.steps[:1])
 
-    def second_opinion_scale(self, scale: float, icp_verified: bool | None) -> float | None:
+    def second_opinion_scale(self, scale: float, icp_verified: bool | None, accepted: bool = True) -> float | None:
         """The scale to register a pair at again after a result at ``scale``, or None to keep it.
 
         ``icp_verified``: whether ICP verified the estimate (None: ICP did not run, e.g. LGR failed or
-        ``refine='off'``). Only ``auto`` asks again, and only for an estimate ICP refused at a scale
-        coarser than the finest step (the network's own unit).
+        ``refine='off'``); ``accepted``: whether the result came back ``ok`` (the pose verifier or
+        the acceptance rule trusted it). Only ``auto`` asks again, and only for an estimate ICP
+        refused or the verifier did not trust, at a scale coarser than the finest step (the network's
+        own unit).
         """
-        if self.fixed is not None or icp_verified is not False or scale <= self.steps[0]:
+        if self.fixed is not None or scale <= self.steps[0]:
             return None
-        return self.steps[0]
+        return self.steps[0] if icp_verified is False or not accepted else None
 
     @staticmethod
     def for_pair(limits: Sequence[float]) -> float:

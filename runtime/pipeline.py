@@ -37,6 +37,7 @@ from dinoreg_edge.runtime.result import FrameStages, PairEstimate, RegistrationR
 from dinoreg_edge.runtime.settings import AcceptanceMode, FallbackMode, RefineMode, RegistrationSettings
 from dinoreg_edge.runtime.stage_timer import StageTimer
 from dinoreg_edge.runtime.tracking import TrackingSettings, TrackOutcome, track_with_icp
+from dinoreg_edge.runtime.verifier import Verdict, pose_evidence
 from dinoreg_edge.runtime.view_check import view_agreement
 
 MIN_INLIERS = 3
@@ -96,6 +97,7 @@ class Registrar:
             self.spec.acceptance_radius, self.spec.positive_radius, self.spec.pyramid.voxel_size
         )
         view_rule = None if self.acceptance is None else self.acceptance.view
+        verifier = None if self.acceptance is None else self.acceptance.verifier
         self.tracking = TrackingSettings.for_model(self.icp, view_rule)
         # the exported embedding tables cover superpoint distances up to this (model units)
         self.max_extent_m = float(self.bundle.manifest.model.get("max_superpoint_distance_m") or np.inf)
@@ -106,7 +108,10 @@ class Registrar:
             self.refine is RefineMode.ICP,
             self.model_scale,
             self.max_points,
-            ViewNeeds(view_rule is not None, view_rule is not None and view_rule.min_detail_correlation > -1.0),
+            ViewNeeds(
+                view_rule is not None or verifier is not None,
+                verifier is not None or (view_rule is not None and view_rule.min_detail_correlation > -1.0),
+            ),
         )
         self.classical = ClassicalSettings()
         self._pair_pool: ThreadPoolExecutor | None = None  # prepare_rgbd_pair's two workers, made on first use
@@ -200,7 +205,10 @@ class Registrar:
         if again is None:
             return first
         self._both_frames(self.complete, (ref, again), (src, again))
-        return self.register_at(ref, src, again).after_first_try(first)
+        second = self.register_at(ref, src, again).after_first_try(first)
+        if first.ok and not second.ok:  # ICP asked again, but only the first answer is trusted
+            return dataclasses.replace(first, pair_ms=second.pair_ms)
+        return second
 
     def register_at(self, ref: PreparedFrame, src: PreparedFrame, scale: float) -> RegistrationResult:
         """One try at model ``scale``, step by step (docs/design.md, steps 5-12)."""
@@ -335,7 +343,7 @@ class Registrar:
         with timer.stage("icp"):
             src_cloud = src.fine_points_m if src.icp_cloud is None else src.icp_cloud
             outcome = refine_with_icp(
-                self._icp_target(ref), src_cloud, T_lgr, corr.ref_points, corr.src_points, self.icp, self.threads
+                self.icp_target(ref), src_cloud, T_lgr, corr.ref_points, corr.src_points, self.icp, self.threads
             )
         return (outcome.T if outcome.accepted else T_lgr), outcome.to_json()
 
@@ -353,11 +361,33 @@ class Registrar:
         corr = estimate.correspondences
         with timer.stage("acceptance"):
             mask = inlier_mask(T, corr.ref_points, corr.src_points, self.spec.acceptance_radius)
-            rejected = None if self.acceptance is None else self._rejection(ref, src, T, int(mask.sum()), len(corr))
+            verdict = self._verdict(ref, src, T, (corr.ref_points, corr.src_points, corr.scores))
+            if verdict is not None:
+                rejected = verdict.reason or None
+            elif self.acceptance is None:
+                rejected = None
+            else:
+                rejected = self._rejection(ref, src, T, int(mask.sum()), len(corr))
         estimate = dataclasses.replace(estimate, inlier_mask=mask)
         if rejected is not None:
-            return RegistrationResult.refused(rejected, estimate, timer.ms, frames)
-        return RegistrationResult.registered(T, estimate, timer.ms, frames)
+            result = RegistrationResult.refused(rejected, estimate, timer.ms, frames)
+        else:
+            result = RegistrationResult.registered(T, estimate, timer.ms, frames)
+        return result if verdict is None else dataclasses.replace(result, verification=verdict.to_json())
+
+    def _verdict(self, ref: PreparedFrame, src: PreparedFrame, T: np.ndarray, corr: tuple | None) -> Verdict | None:
+        """The pose verifier's verdict on ``T`` (:mod:`runtime.verifier`) with the learned
+        correspondences ``corr`` (ref (C, 3), src (C, 3) metres, scores (C,)) or None; None when no
+        verifier is in force or a frame has no depth view (the rule's other tests decide then)."""
+        verifier = None if self.acceptance is None else self.acceptance.verifier
+        if verifier is None or ref.view is None or src.view is None:
+            return None
+        learned = None if corr is None or len(corr[2]) == 0 else corr
+        src_cloud = src.fine_points_m if src.icp_cloud is None else src.icp_cloud
+        evidence = pose_evidence(
+            ref.view, src.view, T, learned, self.spec.acceptance_radius, self.icp_target(ref).tree, src_cloud
+        )
+        return Verdict(verifier.probability(evidence), verifier.rejection(evidence) or "", evidence)
 
     def _rejection(self, ref: PreparedFrame, src: PreparedFrame, T: np.ndarray, inliers: int, total: int) -> str | None:
         """The acceptance rule's reason to refuse ``T``, or None; its dense tests run only when asked."""
@@ -375,6 +405,8 @@ class Registrar:
         clouds (:mod:`runtime.classical`), refined by ICP, judged by the dense view check; its pose
         when verified, else ``learned`` with both candidates' verdicts."""
         timer, verdicts = StageTimer(), {"learned": {"status": learned.status, "reason": learned.reason}}
+        if learned.verification is not None:
+            verdicts["learned"]["p_right"] = learned.verification["p_right"]
         with timer.stage("classical"):
             estimate = classical_estimate(self._dense_points(ref), self._dense_points(src), self.classical)
         verdict: dict[str, Any] = estimate.to_json()
@@ -383,7 +415,11 @@ class Registrar:
             with timer.stage("classical_icp"):
                 T, fitness = self._classical_icp(ref, src, estimate.T)
             with timer.stage("classical_verify"):
-                refused = self._classical_rejection(ref, src, T)
+                refused, p_right = self._classical_rejection(
+                    ref, src, T, (learned.ref_points, learned.src_points, learned.scores)
+                )
+            if p_right is not None:
+                verdict["p_right"] = round(p_right, 4)
         else:
             refused = f"RANSAC found {estimate.inliers} inliers (need {MIN_RANSAC_INLIERS})"
         verdicts["classical"] = {
@@ -407,23 +443,29 @@ class Registrar:
     def _classical_icp(self, ref: PreparedFrame, src: PreparedFrame, T: np.ndarray) -> tuple[np.ndarray, float]:
         """RANSAC's pose refined by the runtime's ICP, coarse to fine (its own when ICP diverges), and the fitness."""
         cloud = cap_points(np.asarray(self._dense_points(src), np.float64), self.icp.max_source_points)
-        T_icp, fitness, _ = coarse_to_fine_icp(self._icp_target(ref), cloud, T, self.icp, self.threads)
+        T_icp, fitness, _ = coarse_to_fine_icp(self.icp_target(ref), cloud, T, self.icp, self.threads)
         return (T_icp, float(fitness)) if np.isfinite(T_icp).all() else (T, 0.0)
 
-    def _classical_rejection(self, ref: PreparedFrame, src: PreparedFrame, T: np.ndarray) -> str | None:
-        """Why the classical pose is not trusted, or None: the dense view check of the acceptance rule
-        (a pose without learned support is judged as a tracked one is); every pose with the rule off."""
+    def _classical_rejection(
+        self, ref: PreparedFrame, src: PreparedFrame, T: np.ndarray, learned: tuple
+    ) -> tuple[str | None, float | None]:
+        """(why the classical pose is not trusted or None, the verifier's p(right) or None): the pose
+        verifier (with the ``learned`` correspondences' support under it), else the dense view check
+        of the acceptance rule (as a tracked pose is judged); every pose with the rule off."""
         if self.acceptance is None:
-            return None
-        if self.acceptance.view is None or ref.view is None or src.view is None:
-            return "no depth view of both frames to verify a classical pose"
-        return self.acceptance.view.view_rejection(view_agreement(ref.view, src.view, T))
+            return None, None
+        if ref.view is None or src.view is None or (self.acceptance.view is None and self.acceptance.verifier is None):
+            return "no depth view of both frames to verify a classical pose", None
+        verdict = self._verdict(ref, src, T, learned)
+        if verdict is not None:
+            return verdict.reason or None, verdict.p_right
+        return self.acceptance.view.view_rejection(view_agreement(ref.view, src.view, T)), None
 
     def _second_opinion_scale(self, first: RegistrationResult, ref: PreparedFrame, src: PreparedFrame) -> float | None:
         """The scale to register again at (:meth:`ModelScaleRule.second_opinion_scale`), or None; a
         ready-made cloud keeps its scale."""
         verified = None if first.refinement is None else bool(first.refinement.get("accepted"))
-        again = self.model_scale.second_opinion_scale(first.model_scale, verified)
+        again = self.model_scale.second_opinion_scale(first.model_scale, verified, first.ok)
         return again if again is not None and ref.can_prepare_again and src.can_prepare_again else None
 
     def pair_scale(self, ref: PreparedFrame, src: PreparedFrame) -> float:
@@ -431,7 +473,7 @@ class Registrar:
         prepared again, a ready-made cloud, keeps the scale it was prepared at)."""
         return self.model_scale.for_pair([f.scale_limit if f.can_prepare_again else f.scale for f in (ref, src)])
 
-    def _icp_target(self, frame: PreparedFrame, run: Any = None) -> IcpTarget:
+    def icp_target(self, frame: PreparedFrame, run: Any = None) -> IcpTarget:
         """The frame's ICP target (its dense cloud, else its fine points), built the first time it is
         asked for; with ``run`` (:meth:`_side_by_side`) its normals in two halves side by side."""
         if frame.icp_target is None:
@@ -449,7 +491,7 @@ class Registrar:
                 "tracking needs both frames' dense clouds (prepare the frames with lazy=True or refine='icp')"
             )
         return track_with_icp(
-            self._icp_target(ref), src.icp_cloud, T_prior, self.tracking, ref.view, src.view, self.threads
+            self.icp_target(ref), src.icp_cloud, T_prior, self.tracking, ref.view, src.view, self.threads
         )
 
     # ------------------------------------------------------------------ both frames of a pair at once
@@ -485,7 +527,7 @@ class Registrar:
             # the reference's ICP target, its normals in two halves side by side (a frame's model
             # stages and the target on one worker would leave the other idle for as long)
             with ref.timer.stage("icp_target"):
-                self._icp_target(ref, run=self._side_by_side if self.threads >= 2 else None)
+                self.icp_target(ref, run=self._side_by_side if self.threads >= 2 else None)
         return ref, src
 
     def _both_frames(self, step, ref_args: tuple, src_args: tuple) -> tuple[Any, Any]:

@@ -70,6 +70,8 @@ class RegistrationResult:
             opinion, :mod:`runtime.classical`) or 'tracked' (a verified motion prediction).
         candidates: when the classical second opinion ran, each candidate's verdict
             (``{"learned": {...}, "classical": {...}}``); None otherwise.
+        verification: the pose verifier's verdict on the learned estimate (p(right) and its evidence,
+            :class:`runtime.verifier.Verdict`), or None when no verifier judged it.
     """
 
     status: str
@@ -93,6 +95,7 @@ class RegistrationResult:
     first_model_scale: float | None = None
     method: str = "learned"
     candidates: dict[str, Any] | None = None
+    verification: dict[str, Any] | None = None
 
     @property
     def ok(self) -> bool:
@@ -275,4 +278,5 @@ class RegistrationResult:
             **({} if self.tracking is None else {"tracking": self.tracking}),
             "method": self.method,
             **({} if self.candidates is None else {"candidates": self.candidates}),
+            **({} if self.verification is None else {"verification": self.verification}),
         }

@@ -34,6 +34,7 @@ BENCH_COMMANDS: dict[str, str] = {
     "soak": "soak",
     "subgraph-ops": "subgraph_ops",
     "trajectory": "trajectory",
+    "verifier": "verifier",
 }
 DEFAULT_COMMAND = "registration"
 

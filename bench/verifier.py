@@ -1,0 +1,346 @@
+"""Fit and rate the pose verifier (:mod:`runtime.verifier`) on real pairs; store it in a bundle.
+
+    dinoreg-edge bench verifier [--bundle models/default-int8] [--per-bin 15] [--unrelated 12]
+        [--rows-out ROWS.json | --rows-in ROWS.json] [--json-out OUT.json] [--write-bundle]
+
+The rows (:mod:`bench.verifier_rows`): every candidate pose of every pair, with its evidence and
+whether it is right. The verifier is a logistic regression of ``right`` on the standardised
+evidence (:data:`runtime.verifier.FEATURES`), fitted on the ``calibration`` split by L-BFGS on the
+L2-penalised log-loss (scipy.optimize: ten weights need no machine-learning library), classes
+weighted equally. Its threshold is the lowest p at which at most ``--max-false-accept`` of the
+calibration split's wrong runtime candidates (of pairs of different places, and wrong candidates of
+true pairs) and at most 1 % of its deliberately misregistered poses are accepted.
+
+It is rated on the ``test`` split (the validation splits' frames, which neither the model nor the
+verifier saw) per scene and bin, beside the bundle's current view rule: right poses refused, wrong
+poses accepted, pairs of different places accepted; and as the runtime would use it on each pair
+(learned at the pair's scale, then at scale 1, then the classical candidate: the first one
+accepted is returned). Leave-one-scene-out: fitted without a scene's calibration rows, rated on
+that scene's test rows.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dinoreg_edge.bench.common import emit
+from dinoreg_edge.core.threads import pin_threads
+from dinoreg_edge.data.locations import MODELS_DIR, SHARED_DATA
+from dinoreg_edge.runtime.acceptance import AcceptanceRule
+from dinoreg_edge.runtime.verifier import FEATURES, PoseEvidence, PoseVerifier
+from dinoreg_edge.runtime.view_check import ViewAgreement
+
+# the candidates the runtime judges, in the order it asks for them (bench/verifier_rows.py)
+RUNTIME_ORDER = ("learned", "learned_s1", "classical")
+L2_PENALTY = 1e-2
+
+
+def evidence_of(row: dict[str, Any]) -> PoseEvidence:
+    return PoseEvidence(**{k: row[k] for k in PoseEvidence.__dataclass_fields__})
+
+
+def feature_matrix(rows: list[dict[str, Any]]) -> np.ndarray:
+    """(N, F) the verifier's inputs of each row, in :data:`FEATURES` order."""
+    return np.array([[evidence_of(r).features()[k] for k in FEATURES] for r in rows], dtype=np.float64)
+
+
+def fit_logistic(X: np.ndarray, y: np.ndarray, penalty: float = L2_PENALTY) -> tuple[np.ndarray, float]:
+    """(weights (F,), bias) of the L2-penalised, class-balanced logistic regression of y (N,) on X (N, F)."""
+    from scipy.optimize import minimize
+
+    pos = max(1, int(y.sum()))
+    neg = max(1, len(y) - pos)
+    w_row = np.where(y, 0.5 / pos, 0.5 / neg)
+
+    def loss(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        z = X @ theta[:-1] + theta[-1]
+        # log(1 + e^z) - y z, stably; its gradient is sigmoid(z) - y
+        value = np.sum(w_row * (np.logaddexp(0.0, z) - y * z)) + 0.5 * penalty * theta[:-1] @ theta[:-1]
+        g = w_row * (1.0 / (1.0 + np.exp(-z)) - y)
+        grad = np.r_[X.T @ g + penalty * theta[:-1], g.sum()]
+        return float(value), grad
+
+    theta = minimize(loss, np.zeros(X.shape[1] + 1), jac=True, method="L-BFGS-B").x
+    return theta[:-1], float(theta[-1])
+
+
+def is_planted(row: dict[str, Any]) -> bool:
+    """Whether the row is a deliberately misregistered pose (not a candidate the runtime makes)."""
+    return row.get("kind") == "true" and row.get("pose") not in RUNTIME_ORDER + ("gt", "lgr", "ransac")
+
+
+def fit_verifier(rows: list[dict[str, Any]], max_false_accept: float, max_planted_accept: float = 0.01) -> PoseVerifier:
+    """The verifier fitted on ``rows`` (the module docstring). Its threshold is the lowest p at which at
+    most ``max_false_accept`` of the wrong runtime candidates (of pairs of different places, and wrong
+    candidates of true pairs) and at most ``max_planted_accept`` of the deliberately misregistered
+    poses pass: the planted poses are many and mostly far off, so a share of all wrong poses together
+    would let the hard cases through."""
+    X, y = feature_matrix(rows), np.array([bool(r["right"]) for r in rows])
+    mean, scale = X.mean(axis=0), X.std(axis=0) + 1e-6
+    w, b = fit_logistic((X - mean) / scale, y.astype(np.float64))
+    names = list(FEATURES)
+    draft = PoseVerifier(dict(zip(names, w)), dict(zip(names, mean)), dict(zip(names, scale)), b, 0.5)
+    p = np.array([draft.probability(evidence_of(r)) for r in rows])
+    planted = np.array([is_planted(r) for r in rows])
+    threshold = max(
+        _passing_at_most(p[~y & ~planted], max_false_accept), _passing_at_most(p[~y & planted], max_planted_accept)
+    )
+    return PoseVerifier(draft.weights, draft.mean, draft.scale, b, float(np.clip(threshold, 1e-3, 0.999)))
+
+
+def _passing_at_most(p_wrong: np.ndarray, share: float) -> float:
+    """The lowest threshold at which at most ``share`` of ``p_wrong`` (the wrong poses' p) pass."""
+    ordered = np.sort(p_wrong)[::-1]
+    allowed = int(np.floor(share * len(ordered)))
+    return float(np.nextafter(ordered[allowed], 1.0)) if allowed < len(ordered) else 1e-3
+
+
+def view_rule_accepts(rule: AcceptanceRule, row: dict[str, Any]) -> bool:
+    """Whether the bundle's current rule accepts the row's pose (the learned rule for learned poses,
+    the view tests alone for the other candidates, as the runtime judges them)."""
+    agreement = ViewAgreement(row["free_space"], row["consistent"], row["correlation"], row["detail_correlation"])
+    if rule.view is None:
+        return False
+    if row["pose"].startswith("learned"):
+        total = max(1, round(row["inliers"] / row["inlier_ratio"])) if row["inlier_ratio"] > 0 else 0
+        return rule.rejection(row["inliers"], total, None, lambda: agreement) is None
+    return rule.view.view_rejection(agreement) is None
+
+
+def _rate(hits: int, of: int) -> str:
+    return f"{hits}/{of}" if of else "-"
+
+
+def rate_candidates(rows: list[dict[str, Any]], accepts: Callable[[dict], bool]) -> dict[str, Any]:
+    """On true pairs: right candidates refused / wrong candidates accepted (runtime candidates, and the
+    deliberately misregistered poses); on pairs of different places: candidates accepted, per kind."""
+    true = [r for r in rows if r["kind"] == "true"]
+    runtime = [r for r in true if r["pose"] in RUNTIME_ORDER]
+    planted = [r for r in true if is_planted(r)]
+    other = [r for r in rows if r["kind"] != "true" and r["pose"] in RUNTIME_ORDER]
+    right = [r for r in runtime if r["right"]]
+    wrong = [r for r in runtime if not r["right"]]
+    return {
+        "right_refused": [sum(not accepts(r) for r in right), len(right)],
+        "wrong_accepted": [sum(accepts(r) for r in wrong), len(wrong)],
+        "misregistered_accepted": [
+            sum(accepts(r) for r in planted if not r["right"]),
+            sum(not r["right"] for r in planted),
+        ],
+        "gt_refused": [sum(not accepts(r) for r in true if r["pose"] == "gt"), sum(r["pose"] == "gt" for r in true)],
+        "different_places_accepted": {
+            k: [sum(accepts(r) for r in other if r["kind"] == k), sum(r["kind"] == k for r in other)]
+            for k in sorted({r["kind"] for r in other})
+        },
+    }
+
+
+def runtime_outcome(pair_rows: list[dict[str, Any]], accepts: Callable[[dict], bool]) -> str:
+    """What the runtime returns for one pair: 'right', 'wrong' (ok with a wrong pose) or 'refused'."""
+    by_pose = {r["pose"]: r for r in pair_rows}
+    for name in RUNTIME_ORDER:
+        row = by_pose.get(name)
+        if row is not None and accepts(row):
+            return "right" if row["right"] else "wrong"
+    return "refused"
+
+
+def pairs_of(rows: list[dict[str, Any]]) -> dict[tuple, list[dict[str, Any]]]:
+    out: dict[tuple, list[dict[str, Any]]] = {}
+    for r in rows:
+        out.setdefault((r["split"], r["ref"], r["src"], r["mirror"]), []).append(r)
+    return out
+
+
+def scene_table(rows: list[dict[str, Any]], judges: dict[str, Callable[[dict], bool]]) -> list[dict[str, Any]]:
+    """Per scene and bin (true pairs) and per kind (different places): the runtime's outcome with
+    each judge, and the rule-off learned and classical recall on the same pairs."""
+    groups: dict[tuple, list[list[dict]]] = {}
+    for pair in pairs_of(rows).values():
+        head = pair[0]
+        if head["pose"] == "none":
+            continue
+        key = (head["scene"], head["bin"]) if head["kind"] == "true" else (head["kind"], None)
+        groups.setdefault(key, []).append(pair)
+    table = []
+    for (name, bin_), pairs in sorted(groups.items(), key=lambda kv: (kv[0][1] is None, kv[0][0], kv[0][1] or "")):
+        entry: dict[str, Any] = {"group": name, "bin": bin_, "pairs": len(pairs)}
+        for label, judge in judges.items():
+            outcomes = [runtime_outcome(p, judge) for p in pairs]
+            entry[label] = {k: outcomes.count(k) for k in ("right", "wrong", "refused")}
+        for pose in ("learned", "classical"):
+            entry[f"{pose}_rule_off_right"] = sum(any(r["pose"] == pose and r["right"] for r in p) for p in pairs)
+        table.append(entry)
+    return table
+
+
+def pose_summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per scene and bin of the true pairs, for the ground truth, LGR, the learned (ICP-refined) and the
+    classical pose: medians of the free-space share, the dense fit and the errors, and the share that
+    is fine (RRE < 2 deg, RTE < 5 cm) - whether a pose agrees with the depth better than the ground
+    truth does, and what ICP does to it."""
+    out = []
+    keys = sorted({(r["scene"], r["bin"]) for r in rows if r["kind"] == "true"})
+    for scene, bin_ in keys:
+        for pose in ("gt", "lgr", "learned", "classical"):
+            sel = [
+                r for r in rows if r["kind"] == "true" and (r["scene"], r["bin"]) == (scene, bin_) and r["pose"] == pose
+            ]
+            if not sel:
+                continue
+            out.append(
+                {
+                    "scene": scene,
+                    "bin": bin_,
+                    "pose": pose,
+                    "n": len(sel),
+                    "free_space": float(np.median([r["free_space"] for r in sel])),
+                    "dense_fit": float(np.median([r["dense_fit"] for r in sel])),
+                    "rre_deg": float(np.median([r["rre"] for r in sel])),
+                    "rte_m": float(np.median([r["rte"] for r in sel])),
+                    "fine": float(np.mean([r["fine"] for r in sel])),
+                    "right": float(np.mean([r["right"] for r in sel])),
+                }
+            )
+    return out
+
+
+def leave_one_scene_out(rows: list[dict[str, Any]], max_false_accept: float) -> list[dict[str, Any]]:
+    """Per scene: the verifier fitted on the other scenes' calibration rows, rated on this scene's test rows."""
+    out = []
+    for scene in sorted({r["scene"] for r in rows if r["kind"] == "true"}):
+        fit_rows = [r for r in rows if r["split"] == "calibration" and scene not in r["scene"].split("+")]
+        verifier = fit_verifier(fit_rows, max_false_accept)
+        test = [r for r in rows if r["split"] == "test" and scene in r["scene"].split("+")]
+
+        def judge(r: dict, v: PoseVerifier = verifier) -> bool:
+            return v.rejection(evidence_of(r)) is None
+
+        out.append(
+            {
+                "unseen_scene": scene,
+                "rates": rate_candidates(test, judge),
+                "pairs": scene_table(test, {"verifier": judge}),
+            }
+        )
+    return out
+
+
+def calibrate_verifier(
+    bundle: Path = MODELS_DIR / "default-int8",
+    data: Path = SHARED_DATA,
+    per_bin: int = 15,
+    unrelated: int = 12,
+    threads: int = 2,
+    seed: int = 0,
+    max_false_accept: float = 0.02,
+    rows_out: Path | None = None,
+    rows_in: Path | None = None,
+    json_out: Path | None = None,
+    write_bundle: bool = False,
+) -> dict[str, Any]:
+    """Measure the rows (or read them), fit the verifier on the calibration split, rate it on the
+    test split beside the bundle's view rule, print JSON and a table; ``write_bundle`` stores it."""
+    pin_threads(threads)
+    from dinoreg_edge.bench.verifier_rows import build_pairs, measure_rows
+    from dinoreg_edge.runtime.bundle import Bundle
+
+    if rows_in is not None:
+        rows = json.loads(rows_in.read_text())
+    else:
+        pairs = build_pairs(data, per_bin, unrelated, seed)
+        print(f"{len(pairs)} pairs: {sum(p.kind == 'true' for p in pairs)} true", flush=True)
+        rows = measure_rows(pairs, bundle, threads, seed, progress=lambda m: print(m, flush=True))
+    if rows_out is not None:
+        rows_out.write_text(json.dumps(rows) + "\n")
+    rows = [r for r in rows if r["pose"] != "none"]
+    calibration = [r for r in rows if r["split"] == "calibration"]
+    test = [r for r in rows if r["split"] == "test"]
+    verifier = fit_verifier(calibration, max_false_accept)
+    current = Bundle(bundle).acceptance
+
+    def by_verifier(r: dict) -> bool:
+        return verifier.rejection(evidence_of(r)) is None
+
+    judges = {"verifier": by_verifier}
+    if current is not None:
+        judges["view_rule"] = lambda r: view_rule_accepts(current, r)
+    result = {
+        "bundle": str(bundle),
+        "verifier": verifier.to_json(),
+        "calibration": {k: rate_candidates(calibration, j) for k, j in judges.items()},
+        "test": {k: rate_candidates(test, j) for k, j in judges.items()},
+        "test_pairs": scene_table(test, judges),
+        "leave_one_scene_out": leave_one_scene_out(rows, max_false_accept),
+        "poses": pose_summary(rows),
+    }
+    if write_bundle:
+        write_verifier(bundle, verifier, result, per_bin, unrelated, seed, rows_in)
+    emit(result, _table(result["test_pairs"], list(judges)), _HEADER, json_out)
+    return result
+
+
+_HEADER = (
+    "test group",
+    "bin",
+    "pairs",
+    "verifier: right / wrong / refused",
+    "view rule: right / wrong / refused",
+    "learned right (rule off)",
+    "classical right (rule off)",
+)
+
+
+def _table(entries: list[dict[str, Any]], judges: list[str]) -> list[tuple[str, ...]]:
+    def cell(e: dict, judge: str) -> str:
+        c = e.get(judge)
+        return "-" if c is None else f"{c['right']} / {c['wrong']} / {c['refused']}"
+
+    return [
+        (
+            e["group"],
+            e["bin"] or "-",
+            str(e["pairs"]),
+            cell(e, "verifier"),
+            cell(e, "view_rule"),
+            str(e["learned_rule_off_right"]),
+            str(e["classical_rule_off_right"]),
+        )
+        for e in entries
+    ]
+
+
+def write_verifier(
+    bundle: Path,
+    verifier: PoseVerifier,
+    result: dict[str, Any],
+    per_bin: int,
+    unrelated: int,
+    seed: int,
+    rows_in: Path | None,
+) -> None:
+    """Store ``verifier`` in the bundle's manifest (``acceptance.verifier``) with its test rates and the
+    command; the subgraph files and their hashes are untouched."""
+    path = bundle / "manifest.json"
+    manifest = json.loads(path.read_text())
+    if "acceptance" not in manifest:
+        raise SystemExit(
+            f"{path}: no acceptance rule to add the verifier to (run `dinoreg-edge bench acceptance --write-bundle` first)"
+        )
+    source = (
+        f"--rows-in {rows_in}" if rows_in is not None else f"--per-bin {per_bin} --unrelated {unrelated} --seed {seed}"
+    )
+    manifest["acceptance"]["verifier"] = dict(
+        verifier.to_json(),
+        calibration={
+            "command": f"dinoreg-edge bench verifier --bundle {bundle} {source} --write-bundle",
+            "test": result["test"]["verifier"],
+        },
+    )
+    path.write_text(json.dumps(manifest, indent=2) + "\n")
+    print(f"wrote the verifier into {path} (field 'acceptance.verifier')")

@@ -1,0 +1,195 @@
+"""The pose verifier (runtime/verifier.py) and its calibration (bench/verifier.py).
+
+Closed forms: the logistic fit against the class frequencies it must reproduce, the probability
+against sigmoid by hand, the evidence's inlier counts and dense fit on constructed clouds; the
+manifest form and its errors; on real frames, the evidence of the ground truth against a pose
+30 cm off, and a registrar with a verifier in its bundle returning its verdict.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from realdata import REDKITCHEN, load_rgbd, require
+from scipy.spatial import cKDTree
+
+from dinoreg_edge.bench.verifier import fit_logistic, fit_verifier, runtime_outcome
+from dinoreg_edge.data.locations import MODELS_DIR
+from dinoreg_edge.errors import ConfigError
+from dinoreg_edge.runtime.verifier import FEATURES, PoseEvidence, PoseVerifier, pose_evidence
+from dinoreg_edge.runtime.view_check import DepthView
+
+
+def _evidence(**changes: float) -> PoseEvidence:
+    base = dict(
+        free_space=0.02,
+        consistent=0.4,
+        correlation=0.8,
+        detail_correlation=0.5,
+        inlier_ratio=0.3,
+        inliers=40,
+        inlier_confidence=0.5,
+        dense_fit=0.5,
+        dense_rmse=0.4,
+    )
+    return PoseEvidence(**{**base, **changes})
+
+
+def _verifier(threshold: float = 0.5, **weights: float) -> PoseVerifier:
+    w = {k: weights.get(k, 0.0) for k in FEATURES}
+    return PoseVerifier(w, dict.fromkeys(FEATURES, 0.0), dict.fromkeys(FEATURES, 1.0), 0.0, threshold)
+
+
+def test_probability_is_the_logistic_of_the_weighted_features() -> None:
+    v = PoseVerifier(
+        {k: (2.0 if k == "log_free_space" else 0.0) for k in FEATURES},
+        {k: (-3.0 if k == "log_free_space" else 0.0) for k in FEATURES},
+        {k: (0.5 if k == "log_free_space" else 1.0) for k in FEATURES},
+        bias=0.5,
+        threshold=0.6,
+    )
+    e = _evidence(free_space=0.2)
+    z = 0.5 + 2.0 * (np.log(0.2 + 0.01) + 3.0) / 0.5
+    assert v.probability(e) == pytest.approx(1.0 / (1.0 + np.exp(-z)))
+    assert v.rejection(e) is None
+    low = _evidence(free_space=0.0)  # z = 0.5 + 4 (log 0.01 + 3) = -6.4 -> p = 0.0017
+    reason = v.rejection(low)
+    assert reason.startswith("not accepted: the verifier gives p(right) 0.00 (at least 0.60)")
+    assert "log_free_space -4.61" in reason
+
+
+def test_logistic_fit_reproduces_the_class_frequencies_of_a_binary_feature() -> None:
+    """One binary feature, no penalty: the class-balanced MLE puts sigmoid(b) and sigmoid(w + b) at
+    the weighted share of positives among x = 0 and x = 1 (closed form)."""
+    x = np.r_[np.zeros(40), np.ones(60)]
+    y = np.r_[np.ones(10), np.zeros(30), np.ones(45), np.zeros(15)]
+    w, b = fit_logistic(x[:, None], y, penalty=0.0)
+    pos, neg = y.sum(), len(y) - y.sum()
+
+    def share(mask: np.ndarray) -> float:
+        p, n = (y[mask] == 1).sum() / pos, (y[mask] == 0).sum() / neg
+        return p / (p + n)
+
+    sigmoid = lambda z: 1.0 / (1.0 + np.exp(-z))  # noqa: E731
+    assert sigmoid(b) == pytest.approx(share(x == 0), abs=1e-4)
+    assert sigmoid(w[0] + b) == pytest.approx(share(x == 1), abs=1e-4)
+
+
+def _row(right: bool, **changes: float) -> dict:
+    e = _evidence(**changes)
+    return {**{k: getattr(e, k) for k in PoseEvidence.__dataclass_fields__}, "right": right}
+
+
+def test_fitted_threshold_lets_through_at_most_the_allowed_share_of_wrong_poses() -> None:
+    rng = np.random.default_rng(0)
+    right = [_row(True, free_space=float(f)) for f in rng.uniform(0.0, 0.12, 200)]
+    wrong = [_row(False, free_space=float(f)) for f in rng.uniform(0.08, 0.6, 200)]
+    for allowed in (0.0, 0.05):
+        v = fit_verifier(right + wrong, allowed)
+        accepted = sum(
+            v.rejection(PoseEvidence(**{k: r[k] for k in PoseEvidence.__dataclass_fields__})) is None for r in wrong
+        )
+        assert accepted <= allowed * len(wrong)
+        assert v.weights["log_free_space"] < 0  # more free space, less likely right
+
+
+def test_runtime_outcome_takes_the_first_accepted_candidate_in_the_runtimes_order() -> None:
+    rows = [
+        {"pose": "classical", "right": True},
+        {"pose": "learned", "right": False},
+        {"pose": "learned_s1", "right": True},
+    ]
+    assert runtime_outcome(rows, lambda r: r["pose"] != "learned") == "right"  # s1 before classical
+    assert runtime_outcome(rows, lambda r: True) == "wrong"  # the learned pose was accepted, and is wrong
+    assert runtime_outcome(rows, lambda r: False) == "refused"
+
+
+def test_manifest_form_round_trips_and_bad_fields_are_named() -> None:
+    v = _verifier(0.7, log_free_space=-1.5, log_dense_fit=2.0)
+    assert PoseVerifier.from_json(json.loads(json.dumps(v.to_json()))) == v
+    bad = v.to_json()
+    bad["features"] = ["free_space", "consistent"]  # an older verifier
+    with pytest.raises(ConfigError, match=r"acceptance.verifier.features: this runtime computes"):
+        PoseVerifier.from_json(bad)
+    bad = v.to_json()
+    bad["weights"]["log_dense_fit"] = "high"
+    with pytest.raises(ConfigError, match=r"verifier weights.log_dense_fit: expected a finite number, got 'high'"):
+        PoseVerifier.from_json(bad)
+    bad = v.to_json()
+    bad["threshold"] = 1.5
+    with pytest.raises(ConfigError, match=r"threshold: expected a probability in \(0, 1\), got 1.5"):
+        PoseVerifier.from_json(bad)
+    with pytest.raises(ConfigError, match="expected the fields"):
+        PoseVerifier.from_json({"weights": {}})
+
+
+def test_evidence_counts_inliers_and_dense_fit_in_closed_form() -> None:
+    """A flat textured wall 2 m ahead seen by one camera; under the identity every point meets itself,
+    shifted 10 cm along the wall none of the dense points is within 2.5 cm of a point 5 cm apart ...
+    so the dense fit falls, and of four correspondences the two with a 5 cm residual are inliers."""
+    K = np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]])
+    depth = np.full((240, 320), 2.0, np.float32)
+    color = (np.random.default_rng(0).uniform(0, 255, (240, 320, 3))).astype(np.uint8)
+    view = DepthView.from_rgbd(color, depth, K)
+    cloud = view.points.astype(np.float64)
+    tree = cKDTree(cloud)
+    ref_pts = np.array([[0.0, 0, 2], [0.1, 0, 2], [0.2, 0, 2], [0.3, 0, 2]])
+    src_pts = ref_pts + np.array([[0.05, 0, 0], [0.05, 0, 0], [0.5, 0, 0], [0.5, 0, 0]])
+    scores = np.array([0.9, 0.7, 0.2, 0.2])
+    e = pose_evidence(view, view, np.eye(4), (ref_pts, src_pts, scores), 0.1, tree, cloud)
+    assert e.inliers == 2 and e.inlier_ratio == 0.5 and e.inlier_confidence == pytest.approx(0.8)
+    assert e.dense_fit == 1.0 and e.dense_rmse == 0.0 and e.free_space == 0.0
+    T = np.eye(4)
+    T[2, 3] = -0.5  # the wall moved 0.5 m towards the camera: all in free space, no dense partner
+    off = pose_evidence(view, view, T, None, 0.1, tree, cloud)
+    assert off.dense_fit == 0.0 and off.free_space == 1.0 and off.inliers == 0 and off.inlier_ratio == 0.0
+
+
+def test_evidence_on_real_frames_separates_the_truth_from_a_shifted_pose() -> None:
+    scan = require(REDKITCHEN)
+    c0, d0, K, p0 = load_rgbd(scan, 0)
+    c1, d1, _, p1 = load_rgbd(scan, 10)
+    ref, src = DepthView.from_rgbd(c0, d0, K), DepthView.from_rgbd(c1, d1, K)
+    tree = cKDTree(ref.points.astype(np.float64))
+    T_gt = np.linalg.solve(p0, p1)
+    shifted = T_gt.copy()
+    shifted[:3, 3] += [0.3, 0.0, 0.0]
+    right = pose_evidence(ref, src, T_gt, None, 0.1, tree, src.points)
+    wrong = pose_evidence(ref, src, shifted, None, 0.1, tree, src.points)
+    assert right.dense_fit > 2 * wrong.dense_fit and right.free_space < wrong.free_space
+    assert right.consistent > wrong.consistent and right.correlation > 0.5
+
+
+@pytest.fixture(scope="module")
+def bundle_with_verifier(tmp_path_factory):
+    """The default bundle with its own verifier (skips when the manifest has none)."""
+    source = MODELS_DIR / "default-int8"
+    manifest = json.loads((source / "manifest.json").read_text())
+    if "verifier" not in (manifest.get("acceptance") or {}):
+        pytest.skip("models/default-int8 has no calibrated verifier (dinoreg-edge bench verifier --write-bundle)")
+    out = tmp_path_factory.mktemp("bundle") / "b"
+    shutil.copytree(source, out)
+    return out
+
+
+def test_registrar_with_a_verifier_returns_its_verdict_and_refuses_a_mirror(bundle_with_verifier) -> None:
+    from dinoreg_edge.runtime.pipeline import Registrar
+
+    scan = require(REDKITCHEN)
+    c0, d0, K, p0 = load_rgbd(scan, 0)
+    c1, d1, _, p1 = load_rgbd(scan, 10)
+    registrar = Registrar(bundle_with_verifier, threads=2, fallback="off")
+    assert registrar.acceptance.verifier is not None
+    ref = registrar.prepare_rgbd(c0, d0, K)
+    result = registrar.register(ref, registrar.prepare_rgbd(c1, d1, K))
+    assert result.ok and result.verification["p_right"] >= registrar.acceptance.verifier.threshold
+    assert np.linalg.norm(result.T[:3, 3] - np.linalg.solve(p0, p1)[:3, 3]) < 0.05
+    Km = K.copy()
+    Km[0, 2] = c0.shape[1] - 1 - K[0, 2]
+    mirror = registrar.prepare_rgbd(np.ascontiguousarray(c0[:, ::-1]), np.ascontiguousarray(d0[:, ::-1]), Km)
+    refused = registrar.register(ref, mirror)
+    assert refused.status == "failed" and "the verifier gives p(right)" in refused.reason
+    assert refused.verification["p_right"] < registrar.acceptance.verifier.threshold
