@@ -30,8 +30,8 @@ runtime:
                              # when that fails (docs/latency.md) | off: the model on every frame
   model_scale: auto          # the network's unit of length: auto (coarser for room-scale frames, chosen
                              # per pair from the depth; docs/accuracy.md) | a number >= 1 | 1: metres
-  fallback: off              # when the learned estimate is refused: classical (FPFH + RANSAC on the dense
-                             # clouds, judged by the dense view check; docs/accuracy.md) | off
+  fallback: classical        # when the learned estimate is refused: classical (FPFH + RANSAC on the dense
+                             # clouds, judged by the pose verifier; docs/accuracy.md) | off
 
 keyframe:
   min_inliers: 30            # below this against the keyframe, the frame becomes the new keyframe

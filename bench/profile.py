@@ -180,6 +180,7 @@ class Sample:
     reason: str = ""
     tracked: bool = False
     overlap_ms: float = 0.0  # frame-stage time run side by side with the other frame's (pairwise)
+    fallback: bool = False  # the classical second opinion ran (the learned answer was refused)
 
 
 class _RssHighWater:
@@ -424,6 +425,7 @@ class _Side:
             result.status,
             result.reason,
             overlap_ms=max(0.0, frame_ms - prepared_ms),
+            fallback=result.candidates is not None,
         )
 
     def restart_stream(self) -> None:
@@ -447,7 +449,15 @@ class _Side:
         if step.result is None:
             return None
         result: RegistrationResult = step.result  # the frame's own stages, the pair's and the keyframe's run now
-        return Sample(wall, cpu, merge_stage_timings(result.timings_ms), result.status, result.reason, result.tracked)
+        return Sample(
+            wall,
+            cpu,
+            merge_stage_timings(result.timings_ms),
+            result.status,
+            result.reason,
+            result.tracked,
+            fallback=result.candidates is not None,
+        )
 
     def block(self, mode: str, threads: int) -> dict[str, Any]:
         """The JSON summary of one mode (see the module docstring for each key)."""
@@ -485,7 +495,15 @@ class _Side:
             "failure_reasons": reasons,
             "over_budget": [],
             "overlap_ms": percentiles([s.overlap_ms for s in samples]),
+            # the pairs the learned path settled, and those that needed the classical second opinion
+            "learned_settled_ms": _percentiles_or_none([s.wall_ms for s in samples if not s.fallback]),
+            "fallback_ms": _percentiles_or_none([s.wall_ms for s in samples if s.fallback]),
+            "fallback_samples": sum(s.fallback for s in samples),
         }
+
+
+def _percentiles_or_none(values: list[float]) -> dict[str, float] | None:
+    return percentiles(values) if values else None
 
 
 def _label(path: Path, taken: set[str]) -> str:

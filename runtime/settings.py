@@ -127,7 +127,7 @@ class RegistrationSettings(BaseModel):
     refine: RefineMode = RefineMode.ICP
     acceptance: AcceptanceMode = AcceptanceMode.BUNDLE
     tracking: TrackingMode = TrackingMode.ICP
-    fallback: FallbackMode = FallbackMode.OFF  # on once the verifier keeps right classical poses (docs/accuracy.md)
+    fallback: FallbackMode = FallbackMode.CLASSICAL  # a refused learned answer gets the classical second opinion
     model_scale: str | float = "auto"
     bounded_memory: bool = False
 

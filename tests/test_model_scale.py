@@ -3,6 +3,8 @@ scale against the ground truth of real pairs."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from realdata import REDKITCHEN, load_rgbd, require
@@ -139,6 +141,38 @@ def test_second_opinion_only_for_an_automatic_coarse_estimate_icp_refused():
     assert auto.second_opinion_scale(2.0, icp_verified=None) is None  # ICP did not run: nothing to go on
     assert auto.second_opinion_scale(1.0, icp_verified=False) is None  # already the network's own unit
     assert ModelScaleRule(fixed=2.0).second_opinion_scale(2.0, icp_verified=False) is None  # the user's choice
+
+
+def test_second_opinion_also_when_the_coarse_result_is_not_trusted():
+    auto = ModelScaleRule()
+    assert auto.second_opinion_scale(2.0, icp_verified=True, accepted=False) == 1.0  # the verifier refused it
+    assert auto.second_opinion_scale(1.5, icp_verified=None, accepted=False) == 1.0  # a step failed
+    assert auto.second_opinion_scale(1.0, icp_verified=True, accepted=False) is None  # nothing finer to ask
+    assert ModelScaleRule(fixed=2.0).second_opinion_scale(2.0, icp_verified=True, accepted=False) is None
+
+
+def test_a_trusted_first_answer_is_kept_when_the_second_opinion_is_refused(monkeypatch):
+    """ICP refused the coarse estimate but the rule trusted it; the scale-1 try is refused: the pair
+    returns the first answer (with both tries' pair stages), not the refusal."""
+    from types import SimpleNamespace
+
+    from dinoreg_edge.runtime.result import RegistrationResult
+
+    reg = Registrar(MODELS_DIR / "default-int8", threads=1)
+    ok = dataclasses.replace(
+        RegistrationResult.failed("placeholder", model_scale=2.0, pair_ms={"fusion": 1.0}),
+        status="ok",
+        reason="",
+        refinement={"accepted": False},
+    )
+    refused = RegistrationResult.failed("not accepted: the verifier gives p(right) 0.10", pair_ms={"fusion": 2.0})
+    tries = iter([ok, refused])
+    monkeypatch.setattr(reg, "register_at", lambda ref, src, scale: next(tries))
+    monkeypatch.setattr(reg, "pair_scale", lambda ref, src: 2.0)
+    monkeypatch.setattr(reg, "complete", lambda frame, scale: frame)
+    frame = SimpleNamespace(can_prepare_again=True)
+    result = reg._learned(frame, frame)
+    assert result.ok and result.model_scale == 2.0 and result.pair_ms["fusion"] == 3.0
 
 
 def test_without_icp_auto_keeps_scale_1_and_a_fixed_scale_stays():

@@ -41,7 +41,8 @@ def test_stage_timer_accumulates_and_reports_what_ran_since_a_mark():
 
 @pytest.fixture(scope="module")
 def registrar() -> Registrar:
-    return Registrar(require(BUNDLE), threads=2)
+    """The learned path alone (fallback off): the contracts below are the learned steps'."""
+    return Registrar(require(BUNDLE), threads=2, fallback="off")
 
 
 @pytest.fixture(scope="module")
@@ -83,10 +84,12 @@ def test_a_failed_estimate_returns_the_identity_and_keeps_the_estimate(registrar
     def unsuccessful(*args, **kwargs):
         return dataclasses.replace(real(*args, **kwargs), success=False, message="too few inliers (test)")
 
-    good = registrar.register_rgbd(*kitchen)
+    # one model scale: at 'auto' a failed coarse try asks for scale 1, whose estimate is another one
+    one_scale = Registrar(registrar.bundle, registrar.settings, model_scale=1.0)
+    good = one_scale.register_rgbd(*kitchen)
     assert good.ok and not np.allclose(good.T, np.eye(4), atol=1e-3)
     monkeypatch.setattr(pipeline, "local_to_global_registration", unsuccessful)
-    failed = registrar.register_rgbd(*kitchen)
+    failed = one_scale.register_rgbd(*kitchen)
     assert failed.status == "failed" and failed.reason == "too few inliers (test)"
     np.testing.assert_array_equal(failed.T, np.eye(4))
     np.testing.assert_allclose(failed.T_lgr, good.T_lgr, atol=1e-9)  # the estimate, kept for diagnosis
@@ -101,7 +104,7 @@ def test_a_refused_estimate_returns_the_identity_and_keeps_the_estimate(registra
     rule = registrar.acceptance
     view = None if rule.view is None else dataclasses.replace(rule.view, min_inlier_ratio=1.0)
     strict_rule = dataclasses.replace(
-        rule, min_inlier_ratio=1.0, view=view
+        rule, min_inlier_ratio=1.0, view=view, verifier=None
     )  # only a pair with every correspondence an inlier passes
     strict = Registrar(registrar.bundle, registrar.settings, acceptance_rule=strict_rule)
     refused = strict.register_rgbd(*kitchen)

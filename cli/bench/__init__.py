@@ -24,6 +24,7 @@ BENCH_COMMANDS: dict[str, str] = {
     "acceptance": "acceptance",
     "architecture-latency": "architecture_latency",
     "calibrate-neighbors": "calibrate_neighbors",
+    "classical-memory": "classical_memory",
     "forward-pass": "forward_pass",
     "geometry-speed": "geometry_speed",
     "icp-from-ground-truth": "icp_from_ground_truth",
