@@ -39,6 +39,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("model", ("model",)),
     ("export", ("export", "quantize")),
     ("app", ("app",)),
+    ("adapt", ("adapt",)),
     ("bench", ("bench",)),
     ("cli", ("cli",)),
     ("api", ("__init__",)),
@@ -70,9 +71,11 @@ ALLOWED: dict[str, frozenset[str]] = {
     "quantize": BASE | {"core", "calib", "data", "devices", "runtime"},
     # the application loop; export only for the on-demand 'untrained:' bundle (lazy, torch optional)
     "app": BASE | {"core", "calib", "data", "devices", "runtime", "export"},
+    # learning a site from a recording: the runtime's tracker, then training, export and quantization
+    "adapt": BASE | EDGE | TORCH_SIDE | {"app"},
     # the measuring layer consumes everything below the command line
-    "bench": BASE | EDGE | TORCH_SIDE | {"app"},
-    "cli": BASE | EDGE | TORCH_SIDE | {"app", "bench"},
+    "bench": BASE | EDGE | TORCH_SIDE | {"app", "adapt"},
+    "cli": BASE | EDGE | TORCH_SIDE | {"app", "adapt", "bench"},
     # the public API: the names it re-exports lazily (its _EXPORTS map)
     "__init__": BASE | {"calib", "devices", "runtime"},
 }

@@ -1,0 +1,1 @@
+"""Learning a site from its own recording: pseudo ground-truth poses, pairs, fine-tuning, a bundle."""
