@@ -289,6 +289,7 @@ def run_benchmark(
                 "KITTI_RR",
                 "ms_per_pair",
                 "failed",
+                "ok_wrong",
             )
         },
         "scenes": sorted(agg["per_scene"]),

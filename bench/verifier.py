@@ -6,7 +6,7 @@
 The rows (:mod:`bench.verifier_rows`): every candidate pose of every pair, with its evidence and
 whether it is right. The verifier is a logistic regression of ``right`` on the standardised
 evidence (:data:`runtime.verifier.FEATURES`), fitted on the ``calibration`` split by L-BFGS on the
-L2-penalised log-loss (scipy.optimize: ten weights need no machine-learning library), classes
+L2-penalised log-loss (scipy.optimize: nine weights need no machine-learning library), classes
 weighted equally. Its threshold is the lowest p at which at most ``--max-false-accept`` of the
 calibration split's wrong runtime candidates (of pairs of different places, and wrong candidates of
 true pairs) and at most 1 % of its deliberately misregistered poses are accepted.
@@ -191,23 +191,31 @@ def pose_summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             sel = [
                 r for r in rows if r["kind"] == "true" and (r["scene"], r["bin"]) == (scene, bin_) and r["pose"] == pose
             ]
-            if not sel:
-                continue
-            out.append(
-                {
-                    "scene": scene,
-                    "bin": bin_,
-                    "pose": pose,
-                    "n": len(sel),
-                    "free_space": float(np.median([r["free_space"] for r in sel])),
-                    "dense_fit": float(np.median([r["dense_fit"] for r in sel])),
-                    "rre_deg": float(np.median([r["rre"] for r in sel])),
-                    "rte_m": float(np.median([r["rte"] for r in sel])),
-                    "fine": float(np.mean([r["fine"] for r in sel])),
-                    "right": float(np.mean([r["right"] for r in sel])),
-                }
-            )
+            if sel:
+                out.append({"scene": scene, "bin": bin_, "pose": pose, **_medians(sel)})
+    # the learned pose of pairs of different places, for comparison
+    for kind in sorted({r["kind"] for r in rows if r["kind"] != "true"}):
+        sel = [r for r in rows if r["kind"] == kind and r["pose"] == "learned"]
+        if sel:
+            out.append({"scene": kind, "bin": None, "pose": "learned", **_medians(sel)})
     return out
+
+
+def _medians(sel: list[dict[str, Any]]) -> dict[str, Any]:
+    def median(key: str) -> float | None:
+        values = [r[key] for r in sel if key in r]
+        return float(np.median(values)) if values else None
+
+    return {
+        "n": len(sel),
+        "free_space": median("free_space"),
+        "dense_fit": median("dense_fit"),
+        "inlier_ratio": median("inlier_ratio"),
+        "rre_deg": median("rre"),
+        "rte_m": median("rte"),
+        "fine": float(np.mean([r["fine"] for r in sel])),
+        "right": float(np.mean([r["right"] for r in sel])),
+    }
 
 
 def leave_one_scene_out(rows: list[dict[str, Any]], max_false_accept: float) -> list[dict[str, Any]]:

@@ -176,32 +176,41 @@ def misregistered(T_gt: np.ndarray, src_cloud: np.ndarray, rng: np.random.Genera
     return out
 
 
-def candidate_poses(registrar: Any, ref: Any, src: Any) -> tuple[dict[str, np.ndarray], dict[str, Any], Any]:
-    """The runtime's own candidates for a pair: (poses by name, facts about the run, the learned result)."""
+def _correspondences(result: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """A result's learned correspondences (ref (C, 3), src (C, 3) metres, scores (C,)), or None."""
+    return (result.ref_points, result.src_points, result.scores) if result.num_correspondences else None
+
+
+def candidate_poses(registrar: Any, ref: Any, src: Any) -> tuple[dict[str, tuple], dict[str, Any]]:
+    """The runtime's own candidates for a pair: (name -> (pose, the learned correspondences the runtime
+    judges it with), facts about the run). Each learned try is judged with its own correspondences;
+    the classical candidate with those of the last learned try (the runtime's order)."""
     from dinoreg_edge.runtime.classical import classical_estimate
 
     scale = registrar.pair_scale(ref, src)
     learned = registrar.register_at(ref, src, scale)
-    poses: dict[str, np.ndarray] = {}
+    poses: dict[str, tuple] = {}
     facts: dict[str, Any] = {"model_scale": scale, "learned_status": learned.status, "learned_reason": learned.reason}
+    last = _correspondences(learned)
     if learned.T_lgr is not None:
-        poses["lgr"] = learned.T_lgr
-        poses["learned"] = learned.T if learned.ok else learned.T_lgr
+        poses["lgr"] = (learned.T_lgr, last)
+        poses["learned"] = (learned.T if learned.ok else learned.T_lgr, last)
         facts["icp_kept"] = bool((learned.refinement or {}).get("accepted", False))
     if scale > 1.0:
         registrar.complete(ref, 1.0)
         registrar.complete(src, 1.0)
         again = registrar.register_at(ref, src, 1.0)
+        last = _correspondences(again)
         if again.T_lgr is not None:
-            poses["learned_s1"] = again.T if again.ok else again.T_lgr
+            poses["learned_s1"] = (again.T if again.ok else again.T_lgr, last)
             facts["icp_kept_s1"] = bool((again.refinement or {}).get("accepted", False))
     t0 = time.perf_counter()
     estimate = classical_estimate(registrar._dense_points(ref), registrar._dense_points(src), registrar.classical)
-    poses["ransac"] = estimate.T
-    poses["classical"] = registrar._classical_icp(ref, src, estimate.T)[0]
+    poses["ransac"] = (estimate.T, last)
+    poses["classical"] = (registrar._classical_icp(ref, src, estimate.T)[0], last)
     facts["classical_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
     facts["ransac_inliers"] = int(estimate.inliers)
-    return poses, facts, learned
+    return poses, facts
 
 
 def measure_rows(
@@ -234,7 +243,7 @@ def measure_rows(
             ref, src = (
                 _prepared(registrar, f, m, read_rgbd, DepthView) for f, m in ((p.ref, False), (p.src, p.mirror))
             )
-            poses, facts, learned = candidate_poses(registrar, ref, src)
+            poses, facts = candidate_poses(registrar, ref, src)
         except (GeometryError, InputError) as exc:
             rows.append(dict(base, pose="none", reason=str(exc)))
             continue
@@ -242,16 +251,16 @@ def measure_rows(
         T_gt = None if p.kind != "true" else np.linalg.solve(p.ref.pose, p.src.pose)
         src_cloud = np.asarray(src.icp_cloud, np.float64)
         if T_gt is not None:
-            poses["gt"] = T_gt
+            # the ground truth and the planted poses are judged with the first try's correspondences
+            first = poses["learned"][1] if "learned" in poses else None
+            poses["gt"] = (T_gt, first)
             for name, T in misregistered(T_gt, src_cloud, rng).items():
-                poses[name] = T
+                poses[name] = (T, first)
                 cloud = cap_points(src_cloud, registrar.icp.max_source_points)
-                poses[f"{name}_icp"] = coarse_to_fine_icp(registrar.icp_target(ref), cloud, T, registrar.icp, threads)[
-                    0
-                ]
-        corr = (learned.ref_points, learned.src_points, learned.scores) if learned.num_correspondences else None
+                T_icp = coarse_to_fine_icp(registrar.icp_target(ref), cloud, T, registrar.icp, threads)[0]
+                poses[f"{name}_icp"] = (T_icp, first)
         eval_cloud = M.rmse_source_cloud(depth, p.src.K)
-        for name, T in poses.items():
+        for name, (T, corr) in poses.items():
             if not np.isfinite(T).all():
                 continue
             evidence = pose_evidence(

@@ -371,6 +371,8 @@ def _aggregate(rows: Sequence[PairMetrics]) -> dict[str, Any]:
         "ms_per_pair": _mean(r.ms for r in rows),
         "ms_median": _median(r.ms for r in rows),
         "failed": sum(r.status != "ok" for r in rows),
+        # returned 'ok' with a pose that does not register the pair (what an acceptance rule must avoid)
+        "ok_wrong": sum(r.status == "ok" and not r.RR for r in rows),
     }
 
 
@@ -393,8 +395,9 @@ def summarize(rows: Sequence[PairMetrics], by_scene: bool = True) -> dict[str, A
         for r in rows:
             scenes.setdefault(r.scene, []).append(r)
         per = {s: _aggregate(v) for s, v in sorted(scenes.items())}
-        keys = [k for k in out["pair_mean"] if k not in ("n", "failed")]
-        scene_mean: dict[str, Any] = {"n": len(rows), "failed": out["pair_mean"]["failed"]}
+        counts = ("n", "failed", "ok_wrong")
+        keys = [k for k in out["pair_mean"] if k not in counts]
+        scene_mean: dict[str, Any] = {k: out["pair_mean"][k] for k in counts}
         for k in keys:
             scene_mean[k] = _mean(v[k] for v in per.values())
         out["scene_mean"] = scene_mean

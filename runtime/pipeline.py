@@ -110,7 +110,7 @@ class Registrar:
             self.max_points,
             ViewNeeds(
                 view_rule is not None or verifier is not None,
-                verifier is not None or (view_rule is not None and view_rule.min_detail_correlation > -1.0),
+                view_rule is not None and view_rule.min_detail_correlation > -1.0,  # the verifier does not read it
             ),
         )
         self.classical = ClassicalSettings()

@@ -4,8 +4,9 @@ Every candidate a pair produces - the learned estimate at a coarse model scale, 
 classical FPFH + RANSAC pose - is judged the same way (docs/design.md, step 11). Under the pose,
 :func:`pose_evidence` gathers what the runtime already has:
 
-* the dense view check (:mod:`runtime.view_check`): free-space and consistent fractions, smooth and
-  detail intensity correlations;
+* the dense view check (:mod:`runtime.view_check`): free-space and consistent fractions, the
+  intensity correlation (not the band-pass detail one: with it as a feature the fitted weight was
+  small, and its two extra blurs cost a stream 4 ms a frame);
 * the learned correspondences (when the model got that far): the share and the number within the
   acceptance radius under the pose, and the mean matching confidence of those;
 * the dense clouds: the share of the source's ICP cloud with a reference point within a few
@@ -70,7 +71,6 @@ class PoseEvidence:
             "log_free_space": float(log_free),
             "log_consistent": float(log_consistent),
             "correlation": float(self.correlation),
-            "detail_correlation": float(self.detail_correlation),
             "log_inlier_ratio": float(np.log(self.inlier_ratio + 0.005)),
             "log_inliers": float(np.log1p(self.inliers)),
             "inlier_confidence": float(self.inlier_confidence),
@@ -87,7 +87,6 @@ FEATURES = (
     "log_free_space",
     "log_consistent",
     "correlation",
-    "detail_correlation",
     "log_inlier_ratio",
     "log_inliers",
     "inlier_confidence",

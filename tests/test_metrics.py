@@ -270,3 +270,20 @@ def test_a_failed_pair_is_never_registered_even_when_its_fallback_is_near_the_tr
     refused = M.pair_metrics(np.eye(4), T_small, src, status="failed", reason="not accepted")
     assert ok.RR and ok.passed and ok.KITTI_RR
     assert not refused.RR and not refused.passed and not refused.KITTI_RR and refused.RMSE == ok.RMSE
+
+
+def test_ok_wrong_counts_the_pairs_returned_ok_with_a_pose_that_does_not_register_them():
+    rng = np.random.default_rng(0)
+    src = rng.uniform(-1, 1, (500, 3))
+    far = np.eye(4)
+    far[0, 3] = 0.5  # RMSE 0.5 m: not registered
+    rows = [
+        M.pair_metrics(np.eye(4), np.eye(4), src, scene="a"),  # ok and right
+        M.pair_metrics(far, np.eye(4), src, scene="a"),  # ok and wrong
+        M.pair_metrics(np.eye(4), far, src, scene="b", status="failed", reason="not accepted"),  # refused
+        M.pair_metrics(far, np.eye(4), src, scene="b"),  # ok and wrong
+    ]
+    summary = M.summarize(rows)
+    assert summary["pair_mean"]["ok_wrong"] == 2 and summary["pair_mean"]["failed"] == 1
+    assert summary["scene_mean"]["ok_wrong"] == 2  # a count, not averaged over scenes
+    assert summary["per_scene"]["a"]["ok_wrong"] == 1 and summary["per_scene"]["b"]["ok_wrong"] == 1
