@@ -126,3 +126,17 @@ def test_a_synthetic_recording_gets_its_poses_back_without_reading_them() -> Non
     assert _position_error(poses.poses, truth) < 0.01
     lines = tum_lines(poses)
     assert len(lines) == 40 and len(lines[0].split()) == 8
+
+
+def test_bench_site_poses_hides_the_recordings_poses_and_reports_its_ate(tmp_path) -> None:
+    """`dinoreg-edge bench site-poses` on 40 frames of the rendered living room (exact poses)."""
+    from realdata import DATA, require
+
+    from dinoreg_edge.bench.site_poses import site_poses_report
+
+    folder = require(DATA / "icl-livingroom-kt2")
+    out = tmp_path / "traj.txt"
+    report = site_poses_report(folder, (0, 40), trajectory_out=out, json_out=tmp_path / "r.json")
+    assert report["frames"] == 40 and report["frames_with_pose"] == 40 and report["failed_frames"] == 0
+    assert report["errors"]["optimised"]["ate_rmse_m"] < 0.01
+    assert len(out.read_text().splitlines()) == 40

@@ -32,6 +32,7 @@ BENCH_COMMANDS: dict[str, str] = {
     "poses": "poses",
     "runtime-vs-torch": "runtime_vs_torch",
     "scene-table": "scene_table",
+    "site-poses": "site_poses",
     "soak": "soak",
     "subgraph-ops": "subgraph_ops",
     "trajectory": "trajectory",
