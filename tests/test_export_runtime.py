@@ -145,7 +145,7 @@ def test_lidar_frames_are_cropped_to_the_camera_and_mapped(tiny_bundle, kitti):
     from dinoreg_edge.calib.formats import load_calibration
 
     out, _ = tiny_bundle
-    registrar = Registrar(out, threads=2)
+    registrar = Registrar(out, threads=2, fallback="off")  # the learned path's own answer
     color = cv2.imread(str(kitti / "image_2" / "000000.png"))
     calib = load_calibration(kitti / "calib" / "000000.txt", image_path=kitti / "image_2" / "000000.png")
     points = np.fromfile(kitti / "velodyne" / "000000.bin", dtype=np.float32).reshape(-1, 4)
