@@ -235,7 +235,8 @@ class PoseVerifier:
         if list(data["features"]) != list(FEATURES):
             raise ConfigError(
                 f"{where}.features: this runtime computes {', '.join(FEATURES)}; the bundle's verifier reads "
-                f"{', '.join(map(str, data['features']))} (calibrate it again with `dinoreg-edge bench verifier`)"
+                f"{', '.join(map(str, data['features']))} (remove acceptance.verifier from the manifest, then fit it "
+                "again with `dinoreg-edge bench verifier --write-bundle`)"
             )
         for key in ("bias", "threshold"):
             if isinstance(data[key], bool) or not isinstance(data[key], (int, float)):
