@@ -31,6 +31,7 @@ import numpy as np
 from dinoreg_edge.bench.common import emit
 from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.locations import MODELS_DIR, SHARED_DATA
+from dinoreg_edge.errors import InputError
 from dinoreg_edge.runtime.acceptance import AcceptanceRule
 from dinoreg_edge.runtime.verifier import FEATURES, PoseEvidence, PoseVerifier
 from dinoreg_edge.runtime.view_check import ViewAgreement
@@ -38,6 +39,31 @@ from dinoreg_edge.runtime.view_check import ViewAgreement
 # the candidates the runtime judges, in the order it asks for them (bench/verifier_rows.py)
 RUNTIME_ORDER = ("learned", "learned_s1", "classical")
 L2_PENALTY = 1e-2
+
+
+ROW_KEYS = ("kind", "split", "scene", "bin", "ref", "src", "mirror", "pose", "right")
+MAX_ROWS_BYTES = 1 << 30  # a --rows-out file of 300 pairs is ~3 MB
+
+
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    """A ``--rows-out`` file's rows; InputError naming the file, the row and the field for anything else."""
+    from dinoreg_edge.core.documents import load_json
+
+    rows = load_json(path, max_bytes=MAX_ROWS_BYTES)
+    if not isinstance(rows, list):
+        raise InputError(
+            f"{path}: expected a list of rows (a `bench verifier --rows-out` file), got {type(rows).__name__}"
+        )
+    for k, row in enumerate(rows):
+        if not isinstance(row, dict):
+            raise InputError(f"{path}: row {k}: expected a mapping, got {type(row).__name__}")
+        needed = ROW_KEYS + (() if row.get("pose") == "none" else tuple(PoseEvidence.__dataclass_fields__))
+        missing = [key for key in needed if key not in row]
+        if missing:
+            raise InputError(
+                f"{path}: row {k}: missing {', '.join(missing)} (a `bench verifier --rows-out` file has them)"
+            )
+    return rows
 
 
 def evidence_of(row: dict[str, Any]) -> PoseEvidence:
@@ -259,7 +285,7 @@ def calibrate_verifier(
     from dinoreg_edge.runtime.bundle import Bundle
 
     if rows_in is not None:
-        rows = json.loads(rows_in.read_text())
+        rows = read_rows(rows_in)
     else:
         pairs = build_pairs(data, per_bin, unrelated, seed)
         print(f"{len(pairs)} pairs: {sum(p.kind == 'true' for p in pairs)} true", flush=True)
@@ -334,21 +360,26 @@ def write_verifier(
 ) -> None:
     """Store ``verifier`` in the bundle's manifest (``acceptance.verifier``) with its test rates and the
     command; the subgraph files and their hashes are untouched."""
-    path = bundle / "manifest.json"
-    manifest = json.loads(path.read_text())
-    if "acceptance" not in manifest:
-        raise SystemExit(
-            f"{path}: no acceptance rule to add the verifier to (run `dinoreg-edge bench acceptance --write-bundle` first)"
-        )
+    from dinoreg_edge.bench.acceptance import update_acceptance
+
     source = (
         f"--rows-in {rows_in}" if rows_in is not None else f"--per-bin {per_bin} --unrelated {unrelated} --seed {seed}"
     )
-    manifest["acceptance"]["verifier"] = dict(
+    stored = dict(
         verifier.to_json(),
         calibration={
             "command": f"dinoreg-edge bench verifier --bundle {bundle} {source} --write-bundle",
             "test": result["test"]["verifier"],
         },
     )
-    path.write_text(json.dumps(manifest, indent=2) + "\n")
+
+    def change(current: dict[str, Any] | None) -> dict[str, Any]:
+        if not current:
+            raise InputError(
+                f"{bundle / 'manifest.json'}: no acceptance rule to add the verifier to "
+                "(run `dinoreg-edge bench acceptance --write-bundle` first)"
+            )
+        return dict(current, verifier=stored)
+
+    path = update_acceptance(bundle, change)
     print(f"wrote the verifier into {path} (field 'acceptance.verifier')")

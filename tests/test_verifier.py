@@ -193,3 +193,38 @@ def test_registrar_with_a_verifier_returns_its_verdict_and_refuses_a_mirror(bund
     refused = registrar.register(ref, mirror)
     assert refused.status == "failed" and "the verifier gives p(right)" in refused.reason
     assert refused.verification["p_right"] < registrar.acceptance.verifier.threshold
+
+
+def test_storing_the_rule_keeps_the_verifier_and_a_verifier_needs_a_rule(tmp_path) -> None:
+    from dinoreg_edge.bench.acceptance import write_rule
+    from dinoreg_edge.bench.verifier import write_verifier
+    from dinoreg_edge.errors import InputError
+    from dinoreg_edge.runtime.acceptance import AcceptanceRule
+
+    (tmp_path / "manifest.json").write_text(json.dumps({"format": "x"}))
+    v = _verifier(0.7, log_free_space=-1.0)
+    with pytest.raises(InputError, match="no acceptance rule to add the verifier to"):
+        write_verifier(tmp_path, v, {"test": {"verifier": {}}}, 15, 12, 0, None)
+    rates = {"calibration": {}, "test": {}}
+    write_rule(tmp_path, AcceptanceRule(3, 0.3), rates, "first")
+    write_verifier(tmp_path, v, {"test": {"verifier": {"right_refused": [1, 2]}}}, 15, 12, 0, None)
+    write_rule(tmp_path, AcceptanceRule(4, 0.25), rates, "again")  # the rule calibrated again
+    stored = json.loads((tmp_path / "manifest.json").read_text())["acceptance"]
+    assert stored["min_inliers"] == 4 and stored["calibration"]["command"] == "again"
+    assert PoseVerifier.from_json(stored["verifier"]) == v
+    assert AcceptanceRule.from_json(stored).verifier == v
+
+
+def test_a_bad_rows_file_is_one_line_naming_the_file_row_and_field(tmp_path) -> None:
+    from dinoreg_edge.bench.verifier import read_rows
+    from dinoreg_edge.errors import InputError
+
+    bad = tmp_path / "rows.json"
+    bad.write_text('{"a": 1}')
+    with pytest.raises(InputError, match=r"rows.json: expected a list of rows"):
+        read_rows(bad)
+    bad.write_text('[{"kind": "true", "pose": "none"}]')
+    with pytest.raises(InputError, match=r"rows.json: row 0: missing split, scene, bin, ref, src, mirror, right \("):
+        read_rows(bad)
+    with pytest.raises(InputError, match="file not found"):
+        read_rows(tmp_path / "absent.json")
