@@ -119,14 +119,10 @@ class SitePoses:
 
 
 def tum_lines(poses: SitePoses) -> list[str]:
-    """The optimised trajectory as TUM lines (``timestamp tx ty tz qx qy qz qw``)."""
-    from scipy.spatial.transform import Rotation
+    """The optimised trajectory as TUM lines (``timestamp tx ty tz qx qy qz qw``; ``run``'s writer)."""
+    from dinoreg_edge.app.run_outputs import tum_line
 
-    lines = []
-    for stamp, T in zip(poses.timestamps, poses.poses):
-        q, t = Rotation.from_matrix(T[:3, :3]).as_quat(), T[:3, 3]
-        lines.append(f"{stamp:.6f} {t[0]:.6f} {t[1]:.6f} {t[2]:.6f} {q[0]:.8f} {q[1]:.8f} {q[2]:.8f} {q[3]:.8f}\n")
-    return lines
+    return [tum_line(float(stamp), T) for stamp, T in zip(poses.timestamps, poses.poses)]
 
 
 # ----------------------------------------------------------------------------- the steps

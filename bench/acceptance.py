@@ -28,7 +28,7 @@ bundle's manifest, where the runtime applies it by default.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -107,6 +107,32 @@ def _overlap(ref: FrameRef, src: FrameRef) -> float:
     return 0.0 if a is None or b is None else pair_overlap(a, b, np.linalg.solve(ref.pose, src.pose))
 
 
+def random_pairs(
+    pick: Callable[[], list[FrameRef]],
+    rng: np.random.Generator,
+    want: int,
+    lo: float,
+    hi: float,
+    max_gap: int | None,
+    tries: int,
+) -> Iterator[tuple[FrameRef, FrameRef, float]]:
+    """Up to ``want`` random pairs with overlap in [lo, hi): each try draws two frames (ordered by
+    index, at most ``max_gap`` apart) of the list ``pick()`` gives (one list, or one of several)."""
+    found = 0
+    for _ in range(tries):
+        if found >= want:
+            return
+        frames = pick()
+        if len(frames) < 2:
+            return
+        i = int(rng.integers(0, len(frames) - 1))
+        j = int(rng.integers(i + 1, len(frames) if max_gap is None else min(len(frames), i + 1 + max_gap)))
+        ov = _overlap(frames[i], frames[j])
+        if lo <= ov < hi:
+            found += 1
+            yield frames[i], frames[j], ov
+
+
 def _pairs_of(
     frames: list[FrameRef],
     rng: np.random.Generator,
@@ -117,16 +143,7 @@ def _pairs_of(
     tries: int = 400,
 ) -> Iterator[tuple[FrameRef, FrameRef, float]]:
     """Up to ``want`` random pairs of ``frames`` (ordered by index) with overlap in [lo, hi)."""
-    found = 0
-    for _ in range(tries):
-        if found >= want or len(frames) < 2:
-            return
-        i = int(rng.integers(0, len(frames) - 1))
-        j = int(rng.integers(i + 1, len(frames) if max_gap is None else min(len(frames), i + 1 + max_gap)))
-        ov = _overlap(frames[i], frames[j])
-        if lo <= ov < hi:
-            found += 1
-            yield frames[i], frames[j], ov
+    return random_pairs(lambda: frames, rng, want, lo, hi, max_gap, tries)
 
 
 def build_candidates(data: Path, per_split: int, seed: int = 0) -> list[Candidate]:
@@ -445,18 +462,29 @@ def choose_rule(rows: list[dict[str, Any]], must_accept: list[dict[str, Any]] = 
     )
 
 
-def write_rule(bundle: Path, rule: AcceptanceRule, result: dict[str, Any], command: str) -> None:
-    """Store ``rule`` in ``bundle``'s manifest (field ``acceptance``), with the rates it was chosen and
-    tested with and the ``command`` that chose it; the subgraph files and their hashes are untouched."""
+def update_acceptance(bundle: Path, change: Callable[[dict[str, Any] | None], dict[str, Any]]) -> Path:
+    """Replace ``bundle``'s manifest field ``acceptance`` by ``change(the current one or None)``; the
+    subgraph files and their hashes are untouched. Returns the manifest's path."""
     import json
 
     path = bundle / "manifest.json"
     manifest = json.loads(path.read_text())
-    manifest["acceptance"] = dict(
-        rule.to_json(),
-        calibration={"command": command, "calibration": result["calibration"], "test": result["test"]},
-    )
+    manifest["acceptance"] = change(manifest.get("acceptance"))
     path.write_text(json.dumps(manifest, indent=2) + "\n")
+    return path
+
+
+def write_rule(bundle: Path, rule: AcceptanceRule, result: dict[str, Any], command: str) -> None:
+    """Store ``rule`` in ``bundle``'s manifest (field ``acceptance``), with the rates it was chosen and
+    tested with and the ``command`` that chose it. A pose verifier stored there (``bench verifier``)
+    is kept: it does not read the view rule's thresholds."""
+    calibration = {"command": command, "calibration": result["calibration"], "test": result["test"]}
+
+    def change(current: dict[str, Any] | None) -> dict[str, Any]:
+        kept = {} if not current or "verifier" not in current else {"verifier": current["verifier"]}
+        return dict(rule.to_json(), calibration=calibration, **kept)
+
+    update_acceptance(bundle, change)
 
 
 def calibrate_acceptance(

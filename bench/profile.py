@@ -182,6 +182,20 @@ class Sample:
     overlap_ms: float = 0.0  # frame-stage time run side by side with the other frame's (pairwise)
     fallback: bool = False  # the classical second opinion ran (the learned answer was refused)
 
+    @classmethod
+    def of(cls, result: RegistrationResult, wall_ms: float, cpu_s: float, overlap_ms: float = 0.0) -> Sample:
+        """The sample of one timed registration ``result``."""
+        return cls(
+            wall_ms,
+            cpu_s,
+            merge_stage_timings(result.timings_ms),
+            result.status,
+            result.reason,
+            result.tracked,
+            overlap_ms,
+            fallback=result.candidates is not None,
+        )
+
 
 class _RssHighWater:
     """The highest current RSS (MiB) any profiled bundle's sample has left so far in this process."""
@@ -418,15 +432,7 @@ class _Side:
         self._grew(rss0)
         # the two frames were prepared side by side: their stages add up to more than the wall time
         frame_ms = sum(ref.timings_ms.values()) + sum(src.timings_ms.values())
-        return Sample(
-            wall,
-            cpu,
-            merge_stage_timings(result.timings_ms),
-            result.status,
-            result.reason,
-            overlap_ms=max(0.0, frame_ms - prepared_ms),
-            fallback=result.candidates is not None,
-        )
+        return Sample.of(result, wall, cpu, overlap_ms=max(0.0, frame_ms - prepared_ms))
 
     def restart_stream(self) -> None:
         """A fresh stream (``run``'s loop): the next :meth:`run_stream` frame is its first keyframe."""
@@ -449,15 +455,7 @@ class _Side:
         if step.result is None:
             return None
         result: RegistrationResult = step.result  # the frame's own stages, the pair's and the keyframe's run now
-        return Sample(
-            wall,
-            cpu,
-            merge_stage_timings(result.timings_ms),
-            result.status,
-            result.reason,
-            result.tracked,
-            fallback=result.candidates is not None,
-        )
+        return Sample.of(result, wall, cpu)
 
     def block(self, mode: str, threads: int) -> dict[str, Any]:
         """The JSON summary of one mode (see the module docstring for each key)."""

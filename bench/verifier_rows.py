@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from dinoreg_edge.bench.acceptance import FrameRef, _overlap, _scene_frames
+from dinoreg_edge.bench.acceptance import FrameRef, _scene_frames, random_pairs
 from dinoreg_edge.core import metrics as M
 
 # (scene, folder under the data root, validation split: first frame index or the shelf sequences,
@@ -80,18 +80,8 @@ def _split_frames(data: Path) -> dict[str, dict[str, list[list[FrameRef]]]]:
 def _binned(
     groups: list[list[FrameRef]], rng: np.random.Generator, want: int, lo: float, hi: float, gap: int | None
 ) -> Iterator[tuple[FrameRef, FrameRef, float]]:
-    """Up to ``want`` random pairs inside one group of ``groups`` with overlap in [lo, hi)."""
-    found = 0
-    for _ in range(60 * want):
-        if found >= want:
-            return
-        frames = groups[int(rng.integers(len(groups)))]
-        i = int(rng.integers(0, len(frames) - 1))
-        j = int(rng.integers(i + 1, len(frames) if gap is None else min(len(frames), i + 1 + gap)))
-        ov = _overlap(frames[i], frames[j])
-        if lo <= ov < hi:
-            found += 1
-            yield frames[i], frames[j], ov
+    """Up to ``want`` random pairs inside one group of ``groups`` (drawn per try) with overlap in [lo, hi)."""
+    return random_pairs(lambda: groups[int(rng.integers(len(groups)))], rng, want, lo, hi, gap, 60 * want)
 
 
 def build_pairs(data: Path, per_bin: int, unrelated: int, seed: int = 0) -> list[PairSpec]:
@@ -205,9 +195,9 @@ def candidate_poses(registrar: Any, ref: Any, src: Any) -> tuple[dict[str, tuple
             poses["learned_s1"] = (again.T if again.ok else again.T_lgr, last)
             facts["icp_kept_s1"] = bool((again.refinement or {}).get("accepted", False))
     t0 = time.perf_counter()
-    estimate = classical_estimate(registrar._dense_points(ref), registrar._dense_points(src), registrar.classical)
+    estimate = classical_estimate(registrar.dense_points(ref), registrar.dense_points(src), registrar.classical)
     poses["ransac"] = (estimate.T, last)
-    poses["classical"] = (registrar._classical_icp(ref, src, estimate.T)[0], last)
+    poses["classical"] = (registrar.refine_classical(ref, src, estimate.T)[0], last)
     facts["classical_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
     facts["ransac_inliers"] = int(estimate.inliers)
     return poses, facts

@@ -408,12 +408,12 @@ class Registrar:
         if learned.verification is not None:
             verdicts["learned"]["p_right"] = learned.verification["p_right"]
         with timer.stage("classical"):
-            estimate = classical_estimate(self._dense_points(ref), self._dense_points(src), self.classical)
+            estimate = classical_estimate(self.dense_points(ref), self.dense_points(src), self.classical)
         verdict: dict[str, Any] = estimate.to_json()
         T, fitness = estimate.T, 0.0
         if estimate.found:
             with timer.stage("classical_icp"):
-                T, fitness = self._classical_icp(ref, src, estimate.T)
+                T, fitness = self.refine_classical(ref, src, estimate.T)
             with timer.stage("classical_verify"):
                 refused, p_right = self._classical_rejection(
                     ref, src, T, (learned.ref_points, learned.src_points, learned.scores)
@@ -433,16 +433,16 @@ class Registrar:
             return dataclasses.replace(learned, candidates=verdicts)
         return RegistrationResult.classical(T, estimate.inliers, fitness, learned, verdicts)
 
-    def _dense_points(self, frame: PreparedFrame) -> np.ndarray:
+    def dense_points(self, frame: PreparedFrame) -> np.ndarray:
         """(N, 3) metres: the frame's densest cloud (an RGB-D frame's dense cloud, else its ICP cloud,
         else its fine points)."""
         if frame.dense is not None:
             return frame.dense.points
         return frame.fine_points_m if frame.icp_cloud is None else frame.icp_cloud
 
-    def _classical_icp(self, ref: PreparedFrame, src: PreparedFrame, T: np.ndarray) -> tuple[np.ndarray, float]:
+    def refine_classical(self, ref: PreparedFrame, src: PreparedFrame, T: np.ndarray) -> tuple[np.ndarray, float]:
         """RANSAC's pose refined by the runtime's ICP, coarse to fine (its own when ICP diverges), and the fitness."""
-        cloud = cap_points(np.asarray(self._dense_points(src), np.float64), self.icp.max_source_points)
+        cloud = cap_points(np.asarray(self.dense_points(src), np.float64), self.icp.max_source_points)
         T_icp, fitness, _ = coarse_to_fine_icp(self.icp_target(ref), cloud, T, self.icp, self.threads)
         return (T_icp, float(fitness)) if np.isfinite(T_icp).all() else (T, 0.0)
 
