@@ -463,15 +463,11 @@ def choose_rule(rows: list[dict[str, Any]], must_accept: list[dict[str, Any]] = 
 
 
 def update_acceptance(bundle: Path, change: Callable[[dict[str, Any] | None], dict[str, Any]]) -> Path:
-    """Replace ``bundle``'s manifest field ``acceptance`` by ``change(the current one or None)``; the
-    subgraph files and their hashes are untouched. Returns the manifest's path."""
-    import json
+    """Replace ``bundle``'s manifest field ``acceptance`` by ``change(the current one or None)``
+    (:func:`runtime.bundle.update_manifest`). Returns the manifest's path."""
+    from dinoreg_edge.runtime.bundle import update_manifest
 
-    path = bundle / "manifest.json"
-    manifest = json.loads(path.read_text())
-    manifest["acceptance"] = change(manifest.get("acceptance"))
-    path.write_text(json.dumps(manifest, indent=2) + "\n")
-    return path
+    return update_manifest(bundle, "acceptance", change)
 
 
 def write_rule(bundle: Path, rule: AcceptanceRule, result: dict[str, Any], command: str) -> None:

@@ -33,7 +33,7 @@ from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.locations import MODELS_DIR, SHARED_DATA
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.runtime.acceptance import AcceptanceRule
-from dinoreg_edge.runtime.verifier import FEATURES, PoseEvidence, PoseVerifier
+from dinoreg_edge.runtime.verifier import FEATURES, PoseEvidence, PoseVerifier, lowest_threshold
 from dinoreg_edge.runtime.view_check import ViewAgreement
 
 # the candidates the runtime judges, in the order it asks for them (bench/verifier_rows.py)
@@ -114,16 +114,9 @@ def fit_verifier(rows: list[dict[str, Any]], max_false_accept: float, max_plante
     p = np.array([draft.probability(evidence_of(r)) for r in rows])
     planted = np.array([is_planted(r) for r in rows])
     threshold = max(
-        _passing_at_most(p[~y & ~planted], max_false_accept), _passing_at_most(p[~y & planted], max_planted_accept)
+        lowest_threshold(p[~y & ~planted], max_false_accept), lowest_threshold(p[~y & planted], max_planted_accept)
     )
     return PoseVerifier(draft.weights, draft.mean, draft.scale, b, float(np.clip(threshold, 1e-3, 0.999)))
-
-
-def _passing_at_most(p_wrong: np.ndarray, share: float) -> float:
-    """The lowest threshold at which at most ``share`` of ``p_wrong`` (the wrong poses' p) pass."""
-    ordered = np.sort(p_wrong)[::-1]
-    allowed = int(np.floor(share * len(ordered)))
-    return float(np.nextafter(ordered[allowed], 1.0)) if allowed < len(ordered) else 1e-3
 
 
 def view_rule_accepts(rule: AcceptanceRule, row: dict[str, Any]) -> bool:

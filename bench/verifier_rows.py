@@ -32,6 +32,7 @@ import numpy as np
 
 from dinoreg_edge.bench.acceptance import FrameRef, _scene_frames, random_pairs
 from dinoreg_edge.core import metrics as M
+from dinoreg_edge.core.misregistration import misregistered
 
 # (scene, folder under the data root, validation split: first frame index or the shelf sequences,
 #  the largest frame gap a pair is drawn with (None: any))
@@ -42,8 +43,6 @@ SCENES = {
     "icl": ("icl-livingroom-kt2", 240, 60),
 }
 BINS = {"3DLoMatch": (0.1, 0.3), "3DMatch": (0.3, 0.7)}
-ROTATED_DEG = (5.0, 30.0)
-SHIFTED_M = (0.1, 0.5)
 
 
 @dataclass(frozen=True)
@@ -129,40 +128,6 @@ def _unrelated(scenes: dict[str, list[list[FrameRef]]], split: str, rng: np.rand
         scene = names[int(rng.integers(len(names)))]
         f = _pick(pools[scene], rng)
         out.append(PairSpec("mirror", split, scene, None, f, f, mirror=True))
-    return out
-
-
-# ----------------------------------------------------------------------------- poses
-
-
-def _about_centre(R: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """(4, 4) rotation ``R`` about ``centre`` (3,)."""
-    D = np.eye(4)
-    D[:3, :3] = R
-    D[:3, 3] = centre - R @ centre
-    return D
-
-
-def _axis_angle(axis: np.ndarray, deg: float) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_rotvec(np.radians(deg) * axis / np.linalg.norm(axis)).as_matrix()
-
-
-def misregistered(T_gt: np.ndarray, src_cloud: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """Deliberately wrong poses near the truth (src -> ref, metres), by name (the module docstring)."""
-    centre = src_cloud.mean(axis=0)
-    _, vecs = np.linalg.eigh(np.cov(src_cloud.T))
-    out = {}
-    for k in range(2):
-        deg = rng.uniform(*ROTATED_DEG)
-        out[f"rotated{k}"] = T_gt @ _about_centre(_axis_angle(rng.normal(size=3), deg), centre)
-        shift = np.eye(4)
-        direction = rng.normal(size=3)
-        shift[:3, 3] = rng.uniform(*SHIFTED_M) * direction / np.linalg.norm(direction)
-        out[f"shifted{k}"] = shift @ T_gt
-    for k, axis in enumerate((vecs[:, 2], vecs[:, 0])):  # the largest and the smallest principal axis
-        out[f"flipped{k}"] = T_gt @ _about_centre(_axis_angle(axis, 180.0), centre)
     return out
 
 

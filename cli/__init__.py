@@ -28,6 +28,7 @@ COMMANDS: dict[str, str] = {
     "export": "export",
     "quantize": "quantize",
     "train": "train",
+    "adapt": "adapt",
     "release": "release",
     "pairs": "pairs",
     "bench": "bench",

@@ -63,11 +63,14 @@ MODEL_SCALE_HELP = (
 ModelScale = Annotated[str, typer.Option("--model-scale", help=MODEL_SCALE_HELP)]
 FALLBACK_HELP = (
     "When the learned estimate is refused: classical (FPFH + RANSAC on the dense clouds, refined by ICP "
-    "and judged by the dense view check; its pose is returned when verified) or off (default)."
+    "and judged by the pose verifier; its pose is returned when verified) or off."
 )
-Fallback = Annotated[str, typer.Option("--fallback", help=FALLBACK_HELP)]
+Fallback = Annotated[str, typer.Option("--fallback", help=FALLBACK_HELP + " Default: classical (runtime.fallback).")]
 FallbackModes = Annotated[
-    list[str] | None, typer.Option("--fallback", help=FALLBACK_HELP + " Repeatable: one row per mode (bundles only).")
+    list[str] | None,
+    typer.Option(
+        "--fallback", help=FALLBACK_HELP + " Repeatable: one row per mode (bundles only; default off: the model alone)."
+    ),
 ]
 
 # the benchmarks' (`dinoreg-edge bench ...`) shared options

@@ -20,11 +20,12 @@ Report = Callable[[int, "int | None"], None]
 class _LogLines:
     """``report(done, total)`` -> an occasional ``label: done/total units, rate/s, ETA`` line on ``stream``."""
 
-    def __init__(self, label: str, unit: str, stream, every_s: float) -> None:
+    def __init__(self, label: str, unit: str, stream, every_s: float, start: int = 0) -> None:
         self.label, self.unit, self.stream, self.every_s = label, unit, stream, every_s
         self.t0 = time.monotonic()
         self.last = -float("inf")
-        self.done, self.total = 0, None
+        self.done, self.total = start, None
+        self.start = start  # done before this run (a resumed job): not part of its rate
 
     def __call__(self, done: int, total: int | None = None) -> None:
         self.done, self.total = int(done), total
@@ -36,7 +37,7 @@ class _LogLines:
 
     def line(self, now: float) -> str:
         elapsed = now - self.t0
-        rate = self.done / elapsed if elapsed > 0 else 0.0
+        rate = (self.done - self.start) / elapsed if elapsed > 0 else 0.0
         count = f"{self.done}/{self.total}" if self.total else f"{self.done}"
         text = f"{self.label}: {count} {self.unit}, {rate:.2f}/s, {elapsed:.0f} s elapsed"
         if self.total and rate > 0 and self.done < self.total:
@@ -45,13 +46,16 @@ class _LogLines:
 
 
 @contextlib.contextmanager
-def progress(label: str, unit: str = "items", console=None, every_s: float = LOG_EVERY_S) -> Iterator[Report]:
+def progress(
+    label: str, unit: str = "items", console=None, every_s: float = LOG_EVERY_S, start: int = 0
+) -> Iterator[Report]:
     """Yield ``report(done, total)``: a progress bar on a terminal, occasional log lines elsewhere.
 
     Args:
         label: what is being done ("registering pairs").
         unit: what ``done`` counts ("pairs").
         console: the rich console of the bar (default: stderr).
+        start: what was done before (a resumed job): the rate and the ETA count only what follows.
     """
     from rich.console import Console
     from rich.markup import escape
@@ -66,7 +70,7 @@ def progress(label: str, unit: str = "items", console=None, every_s: float = LOG
 
     console = console or Console(stderr=True)
     if not console.is_terminal:
-        yield _LogLines(label, unit, sys.stderr, every_s)
+        yield _LogLines(label, unit, sys.stderr, every_s, start)
         return
     with Progress(
         TextColumn(escape(label)),

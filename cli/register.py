@@ -25,7 +25,7 @@ def command(
     refine: Refine = "icp",
     acceptance: Acceptance = "bundle",
     model_scale: ModelScale = "auto",
-    fallback: Fallback = "off",
+    fallback: Fallback = "classical",
 ) -> None:
     """Register one RGB-D pair: the transform mapping source points into the reference frame.
 

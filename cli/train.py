@@ -225,14 +225,9 @@ def _build_model(
     return model
 
 
-# The training construction for a scene folder given to --pairs: every 2nd frame, groups of 100, all
-# pairs with at least 10 % overlap (the default model's redkitchen recipe used every 4th of 400).
-TRAIN_CONSTRUCTION = {"sample_every": 2, "group_size": 100, "max_samples_per_scene": None, "min_overlap": 0.1}
-
-
 def _pairs_files(sources: list[Path], out: Path) -> list[Path]:
     """Pairs files for ``--pairs``: files as given, folders built into ``OUT/pairs-<name>.json``."""
-    from dinoreg_edge.data.pair_builder import build_pairs
+    from dinoreg_edge.data.pair_builder import TRAIN_CONSTRUCTION, build_pairs
     from dinoreg_edge.data.pairs import write_pairs
 
     files = []

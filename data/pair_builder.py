@@ -41,6 +41,11 @@ from dinoreg_edge.errors import GeometryError, InputError
 
 ProgressFn = Callable[[int, int], None]
 
+# The training construction of a scene folder (``train --pairs FOLDER``, ``adapt``): every 2nd frame,
+# groups of 100, all pairs with at least 10 % overlap (the default model's redkitchen recipe used
+# every 4th of 400).
+TRAIN_CONSTRUCTION = {"sample_every": 2, "group_size": 100, "max_samples_per_scene": None, "min_overlap": 0.1}
+
 
 def parse_frame_range(text: str | None) -> tuple[int, int] | None:
     """``"A:B"`` -> (A, B): frame indices A <= i < B (half-open, like a Python slice); ``"A:"`` = from A."""
@@ -76,7 +81,7 @@ def _positive_int(value: Any, name: str) -> int:
 
 
 def build_pairs(
-    scan_dir: str | Path | Sequence[str | Path],
+    scan_dir: str | Path | Sequence[str | Path] | Sequence[Scene],
     sample_every: int = 50,
     group_size: int = 60,
     max_samples_per_scene: int | None = 100,
@@ -96,7 +101,9 @@ def build_pairs(
 
     Args:
         scan_dir: one scene folder (a 3DMatch / 7-Scenes scan, a recorder folder, a TUM RGB-D
-            sequence) or a folder of them, or a list of such paths (:func:`data.scenes.find_scenes`).
+            sequence) or a folder of them, or a list of such paths (:func:`data.scenes.find_scenes`),
+            or a list of :class:`Scene` s already opened (e.g. with poses of their own,
+            :meth:`Scene.with_poses`; ``scenes`` / ``exclude_scenes`` are then ignored).
         sample_every: frame step between samples (3DMatch: 50).
         group_size: samples per group; all pairs inside a group are traversed (paper: 60).
         max_samples_per_scene: cap on samples per scene, first in frame order (paper: 100; None = no cap).
@@ -128,7 +135,12 @@ def build_pairs(
         min_depth,
         max_depth,
     )
-    plan = [_plan_scene(scene, settings) for scene in find_scenes(scan_dir, scenes, exclude_scenes)]
+    if not isinstance(scan_dir, (str, Path)) and scan_dir and all(isinstance(s, Scene) for s in scan_dir):
+        opened = list(scan_dir)
+        scan_dir = [s.folder for s in opened]
+    else:
+        opened = find_scenes(scan_dir, scenes, exclude_scenes)
+    plan = [_plan_scene(scene, settings) for scene in opened]
     total = sum(scene.num_traversed for scene in plan)
     if total == 0:
         fr = settings.frame_range

@@ -105,8 +105,11 @@ def _read_pose(path: Path) -> np.ndarray:
     return pose
 
 
-def list_frames(scene_dir: str | Path) -> tuple[list[ScanFrame], list[int]]:
+def list_frames(scene_dir: str | Path, require_pose: bool = True) -> tuple[list[ScanFrame], list[int]]:
     """Frames of one scan that have a ground-truth pose, in index order, and the indices skipped.
+
+    With ``require_pose=False`` every whole frame is listed (a frame without a usable pose gets a
+    NaN pose) and nothing is skipped: ``adapt`` gives such a recording its own poses.
 
     A frame is skipped (and its index reported) when it has no pose file (a recording of a live
     camera stores a pose only when the source gave one) or a non-finite pose (7-Scenes / 3DMatch
@@ -133,11 +136,14 @@ def list_frames(scene_dir: str | Path) -> tuple[list[ScanFrame], list[int]]:
     for index, digits in sorted(found):
         stem = scene_dir / f"{FRAME_PREFIX}{digits}"
         if not Path(f"{stem}{POSE_SUFFIX}").is_file():
-            _colour_file(scene_dir, stem)  # a frame must still be whole
-            skipped.append(index)
+            colour = _colour_file(scene_dir, stem)  # a frame must still be whole
+            if require_pose:
+                skipped.append(index)
+            else:
+                frames.append(ScanFrame(index, colour, Path(f"{stem}{DEPTH_SUFFIX}"), np.full((4, 4), np.nan)))
             continue
         frame = _frame_files(scene_dir, index, stem)
-        if not np.isfinite(frame.pose).all():
+        if require_pose and not np.isfinite(frame.pose).all():
             skipped.append(index)
             continue
         frames.append(frame)

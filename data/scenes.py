@@ -12,7 +12,8 @@ a scene whose camera has distortion coefficients (TUM freiburg1 / 2) says so in 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import dataclasses
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,18 +51,27 @@ class Scene:
     skipped: list[int]
     distortion: np.ndarray = field(default_factory=lambda: np.zeros(5))
 
+    def with_poses(self, poses: Mapping[int, np.ndarray]) -> Scene:
+        """The scene with other camera-to-world poses (frame index -> (4, 4)): the frames that have
+        one, in order, each with it (e.g. the poses ``adapt`` estimated for a recording)."""
+        frames = [
+            dataclasses.replace(f, pose=np.asarray(poses[f.index], np.float64)) for f in self.frames if f.index in poses
+        ]
+        skipped = sorted(set(self.skipped) | {f.index for f in self.frames if f.index not in poses})
+        return dataclasses.replace(self, frames=frames, skipped=skipped)
+
 
 @dataclass(frozen=True)
 class SceneLayout:
     """How to recognise a folder of one layout and read it as a :class:`Scene`."""
 
     detect: Callable[[Path], bool]
-    open: Callable[[str, Path], Scene]
+    open: Callable[..., Scene]  # (name, folder, require_pose=True) -> Scene
     description: str
 
 
-def _open_scan(name: str, folder: Path) -> Scene:
-    frames, skipped = list_frames(folder)
+def _open_scan(name: str, folder: Path, require_pose: bool = True) -> Scene:
+    frames, skipped = list_frames(folder, require_pose)
     return Scene(
         name,
         folder,
@@ -74,8 +84,8 @@ def _open_scan(name: str, folder: Path) -> Scene:
     )
 
 
-def _open_tum(name: str, folder: Path) -> Scene:
-    seq, frames, skipped = list_tum_frames(folder)
+def _open_tum(name: str, folder: Path, require_pose: bool = True) -> Scene:
+    seq, frames, skipped = list_tum_frames(folder, require_pose=require_pose)
     found = tum_camera(folder, seq.image_size())
     if found is None:
         raise InputError(no_intrinsics_message(folder))
@@ -116,7 +126,10 @@ def _scene_folders(path: Path) -> list[Path]:
 
 
 def find_scenes(
-    paths: str | Path | Sequence[str | Path], include: Sequence[str] | None = None, exclude: Sequence[str] | None = None
+    paths: str | Path | Sequence[str | Path],
+    include: Sequence[str] | None = None,
+    exclude: Sequence[str] | None = None,
+    require_pose: bool = True,
 ) -> list[Scene]:
     """The scenes under ``paths``: each path is a scene folder of any layout or a folder of them.
 
@@ -124,6 +137,8 @@ def find_scenes(
         paths: one path or several; their scenes are listed in the given order (sub-folders sorted).
         include: keep only scenes with these names (each must exist).
         exclude: drop scenes with these names (each must exist).
+        require_pose: False lists frames without a ground-truth pose too (NaN pose; see
+            :meth:`Scene.with_poses`).
 
     Raises:
         InputError: a path that does not exist or holds no scene, two scenes with one name, an
@@ -161,4 +176,4 @@ def find_scenes(
     ]
     if not chosen:
         raise InputError("--scenes / --exclude-scenes left no scene")
-    return [SCENE_LAYOUTS[layout_of(f)].open(n, f) for n, f in chosen]
+    return [SCENE_LAYOUTS[layout_of(f)].open(n, f, require_pose) for n, f in chosen]

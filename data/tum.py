@@ -277,8 +277,11 @@ def no_intrinsics_message(folder: Path) -> str:
     )
 
 
-def list_tum_frames(folder: str | Path, max_dt: float = TUM_MAX_DT) -> tuple[TUMSequence, list[ScanFrame], list[int]]:
-    """The associated frames that have a ground-truth pose, as :class:`ScanFrame` (index = position).
+def list_tum_frames(
+    folder: str | Path, max_dt: float = TUM_MAX_DT, require_pose: bool = True
+) -> tuple[TUMSequence, list[ScanFrame], list[int]]:
+    """The associated frames that have a ground-truth pose, as :class:`ScanFrame` (index = position);
+    with ``require_pose=False`` every associated frame (NaN pose where the ground truth has none).
 
     Returns:
         (the sequence, frames with a pose, positions skipped for having none).
@@ -287,6 +290,8 @@ def list_tum_frames(folder: str | Path, max_dt: float = TUM_MAX_DT) -> tuple[TUM
     frames, skipped = [], []
     for position, entry in enumerate(seq.entries):
         pose = seq.pose(position)
+        if pose is None and not require_pose:
+            pose = np.full((4, 4), np.nan)
         if pose is None:
             skipped.append(position)
             continue

@@ -19,9 +19,11 @@ so a swapped subgraph is named before the first pair instead of failing inside i
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import re
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -487,3 +489,13 @@ class Bundle:
     def run(self, name: str, feeds: dict[str, Any]) -> list[Any]:
         """Run subgraph ``name`` on named numpy inputs; returns its outputs in manifest order."""
         return self.session(name).run(None, feeds)
+
+
+def update_manifest(bundle: str | Path, field: str, change: Callable[[Any], Any]) -> Path:
+    """Replace the top-level ``field`` of ``bundle``'s manifest by ``change(its current value or None)``;
+    the subgraph files and their hashes are untouched. Returns the manifest's path."""
+    path = Path(bundle) / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest[field] = change(manifest.get(field))
+    path.write_text(json.dumps(manifest, indent=2) + "\n")
+    return path

@@ -245,3 +245,11 @@ class PoseVerifier:
             return cls(data["weights"], data["mean"], data["scale"], float(data["bias"]), float(data["threshold"]))
         except ConfigError as exc:
             raise ConfigError(f"{where}: {exc}") from None
+
+
+def lowest_threshold(p_wrong: np.ndarray, share: float) -> float:
+    """The lowest threshold at which at most ``share`` of ``p_wrong`` ((N,) the wrong poses' p) pass
+    (1e-3 when all may)."""
+    ordered = np.sort(p_wrong)[::-1]
+    allowed = int(np.floor(share * len(ordered)))
+    return float(np.nextafter(ordered[allowed], 1.0)) if allowed < len(ordered) else 1e-3

@@ -20,6 +20,13 @@ def test_not_a_terminal_gets_log_lines_with_rate_and_eta(monkeypatch, capsys):
     assert lines[-1].startswith("registering pairs: 4/4 pairs") and "ETA" not in lines[-1]
 
 
+def test_a_resumed_job_counts_only_its_own_work_in_the_rate():
+    lines = P._LogLines("fine-tuning", "steps", io.StringIO(), 0.0, start=500)
+    lines.t0, lines.done, lines.total = 0.0, 510, 1000  # 10 steps of this run in 10 s
+    text = lines.line(10.0)
+    assert "510/1000 steps, 1.00/s" in text and "ETA 490 s" in text, text
+
+
 def test_lines_are_rate_limited_but_the_last_one_is_always_written(capsys):
     console = Console(file=io.StringIO(), force_terminal=False)
     with P.progress("overlaps", "pairs", console=console, every_s=3600.0) as report:

@@ -285,7 +285,8 @@ def test_pairs_cli_takes_several_scene_folders(tmp_path):
 def test_train_pairs_option_builds_a_scene_folder_into_the_run(tmp_path):
     """`train --pairs FOLDER`: the folder is built with the training construction into the run
     folder (once: a resumed run reuses the file), a pairs file is used as given."""
-    from dinoreg_edge.cli.train import TRAIN_CONSTRUCTION, _pairs_files
+    from dinoreg_edge.cli.train import _pairs_files
+    from dinoreg_edge.data.pair_builder import TRAIN_CONSTRUCTION
     from dinoreg_edge.devices.recorder import Recorder
     from dinoreg_edge.devices.synthetic import SyntheticSource
 

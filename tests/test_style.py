@@ -37,7 +37,7 @@ def test_ruff(args: list[str]) -> None:
 # The pair and stream core reads as named steps, each a short function (docs/design.md, "The pair and
 # the stream"): a function that grows past this is split, not waved through.
 MAX_FUNCTION_LINES = 60
-SHORT_FUNCTION_PACKAGES = ("runtime", "app")
+SHORT_FUNCTION_PACKAGES = ("runtime", "app", "adapt")
 
 
 def long_functions(root: Path, packages: tuple[str, ...], limit: int) -> list[str]:

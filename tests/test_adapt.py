@@ -1,0 +1,151 @@
+"""`dinoreg-edge adapt` (adapt/pipeline.py): the whole chain on a small synthetic recording without
+poses, and its parts - the time split, the site threshold, the verdict, the replay sample, the
+recording opened without poses."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from dinoreg_edge.adapt.recalibrate import recalibrated
+from dinoreg_edge.adapt.self_check import is_better
+from dinoreg_edge.adapt.site_pairs import SitePairSettings, recording_scene, split_in_time
+from dinoreg_edge.errors import InputError
+from dinoreg_edge.runtime.verifier import FEATURES, PoseVerifier
+
+
+def _record(folder, frames: int = 40, poses: bool = False):
+    """A recorder folder of a synthetic camera path fast enough to give 10-70 % overlaps."""
+    from dinoreg_edge.devices.recorder import Recorder
+    from dinoreg_edge.devices.synthetic.source import SyntheticSource
+
+    with (
+        SyntheticSource(num_frames=frames, seed=3, width=320, height=240, linear_speed=1.0, angular_speed=60.0) as src,
+        Recorder(folder, fsync=False) as rec,
+    ):
+        truth = []
+        for f in src:
+            truth.append(f.pose)
+            rec.write(f if poses else dataclasses.replace(f, pose=None))
+    return truth
+
+
+def test_the_tail_is_held_back_in_time_order() -> None:
+    train, tail = split_in_time(np.arange(10, 60), 0.2)
+    assert train.tolist() == list(range(10, 50)) and tail.tolist() == list(range(50, 60))
+    with pytest.raises(InputError, match="too few"):
+        split_in_time(np.arange(4), 0.2)
+    with pytest.raises(InputError, match="--holdout"):
+        SitePairSettings(holdout=0.9)
+
+
+def _verifier(threshold: float) -> PoseVerifier:
+    ones = dict.fromkeys(FEATURES, 1.0)
+    return PoseVerifier(ones, dict.fromkeys(FEATURES, 0.0), ones, 0.0, threshold)
+
+
+def test_the_site_threshold_passes_at_most_two_percent_of_wrong_answers_and_never_drops_below_the_base() -> None:
+    wrong = list(np.linspace(0.0, 0.95, 100))  # 2 % pass at p > 0.93
+    chosen, report = recalibrated(_verifier(0.5), {"right": [0.99], "wrong": wrong, "planted": [0.1] * 50})
+    assert 0.93 < chosen.threshold < 0.94 and sum(p >= chosen.threshold for p in wrong) == 2
+    assert report["wrong_accepted"] == {"base": "47/100", "site": "2/100"}
+    chosen, report = recalibrated(_verifier(0.9), {"right": [0.95], "wrong": [0.2], "planted": [0.3]})
+    assert chosen.threshold == 0.9 and report["site_threshold"] < 0.9
+
+
+def test_better_means_more_right_or_finer_and_never_more_wrong_ok() -> None:
+    base = {"RR": 80.0, "fine_RR": 50.0, "RRE_median_deg": 2.0, "ok_wrong": 0}
+    assert is_better(dict(base, RR=85.0), base)
+    assert is_better(dict(base, fine_RR=60.0), base)
+    assert is_better(dict(base, RRE_median_deg=1.5), base)
+    assert not is_better(dict(base), base)  # equal is not better
+    assert not is_better(dict(base, RR=70.0, fine_RR=90.0), base)
+    assert not is_better(dict(base, RR=90.0, ok_wrong=1), base)
+
+
+def test_a_recording_without_poses_is_opened_with_every_frame_and_given_poses(tmp_path) -> None:
+    from dinoreg_edge.data.scenes import find_scenes
+
+    _record(tmp_path / "rec", frames=6)
+    assert find_scenes(tmp_path / "rec")[0].frames == []  # no pose: no frame for a ground-truth build
+    scene = recording_scene(tmp_path / "rec")
+    assert [f.index for f in scene.frames] == list(range(6)) and np.isnan(scene.frames[0].pose).all()
+    posed = scene.with_poses({1: np.eye(4), 3: np.eye(4)})
+    assert [f.index for f in posed.frames] == [1, 3] and posed.skipped == [0, 2, 4, 5]
+
+
+def test_the_replay_sample_draws_binned_pairs_from_every_file(tmp_path) -> None:
+    from dinoreg_edge.adapt.fine_tune import replay_sample
+    from dinoreg_edge.data.pair_builder import build_pairs
+    from dinoreg_edge.data.pairs import load_pairs, write_pairs
+
+    _record(tmp_path / "rec", frames=24, poses=True)
+    write_pairs(build_pairs(tmp_path / "rec", sample_every=3, group_size=8, min_overlap=0.1), tmp_path / "a.json")
+    out = replay_sample([tmp_path / "a.json"], 5, 0, tmp_path / "replay.json")
+    pairs = load_pairs(out).pairs
+    assert len(pairs) == 5 and all(p.bin is not None for p in pairs)
+    assert replay_sample([], 5, 0, tmp_path / "none.json") is None
+
+
+@pytest.fixture(scope="module")
+def base_bundle(tmp_path_factory):
+    """An FP32 bundle of a random-init tiny model exported from a checkpoint, with the default's acceptance."""
+    from realdata import TINY_SEED
+
+    from dinoreg_edge.data.locations import MODELS_DIR
+    from dinoreg_edge.export.command import run_export
+    from dinoreg_edge.model.checkpoint import save_model
+    from dinoreg_edge.model.config import build_preset
+    from dinoreg_edge.model.dinoreg import build_model
+    from dinoreg_edge.runtime.bundle import update_manifest
+
+    default = MODELS_DIR / "default-int8" / "manifest.json"
+    if not default.is_file():
+        pytest.skip("models/default-int8 is not in this checkout (its acceptance rule is the base's)")
+    folder = tmp_path_factory.mktemp("base")
+    save_model(folder / "tiny.pt", build_model(build_preset("tiny"), seed=TINY_SEED))
+    run_export(folder / "tiny.pt", folder / "bundle", None, None, False, 0, None, 1)
+    update_manifest(folder / "bundle", "acceptance", lambda _: json.loads(default.read_text())["acceptance"])
+    return folder / "bundle"
+
+
+def test_adapt_on_a_synthetic_recording_writes_a_bundle_with_its_provenance_and_check(tmp_path, base_bundle) -> None:
+    from dinoreg_edge.adapt.fine_tune import FineTuneSettings
+    from dinoreg_edge.adapt.pipeline import AdaptSettings, SiteAdapter
+    from dinoreg_edge.runtime.bundle import sha256_file, verify_bundle
+    from dinoreg_edge.runtime.pipeline import Registrar
+
+    _record(tmp_path / "rec", frames=40)
+    settings = AdaptSettings(
+        pairs=SitePairSettings(holdout=0.3),
+        training=FineTuneSettings(steps=2, minutes=None, synthetic=0, views=1, replay_pairs=0),
+    )
+    state = SiteAdapter(tmp_path / "rec", base_bundle, tmp_path / "out", settings, say=lambda _m: None).run()
+    out = tmp_path / "out"
+    assert state["training"]["steps"] == 2 and state["pairs"]["tail_frames"] == [28, 39]
+    assert len((out / "trajectory.txt").read_text().splitlines()) == len(
+        json.loads((out / "poses.json").read_text())["frames"]
+    )
+    manifest = verify_bundle(out / "bundle")
+    record = manifest.model_extra["adaptation"]
+    assert record["base_manifest_sha256"] == sha256_file(base_bundle / "manifest.json")
+    assert record["steps"] == 2 and record["pose_source"].startswith("tracking")
+    assert len(record["recording_sha256"]) == 64 and record["verdict"] in ("better", "not better")
+    assert record["verdict"] == ("better" if record["self_check"]["better"] else "not better")
+    verifier = manifest.acceptance["verifier"]
+    assert (
+        verifier["threshold"]
+        >= json.loads((base_bundle / "manifest.json").read_text())["acceptance"]["verifier"]["threshold"]
+    )
+    assert "site" in verifier["calibration"]
+    Registrar(out / "bundle")  # it loads as a deployable bundle
+
+    with pytest.raises(InputError, match="--resume"):
+        SiteAdapter(tmp_path / "rec", base_bundle, out, settings, say=lambda _m: None)
+    again = SiteAdapter(
+        tmp_path / "rec", base_bundle, out, dataclasses.replace(settings, resume=True), say=lambda _m: None
+    ).run()
+    assert again["seconds"]["fine_tune"] < 1.0 and again["seconds"]["make_bundle"] < 1.0  # nothing redone
