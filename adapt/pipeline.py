@@ -88,16 +88,16 @@ class SiteAdapter:
         """The steps (the module docstring); returns the report that is also in ``out/adapt.json``."""
         for step in (self.estimate_poses, self.build_pairs, self.fine_tune, self.make_bundle, self.check, self.record):
             t0 = time.monotonic()
-            step()
-            self.state.setdefault("seconds", {})[step.__name__] = round(time.monotonic() - t0, 1)
+            if step() is not False:  # a step whose result was there (resume) returns False and keeps its time
+                self.state.setdefault("seconds", {})[step.__name__] = round(time.monotonic() - t0, 1)
             self._save_state()
         return self.state
 
     # ------------------------------------------------------------------ the steps
-    def estimate_poses(self) -> None:
+    def estimate_poses(self) -> bool | None:
         """Step 1: the recording's poses (``poses.json``, ``trajectory.txt``)."""
         if self._done("poses"):
-            return
+            return False
         if self.settings.use_poses:
             poses = {
                 f.index: f.pose for f in self.scene.frames if np.isfinite(f.pose).all() and self._in_range(f.index)
@@ -119,10 +119,10 @@ class SiteAdapter:
                 f"{100 * errors['optimised']['ate_rmse_m']:.2f} cm optimised (against the recording's own poses)"
             )
 
-    def build_pairs(self) -> None:
+    def build_pairs(self) -> bool | None:
         """Step 2: ``pairs/train.json``, ``pairs/check.json`` and ``pairs/replay.json``."""
         if self._done("pairs"):
-            return
+            return False
         poses = self._read_poses()
         train_keys, tail_keys = split_in_time(np.array(sorted(poses)), self.settings.pairs.holdout)
         folder = self.out / "pairs"
@@ -146,11 +146,11 @@ class SiteAdapter:
         }
         self.say(f"pairs: {train['counts']['total']} for training, {len(check['pairs'])} held back for the self-check")
 
-    def fine_tune(self) -> None:
+    def fine_tune(self) -> bool | None:
         """Step 3: the fine-tuning in ``run/`` and its release ``checkpoint.pt`` (again when more steps are asked)."""
         done = self.state.get("training")
         if done and done["steps"] >= self.settings.training.steps:
-            return
+            return False
         self.state.pop("bundle", None)
         from dinoreg_edge.model.release import write_release
 
@@ -169,10 +169,10 @@ class SiteAdapter:
         )
         self.state["training"] = report
 
-    def make_bundle(self) -> None:
+    def make_bundle(self) -> bool | None:
         """Step 4: ``bundle/`` (and ``bundle-fp32/`` when the base is quantized), acceptance recalibrated."""
         if self._done("bundle"):
-            return
+            return False
         quantized = bool(self.base_manifest.quantization)
         fp32 = self.out / ("bundle-fp32" if quantized else "bundle")
         pairs = self.out / "pairs" / "train.json"
@@ -185,10 +185,10 @@ class SiteAdapter:
         report = recalibrate_acceptance(bundle, self.base_manifest.acceptance, chosen, self.settings.threads, self.say)
         self.state["bundle"] = {"path": str(bundle), "quantized": quantized, "acceptance_recalibration": report}
 
-    def check(self) -> None:
+    def check(self) -> bool | None:
         """Step 5: base and adapted bundle on the held-back tail."""
         if self._done("self_check"):
-            return
+            return False
         pairs = load_pairs(self.out / "pairs" / "check.json").pairs
         self.say(f"self-check: the base and the adapted bundle on {len(pairs)} held-back pairs")
         self.state["self_check"] = self_check(

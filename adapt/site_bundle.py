@@ -11,6 +11,7 @@ the recording and its hash, the pose source, the steps, the base bundle and its 
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from collections.abc import Callable
 from pathlib import Path
@@ -99,20 +100,31 @@ def export_adapted(
 def quantize_like_base(
     base: Manifest, fp32: Path, out: Path, pairs_file: Path, threads: int, say: Callable[[str], None] = print
 ) -> Path:
-    """``fp32`` quantized into ``out`` when the base bundle is quantized (calibration pairs of the
-    recording, the base's tolerance and speed-up rule); else ``fp32`` itself."""
+    """``fp32`` quantized into ``out`` like the base bundle, or ``fp32`` itself when the base is float.
+
+    Each subgraph gets the base's precision: the ones the base runs in INT8 are quantized (the
+    default policy, calibration pairs of the recording, the base's tolerance) and kept INT8 without
+    a new speed check - timed on one site's frames the check could flip what was decided on the
+    base's - and the ones the base keeps float stay float.
+    """
     from dinoreg_edge.quantize.bundle_quantizer import quantize_bundle
+    from dinoreg_edge.quantize.policy import make_policy
 
     q = base.quantization
     if not q:
         return fp32
+    policy = make_policy(float_subgraphs=tuple(s.name for s in base.subgraphs if s.precision == "fp32"))
+    for s in base.subgraphs:
+        if s.precision == "fp32":
+            policy[s.name] = dataclasses.replace(policy[s.name], reason="float in the base bundle")
     quantize_bundle(
         fp32,
         out,
         pairs_file,
+        policy=policy,
         tolerance=float(q.get("tolerance_cosine", 0.99)),
         method=str(q.get("calibration", {}).get("method", "minmax")),
-        min_speedup=float(q.get("min_speedup", 0.0)),
+        min_speedup=0.0,
         threads=threads,
         say=say,
     )

@@ -148,4 +148,6 @@ def test_adapt_on_a_synthetic_recording_writes_a_bundle_with_its_provenance_and_
     again = SiteAdapter(
         tmp_path / "rec", base_bundle, out, dataclasses.replace(settings, resume=True), say=lambda _m: None
     ).run()
-    assert again["seconds"]["fine_tune"] < 1.0 and again["seconds"]["make_bundle"] < 1.0  # nothing redone
+    assert again["seconds"] == dict(
+        state["seconds"], check=again["seconds"]["check"], record=again["seconds"]["record"]
+    )
