@@ -5,11 +5,12 @@
 #
 #   scripts/adapt_recipe.sh SCENE BASE OUT [extra adapt options...]
 #
-# SCENE: icl     icl-livingroom-kt2 frames 0-239 (validation 240 on, every 4th); BASE: the release default
+# SCENE: icl     icl-livingroom-kt2 frames 0-199 (validation 200 on, every 4th); BASE: the release default
 #        tum     tum-fr1-xyz frames 0-209 (validation 210 on);   BASE: the no-tum fold's bundle
 #        kitchen redkitchen frames 0-399 (validation 400-499);   BASE: the no-redkitchen fold's bundle
 # BASE:  the bundle to adapt (its checkpoint must be findable: its folder or its provenance).
-# OUT:   OUT/adapted (pseudo poses), OUT/true-poses (--use-poses), OUT/eval/*.json, OUT/val.json.
+# OUT:   OUT/adapted (pseudo poses), OUT/true-poses (--use-poses), OUT/eval/*.json, OUT/val.json;
+#        the table (bench adapt-table): OUT/eval/adapt-table.{json,png}.
 # The base's original training data is replayed from the recipe's training pairs (OUT/replay/).
 set -euo pipefail
 
@@ -28,7 +29,7 @@ THREADS=${DINOREG_THREADS:-2}
 mkdir -p "$OUT/replay" "$OUT/eval"
 
 case $SCENE in
-    icl) FOLDER=icl-livingroom-kt2 TRAIN=0:240 VAL=(--frames 240: --every 4) REPLAY=(redkitchen tum apc) ;;
+    icl) FOLDER=icl-livingroom-kt2 TRAIN=0:200 VAL=(--frames 200: --every 4) REPLAY=(redkitchen tum apc) ;;
     tum) FOLDER=tum-fr1-xyz TRAIN=0:210 VAL=(--frames 210: --every 2 --group-size 100 --min-overlap 0.1)
         REPLAY=(redkitchen apc) ;;
     kitchen) FOLDER=redkitchen TRAIN=0:400 VAL=(--frames 400:500 --every 5) REPLAY=(tum apc) ;;
@@ -62,10 +63,10 @@ for variant in adapted true-poses; do
         --root "$DATA" --threads "$THREADS" "${extra[@]}" "${resume[@]}" "$@" || [[ $? == 1 ]]
 done
 
-BINS=(--bin 3DMatch)
-[[ $SCENE == icl ]] || BINS+=(--bin 3DLoMatch)  # the living room's validation frames give no 10-30 % pair
+BINS=(--bin 3DMatch --bin 3DLoMatch)
 "$EDGE" bench registration "$OUT/val.json" --root "$DATA" --baseline fpfh_icp "${BINS[@]}" \
     --threads "$THREADS" --json-out "$OUT/eval/fpfh_icp.json"
 "$EDGE" bench registration "$OUT/val.json" --root "$DATA" --bundle "$BASE" --bundle "$OUT/adapted/bundle" \
     --bundle "$OUT/true-poses/bundle" --acceptance bundle --fallback off --fallback classical "${BINS[@]}" \
     --threads "$THREADS" --json-out "$OUT/eval/bundles.json"
+"$EDGE" bench adapt-table "$OUT" --json-out "$OUT/eval/adapt-table.json" --plot "$OUT/eval/adapt-table.png"

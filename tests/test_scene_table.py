@@ -1,4 +1,4 @@
-"""The recipe's per-scene table and the ICP-rule comparison: what they read and how they count."""
+"""The recipe's per-scene table, the adaptation table and the ICP-rule comparison: what they read and how they count."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from dinoreg_edge.bench import icp_rules, scene_table
+from dinoreg_edge.bench import adapt_table, icp_rules, scene_table
 from dinoreg_edge.errors import InputError
 
 
@@ -50,6 +50,47 @@ def test_scene_table_marks_unseen_scenes_and_pairs_each_row_with_the_baseline(tm
     (run / "fold.txt").unlink()
     with pytest.raises(InputError, match="fold.txt"):
         scene_table.scene_rows(run, base)
+
+
+def test_adapt_table_names_each_bundle_by_its_folder_and_checks_the_targets_in_pairs(tmp_path):
+    (tmp_path / "eval").mkdir()
+    adapted, upper = tmp_path / "adapted" / "bundle", tmp_path / "true-poses" / "bundle"
+    _bench(tmp_path / "eval" / "fpfh_icp.json", [("baseline:fpfh_icp", "3DMatch", 20, 0.9, 0.5)])
+    _bench(
+        tmp_path / "eval" / "bundles.json",
+        [
+            ("bundle:models/base refine=icp acceptance=bundle", "3DMatch", 20, 0.8, 0.4),
+            (f"bundle:{adapted} refine=icp acceptance=bundle", "3DMatch", 20, 0.9, 0.45),
+            (f"bundle:{adapted} refine=icp acceptance=bundle fallback=classical", "3DMatch", 20, 0.95, 0.5),
+            (f"bundle:{upper} refine=icp acceptance=bundle", "3DMatch", 20, 1.0, 0.6),
+        ],
+    )
+    for sub, ate in (("adapted", 0.011), ("true-poses", None)):
+        errors = None if ate is None else {"tracked": {"ate_rmse_m": 0.02}, "optimised": {"ate_rmse_m": ate}}
+        (tmp_path / sub).mkdir(exist_ok=True)
+        (tmp_path / sub / "adapt.json").write_text(
+            json.dumps({"poses": {"errors": errors}, "training": {"steps": 7}, "seconds": {"a": 60.0, "b": 30.0}})
+        )
+    doc = adapt_table.adapt_table(tmp_path, json_out=tmp_path / "t.json", plot_to=tmp_path / "t.png")
+    methods = {r["method"] for r in doc["rows"]}
+    assert methods == {
+        "FPFH + RANSAC + ICP",
+        "base, fallback off",
+        "adapted, fallback off",
+        "adapted, fallback classical",
+        "true poses (upper bound), fallback off",
+    }
+    met = {(c["fallback"], c["criterion"]): c["pass"] for c in doc["targets"]}
+    # 18/20 registered = FPFH's 18/20; fine 9/20 < 10/20; 18/20 < (100 - 3) % of 20 = 19.4 -> 19 pairs
+    assert met[("off", "RR >= FPFH + RANSAC + ICP")] and not met[("off", "fine RR >= FPFH + RANSAC + ICP")]
+    assert not met[("off", "RR >= upper bound - 3")]
+    assert met[("classical", "fine RR >= FPFH + RANSAC + ICP")] and ("classical", "RR >= upper bound - 3") not in met
+    assert doc["adapt"]["adapted"]["ate_optimised_m"] == 0.011 and doc["adapt"]["adapted"]["minutes_total"] == 1.5
+    assert json.loads((tmp_path / "t.json").read_text())["targets"] == doc["targets"]
+    assert (tmp_path / "t.png").read_bytes()[:4] == b"\x89PNG"
+    (tmp_path / "eval" / "bundles.json").unlink()
+    with pytest.raises(InputError, match="bundles.json not found"):
+        adapt_table.adapt_table(tmp_path)
 
 
 def test_icp_rule_summary_counts_failures_as_not_registered():

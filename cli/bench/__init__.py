@@ -22,6 +22,7 @@ from dinoreg_edge.cli.errors import clean_errors
 BENCH_COMMANDS: dict[str, str] = {
     "registration": "registration",
     "acceptance": "acceptance",
+    "adapt-table": "adapt_table",
     "architecture-latency": "architecture_latency",
     "calibrate-neighbors": "calibrate_neighbors",
     "classical-memory": "classical_memory",
