@@ -191,8 +191,9 @@ class SiteAdapter:
             return False
         pairs = load_pairs(self.out / "pairs" / "check.json").pairs
         self.say(f"self-check: the base and the adapted bundle on {len(pairs)} held-back pairs")
+        source = "the recording's own poses" if self.settings.use_poses else "the estimated poses (pose graph)"
         self.state["self_check"] = self_check(
-            self.base, self.out / "bundle", pairs, self.settings.threads, self.progress
+            self.base, self.out / "bundle", pairs, self.settings.threads, self.progress, source
         )
 
     def record(self) -> None:

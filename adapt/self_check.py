@@ -69,14 +69,21 @@ def is_better(adapted: dict[str, Any], base: dict[str, Any]) -> bool:
 
 
 def self_check(
-    base: Path, adapted: Path, pairs: list[Any], threads: int, progress: Callable[[str, int, int], None] | None = None
+    base: Path,
+    adapted: Path,
+    pairs: list[Any],
+    threads: int,
+    progress: Callable[[str, int, int], None] | None = None,
+    pose_source: str = "the estimated poses (pose graph)",
 ) -> dict[str, Any]:
-    """Both bundles on the held-back pairs; ``better`` says whether the adapted one wins."""
+    """Both bundles on the held-back pairs; ``better`` says whether the adapted one wins.
+
+    ``pose_source``: what the pairs' poses are (the report's ``judged_against``)."""
     report = {}
     for name, bundle in (("base", base), ("adapted", adapted)):
         report[name] = registered_rates(
             bundle, pairs, threads, None if progress is None else (lambda d, n, name=name: progress(name, d, n))
         )
     report["better"] = is_better(report["adapted"]["all"], report["base"]["all"])
-    report["judged_against"] = "the estimated poses of the held-back tail (pose graph), classical fallback off"
+    report["judged_against"] = f"{pose_source} of the held-back tail, classical fallback off"
     return report

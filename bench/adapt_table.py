@@ -146,7 +146,7 @@ def plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
 
     plt = headless_pyplot()
     methods = list(dict.fromkeys(r["method"] for r in rows))
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), sharey=True)
     for ax, key, name in zip(axes, ("RR", "fine_RR"), ("RR", "fine RR")):
         for i, method in enumerate(methods):
             values = [100 * ((_row(rows, method, b) or {}).get(key) or 0.0) for b in BINS]
@@ -156,9 +156,10 @@ def plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
         ax.set_title(name)
         ax.set_ylim(0, 105)
     axes[0].set_ylabel("% of validation pairs")
-    axes[1].legend(fontsize=7, loc="lower left")
     fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.14, 1, 1))  # room below the plots for the legend, which would hide bars
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -113,7 +113,7 @@ def command(
         for b in check["base"]
         for name in ("base", "adapted")
     ]
-    typer.echo("self-check on the held-back tail (against the estimated poses):")
+    typer.echo(f"self-check: {check.get('judged_against', 'the held-back tail')}")
     typer.echo(f"{'bundle':8} {'bin':10} {'pairs':>5} {'RR %':>6} {'fine %':>6} {'ok wrong':>8}")
     for name, b, n, rr, fine, wrong in rows:
         typer.echo(f"{name:8} {b:10} {n:>5} {rr:>6} {fine:>6} {wrong:>8}")
