@@ -40,6 +40,7 @@ from dinoreg_edge.adapt.site_bundle import (
 )
 from dinoreg_edge.adapt.site_pairs import SitePairSettings, check_pairs, recording_scene, split_in_time, training_pairs
 from dinoreg_edge.adapt.site_poses import SitePoses, SitePoseSettings, estimate_site_poses, tum_lines
+from dinoreg_edge.core.memory import peak_rss_mb
 from dinoreg_edge.data.pairs import load_pairs, write_pairs
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.runtime.bundle import sha256_file, verify_bundle
@@ -90,6 +91,7 @@ class SiteAdapter:
             t0 = time.monotonic()
             if step() is not False:  # a step whose result was there (resume) returns False and keeps its time
                 self.state.setdefault("seconds", {})[step.__name__] = round(time.monotonic() - t0, 1)
+            self.state["peak_rss_mb"] = round(peak_rss_mb())  # of this process (a resumed run: since it resumed)
             self._save_state()
         return self.state
 

@@ -112,6 +112,7 @@ def adapt_runs(out: Path) -> dict[str, Any]:
             "self_check_better": (state.get("self_check") or {}).get("better"),
             "seconds": state.get("seconds", {}),
             "minutes_total": round(sum(state.get("seconds", {}).values()) / 60.0, 1),
+            "peak_rss_mb": state.get("peak_rss_mb"),
         }
     return runs
 
@@ -136,7 +137,8 @@ def markdown(rows: list[dict[str, Any]], cells: list[dict[str, Any]], runs: dict
     ]
     for name, r in runs.items():
         ate = " / ".join("–" if v is None else f"{100 * v:.2f}" for v in (r["ate_tracked_m"], r["ate_optimised_m"]))
-        lines.append(f"| {name} | {ate} | {r['steps']} | {r['self_check_better']} | {r['minutes_total']} |")
+        rss = "–" if r["peak_rss_mb"] is None else r["peak_rss_mb"]
+        lines.append(f"| {name} | {ate} | {r['steps']} | {r['self_check_better']} | {r['minutes_total']} | {rss} |")
     return "\n".join(lines)
 
 

@@ -148,6 +148,7 @@ def test_adapt_on_a_synthetic_recording_writes_a_bundle_with_its_provenance_and_
     again = SiteAdapter(
         tmp_path / "rec", base_bundle, out, dataclasses.replace(settings, resume=True), say=lambda _m: None
     ).run()
+    assert state["peak_rss_mb"] > 0
     assert again["seconds"] == dict(
         state["seconds"], check=again["seconds"]["check"], record=again["seconds"]["record"]
     )
