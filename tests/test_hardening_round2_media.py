@@ -85,7 +85,7 @@ def test_item10_other_stderr_text_written_during_a_decode_is_kept(tmp_path, capf
         return real(buf, flags)
 
     monkeypatch.setattr(image_io.cv2, "imdecode", chatty)
-    assert read_color(REDKITCHEN / "frame-000000.color.jpg").shape == (480, 640, 3)
+    assert read_color(require(REDKITCHEN) / "frame-000000.color.jpg").shape == (480, 640, 3)
     assert "another thread says hello" in capfd.readouterr().err
 
 
