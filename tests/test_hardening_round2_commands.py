@@ -313,7 +313,14 @@ def test_item18_sigint_early_in_register_or_run_is_one_line_and_130(
         "import runpy\nrunpy.run_module('dinoreg_edge.cli', run_name='__main__', alter_sys=True)\n",
     )
     proc = subprocess.Popen(
-        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path
+        [sys.executable, "-c", code],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+        # a suite started in the background of a non-interactive shell ignores SIGINT, and the child would
+        # inherit that: give it the default disposition a terminal's command has
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     assert proc.stdout.readline().strip() == "importing typer"
     proc.send_signal(signal.SIGINT)
