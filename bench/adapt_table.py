@@ -132,8 +132,8 @@ def markdown(rows: list[dict[str, Any]], cells: list[dict[str, Any]], runs: dict
         )
     lines += [
         "",
-        "| run | pose ATE tracked / optimised (cm) | steps | self-check better | minutes |",
-        "|---|---|---|---|---|",
+        "| run | pose ATE tracked / optimised (cm) | steps | self-check better | minutes | peak RSS (MB) |",
+        "|---|---|---|---|---|---|",
     ]
     for name, r in runs.items():
         ate = " / ".join("–" if v is None else f"{100 * v:.2f}" for v in (r["ate_tracked_m"], r["ate_optimised_m"]))

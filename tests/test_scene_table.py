@@ -87,6 +87,9 @@ def test_adapt_table_names_each_bundle_by_its_folder_and_checks_the_targets_in_p
     assert met[("classical", "fine RR >= FPFH + RANSAC + ICP")] and ("classical", "RR >= upper bound - 3") not in met
     assert doc["adapt"]["adapted"]["ate_optimised_m"] == 0.011 and doc["adapt"]["adapted"]["minutes_total"] == 1.5
     assert json.loads((tmp_path / "t.json").read_text())["targets"] == doc["targets"]
+    assert "| adapted | 2.00 / 1.10 | 7 | None | 1.5 | – |" in adapt_table.markdown(
+        doc["rows"], doc["targets"], doc["adapt"]
+    )
     assert (tmp_path / "t.png").read_bytes()[:4] == b"\x89PNG"
     (tmp_path / "eval" / "bundles.json").unlink()
     with pytest.raises(InputError, match="bundles.json not found"):
