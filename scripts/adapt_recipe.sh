@@ -15,7 +15,7 @@
 set -euo pipefail
 
 if [[ $# -lt 3 ]]; then
-    sed -n '2,13p' "$0" >&2
+    sed -n '2,14p' "$0" >&2
     exit 2
 fi
 SCENE=$1
@@ -29,28 +29,23 @@ THREADS=${DINOREG_THREADS:-2}
 mkdir -p "$OUT/replay" "$OUT/eval"
 
 case $SCENE in
-    icl) FOLDER=icl-livingroom-kt2 TRAIN=0:200 VAL=(--frames 200: --every 4) REPLAY=(redkitchen tum apc) ;;
-    tum) FOLDER=tum-fr1-xyz TRAIN=0:210 VAL=(--frames 210: --every 2 --group-size 100 --min-overlap 0.1)
-        REPLAY=(redkitchen apc) ;;
-    kitchen) FOLDER=redkitchen TRAIN=0:400 VAL=(--frames 400:500 --every 5) REPLAY=(tum apc) ;;
+    icl) FOLDER=icl-livingroom-kt2 TRAIN=0:200 VAL=icl-val REPLAY=(redkitchen tum apc) ;;
+    tum) FOLDER=tum-fr1-xyz TRAIN=0:210 VAL=tum-val REPLAY=(redkitchen apc) ;;
+    kitchen) FOLDER=redkitchen TRAIN=0:400 VAL=redkitchen-val REPLAY=(tum apc) ;;
     *) echo "unknown scene '$SCENE' (icl, tum, kitchen)" >&2; exit 2 ;;
 esac
 
-replay() {  # the recipe's training pairs of one scene (scripts/train_recipe.sh)
-    case $1 in
-        redkitchen) echo "$DATA/redkitchen --frames 0:400 --every 4 --group-size 100 --min-overlap 0.1" ;;
-        tum) echo "$DATA/tum-fr1-xyz --frames 0:210 --every 2 --group-size 100 --min-overlap 0.1" ;;
-        apc) echo "$DATA/apc-shelf --exclude-scenes seq-L,seq-tote --every 1 --group-size 100 --min-overlap 0.1" ;;
-    esac
-}
+# shellcheck source=scripts/splits.sh
+source "$HERE/scripts/splits.sh"
 ARGS=()
-for scene in "${REPLAY[@]}"; do
+for scene in "${REPLAY[@]}"; do  # the recipe's training pairs of the base's scenes
     file=$OUT/replay/$scene-train.json
-    # shellcheck disable=SC2046
-    [[ -f $file ]] || "$EDGE" pairs $(replay "$scene") --out "$file" --root "$DATA" >/dev/null
+    split "$scene-train"
+    [[ -f $file ]] || "$EDGE" pairs "${SPLIT[@]}" --out "$file" --root "$DATA" >/dev/null
     ARGS+=(--replay "$file")
 done
-[[ -f $OUT/val.json ]] || "$EDGE" pairs "$DATA/$FOLDER" "${VAL[@]}" --out "$OUT/val.json" --root "$DATA" >/dev/null
+split "$VAL"
+[[ -f $OUT/val.json ]] || "$EDGE" pairs "${SPLIT[@]}" --out "$OUT/val.json" --root "$DATA" >/dev/null
 
 export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
 for variant in adapted true-poses; do

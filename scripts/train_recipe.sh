@@ -34,12 +34,12 @@ build() {  # name, then `dinoreg-edge pairs` arguments; skipped when the file ex
     shift
     [[ -f $PAIRS/$name.json ]] || "$EDGE" pairs "$@" --out "$PAIRS/$name.json" --root "$DATA" >/dev/null
 }
-build redkitchen-train "$DATA/redkitchen" --frames 0:400 --every 4 --group-size 100 --min-overlap 0.1
-build redkitchen-val "$DATA/redkitchen" --frames 400:500 --every 5
-build tum-train "$DATA/tum-fr1-xyz" --frames 0:210 --every 2 --group-size 100 --min-overlap 0.1
-build tum-val "$DATA/tum-fr1-xyz" --frames 210: --every 2 --group-size 100 --min-overlap 0.1
-build apc-train "$DATA/apc-shelf" --exclude-scenes seq-L,seq-tote --every 1 --group-size 100 --min-overlap 0.1
-build apc-val "$DATA/apc-shelf" --scenes seq-L,seq-tote --every 1 --group-size 100 --min-overlap 0.1
+# shellcheck source=scripts/splits.sh
+source "$HERE/scripts/splits.sh"
+for name in redkitchen-train redkitchen-val tum-train tum-val apc-train apc-val; do
+    split "$name"
+    build "$name" "${SPLIT[@]}"
+done
 
 case $FOLD in
     release) TRAIN=(redkitchen tum apc) ;;
