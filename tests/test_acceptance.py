@@ -230,9 +230,9 @@ def test_held_out_split_is_the_recipes_validation_split() -> None:
 
     from dinoreg_edge.bench import acceptance
 
-    recipe = (Path(__file__).resolve().parents[1] / "scripts" / "train_recipe.sh").read_text()
+    recipe = (Path(__file__).resolve().parents[1] / "scripts" / "splits.sh").read_text()  # the recipes' splits
     assert f'redkitchen" --frames {acceptance.KITCHEN_TEST_FROM}:500' in recipe
-    assert f'build redkitchen-train "$DATA/redkitchen" --frames 0:{acceptance.KITCHEN_TEST_FROM} ' in recipe
+    assert f'redkitchen-train) SPLIT=("$DATA/redkitchen" --frames 0:{acceptance.KITCHEN_TEST_FROM} ' in recipe
     assert f'tum-fr1-xyz" --frames {acceptance.DESK_TEST_FROM}: ' in recipe
     assert f'tum-fr1-xyz" --frames 0:{acceptance.DESK_TEST_FROM} ' in recipe
     shelves = ",".join(acceptance.SHELF_TEST_SEQUENCES)
