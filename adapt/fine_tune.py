@@ -51,6 +51,8 @@ class FineTuneSettings:
             raise InputError(f"--steps: expected at least 1, got {self.steps}")
         if self.minutes is not None and self.minutes <= 0:
             raise InputError(f"--minutes: expected a positive budget, got {self.minutes}")
+        if not self.lr > 0:
+            raise InputError(f"--lr: expected a positive learning rate, got {self.lr}")
         if self.replay_pairs < 0 or self.synthetic < 0:
             raise InputError("--replay-pairs and --synthetic must be >= 0")
 

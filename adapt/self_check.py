@@ -2,9 +2,11 @@
 
 Both register the tail's pairs (frames the fine-tuning never saw) with the runtime's defaults but
 the classical second opinion off, so the comparison is between the two models; right and fine are
-judged against the estimated poses. The adapted bundle is *better* when it registers at least as
-many pairs, and more of them, or as many and more of them finely, or, all counts equal, with a lower
-median rotation error - and returns no more wrong poses ``ok``. Right is the registration recall's
+judged against the estimated poses. The adapted bundle is *better* when it registers more pairs, or
+as many and more of them finely, or, both counts equal, with a higher mean inlier ratio of its
+correspondences (IR: the share within 10 cm under the pose) - and returns no more wrong poses
+``ok``. The inlier ratio decides a tail that both register in full (a slow, high-overlap tail): it
+measures the features themselves, where a median pose error after ICP barely moves. Right is the registration recall's
 RMSE < 0.2 m (:data:`core.metrics.RR_DEFINITION`); fine: RRE < 2 deg and RTE < 0.05 m.
 """
 
@@ -38,11 +40,13 @@ def registered_rates(
                 pair.ref_color, pair.ref_depth, pair.src_color, pair.src_depth, pair.K
             )
             result = registrar.register(ref, src)
-            T, status = result.T, result.status
+            T, status, corr = result.T, result.status, (result.ref_points, result.src_points)
         except GeometryError as exc:
-            T, status = np.eye(4), f"failed: {exc}"
+            T, status, corr = np.eye(4), f"failed: {exc}", None
         rows.append(
-            M.pair_metrics(T, spec.T, cloud, name=spec.name, bin=spec.bin, status="ok" if status == "ok" else "failed")
+            M.pair_metrics(
+                T, spec.T, cloud, corr, name=spec.name, bin=spec.bin, status="ok" if status == "ok" else "failed"
+            )
         )
         if progress is not None:
             progress(n, len(pairs))
@@ -51,11 +55,13 @@ def registered_rates(
 
 def _rates(rows: list[Any]) -> dict[str, Any]:
     answered = [r for r in rows if r.status == "ok"]
+    ratios = [r.IR for r in rows if r.IR is not None]  # a pair that failed before matching has none
     return {
         "pairs": len(rows),
         "RR": round(100.0 * sum(r.RR for r in rows) / max(1, len(rows)), 1),
         "fine_RR": round(100.0 * sum(r.passed for r in rows) / max(1, len(rows)), 1),
         "ok_wrong": sum(not r.RR for r in answered),
+        "IR": None if not ratios else round(100.0 * float(np.mean(ratios)), 2),
         "RRE_median_deg": None if not rows else round(float(np.median([r.RRE for r in rows])), 2),
         "RTE_median_m": None if not rows else round(float(np.median([r.RTE for r in rows])), 3),
     }
@@ -63,8 +69,8 @@ def _rates(rows: list[Any]) -> dict[str, Any]:
 
 def is_better(adapted: dict[str, Any], base: dict[str, Any]) -> bool:
     """Whether ``adapted`` beats ``base`` (:func:`registered_rates`' ``all``; the module docstring)."""
-    a = (adapted["RR"], adapted["fine_RR"], -(adapted["RRE_median_deg"] or 0.0))
-    b = (base["RR"], base["fine_RR"], -(base["RRE_median_deg"] or 0.0))
+    a = (adapted["RR"], adapted["fine_RR"], adapted.get("IR") or 0.0)
+    b = (base["RR"], base["fine_RR"], base.get("IR") or 0.0)
     return adapted["ok_wrong"] <= base["ok_wrong"] and a > b
 
 

@@ -36,6 +36,9 @@ def command(
     minutes: Annotated[
         float, typer.Option("--minutes", help="Fine-tuning time budget; it stops at --steps or here (0: none).")
     ] = 40.0,
+    lr: Annotated[
+        float, typer.Option("--lr", help="Fine-tuning learning rate (Adam; decays x0.95 every 200 steps).")
+    ] = 1e-4,
     replay: Annotated[
         list[Path] | None,
         typer.Option("--replay", help="Pairs file of the base model's training data to replay; repeatable."),
@@ -84,7 +87,9 @@ def command(
         threads=threads,
         resume=resume,
         pairs=SitePairSettings(holdout=holdout),
-        training=FineTuneSettings(steps=steps, minutes=minutes or None, replay_pairs=replay_pairs, device=device),
+        training=FineTuneSettings(
+            steps=steps, minutes=minutes or None, lr=lr, replay_pairs=replay_pairs, device=device
+        ),
     )
     with contextlib.ExitStack() as stack:
         bars: dict[str, Any] = {}
@@ -109,14 +114,15 @@ def command(
             f"{check[name][b]['RR']:.1f}",
             f"{check[name][b]['fine_RR']:.1f}",
             str(check[name][b]["ok_wrong"]),
+            "-" if check[name][b].get("IR") is None else f"{check[name][b]['IR']:.1f}",
         )
         for b in check["base"]
         for name in ("base", "adapted")
     ]
     typer.echo(f"self-check: {check.get('judged_against', 'the held-back tail')}")
-    typer.echo(f"{'bundle':8} {'bin':10} {'pairs':>5} {'RR %':>6} {'fine %':>6} {'ok wrong':>8}")
-    for name, b, n, rr, fine, wrong in rows:
-        typer.echo(f"{name:8} {b:10} {n:>5} {rr:>6} {fine:>6} {wrong:>8}")
+    typer.echo(f"{'bundle':8} {'bin':10} {'pairs':>5} {'RR %':>6} {'fine %':>6} {'ok wrong':>8} {'IR %':>6}")
+    for name, b, n, rr, fine, wrong, ir in rows:
+        typer.echo(f"{name:8} {b:10} {n:>5} {rr:>6} {fine:>6} {wrong:>8} {ir:>6}")
     typer.echo(json.dumps({"bundle": state["bundle"]["path"], "better": check["better"]}))
     if not check["better"]:
         typer.echo(

@@ -56,11 +56,13 @@ def test_the_site_threshold_passes_at_most_two_percent_of_wrong_answers_and_neve
     assert chosen.threshold == 0.9 and report["site_threshold"] < 0.9
 
 
-def test_better_means_more_right_or_finer_and_never_more_wrong_ok() -> None:
-    base = {"RR": 80.0, "fine_RR": 50.0, "RRE_median_deg": 2.0, "ok_wrong": 0}
+def test_better_means_more_right_or_finer_or_better_matched_and_never_more_wrong_ok() -> None:
+    base = {"RR": 80.0, "fine_RR": 50.0, "IR": 12.0, "RRE_median_deg": 2.0, "ok_wrong": 0}
     assert is_better(dict(base, RR=85.0), base)
     assert is_better(dict(base, fine_RR=60.0), base)
-    assert is_better(dict(base, RRE_median_deg=1.5), base)
+    assert is_better(dict(base, IR=13.5), base)  # a tail both register in full: the features decide
+    assert not is_better(dict(base, IR=11.0), base)
+    assert not is_better(dict(base, RRE_median_deg=1.5), base)  # after ICP the median error says little
     assert not is_better(dict(base), base)  # equal is not better
     assert not is_better(dict(base, RR=70.0, fine_RR=90.0), base)
     assert not is_better(dict(base, RR=90.0, ok_wrong=1), base)
@@ -135,6 +137,9 @@ def test_adapt_on_a_synthetic_recording_writes_a_bundle_with_its_provenance_and_
     assert record["steps"] == 2 and record["pose_source"].startswith("tracking")
     assert len(record["recording_sha256"]) == 64 and record["verdict"] in ("better", "not better")
     assert record["verdict"] == ("better" if record["self_check"]["better"] else "not better")
+    for name in ("base", "adapted"):  # the inlier ratio that breaks a tie is a percentage, measured
+        ratio = record["self_check"][name]["all"]["IR"]
+        assert ratio is not None and 0.0 <= ratio <= 100.0
     verifier = manifest.acceptance["verifier"]
     assert (
         verifier["threshold"]
@@ -152,3 +157,14 @@ def test_adapt_on_a_synthetic_recording_writes_a_bundle_with_its_provenance_and_
     assert again["seconds"] == dict(
         state["seconds"], check=again["seconds"]["check"], record=again["seconds"]["record"]
     )
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "option"),
+    [("steps", 0, "--steps"), ("minutes", -1.0, "--minutes"), ("lr", 0.0, "--lr"), ("replay_pairs", -1, "--replay")],
+)
+def test_fine_tune_settings_name_the_option_a_bad_value_came_from(field, value, option) -> None:
+    from dinoreg_edge.adapt.fine_tune import FineTuneSettings
+
+    with pytest.raises(InputError, match=option):
+        FineTuneSettings(**{field: value})
