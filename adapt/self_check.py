@@ -6,8 +6,8 @@ judged against the estimated poses. The adapted bundle is *better* when it regis
 as many and more of them finely, or, both counts equal, with a higher mean inlier ratio of its
 correspondences (IR: the share within 10 cm under the pose) - and returns no more wrong poses
 ``ok``. The inlier ratio decides a tail that both register in full (a slow, high-overlap tail): it
-measures the features themselves, where a median pose error after ICP barely moves. Right is the registration recall's
-RMSE < 0.2 m (:data:`core.metrics.RR_DEFINITION`); fine: RRE < 2 deg and RTE < 0.05 m.
+measures the features themselves, where a median pose error after ICP barely moves. Right is the
+registration recall's RMSE < 0.2 m (:data:`core.metrics.RR_DEFINITION`); fine: RRE < 2 deg and RTE < 0.05 m.
 """
 
 from __future__ import annotations
