@@ -172,9 +172,13 @@ class SiteAdapter:
         self.state["training"] = report
 
     def make_bundle(self) -> bool | None:
-        """Step 4: ``bundle/`` (and ``bundle-fp32/`` when the base is quantized), acceptance recalibrated."""
+        """Step 4: ``bundle/`` (and ``bundle-fp32/`` when the base is quantized), acceptance recalibrated;
+        made again on resume when the base's manifest changed since (e.g. it was given a verifier)."""
+        base_sha = sha256_file(self.base / "manifest.json")
         if self._done("bundle"):
-            return False
+            if self.state["bundle"].get("base_manifest_sha256") == base_sha:
+                return False
+            self.say("the base bundle's manifest changed since the adapted bundle was made: making it again")
         quantized = bool(self.base_manifest.quantization)
         fp32 = self.out / ("bundle-fp32" if quantized else "bundle")
         pairs = self.out / "pairs" / "train.json"
@@ -185,7 +189,12 @@ class SiteAdapter:
         )
         chosen = _spread(load_pairs(pairs).pairs, RECALIBRATION_PAIRS)
         report = recalibrate_acceptance(bundle, self.base_manifest.acceptance, chosen, self.settings.threads, self.say)
-        self.state["bundle"] = {"path": str(bundle), "quantized": quantized, "acceptance_recalibration": report}
+        self.state["bundle"] = {
+            "path": str(bundle),
+            "quantized": quantized,
+            "acceptance_recalibration": report,
+            "base_manifest_sha256": base_sha,
+        }
 
     def check(self) -> bool | None:
         """Step 5: base and adapted bundle on the held-back tail."""

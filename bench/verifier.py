@@ -270,17 +270,25 @@ def calibrate_verifier(
     rows_in: Path | None = None,
     json_out: Path | None = None,
     write_bundle: bool = False,
+    leave_out: str | None = None,
+    rule_from: Path | None = None,
 ) -> dict[str, Any]:
     """Measure the rows (or read them), fit the verifier on the calibration split, rate it on the
-    test split beside the bundle's view rule, print JSON and a table; ``write_bundle`` stores it."""
+    test split beside the bundle's view rule, print JSON and a table; ``write_bundle`` stores it.
+
+    ``leave_out``: a scene of :data:`bench.verifier_rows.SCENES` the verifier never sees (for the
+    bundle of a leave-one-scene-out fold, rated on that scene's test pairs); ``rule_from``: the bundle
+    whose acceptance thresholds a bundle without a rule takes, with this verifier deciding."""
     pin_threads(threads)
-    from dinoreg_edge.bench.verifier_rows import build_pairs, measure_rows
+    from dinoreg_edge.bench.verifier_rows import SCENES, build_pairs, fold_keeps, measure_rows
     from dinoreg_edge.runtime.bundle import Bundle
 
+    if leave_out is not None and leave_out not in SCENES:
+        raise InputError(f"--leave-out {leave_out!r}: expected one of {', '.join(SCENES)}")
     if rows_in is not None:
-        rows = read_rows(rows_in)
+        rows = [r for r in read_rows(rows_in) if fold_keeps(r["split"], r["kind"], r["scene"], leave_out)]
     else:
-        pairs = build_pairs(data, per_bin, unrelated, seed)
+        pairs = build_pairs(data, per_bin, unrelated, seed, leave_out)
         print(f"{len(pairs)} pairs: {sum(p.kind == 'true' for p in pairs)} true", flush=True)
         rows = measure_rows(pairs, bundle, threads, seed, progress=lambda m: print(m, flush=True))
     if rows_out is not None:
@@ -307,7 +315,11 @@ def calibrate_verifier(
         "poses": pose_summary(rows),
     }
     if write_bundle:
-        write_verifier(bundle, verifier, result, per_bin, unrelated, seed, rows_in)
+        source = f"--rows-in {rows_in}" if rows_in else f"--per-bin {per_bin} --unrelated {unrelated} --seed {seed}"
+        fold = "" if leave_out is None else f" --leave-out {leave_out}"
+        base = "" if rule_from is None else f" --rule-from {rule_from}"
+        command = f"dinoreg-edge bench verifier --bundle {bundle} {source}{fold}{base} --write-bundle"
+        write_verifier(bundle, verifier, result["test"]["verifier"], command, rule_from)
     emit(result, _table(result["test_pairs"], list(judges)), _HEADER, json_out)
     return result
 
@@ -342,36 +354,39 @@ def _table(entries: list[dict[str, Any]], judges: list[str]) -> list[tuple[str, 
     ]
 
 
+def _rule_of(bundle: Path) -> dict[str, Any]:
+    """``bundle``'s acceptance rule as its manifest stores it (validated); InputError when it has none."""
+    from dinoreg_edge.core.documents import load_json
+
+    path = bundle / "manifest.json"
+    manifest = load_json(path)
+    rule = manifest.get("acceptance") if isinstance(manifest, dict) else None
+    if not rule:
+        raise InputError(f"--rule-from {bundle}: {path} has no acceptance rule to take")
+    AcceptanceRule.from_json(rule, f"{path}: field 'acceptance'")
+    return rule
+
+
 def write_verifier(
-    bundle: Path,
-    verifier: PoseVerifier,
-    result: dict[str, Any],
-    per_bin: int,
-    unrelated: int,
-    seed: int,
-    rows_in: Path | None,
+    bundle: Path, verifier: PoseVerifier, test_rates: dict[str, Any], command: str, rule_from: Path | None = None
 ) -> None:
     """Store ``verifier`` in the bundle's manifest (``acceptance.verifier``) with its test rates and the
-    command; the subgraph files and their hashes are untouched."""
+    command; the subgraph files and their hashes are untouched. A bundle without an acceptance rule
+    takes ``rule_from``'s thresholds (its verifier replaced by this one)."""
     from dinoreg_edge.bench.acceptance import update_acceptance
 
-    source = (
-        f"--rows-in {rows_in}" if rows_in is not None else f"--per-bin {per_bin} --unrelated {unrelated} --seed {seed}"
-    )
-    stored = dict(
-        verifier.to_json(),
-        calibration={
-            "command": f"dinoreg-edge bench verifier --bundle {bundle} {source} --write-bundle",
-            "test": result["test"]["verifier"],
-        },
-    )
+    stored = dict(verifier.to_json(), calibration={"command": command, "test": test_rates})
+    donor = None if rule_from is None else _rule_of(rule_from)
 
     def change(current: dict[str, Any] | None) -> dict[str, Any]:
-        if not current:
+        if not current and not donor:
             raise InputError(
-                f"{bundle / 'manifest.json'}: no acceptance rule to add the verifier to "
-                "(run `dinoreg-edge bench acceptance --write-bundle` first)"
+                f"{bundle / 'manifest.json'}: no acceptance rule to add the verifier to (run `dinoreg-edge "
+                "bench acceptance --write-bundle` first, or take one from another bundle with --rule-from)"
             )
+        if not current:
+            taken = dict(donor.get("calibration") or {}, taken_from=str(rule_from))
+            current = dict({k: v for k, v in donor.items() if k != "verifier"}, calibration=taken)
         return dict(current, verifier=stored)
 
     path = update_acceptance(bundle, change)

@@ -83,9 +83,30 @@ def _binned(
     return random_pairs(lambda: groups[int(rng.integers(len(groups)))], rng, want, lo, hi, gap, 60 * want)
 
 
-def build_pairs(data: Path, per_bin: int, unrelated: int, seed: int = 0) -> list[PairSpec]:
+def build_pairs(
+    data: Path, per_bin: int, unrelated: int, seed: int = 0, leave_out: str | None = None
+) -> list[PairSpec]:
     """``per_bin`` true pairs per scene, bin and split, and ``unrelated`` pairs of each kind of
-    different places per split; deterministic for a seed."""
+    different places per split; deterministic for a seed.
+
+    ``leave_out`` (a key of :data:`SCENES`): the same sample without every calibration pair that shows
+    that scene, and without the other scenes' true test pairs - the rows a verifier for a
+    leave-one-scene-out fold is fitted and rated on (:func:`fold_keeps`)."""
+    pairs = _all_pairs(data, per_bin, unrelated, seed)
+    return [p for p in pairs if fold_keeps(p.split, p.kind, p.scene, leave_out)]
+
+
+def fold_keeps(split: str, kind: str, scene: str, leave_out: str | None) -> bool:
+    """Whether a pair (or row) of ``split`` / ``kind`` / ``scene`` ("a+b" for two scenes) belongs to the
+    fold that leaves ``leave_out`` out: no calibration pair shows it; of the test split, its true pairs
+    and every pair of different places."""
+    if leave_out is None:
+        return True
+    shows = leave_out in scene.split("+")
+    return not shows if split == "calibration" else shows or kind != "true"
+
+
+def _all_pairs(data: Path, per_bin: int, unrelated: int, seed: int) -> list[PairSpec]:
     rng = np.random.default_rng(seed)
     out: list[PairSpec] = []
     for split, scenes in _split_frames(data).items():

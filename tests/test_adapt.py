@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -117,7 +118,7 @@ def base_bundle(tmp_path_factory):
 def test_adapt_on_a_synthetic_recording_writes_a_bundle_with_its_provenance_and_check(tmp_path, base_bundle) -> None:
     from dinoreg_edge.adapt.fine_tune import FineTuneSettings
     from dinoreg_edge.adapt.pipeline import AdaptSettings, SiteAdapter
-    from dinoreg_edge.runtime.bundle import sha256_file, verify_bundle
+    from dinoreg_edge.runtime.bundle import sha256_file, update_manifest, verify_bundle
     from dinoreg_edge.runtime.pipeline import Registrar
 
     _record(tmp_path / "rec", frames=40)
@@ -157,6 +158,16 @@ def test_adapt_on_a_synthetic_recording_writes_a_bundle_with_its_provenance_and_
     assert again["seconds"] == dict(
         state["seconds"], check=again["seconds"]["check"], record=again["seconds"]["record"]
     )
+    # the base given a stricter verifier since (a fold bundle given one, say): resume makes the bundle again
+    changed = tmp_path / "changed-base"
+    shutil.copytree(base_bundle, changed)
+    update_manifest(changed, "acceptance", lambda a: dict(a, verifier=dict(a["verifier"], threshold=0.995)))
+    third = SiteAdapter(
+        tmp_path / "rec", changed, out, dataclasses.replace(settings, resume=True), say=lambda _m: None
+    ).run()
+    assert third["seconds"]["make_bundle"] != state["seconds"]["make_bundle"]
+    assert third["seconds"]["fine_tune"] == state["seconds"]["fine_tune"]  # the fine-tuning is kept
+    assert verify_bundle(out / "bundle").acceptance["verifier"]["threshold"] >= 0.995
 
 
 @pytest.mark.parametrize(

@@ -204,10 +204,10 @@ def test_storing_the_rule_keeps_the_verifier_and_a_verifier_needs_a_rule(tmp_pat
     (tmp_path / "manifest.json").write_text(json.dumps({"format": "x"}))
     v = _verifier(0.7, log_free_space=-1.0)
     with pytest.raises(InputError, match="no acceptance rule to add the verifier to"):
-        write_verifier(tmp_path, v, {"test": {"verifier": {}}}, 15, 12, 0, None)
+        write_verifier(tmp_path, v, {}, "cmd")
     rates = {"calibration": {}, "test": {}}
     write_rule(tmp_path, AcceptanceRule(3, 0.3), rates, "first")
-    write_verifier(tmp_path, v, {"test": {"verifier": {"right_refused": [1, 2]}}}, 15, 12, 0, None)
+    write_verifier(tmp_path, v, {"right_refused": [1, 2]}, "cmd")
     write_rule(tmp_path, AcceptanceRule(4, 0.25), rates, "again")  # the rule calibrated again
     stored = json.loads((tmp_path / "manifest.json").read_text())["acceptance"]
     assert stored["min_inliers"] == 4 and stored["calibration"]["command"] == "again"
@@ -228,3 +228,42 @@ def test_a_bad_rows_file_is_one_line_naming_the_file_row_and_field(tmp_path) -> 
         read_rows(bad)
     with pytest.raises(InputError, match="file not found"):
         read_rows(tmp_path / "absent.json")
+
+
+def test_a_fold_verifier_never_sees_the_left_out_scene() -> None:
+    from dinoreg_edge.bench.verifier_rows import fold_keeps
+
+    # calibration: nothing that shows the kitchen, alone or beside another scene
+    assert not fold_keeps("calibration", "true", "redkitchen", "redkitchen")
+    assert not fold_keeps("calibration", "different_scenes", "apc+redkitchen", "redkitchen")
+    assert not fold_keeps("calibration", "no_overlap", "redkitchen", "redkitchen")
+    assert fold_keeps("calibration", "true", "tum", "redkitchen")
+    assert fold_keeps("calibration", "different_scenes", "apc+tum", "redkitchen")
+    # test: the kitchen's true pairs and every pair of different places, no other scene's true pairs
+    assert fold_keeps("test", "true", "redkitchen", "redkitchen")
+    assert not fold_keeps("test", "true", "tum", "redkitchen")
+    assert fold_keeps("test", "mirror", "apc", "redkitchen")
+    assert all(fold_keeps(s, k, "tum", None) for s in ("calibration", "test") for k in ("true", "mirror"))
+
+
+def test_a_bundle_without_a_rule_takes_the_donors_thresholds_with_the_new_verifier(tmp_path) -> None:
+    from dinoreg_edge.bench.acceptance import write_rule
+    from dinoreg_edge.bench.verifier import write_verifier
+    from dinoreg_edge.errors import InputError
+    from dinoreg_edge.runtime.acceptance import AcceptanceRule
+
+    donor, fold = tmp_path / "donor", tmp_path / "fold"
+    for folder in (donor, fold):
+        folder.mkdir()
+        (folder / "manifest.json").write_text(json.dumps({"format": "x"}))
+    with pytest.raises(InputError, match=r"donor/manifest.json has no acceptance rule to take"):
+        write_verifier(fold, _verifier(0.7), {}, "cmd", rule_from=donor)
+    write_rule(donor, AcceptanceRule(5, 0.2), {"calibration": {}, "test": {}}, "donor's command")
+    write_verifier(donor, _verifier(0.9, log_free_space=-1.0), {}, "donor's verifier")
+    mine = _verifier(0.6, correlation=2.0)
+    write_verifier(fold, mine, {"right_refused": [0, 3]}, "fold cmd", rule_from=donor)
+    stored = json.loads((fold / "manifest.json").read_text())["acceptance"]
+    rule = AcceptanceRule.from_json(stored)
+    assert (rule.min_inliers, rule.min_inlier_ratio, rule.verifier) == (5, 0.2, mine)
+    assert stored["calibration"]["taken_from"] == str(donor)
+    assert stored["verifier"]["calibration"] == {"command": "fold cmd", "test": {"right_refused": [0, 3]}}

@@ -44,10 +44,38 @@ def command(
             help="Store the verifier in the bundle's manifest (acceptance.verifier), where the runtime applies it.",
         ),
     ] = False,
+    leave_out: Annotated[
+        str | None,
+        typer.Option(
+            "--leave-out",
+            help="A scene the verifier never sees (redkitchen, tum, apc, icl): for a leave-one-scene-out "
+            "fold's bundle, rated on that scene's test pairs.",
+        ),
+    ] = None,
+    rule_from: Annotated[
+        Path | None,
+        typer.Option(
+            "--rule-from",
+            help="With --write-bundle into a bundle that has no acceptance rule: take this bundle's thresholds "
+            "(the verifier decides every RGB-D candidate; the rule judges tracked poses and LiDAR pairs).",
+        ),
+    ] = None,
 ) -> None:
     """Fit the pose verifier on candidate poses of real pairs; its right-refused and wrong-accepted rates."""
     from dinoreg_edge.bench.verifier import calibrate_verifier
 
     calibrate_verifier(
-        bundle, data, per_bin, unrelated, threads, seed, max_false_accept, rows_out, rows_in, json_out, write_bundle
+        bundle,
+        data,
+        per_bin,
+        unrelated,
+        threads,
+        seed,
+        max_false_accept,
+        rows_out,
+        rows_in,
+        json_out,
+        write_bundle,
+        leave_out,
+        rule_from,
     )
