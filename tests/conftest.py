@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 from realdata import KITTI, REDKITCHEN, TINY_SEED, require
+
+# OpenMP threads that sleep instead of spinning while they wait (before torch loads): on a box where
+# anything else runs beside the suite a spinning training step takes ten times as long and trips the
+# timeout (the training scripts set the same, scripts/train_recipe.sh).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 @pytest.fixture(scope="session")
