@@ -285,6 +285,10 @@ def calibrate_verifier(
 
     if leave_out is not None and leave_out not in SCENES:
         raise InputError(f"--leave-out {leave_out!r}: expected one of {', '.join(SCENES)}")
+    if rule_from is not None:  # checked before the measurement, not after it
+        if not write_bundle:
+            raise InputError("--rule-from takes a rule into the bundle: it needs --write-bundle")
+        _rule_of(rule_from)
     if rows_in is not None:
         rows = [r for r in read_rows(rows_in) if fold_keeps(r["split"], r["kind"], r["scene"], leave_out)]
     else:

@@ -267,3 +267,16 @@ def test_a_bundle_without_a_rule_takes_the_donors_thresholds_with_the_new_verifi
     assert (rule.min_inliers, rule.min_inlier_ratio, rule.verifier) == (5, 0.2, mine)
     assert stored["calibration"]["taken_from"] == str(donor)
     assert stored["verifier"]["calibration"] == {"command": "fold cmd", "test": {"right_refused": [0, 3]}}
+
+
+def test_a_bad_leave_out_or_rule_from_is_refused_before_any_pair_is_measured(tmp_path) -> None:
+    from dinoreg_edge.bench.verifier import calibrate_verifier
+    from dinoreg_edge.errors import InputError
+
+    absent = tmp_path / "absent-data"  # measuring would fail on it: the options must be refused first
+    with pytest.raises(InputError, match="--leave-out 'kitchen': expected one of redkitchen, tum, apc, icl"):
+        calibrate_verifier(data=absent, leave_out="kitchen")
+    with pytest.raises(InputError, match="--rule-from takes a rule into the bundle: it needs --write-bundle"):
+        calibrate_verifier(data=absent, rule_from=tmp_path)
+    with pytest.raises(InputError, match="manifest.json: file not found"):
+        calibrate_verifier(data=absent, rule_from=tmp_path, write_bundle=True)
