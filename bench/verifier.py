@@ -33,11 +33,12 @@ from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.locations import MODELS_DIR, SHARED_DATA
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.runtime.acceptance import AcceptanceRule
-from dinoreg_edge.runtime.verifier import FEATURES, PoseEvidence, PoseVerifier, lowest_threshold
+from dinoreg_edge.runtime.verifier import EVIDENCE_SETS, FEATURES, PoseEvidence, PoseVerifier, lowest_threshold
 from dinoreg_edge.runtime.view_check import ViewAgreement
 
 # the candidates the runtime judges, in the order it asks for them (bench/verifier_rows.py)
 RUNTIME_ORDER = ("learned", "learned_s1", "classical")
+DEFAULT_EVIDENCE = "frames+matches"  # docs/acceptance.md: the frames alone kept fewer right poses
 L2_PENALTY = 1e-2
 
 
@@ -70,9 +71,9 @@ def evidence_of(row: dict[str, Any]) -> PoseEvidence:
     return PoseEvidence(**{k: row[k] for k in PoseEvidence.__dataclass_fields__})
 
 
-def feature_matrix(rows: list[dict[str, Any]]) -> np.ndarray:
-    """(N, F) the verifier's inputs of each row, in :data:`FEATURES` order."""
-    return np.array([[evidence_of(r).features()[k] for k in FEATURES] for r in rows], dtype=np.float64)
+def feature_matrix(rows: list[dict[str, Any]], features: tuple[str, ...] = FEATURES) -> np.ndarray:
+    """(N, F) the inputs ``features`` of each row, in that order."""
+    return np.array([[evidence_of(r).features()[k] for k in features] for r in rows], dtype=np.float64)
 
 
 def fit_logistic(X: np.ndarray, y: np.ndarray, penalty: float = L2_PENALTY) -> tuple[np.ndarray, float]:
@@ -100,16 +101,21 @@ def is_planted(row: dict[str, Any]) -> bool:
     return row.get("kind") == "true" and row.get("pose") not in RUNTIME_ORDER + ("gt", "lgr", "ransac")
 
 
-def fit_verifier(rows: list[dict[str, Any]], max_false_accept: float, max_planted_accept: float = 0.01) -> PoseVerifier:
+def fit_verifier(
+    rows: list[dict[str, Any]],
+    max_false_accept: float,
+    max_planted_accept: float = 0.01,
+    features: tuple[str, ...] = EVIDENCE_SETS[DEFAULT_EVIDENCE],
+) -> PoseVerifier:
     """The verifier fitted on ``rows`` (the module docstring). Its threshold is the lowest p at which at
     most ``max_false_accept`` of the wrong runtime candidates (of pairs of different places, and wrong
     candidates of true pairs) and at most ``max_planted_accept`` of the deliberately misregistered
     poses pass: the planted poses are many and mostly far off, so a share of all wrong poses together
-    would let the hard cases through."""
-    X, y = feature_matrix(rows), np.array([bool(r["right"]) for r in rows])
+    would let the hard cases through. ``features``: the evidence it reads (:data:`EVIDENCE_SETS`)."""
+    X, y = feature_matrix(rows, features), np.array([bool(r["right"]) for r in rows])
     mean, scale = X.mean(axis=0), X.std(axis=0) + 1e-6
     w, b = fit_logistic((X - mean) / scale, y.astype(np.float64))
-    names = list(FEATURES)
+    names = list(features)
     draft = PoseVerifier(dict(zip(names, w)), dict(zip(names, mean)), dict(zip(names, scale)), b, 0.5)
     p = np.array([draft.probability(evidence_of(r)) for r in rows])
     planted = np.array([is_planted(r) for r in rows])
@@ -198,6 +204,30 @@ def scene_table(rows: list[dict[str, Any]], judges: dict[str, Callable[[dict], b
     return table
 
 
+SWEPT_THRESHOLDS = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95)
+
+
+def threshold_sweep(
+    calibration: list[dict[str, Any]], test: list[dict[str, Any]], verifier: PoseVerifier
+) -> list[dict[str, Any]]:
+    """What other thresholds would have done with the fitted weights: per threshold, the calibration
+    split's wrong candidates accepted and the test pairs' outcomes (right / wrong / refused per group)."""
+    p = {id(r): verifier.probability(evidence_of(r)) for r in calibration + test}
+    out = []
+    for t in sorted({*SWEPT_THRESHOLDS, round(verifier.threshold, 3)}):
+
+        def judge(r: dict, t: float = t) -> bool:
+            return p[id(r)] >= t
+
+        rates = rate_candidates(calibration, judge)
+        outcomes = {
+            f"{e['group']} {e['bin']}" if e["bin"] else e["group"]: e["verifier"]
+            for e in scene_table(test, {"verifier": judge})
+        }
+        out.append({"threshold": t, "calibration": rates, "test_pairs": outcomes})
+    return out
+
+
 def pose_summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per scene and bin of the true pairs, for the ground truth, LGR, the learned (ICP-refined) and the
     classical pose: medians of the free-space share, the dense fit and the errors, and the share that
@@ -237,12 +267,14 @@ def _medians(sel: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def leave_one_scene_out(rows: list[dict[str, Any]], max_false_accept: float) -> list[dict[str, Any]]:
+def leave_one_scene_out(
+    rows: list[dict[str, Any]], max_false_accept: float, features: tuple[str, ...]
+) -> list[dict[str, Any]]:
     """Per scene: the verifier fitted on the other scenes' calibration rows, rated on this scene's test rows."""
     out = []
     for scene in sorted({r["scene"] for r in rows if r["kind"] == "true"}):
         fit_rows = [r for r in rows if r["split"] == "calibration" and scene not in r["scene"].split("+")]
-        verifier = fit_verifier(fit_rows, max_false_accept)
+        verifier = fit_verifier(fit_rows, max_false_accept, features=features)
         test = [r for r in rows if r["split"] == "test" and scene in r["scene"].split("+")]
 
         def judge(r: dict, v: PoseVerifier = verifier) -> bool:
@@ -272,17 +304,22 @@ def calibrate_verifier(
     write_bundle: bool = False,
     leave_out: str | None = None,
     rule_from: Path | None = None,
+    evidence: str = DEFAULT_EVIDENCE,
 ) -> dict[str, Any]:
     """Measure the rows (or read them), fit the verifier on the calibration split, rate it on the
     test split beside the bundle's view rule, print JSON and a table; ``write_bundle`` stores it.
 
     ``leave_out``: a scene of :data:`bench.verifier_rows.SCENES` the verifier never sees (for the
     bundle of a leave-one-scene-out fold, rated on that scene's test pairs); ``rule_from``: the bundle
-    whose acceptance thresholds a bundle without a rule takes, with this verifier deciding."""
+    whose acceptance thresholds a bundle without a rule takes, with this verifier deciding;
+    ``evidence``: which features it reads (a key of :data:`runtime.verifier.EVIDENCE_SETS`)."""
     pin_threads(threads)
     from dinoreg_edge.bench.verifier_rows import SCENES, build_pairs, fold_keeps, measure_rows
     from dinoreg_edge.runtime.bundle import Bundle
 
+    if evidence not in EVIDENCE_SETS:
+        raise InputError(f"--evidence {evidence!r}: expected one of {', '.join(EVIDENCE_SETS)}")
+    features = EVIDENCE_SETS[evidence]
     if leave_out is not None and leave_out not in SCENES:
         raise InputError(f"--leave-out {leave_out!r}: expected one of {', '.join(SCENES)}")
     if rule_from is not None:  # checked before the measurement, not after it
@@ -300,7 +337,7 @@ def calibrate_verifier(
     rows = [r for r in rows if r["pose"] != "none"]
     calibration = [r for r in rows if r["split"] == "calibration"]
     test = [r for r in rows if r["split"] == "test"]
-    verifier = fit_verifier(calibration, max_false_accept)
+    verifier = fit_verifier(calibration, max_false_accept, features=features)
     current = Bundle(bundle).acceptance
 
     def by_verifier(r: dict) -> bool:
@@ -311,18 +348,22 @@ def calibrate_verifier(
         judges["view_rule"] = lambda r: view_rule_accepts(current, r)
     result = {
         "bundle": str(bundle),
+        "evidence": evidence,
         "verifier": verifier.to_json(),
         "calibration": {k: rate_candidates(calibration, j) for k, j in judges.items()},
         "test": {k: rate_candidates(test, j) for k, j in judges.items()},
         "test_pairs": scene_table(test, judges),
-        "leave_one_scene_out": leave_one_scene_out(rows, max_false_accept),
+        "leave_one_scene_out": leave_one_scene_out(rows, max_false_accept, features),
+        "threshold_sweep": threshold_sweep(calibration, test, verifier),
         "poses": pose_summary(rows),
     }
     if write_bundle:
         source = f"--rows-in {rows_in}" if rows_in else f"--per-bin {per_bin} --unrelated {unrelated} --seed {seed}"
         fold = "" if leave_out is None else f" --leave-out {leave_out}"
         base = "" if rule_from is None else f" --rule-from {rule_from}"
-        command = f"dinoreg-edge bench verifier --bundle {bundle} {source}{fold}{base} --write-bundle"
+        command = (
+            f"dinoreg-edge bench verifier --bundle {bundle} {source}{fold}{base} --evidence {evidence} --write-bundle"
+        )
         write_verifier(bundle, verifier, result["test"]["verifier"], command, rule_from)
     emit(result, _table(result["test_pairs"], list(judges)), _HEADER, json_out)
     return result

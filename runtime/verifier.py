@@ -19,6 +19,11 @@ standardised features z, fitted by ``dinoreg-edge bench verifier`` on pairs draw
 validation splits plus pairs of different places, mirror images and deliberately misregistered poses,
 and stored in the bundle's manifest (``acceptance.verifier``). "Right" is the 3DMatch criterion
 (RMSE < 0.2 m). Applying it is a dot product: no library, no model file.
+
+A verifier reads a subset of the features (:data:`EVIDENCE_SETS`, the manifest's ``features``):
+``frames`` reads only what the two frames show under the pose, so it means the same for any model
+(a fine-tuned one, one that never saw the scene) and judges a classical pose without asking the
+model's correspondences; ``frames+matches`` adds their support.
 """
 
 from __future__ import annotations
@@ -94,6 +99,13 @@ FEATURES = (
     "dense_rmse",
     "free_per_consistent",
 )
+# what the learned correspondences say about a pose: it depends on the model that made them, so it
+# means less on a scene the model never saw, and it weighs a classical pose by its agreement with them
+MATCH_FEATURES = ("log_inlier_ratio", "log_inliers", "inlier_confidence")
+# what the two frames alone say about a pose: the same for any model and any candidate
+FRAME_FEATURES = tuple(k for k in FEATURES if k not in MATCH_FEATURES)
+# the evidence a verifier may be fitted on (``bench verifier --evidence``), by name
+EVIDENCE_SETS = {"frames": FRAME_FEATURES, "frames+matches": FEATURES}
 
 
 def pose_evidence(
@@ -168,7 +180,8 @@ class Verdict:
 @dataclass(frozen=True)
 class PoseVerifier:
     """p(right | evidence) = sigmoid(sum_k w_k (x_k - mean_k) / scale_k + bias); a pose is accepted
-    when p >= ``threshold``. ``weights``, ``mean`` and ``scale`` are keyed by :data:`FEATURES`."""
+    when p >= ``threshold``. ``weights``, ``mean`` and ``scale`` are keyed by the features it reads:
+    any non-empty subset of :data:`FEATURES` (e.g. one of :data:`EVIDENCE_SETS`)."""
 
     weights: Mapping[str, float]
     mean: Mapping[str, float]
@@ -177,25 +190,38 @@ class PoseVerifier:
     threshold: float
 
     def __post_init__(self) -> None:
+        if not isinstance(self.weights, Mapping) or not self.weights or set(self.weights) - set(FEATURES):
+            got = ", ".join(sorted(self.weights)) if isinstance(self.weights, Mapping) else type(self.weights).__name__
+            raise ConfigError(
+                f"verifier weights: expected a number for some of {', '.join(FEATURES)}, got {got or 'none'}"
+            )
         for name in ("weights", "mean", "scale"):
             given = getattr(self, name)
-            if not isinstance(given, Mapping) or set(given) != set(FEATURES):
+            if not isinstance(given, Mapping) or set(given) != set(self.weights):
                 raise ConfigError(
-                    f"verifier {name}: expected a number for each of {', '.join(FEATURES)}, "
+                    f"verifier {name}: expected a number for each of {', '.join(self.features)}, "
                     f"got {', '.join(sorted(given)) if isinstance(given, Mapping) else type(given).__name__}"
                 )
             for key, value in given.items():
                 if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
                     raise ConfigError(f"verifier {name}.{key}: expected a finite number, got {value!r}")
-        if any(self.scale[k] <= 0 for k in FEATURES):
+        if any(self.scale[k] <= 0 for k in self.features):
             raise ConfigError("verifier scale: every feature's scale must be > 0")
         if not 0.0 < float(self.threshold) < 1.0:
             raise ConfigError(f"verifier threshold: expected a probability in (0, 1), got {self.threshold!r}")
 
+    @property
+    def features(self) -> tuple[str, ...]:
+        """The features it reads, in :data:`FEATURES` order."""
+        return tuple(k for k in FEATURES if k in self.weights)
+
+    def _terms(self, evidence: PoseEvidence) -> dict[str, float]:
+        x = evidence.features()
+        return {k: self.weights[k] * (x[k] - self.mean[k]) / self.scale[k] for k in self.features}
+
     def probability(self, evidence: PoseEvidence) -> float:
         """p(right) in [0, 1]."""
-        x = evidence.features()
-        logit = float(self.bias) + sum(self.weights[k] * (x[k] - self.mean[k]) / self.scale[k] for k in FEATURES)
+        logit = float(self.bias) + sum(self._terms(evidence).values())
         return float(1.0 / (1.0 + np.exp(-np.clip(logit, -60.0, 60.0))))
 
     def rejection(self, evidence: PoseEvidence) -> str | None:
@@ -204,8 +230,8 @@ class PoseVerifier:
         p = self.probability(evidence)
         if p >= self.threshold:
             return None
-        x = evidence.features()
-        against = sorted(FEATURES, key=lambda k: self.weights[k] * (x[k] - self.mean[k]) / self.scale[k])[:2]
+        x, terms = evidence.features(), self._terms(evidence)
+        against = sorted(terms, key=terms.__getitem__)[:2]
         told = ", ".join(f"{k} {x[k]:.3g}" for k in against)
         return (
             f"not accepted: the verifier gives p(right) {p:.2f} (at least {self.threshold:.2f}); most against: "
@@ -214,10 +240,10 @@ class PoseVerifier:
 
     def to_json(self) -> dict[str, Any]:
         return {
-            "features": list(FEATURES),
-            "weights": {k: float(self.weights[k]) for k in FEATURES},
-            "mean": {k: float(self.mean[k]) for k in FEATURES},
-            "scale": {k: float(self.scale[k]) for k in FEATURES},
+            "features": list(self.features),
+            "weights": {k: float(self.weights[k]) for k in self.features},
+            "mean": {k: float(self.mean[k]) for k in self.features},
+            "scale": {k: float(self.scale[k]) for k in self.features},
             "bias": float(self.bias),
             "threshold": float(self.threshold),
         }
@@ -232,11 +258,17 @@ class PoseVerifier:
             raise ConfigError(
                 f"{where}: expected the fields {', '.join(sorted(expected))}, got {', '.join(sorted(data)) or 'none'}"
             )
-        if list(data["features"]) != list(FEATURES):
+        named = data["features"]
+        if not isinstance(named, list) or not named or not set(map(str, named)) <= set(FEATURES):
             raise ConfigError(
                 f"{where}.features: this runtime computes {', '.join(FEATURES)}; the bundle's verifier reads "
-                f"{', '.join(map(str, data['features']))} (remove acceptance.verifier from the manifest, then fit it "
-                "again with `dinoreg-edge bench verifier --write-bundle`)"
+                f"{', '.join(map(str, named)) if isinstance(named, list) else named!r} (remove acceptance.verifier "
+                "from the manifest, then fit it again with `dinoreg-edge bench verifier --write-bundle`)"
+            )
+        if isinstance(data["weights"], dict) and set(named) != set(data["weights"]):
+            raise ConfigError(
+                f"{where}.features: names {', '.join(map(str, named))}, but the weights are for "
+                f"{', '.join(sorted(data['weights']))}"
             )
         for key in ("bias", "threshold"):
             if isinstance(data[key], bool) or not isinstance(data[key], (int, float)):

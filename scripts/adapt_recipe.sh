@@ -59,8 +59,9 @@ for variant in adapted true-poses; do
 done
 
 BINS=(--bin 3DMatch --bin 3DLoMatch)
-"$EDGE" bench registration "$OUT/val.json" --root "$DATA" --baseline fpfh_icp "${BINS[@]}" \
-    --threads "$THREADS" --json-out "$OUT/eval/fpfh_icp.json"
+# the classical baseline does not depend on any bundle: measured once per validation file
+[[ $OUT/eval/fpfh_icp.json -nt $OUT/val.json ]] || "$EDGE" bench registration "$OUT/val.json" --root "$DATA" \
+    --baseline fpfh_icp "${BINS[@]}" --threads "$THREADS" --json-out "$OUT/eval/fpfh_icp.json"
 "$EDGE" bench registration "$OUT/val.json" --root "$DATA" --bundle "$BASE" --bundle "$OUT/adapted/bundle" \
     --bundle "$OUT/true-poses/bundle" --acceptance bundle --fallback off --fallback classical "${BINS[@]}" \
     --threads "$THREADS" --json-out "$OUT/eval/bundles.json"

@@ -126,6 +126,32 @@ def test_manifest_form_round_trips_and_bad_fields_are_named() -> None:
         PoseVerifier.from_json({"weights": {}})
 
 
+def test_a_verifier_of_the_frames_alone_reads_no_correspondence_and_round_trips() -> None:
+    """Fitted on FRAME_FEATURES, it stores only those, and a pose gets the same p whatever the learned
+    correspondences say (a classical pose is not weighed by its agreement with the model)."""
+    from dinoreg_edge.runtime.verifier import EVIDENCE_SETS, FRAME_FEATURES, MATCH_FEATURES
+
+    assert EVIDENCE_SETS["frames"] == FRAME_FEATURES and not set(FRAME_FEATURES) & set(MATCH_FEATURES)
+    rng = np.random.default_rng(1)
+    right = [_row(True, free_space=float(f), inliers=0, inlier_ratio=0.0) for f in rng.uniform(0.0, 0.1, 100)]
+    wrong = [_row(False, free_space=float(f), inliers=90, inlier_ratio=0.6) for f in rng.uniform(0.1, 0.5, 100)]
+    v = fit_verifier(right + wrong, 0.02, features=FRAME_FEATURES)
+    assert v.features == FRAME_FEATURES and v.to_json()["features"] == list(FRAME_FEATURES)
+    assert PoseVerifier.from_json(json.loads(json.dumps(v.to_json()))) == v
+    supported, unsupported = _evidence(inliers=200, inlier_ratio=0.9), _evidence(inliers=0, inlier_ratio=0.0)
+    assert v.probability(supported) == v.probability(unsupported)
+    full = fit_verifier(right + wrong, 0.02, features=EVIDENCE_SETS["frames+matches"])
+    assert full.features == FEATURES and full.weights["log_inliers"] < 0  # these rows teach the opposite
+    bad = v.to_json()
+    bad["features"] = list(FEATURES)  # names more than it has weights for
+    with pytest.raises(ConfigError, match="acceptance.verifier.features: names .* but the weights are for"):
+        PoseVerifier.from_json(bad)
+    with pytest.raises(ConfigError, match="verifier mean: expected a number for each of log_free_space"):
+        PoseVerifier({"log_free_space": 1.0}, {}, {"log_free_space": 1.0}, 0.0, 0.5)
+    with pytest.raises(ConfigError, match="verifier weights: expected a number for some of"):
+        PoseVerifier({}, {}, {}, 0.0, 0.5)
+
+
 def test_evidence_counts_inliers_and_dense_fit_in_closed_form() -> None:
     """A flat textured wall 2 m ahead seen by one camera; under the identity every point meets itself,
     shifted 10 cm along the wall none of the dense points is within 2.5 cm of a point 5 cm apart ...
@@ -269,7 +295,7 @@ def test_a_bundle_without_a_rule_takes_the_donors_thresholds_with_the_new_verifi
     assert stored["verifier"]["calibration"] == {"command": "fold cmd", "test": {"right_refused": [0, 3]}}
 
 
-def test_a_bad_leave_out_or_rule_from_is_refused_before_any_pair_is_measured(tmp_path) -> None:
+def test_a_bad_leave_out_rule_from_or_evidence_is_refused_before_any_pair_is_measured(tmp_path) -> None:
     from dinoreg_edge.bench.verifier import calibrate_verifier
     from dinoreg_edge.errors import InputError
 
@@ -280,3 +306,46 @@ def test_a_bad_leave_out_or_rule_from_is_refused_before_any_pair_is_measured(tmp
         calibrate_verifier(data=absent, rule_from=tmp_path)
     with pytest.raises(InputError, match="manifest.json: file not found"):
         calibrate_verifier(data=absent, rule_from=tmp_path, write_bundle=True)
+    with pytest.raises(InputError, match="--evidence 'matches': expected one of frames, frames\\+matches"):
+        calibrate_verifier(data=absent, evidence="matches")
+
+
+def test_threshold_sweep_accepts_more_the_lower_the_threshold_and_holds_the_fitted_one() -> None:
+    from dinoreg_edge.bench.verifier import threshold_sweep
+
+    rng = np.random.default_rng(2)
+
+    def pair(k: int, right: bool, free: float) -> dict:
+        row = _row(right, free_space=free)
+        return dict(
+            row,
+            kind="true",
+            split="test",
+            scene="s",
+            bin="3DMatch",
+            ref=f"s:{k}",
+            src="x",
+            mirror=False,
+            pose="learned",
+        )
+
+    rows = [pair(k, True, float(f)) for k, f in enumerate(rng.uniform(0, 0.15, 30))]
+    rows += [pair(100 + k, False, float(f)) for k, f in enumerate(rng.uniform(0.05, 0.6, 30))]
+    v = fit_verifier(rows, 0.05)
+    sweep = threshold_sweep(rows, rows, v)
+    assert round(v.threshold, 3) in [e["threshold"] for e in sweep]
+    right = [e["test_pairs"]["s 3DMatch"]["right"] for e in sweep]
+    wrong = [e["calibration"]["wrong_accepted"][0] for e in sweep]
+    assert right == sorted(right, reverse=True) and wrong == sorted(wrong, reverse=True)
+    assert right[0] > right[-1] and wrong[0] > wrong[-1]  # the sweep spans a real trade-off
+    fitted = next(e for e in sweep if e["threshold"] == round(v.threshold, 3))
+    assert fitted["calibration"]["wrong_accepted"][0] <= 0.05 * 30 + 1
+
+
+def test_the_cli_fits_the_default_evidence_unless_told() -> None:
+    import inspect
+
+    from dinoreg_edge.bench.verifier import DEFAULT_EVIDENCE
+    from dinoreg_edge.cli.bench.verifier import command
+
+    assert inspect.signature(command).parameters["evidence"].default == DEFAULT_EVIDENCE

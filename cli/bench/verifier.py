@@ -60,6 +60,14 @@ def command(
             "(the verifier decides every RGB-D candidate; the rule judges tracked poses and LiDAR pairs).",
         ),
     ] = None,
+    evidence: Annotated[
+        str,
+        typer.Option(
+            "--evidence",
+            help="What the verifier reads: 'frames' (the view check and the dense fit under the pose: the same "
+            "for any model and candidate) or 'frames+matches' (also the learned correspondences' support).",
+        ),
+    ] = "frames+matches",
 ) -> None:
     """Fit the pose verifier on candidate poses of real pairs; its right-refused and wrong-accepted rates."""
     from dinoreg_edge.bench.verifier import calibrate_verifier
@@ -78,4 +86,5 @@ def command(
         write_bundle,
         leave_out,
         rule_from,
+        evidence,
     )
