@@ -122,9 +122,10 @@ class SiteAdapter:
             )
 
     def build_pairs(self) -> bool | None:
-        """Step 2: ``pairs/train.json``, ``pairs/check.json`` and ``pairs/replay.json``."""
+        """Step 2: ``pairs/train.json``, ``pairs/check.json`` and ``pairs/replay.json`` (on resume, only
+        the check's pairs again when it is asked for another number of them)."""
         if self._done("pairs"):
-            return False
+            return self._check_pairs_again()
         poses = self._read_poses()
         train_keys, tail_keys = split_in_time(np.array(sorted(poses)), self.settings.pairs.holdout)
         folder = self.out / "pairs"
@@ -145,8 +146,31 @@ class SiteAdapter:
             "train": train["counts"],
             "check": check["counts"],
             "replay": None if replay is None else len(load_pairs(replay).pairs),
+            "settings": asdict(self.settings.pairs),
         }
         self.say(f"pairs: {train['counts']['total']} for training, {len(check['pairs'])} held back for the self-check")
+
+    def _check_pairs_again(self) -> bool:
+        """On resume: ``pairs/check.json`` drawn again (and the self-check run again) when the check's
+        settings changed; the held-back share cannot change, the training pairs depend on it."""
+        # adaptations that predate the stored settings all ran with these
+        done = self.state["pairs"].get("settings", {"holdout": 0.2, "check_every": 2, "check_per_bin": 20})
+        now = asdict(self.settings.pairs)
+        if done == now:
+            return False
+        if done["holdout"] != now["holdout"]:
+            raise InputError(
+                f"--holdout {now['holdout']}: this adaptation held back {done['holdout']} of the frames and "
+                "trained on the rest; resume it with that share, or adapt again into a new --out"
+            )
+        poses = self._read_poses()
+        _, tail_keys = split_in_time(np.array(sorted(poses)), now["holdout"])
+        check = check_pairs(self.scene, poses, tail_keys, self.settings.pairs)
+        write_pairs(check, self.out / "pairs" / "check.json")
+        self.state["pairs"].update(check=check["counts"], settings=now)
+        self.state.pop("self_check", None)
+        self.say(f"pairs: {len(check['pairs'])} held back for the self-check (drawn again: its settings changed)")
+        return True
 
     def fine_tune(self) -> bool | None:
         """Step 3: the fine-tuning in ``run/`` and its release ``checkpoint.pt`` (again when more steps are asked)."""

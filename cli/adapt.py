@@ -32,6 +32,10 @@ def command(
     holdout: Annotated[
         float, typer.Option("--holdout", help="Share of the frames, the last ones, held back for the self-check.")
     ] = 0.2,
+    check_pairs: Annotated[
+        int,
+        typer.Option("--check-pairs", min=1, help="Self-check pairs per overlap bin, spread over the held-back tail."),
+    ] = 20,  # SitePairSettings.check_per_bin (tests/test_adapt.py checks they agree)
     steps: Annotated[int, typer.Option("--steps", help="Fine-tuning steps (one pair each).")] = 1000,
     minutes: Annotated[
         float, typer.Option("--minutes", help="Fine-tuning time budget; it stops at --steps or here (0: none).")
@@ -86,7 +90,7 @@ def command(
         replay_root=root,
         threads=threads,
         resume=resume,
-        pairs=SitePairSettings(holdout=holdout),
+        pairs=SitePairSettings(holdout=holdout, check_per_bin=check_pairs),
         training=FineTuneSettings(
             steps=steps, minutes=minutes or None, lr=lr, replay_pairs=replay_pairs, device=device
         ),

@@ -118,6 +118,7 @@ def base_bundle(tmp_path_factory):
 def test_adapt_on_a_synthetic_recording_writes_a_bundle_with_its_provenance_and_check(tmp_path, base_bundle) -> None:
     from dinoreg_edge.adapt.fine_tune import FineTuneSettings
     from dinoreg_edge.adapt.pipeline import AdaptSettings, SiteAdapter
+    from dinoreg_edge.data.pairs import load_pairs
     from dinoreg_edge.runtime.bundle import sha256_file, update_manifest, verify_bundle
     from dinoreg_edge.runtime.pipeline import Registrar
 
@@ -165,9 +166,34 @@ def test_adapt_on_a_synthetic_recording_writes_a_bundle_with_its_provenance_and_
     third = SiteAdapter(
         tmp_path / "rec", changed, out, dataclasses.replace(settings, resume=True), say=lambda _m: None
     ).run()
-    assert third["seconds"]["make_bundle"] != state["seconds"]["make_bundle"]
+    # made again (its time, rounded to 0.1 s, could match the first one's by chance: the hash cannot)
+    assert third["bundle"]["base_manifest_sha256"] == sha256_file(changed / "manifest.json")
+    assert state["bundle"]["base_manifest_sha256"] != third["bundle"]["base_manifest_sha256"]
     assert third["seconds"]["fine_tune"] == state["seconds"]["fine_tune"]  # the fine-tuning is kept
     assert verify_bundle(out / "bundle").acceptance["verifier"]["threshold"] >= 0.995
+    # more self-check pairs asked for: only the check's pairs and the check again, the bundle kept
+    more = dataclasses.replace(settings, resume=True, pairs=SitePairSettings(holdout=0.3, check_per_bin=40))
+    fourth = SiteAdapter(tmp_path / "rec", changed, out, more, say=lambda _m: None).run()
+    assert fourth["pairs"]["settings"]["check_per_bin"] == 40 and fourth["pairs"]["train"] == state["pairs"]["train"]
+    assert fourth["seconds"]["make_bundle"] == third["seconds"]["make_bundle"]
+    assert fourth["pairs"]["check"]["kept_for_check"] >= state["pairs"]["check"]["kept_for_check"]
+    assert len(load_pairs(out / "pairs" / "check.json").pairs) == fourth["pairs"]["check"]["kept_for_check"]
+    with pytest.raises(InputError, match=r"--holdout 0.2: this adaptation held back 0.3 of the frames"):
+        SiteAdapter(
+            tmp_path / "rec",
+            changed,
+            out,
+            dataclasses.replace(settings, resume=True, pairs=SitePairSettings()),
+            say=lambda _m: None,
+        ).run()
+
+
+def test_the_cli_draws_as_many_check_pairs_as_the_settings_do() -> None:
+    import inspect
+
+    from dinoreg_edge.cli.adapt import command
+
+    assert inspect.signature(command).parameters["check_pairs"].default == SitePairSettings().check_per_bin
 
 
 @pytest.mark.parametrize(
