@@ -137,6 +137,34 @@ def view_rule_accepts(rule: AcceptanceRule, row: dict[str, Any]) -> bool:
     return rule.view.view_rejection(agreement) is None
 
 
+def view_rule_on_rows(calibration: list[dict[str, Any]], like: AcceptanceRule | None) -> AcceptanceRule:
+    """A view rule chosen on the verifier's own calibration rows (``bench acceptance``'s grid and
+    criterion, :func:`bench.acceptance.choose_view_rule`, on the runtime's candidates), with
+    ``like``'s sparse thresholds: the rule of thresholds given the same pairs as the verifier, so that
+    the two compare on a scene that neither saw (the bundle's own rule may have been chosen on it)."""
+    from dinoreg_edge.bench.acceptance import choose_view_rule
+
+    rows = [
+        {
+            "status": "ok",
+            "kind": r["kind"],
+            "correct": bool(r["right"]),
+            "inlier_ratio": r["inlier_ratio"],
+            "view": {k: r[k] for k in ("free_space", "consistent", "correlation", "detail_correlation")},
+        }
+        for r in calibration
+        if r["pose"] in RUNTIME_ORDER
+    ]
+    base = like or AcceptanceRule(3, 0.3)
+    return AcceptanceRule(
+        base.min_inliers,
+        base.min_inlier_ratio,
+        base.min_verified_ratio,
+        base.max_free_space,
+        view=choose_view_rule(rows),
+    )
+
+
 def _rate(hits: int, of: int) -> str:
     return f"{hits}/{of}" if of else "-"
 
@@ -346,10 +374,13 @@ def calibrate_verifier(
     judges = {"verifier": by_verifier}
     if current is not None:
         judges["view_rule"] = lambda r: view_rule_accepts(current, r)
+    refit = view_rule_on_rows(calibration, current)
+    judges["view_rule_same_rows"] = lambda r: view_rule_accepts(refit, r)
     result = {
         "bundle": str(bundle),
         "evidence": evidence,
         "verifier": verifier.to_json(),
+        "view_rule_same_rows": refit.to_json(),
         "calibration": {k: rate_candidates(calibration, j) for k, j in judges.items()},
         "test": {k: rate_candidates(test, j) for k, j in judges.items()},
         "test_pairs": scene_table(test, judges),
@@ -375,6 +406,7 @@ _HEADER = (
     "pairs",
     "verifier: right / wrong / refused",
     "view rule: right / wrong / refused",
+    "view rule, same rows",
     "learned right (rule off)",
     "classical right (rule off)",
 )
@@ -392,6 +424,7 @@ def _table(entries: list[dict[str, Any]], judges: list[str]) -> list[tuple[str, 
             str(e["pairs"]),
             cell(e, "verifier"),
             cell(e, "view_rule"),
+            cell(e, "view_rule_same_rows"),
             str(e["learned_rule_off_right"]),
             str(e["classical_rule_off_right"]),
         )

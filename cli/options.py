@@ -5,7 +5,8 @@
 * ``--json-out PATH``: write the command's results as JSON to a file.
 * ``--root DIR``: the folder a pairs file's image paths are relative to (default: the pairs file's folder).
 * ``--refine icp|off``: what runs after LGR.
-* ``--acceptance bundle|off``: the acceptance rule stored in the bundle (README "Acceptance"), or none.
+* ``--acceptance bundle|view-rule|off``: the acceptance rule stored in the bundle (README "Acceptance"), its
+  thresholds without its verifier, or none.
 * ``--model-scale auto|S``: the network's unit of length (README "Model scale").
 * ``--bundle``, ``--data``, ``--preset``, ``--repeats``, ``--pairs N``: the benchmarks' (``bench ...``).
 """
@@ -53,7 +54,9 @@ RefineModes = Annotated[
 ]
 ACCEPTANCE_HELP = (
     "bundle: return 'failed' for estimates the bundle's calibrated acceptance rule does not trust "
-    "(frames of different places; none when the bundle has no rule); off: accept every estimate."
+    "(frames of different places; none when the bundle has no rule); view-rule: its thresholds "
+    "without its pose verifier (more right answers on unseen scenes, more mirror-like places "
+    "accepted); off: accept every estimate."
 )
 Acceptance = Annotated[str, typer.Option("--acceptance", help=ACCEPTANCE_HELP)]
 MODEL_SCALE_HELP = (

@@ -119,7 +119,10 @@ class Registrar:
     def _acceptance_rule(self, rule: AcceptanceRule | None | str) -> AcceptanceRule | None:
         """The rule in force: 'bundle' -> the bundle's own when the settings turn it on, else ``rule``."""
         if isinstance(rule, str) and rule == "bundle":
-            return self.bundle.acceptance if self.settings.acceptance is AcceptanceMode.BUNDLE else None
+            mode, stored = self.settings.acceptance, self.bundle.acceptance
+            if mode is AcceptanceMode.OFF or stored is None:
+                return None
+            return dataclasses.replace(stored, verifier=None) if mode is AcceptanceMode.VIEW_RULE else stored
         if rule is not None and not isinstance(rule, AcceptanceRule):
             raise ConfigError(f"acceptance_rule must be 'bundle', None or an AcceptanceRule, got {rule!r}")
         return rule

@@ -86,8 +86,22 @@ def test_view_rule_decisions_and_reasons() -> None:
     assert "below 0.37" in rule.rejection(100, 1000, lambda: 0.0, lambda: None)
     assert AcceptanceRule.from_json(rule.to_json()) == rule
     assert parse_mode("acceptance", "off") is AcceptanceMode.OFF and parse_mode("acceptance", "bundle") == "bundle"
-    with pytest.raises(ConfigError, match="acceptance: expected one of bundle, off, got .on."):
+    with pytest.raises(ConfigError, match="acceptance: expected one of bundle, view-rule, off, got .on."):
         parse_mode("acceptance", "on")
+    assert parse_mode("acceptance", "View-Rule") is AcceptanceMode.VIEW_RULE
+
+
+def test_the_view_rule_mode_keeps_the_bundles_thresholds_and_drops_its_verifier() -> None:
+    from dinoreg_edge.runtime.pipeline import Registrar
+
+    bundle = MODELS_DIR / "default-int8"
+    full = Registrar(bundle, threads=1).acceptance
+    if full is None or full.verifier is None:
+        pytest.skip("models/default-int8 has no calibrated verifier (dinoreg-edge bench verifier --write-bundle)")
+    thresholds = Registrar(bundle, threads=1, acceptance="view-rule").acceptance
+    assert thresholds.verifier is None and thresholds.view == full.view
+    assert (thresholds.min_inliers, thresholds.min_inlier_ratio) == (full.min_inliers, full.min_inlier_ratio)
+    assert Registrar(bundle, threads=1, acceptance="off").acceptance is None
 
 
 def test_calibration_of_the_view_rule() -> None:

@@ -349,3 +349,21 @@ def test_the_cli_fits_the_default_evidence_unless_told() -> None:
     from dinoreg_edge.cli.bench.verifier import command
 
     assert inspect.signature(command).parameters["evidence"].default == DEFAULT_EVIDENCE
+
+
+def test_a_view_rule_chosen_on_the_verifiers_rows_refuses_their_wrong_candidates() -> None:
+    from dinoreg_edge.bench.verifier import view_rule_accepts, view_rule_on_rows
+    from dinoreg_edge.runtime.acceptance import AcceptanceRule
+
+    rng = np.random.default_rng(3)
+
+    def row(right: bool, free: float, kind: str = "true") -> dict:
+        return dict(_row(right, free_space=free, correlation=0.8, consistent=0.4), kind=kind, pose="learned")
+
+    rows = [row(True, float(f)) for f in rng.uniform(0.0, 0.06, 40)]
+    rows += [row(False, float(f), "different_scenes") for f in rng.uniform(0.12, 0.6, 40)]
+    like = AcceptanceRule(5, 0.25)
+    rule = view_rule_on_rows(rows, like)
+    assert (rule.min_inliers, rule.min_inlier_ratio) == (5, 0.25) and rule.verifier is None
+    assert 0.06 <= rule.view.max_free_space < 0.12  # between the right and the wrong rows' free space
+    assert all(view_rule_accepts(rule, r) == r["right"] for r in rows)
