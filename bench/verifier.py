@@ -21,6 +21,7 @@ that scene's test rows.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -155,14 +156,7 @@ def view_rule_on_rows(calibration: list[dict[str, Any]], like: AcceptanceRule | 
         for r in calibration
         if r["pose"] in RUNTIME_ORDER
     ]
-    base = like or AcceptanceRule(3, 0.3)
-    return AcceptanceRule(
-        base.min_inliers,
-        base.min_inlier_ratio,
-        base.min_verified_ratio,
-        base.max_free_space,
-        view=choose_view_rule(rows),
-    )
+    return dataclasses.replace(like or AcceptanceRule(3, 0.3), view=choose_view_rule(rows), verifier=None)
 
 
 def _rate(hits: int, of: int) -> str:
