@@ -35,7 +35,7 @@ def command(
             "--acceptance",
             help="off (default): every estimate counts, the "
             "registration itself; bundle: apply each bundle's acceptance rule as register / run do, "
-            "a refused pair counting as not registered.",
+            "a refused pair counting as not registered; view-rule: its thresholds without its verifier.",
         ),
     ] = "off",
     model_scale: Annotated[
