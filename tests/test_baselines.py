@@ -199,7 +199,7 @@ def test_bench_model_scales_give_a_row_each(tiny_pairs, tiny_bundle, tmp_path):
 
 def test_bench_can_apply_the_bundles_acceptance_rule(tiny_pairs, tiny_bundle, tmp_path):
     bundle, _ = tiny_bundle
-    with pytest.raises(InputError, match="acceptance: expected one of bundle, off, got 'on'"):
+    with pytest.raises(InputError, match="acceptance: expected one of bundle, view-rule, off, got 'on'"):
         bench_command(tiny_pairs, bundle=bundle, acceptance="on")
     bench_command(tiny_pairs, bundle=bundle, acceptance="bundle", limit=1, json_out=tmp_path / "a.json")
     assert E.read_runs(tmp_path / "a.json")[0]["method"] == f"bundle:{bundle} refine=icp acceptance=bundle"

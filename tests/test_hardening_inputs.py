@@ -185,7 +185,7 @@ def test_item7a_register_exits_1_when_the_result_failed(monkeypatch, tmp_path):
     assert _register(monkeypatch, *_frame_args(0, 20), "--intrinsics", intr, "--acceptance", "off").exit_code == 0
     assert _FakeRegistrar.acceptance == "off"
     refused = _register(monkeypatch, *_frame_args(0, 20), "--intrinsics", intr, "--acceptance", "on")
-    assert refused.exit_code == 2 and "acceptance: expected one of bundle, off, got 'on'" in refused.output
+    assert refused.exit_code == 2 and "acceptance: expected one of bundle, view-rule, off, got 'on'" in refused.output
 
     # The real runtime: an empty source depth image gives a 'failed' result, exit 1.
     if not (DEFAULT_BUNDLE / "manifest.json").is_file():
