@@ -153,9 +153,10 @@ class SiteAdapter:
     def _check_pairs_again(self) -> bool:
         """On resume: ``pairs/check.json`` drawn again (and the self-check run again) when the check's
         settings changed; the held-back share cannot change, the training pairs depend on it."""
-        # adaptations that predate the stored settings all ran with these
-        done = self.state["pairs"].get("settings", {"holdout": 0.2, "check_every": 2, "check_per_bin": 20})
         now = asdict(self.settings.pairs)
+        # adaptations that predate the stored settings drew their check with these; their held-back
+        # share is not recorded, so the one asked for now is taken on trust
+        done = self.state["pairs"].get("settings", {"holdout": now["holdout"], "check_every": 2, "check_per_bin": 20})
         if done == now:
             return False
         if done["holdout"] != now["holdout"]:

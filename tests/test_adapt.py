@@ -186,6 +186,13 @@ def test_adapt_on_a_synthetic_recording_writes_a_bundle_with_its_provenance_and_
             dataclasses.replace(settings, resume=True, pairs=SitePairSettings()),
             say=lambda _m: None,
         ).run()
+    # an adaptation that predates the stored settings resumes with its own share and draws the check again
+    state_file = out / "adapt.json"
+    legacy = json.loads(state_file.read_text())
+    del legacy["pairs"]["settings"]
+    state_file.write_text(json.dumps(legacy))
+    resumed = SiteAdapter(tmp_path / "rec", changed, out, more, say=lambda _m: None).run()
+    assert resumed["pairs"]["settings"]["holdout"] == 0.3 and resumed["pairs"]["train"] == state["pairs"]["train"]
 
 
 def test_the_cli_draws_as_many_check_pairs_as_the_settings_do() -> None:
