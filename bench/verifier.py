@@ -34,12 +34,22 @@ from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.locations import MODELS_DIR, SHARED_DATA
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.runtime.acceptance import AcceptanceRule
-from dinoreg_edge.runtime.verifier import EVIDENCE_SETS, FEATURES, PoseEvidence, PoseVerifier, lowest_threshold
+from dinoreg_edge.runtime.verifier import (
+    EVIDENCE_SETS,
+    FEATURE_SIGNS,
+    FEATURES,
+    PoseEvidence,
+    PoseVerifier,
+    lowest_threshold,
+)
 from dinoreg_edge.runtime.view_check import ViewAgreement
 
 # the candidates the runtime judges, in the order it asks for them (bench/verifier_rows.py)
 RUNTIME_ORDER = ("learned", "learned_s1", "classical")
 DEFAULT_EVIDENCE = "frames+matches"  # docs/acceptance.md: the frames alone kept fewer right poses
+# how the weights are fitted: within runtime.verifier.FEATURE_SIGNS ("monotone") or unconstrained ("free")
+WEIGHT_MODES = ("monotone", "free")
+DEFAULT_WEIGHTS = "monotone"  # docs/acceptance.md: no mirror image through, as many right poses on unseen scenes
 L2_PENALTY = 1e-2
 
 
@@ -77,9 +87,18 @@ def feature_matrix(rows: list[dict[str, Any]], features: tuple[str, ...] = FEATU
     return np.array([[evidence_of(r).features()[k] for k in features] for r in rows], dtype=np.float64)
 
 
-def fit_logistic(X: np.ndarray, y: np.ndarray, penalty: float = L2_PENALTY) -> tuple[np.ndarray, float]:
-    """(weights (F,), bias) of the L2-penalised, class-balanced logistic regression of y (N,) on X (N, F)."""
+def fit_logistic(
+    X: np.ndarray, y: np.ndarray, penalty: float = L2_PENALTY, signs: tuple[int, ...] | None = None
+) -> tuple[np.ndarray, float]:
+    """(weights (F,), bias) of the L2-penalised, class-balanced logistic regression of y (N,) on X (N, F).
+
+    ``signs`` (F,) of +1 / -1 / 0: weight k is kept >= 0 / <= 0 / free (L-BFGS-B's bounds); None: all free."""
     from scipy.optimize import minimize
+
+    if signs is not None and len(signs) != X.shape[1]:
+        raise ValueError(f"signs: expected {X.shape[1]} entries, got {len(signs)}")
+    box = {1: (0.0, None), -1: (None, 0.0), 0: (None, None)}
+    bounds = None if signs is None else [box[int(s)] for s in signs] + [(None, None)]
 
     pos = max(1, int(y.sum()))
     neg = max(1, len(y) - pos)
@@ -93,7 +112,7 @@ def fit_logistic(X: np.ndarray, y: np.ndarray, penalty: float = L2_PENALTY) -> t
         grad = np.r_[X.T @ g + penalty * theta[:-1], g.sum()]
         return float(value), grad
 
-    theta = minimize(loss, np.zeros(X.shape[1] + 1), jac=True, method="L-BFGS-B").x
+    theta = minimize(loss, np.zeros(X.shape[1] + 1), jac=True, method="L-BFGS-B", bounds=bounds).x
     return theta[:-1], float(theta[-1])
 
 
@@ -107,15 +126,20 @@ def fit_verifier(
     max_false_accept: float,
     max_planted_accept: float = 0.01,
     features: tuple[str, ...] = EVIDENCE_SETS[DEFAULT_EVIDENCE],
+    weights: str = DEFAULT_WEIGHTS,
 ) -> PoseVerifier:
     """The verifier fitted on ``rows`` (the module docstring). Its threshold is the lowest p at which at
     most ``max_false_accept`` of the wrong runtime candidates (of pairs of different places, and wrong
     candidates of true pairs) and at most ``max_planted_accept`` of the deliberately misregistered
     poses pass: the planted poses are many and mostly far off, so a share of all wrong poses together
-    would let the hard cases through. ``features``: the evidence it reads (:data:`EVIDENCE_SETS`)."""
+    would let the hard cases through. ``features``: the evidence it reads (:data:`EVIDENCE_SETS`);
+    ``weights``: 'monotone' keeps each weight's sign as :data:`FEATURE_SIGNS` says, 'free' does not."""
+    if weights not in WEIGHT_MODES:
+        raise InputError(f"--weights {weights!r}: expected one of {', '.join(WEIGHT_MODES)}")
     X, y = feature_matrix(rows, features), np.array([bool(r["right"]) for r in rows])
     mean, scale = X.mean(axis=0), X.std(axis=0) + 1e-6
-    w, b = fit_logistic((X - mean) / scale, y.astype(np.float64))
+    signs = tuple(FEATURE_SIGNS[k] for k in features) if weights == "monotone" else None
+    w, b = fit_logistic((X - mean) / scale, y.astype(np.float64), signs=signs)
     names = list(features)
     draft = PoseVerifier(dict(zip(names, w)), dict(zip(names, mean)), dict(zip(names, scale)), b, 0.5)
     p = np.array([draft.probability(evidence_of(r)) for r in rows])
@@ -290,13 +314,13 @@ def _medians(sel: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def leave_one_scene_out(
-    rows: list[dict[str, Any]], max_false_accept: float, features: tuple[str, ...]
+    rows: list[dict[str, Any]], max_false_accept: float, features: tuple[str, ...], weights: str = DEFAULT_WEIGHTS
 ) -> list[dict[str, Any]]:
     """Per scene: the verifier fitted on the other scenes' calibration rows, rated on this scene's test rows."""
     out = []
     for scene in sorted({r["scene"] for r in rows if r["kind"] == "true"}):
         fit_rows = [r for r in rows if r["split"] == "calibration" and scene not in r["scene"].split("+")]
-        verifier = fit_verifier(fit_rows, max_false_accept, features=features)
+        verifier = fit_verifier(fit_rows, max_false_accept, features=features, weights=weights)
         test = [r for r in rows if r["split"] == "test" and scene in r["scene"].split("+")]
 
         def judge(r: dict, v: PoseVerifier = verifier) -> bool:
@@ -327,6 +351,7 @@ def calibrate_verifier(
     leave_out: str | None = None,
     rule_from: Path | None = None,
     evidence: str = DEFAULT_EVIDENCE,
+    weights: str = DEFAULT_WEIGHTS,
 ) -> dict[str, Any]:
     """Measure the rows (or read them), fit the verifier on the calibration split, rate it on the
     test split beside the bundle's view rule, print JSON and a table; ``write_bundle`` stores it.
@@ -334,7 +359,8 @@ def calibrate_verifier(
     ``leave_out``: a scene of :data:`bench.verifier_rows.SCENES` the verifier never sees (for the
     bundle of a leave-one-scene-out fold, rated on that scene's test pairs); ``rule_from``: the bundle
     whose acceptance thresholds a bundle without a rule takes, with this verifier deciding;
-    ``evidence``: which features it reads (a key of :data:`runtime.verifier.EVIDENCE_SETS`)."""
+    ``evidence``: which features it reads (a key of :data:`runtime.verifier.EVIDENCE_SETS`);
+    ``weights``: how they are fitted (:data:`WEIGHT_MODES`)."""
     pin_threads(threads)
     from dinoreg_edge.bench.verifier_rows import SCENES, build_pairs, fold_keeps, measure_rows
     from dinoreg_edge.runtime.bundle import Bundle
@@ -342,6 +368,8 @@ def calibrate_verifier(
     if evidence not in EVIDENCE_SETS:
         raise InputError(f"--evidence {evidence!r}: expected one of {', '.join(EVIDENCE_SETS)}")
     features = EVIDENCE_SETS[evidence]
+    if weights not in WEIGHT_MODES:
+        raise InputError(f"--weights {weights!r}: expected one of {', '.join(WEIGHT_MODES)}")
     if leave_out is not None and leave_out not in SCENES:
         raise InputError(f"--leave-out {leave_out!r}: expected one of {', '.join(SCENES)}")
     if rule_from is not None:  # checked before the measurement, not after it
@@ -359,7 +387,7 @@ def calibrate_verifier(
     rows = [r for r in rows if r["pose"] != "none"]
     calibration = [r for r in rows if r["split"] == "calibration"]
     test = [r for r in rows if r["split"] == "test"]
-    verifier = fit_verifier(calibration, max_false_accept, features=features)
+    verifier = fit_verifier(calibration, max_false_accept, features=features, weights=weights)
     current = Bundle(bundle).acceptance
 
     def by_verifier(r: dict) -> bool:
@@ -373,12 +401,13 @@ def calibrate_verifier(
     result = {
         "bundle": str(bundle),
         "evidence": evidence,
+        "weights": weights,
         "verifier": verifier.to_json(),
         "view_rule_same_rows": refit.to_json(),
         "calibration": {k: rate_candidates(calibration, j) for k, j in judges.items()},
         "test": {k: rate_candidates(test, j) for k, j in judges.items()},
         "test_pairs": scene_table(test, judges),
-        "leave_one_scene_out": leave_one_scene_out(rows, max_false_accept, features),
+        "leave_one_scene_out": leave_one_scene_out(rows, max_false_accept, features, weights),
         "threshold_sweep": threshold_sweep(calibration, test, verifier),
         "poses": pose_summary(rows),
     }
@@ -386,9 +415,7 @@ def calibrate_verifier(
         source = f"--rows-in {rows_in}" if rows_in else f"--per-bin {per_bin} --unrelated {unrelated} --seed {seed}"
         fold = "" if leave_out is None else f" --leave-out {leave_out}"
         base = "" if rule_from is None else f" --rule-from {rule_from}"
-        command = (
-            f"dinoreg-edge bench verifier --bundle {bundle} {source}{fold}{base} --evidence {evidence} --write-bundle"
-        )
+        command = f"dinoreg-edge bench verifier --bundle {bundle} {source}{fold}{base} --evidence {evidence} --weights {weights} --write-bundle"
         write_verifier(bundle, verifier, result["test"]["verifier"], command, rule_from)
     emit(result, _table(result["test_pairs"], list(judges)), _HEADER, json_out)
     return result

@@ -99,6 +99,22 @@ FEATURES = (
     "dense_rmse",
     "free_per_consistent",
 )
+# the direction in which each feature speaks for a pose: +1 more of it is better evidence, -1 less
+# is. ``bench verifier`` fits the weights within these signs (``--weights monotone``), so that no
+# accident of the calibration pairs makes worse evidence raise p(right): a free fit had given the
+# dense fit a negative weight (the planted poses that ICP locked onto a wall fit tightly), which let a
+# mirror image whose surfaces barely met (dense fit 0.03) through at p 0.98 (docs/acceptance.md)
+FEATURE_SIGNS = {
+    "log_free_space": -1,
+    "log_consistent": 1,
+    "correlation": 1,
+    "log_inlier_ratio": 1,
+    "log_inliers": 1,
+    "inlier_confidence": 1,
+    "log_dense_fit": 1,
+    "dense_rmse": -1,
+    "free_per_consistent": -1,
+}
 # what the learned correspondences say about a pose: it depends on the model that made them, so it
 # means less on a scene the model never saw, and it weighs a classical pose by its agreement with them
 MATCH_FEATURES = ("log_inlier_ratio", "log_inliers", "inlier_confidence")

@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from dinoreg_edge.bench.verifier import fit_logistic, fit_verifier, runtime_outcome
 from dinoreg_edge.data.locations import MODELS_DIR
 from dinoreg_edge.errors import ConfigError
-from dinoreg_edge.runtime.verifier import FEATURES, PoseEvidence, PoseVerifier, pose_evidence
+from dinoreg_edge.runtime.verifier import FEATURE_SIGNS, FEATURES, PoseEvidence, PoseVerifier, pose_evidence
 from dinoreg_edge.runtime.view_check import DepthView
 
 
@@ -96,6 +96,32 @@ def test_fitted_threshold_lets_through_at_most_the_allowed_share_of_wrong_poses(
         assert v.weights["log_free_space"] < 0  # more free space, less likely right
 
 
+def test_monotone_weights_keep_their_signs_where_a_free_fit_learns_a_shortcut() -> None:
+    """Calibration rows in which the wrong poses happen to fit the surfaces tightly (as planted poses
+    that ICP locked onto a wall do) teach a free fit that a tighter dense fit means a wrong pose; the
+    monotone fit may not, and with it a pose whose evidence only gets worse never gains p(right)."""
+    rng = np.random.default_rng(1)
+    right = [
+        _row(True, free_space=float(f), dense_fit=float(d))
+        for f, d in zip(rng.uniform(0, 0.1, 150), rng.uniform(0.1, 0.5, 150))
+    ]
+    wrong = [
+        _row(False, free_space=float(f), dense_fit=float(d))
+        for f, d in zip(rng.uniform(0.05, 0.5, 150), rng.uniform(0.4, 0.9, 150))
+    ]
+    free = fit_verifier(right + wrong, 0.02, weights="free")
+    mono = fit_verifier(right + wrong, 0.02, weights="monotone")
+    assert free.weights["log_dense_fit"] < 0  # the shortcut
+    for k in mono.features:
+        assert FEATURE_SIGNS[k] * mono.weights[k] >= 0, k
+    good = _evidence(free_space=0.02, dense_fit=0.3)
+    worse = _evidence(free_space=0.02, dense_fit=0.03)  # the surfaces barely meet
+    assert free.probability(worse) > free.probability(good)
+    assert mono.probability(worse) <= mono.probability(good)
+    with pytest.raises(ValueError, match="signs: expected 2 entries, got 1"):
+        fit_logistic(np.zeros((4, 2)), np.r_[0.0, 1.0, 0.0, 1.0], signs=(1,))
+
+
 def test_runtime_outcome_takes_the_first_accepted_candidate_in_the_runtimes_order() -> None:
     rows = [
         {"pose": "classical", "right": True},
@@ -140,8 +166,10 @@ def test_a_verifier_of_the_frames_alone_reads_no_correspondence_and_round_trips(
     assert PoseVerifier.from_json(json.loads(json.dumps(v.to_json()))) == v
     supported, unsupported = _evidence(inliers=200, inlier_ratio=0.9), _evidence(inliers=0, inlier_ratio=0.0)
     assert v.probability(supported) == v.probability(unsupported)
-    full = fit_verifier(right + wrong, 0.02, features=EVIDENCE_SETS["frames+matches"])
+    full = fit_verifier(right + wrong, 0.02, features=EVIDENCE_SETS["frames+matches"], weights="free")
     assert full.features == FEATURES and full.weights["log_inliers"] < 0  # these rows teach the opposite
+    monotone = fit_verifier(right + wrong, 0.02, features=EVIDENCE_SETS["frames+matches"])
+    assert monotone.weights["log_inliers"] == 0.0  # which a monotone fit may not learn
     bad = v.to_json()
     bad["features"] = list(FEATURES)  # names more than it has weights for
     with pytest.raises(ConfigError, match="acceptance.verifier.features: names .* but the weights are for"):
@@ -308,6 +336,8 @@ def test_a_bad_leave_out_rule_from_or_evidence_is_refused_before_any_pair_is_mea
         calibrate_verifier(data=absent, rule_from=tmp_path, write_bundle=True)
     with pytest.raises(InputError, match="--evidence 'matches': expected one of frames, frames\\+matches"):
         calibrate_verifier(data=absent, evidence="matches")
+    with pytest.raises(InputError, match="--weights 'signed': expected one of monotone, free"):
+        calibrate_verifier(data=absent, weights="signed")
 
 
 def test_threshold_sweep_accepts_more_the_lower_the_threshold_and_holds_the_fitted_one() -> None:
@@ -345,10 +375,11 @@ def test_threshold_sweep_accepts_more_the_lower_the_threshold_and_holds_the_fitt
 def test_the_cli_fits_the_default_evidence_unless_told() -> None:
     import inspect
 
-    from dinoreg_edge.bench.verifier import DEFAULT_EVIDENCE
+    from dinoreg_edge.bench.verifier import DEFAULT_EVIDENCE, DEFAULT_WEIGHTS
     from dinoreg_edge.cli.bench.verifier import command
 
     assert inspect.signature(command).parameters["evidence"].default == DEFAULT_EVIDENCE
+    assert inspect.signature(command).parameters["weights"].default == DEFAULT_WEIGHTS
 
 
 def test_a_view_rule_chosen_on_the_verifiers_rows_refuses_their_wrong_candidates() -> None:

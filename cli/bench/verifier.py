@@ -68,6 +68,14 @@ def command(
             "for any model and candidate) or 'frames+matches' (also the learned correspondences' support).",
         ),
     ] = "frames+matches",
+    weights: Annotated[
+        str,
+        typer.Option(
+            "--weights",
+            help="How the weights are fitted: 'monotone' (each feature may only speak for a pose in its own "
+            "direction: more free space never raises p(right)) or 'free' (unconstrained).",
+        ),
+    ] = "monotone",
 ) -> None:
     """Fit the pose verifier on candidate poses of real pairs; its right-refused and wrong-accepted rates."""
     from dinoreg_edge.bench.verifier import calibrate_verifier
@@ -87,4 +95,5 @@ def command(
         leave_out,
         rule_from,
         evidence,
+        weights,
     )
