@@ -25,6 +25,7 @@ BENCH_COMMANDS: dict[str, str] = {
     "adapt-table": "adapt_table",
     "architecture-latency": "architecture_latency",
     "calibrate-neighbors": "calibrate_neighbors",
+    "classical-caps": "classical_caps",
     "classical-memory": "classical_memory",
     "forward-pass": "forward_pass",
     "geometry-speed": "geometry_speed",

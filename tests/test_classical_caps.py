@@ -1,0 +1,56 @@
+"""`bench classical-caps`: the classical candidate at several point caps, scored against the ground truth.
+
+On two real redkitchen pairs 40 frames apart (30-70 % overlap, which FPFH + RANSAC + ICP registers
+at either cap); bad caps and empty bins are one clear error.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from realdata import REDKITCHEN, require
+
+from dinoreg_edge.data.pairs import write_pairs
+from dinoreg_edge.errors import InputError
+
+
+def _pairs_file(tmp_path, frames=((0, 40), (100, 140))):
+    scan = require(REDKITCHEN)
+    K = np.loadtxt(scan / "camera-intrinsics.txt")
+
+    def side(k: int) -> dict:
+        return {"color": str(scan / f"frame-{k:06d}.color.jpg"), "depth": str(scan / f"frame-{k:06d}.depth.png")}
+
+    pairs = []
+    for i, j in frames:
+        pi, pj = (np.loadtxt(scan / f"frame-{k:06d}.pose.txt") for k in (i, j))
+        T = (np.linalg.inv(pi) @ pj).tolist()
+        pairs.append({"ref": side(i), "src": side(j), "T": T, "overlap": 0.5, "bin": "3DMatch", "scene": "redkitchen"})
+    return write_pairs({"K": K.tolist(), "pairs": pairs, "params": {}}, tmp_path / "pairs.json")
+
+
+def test_each_cap_is_scored_on_the_same_pairs_against_the_ground_truth(tmp_path, capsys) -> None:
+    from dinoreg_edge.bench.classical_caps import classical_caps
+
+    out = tmp_path / "caps.json"
+    result = classical_caps(_pairs_file(tmp_path), caps=(6000, 3000), json_out=out)
+    assert json.loads(out.read_text())["caps"] == [6000, 3000]
+    by_cap = {s["cap"]: s for s in result["summary"]}
+    assert set(by_cap) == {6000, 3000} and all(s["pairs"] == 2 for s in by_cap.values())
+    assert by_cap[6000]["right"] == 2  # these overlapping kitchen pairs register classically
+    # the smaller cap voxelises coarser: fewer points in every cloud it ran on
+    points = {(r["pair"], r["cap"]): max(r["points"]) for r in result["rows"]}
+    assert all(points[(k, 3000)] <= 3000 < points[(k, 6000)] for k in (0, 1))
+    assert "max points" in capsys.readouterr().out
+
+
+def test_bad_caps_and_empty_bins_are_named(tmp_path) -> None:
+    from dinoreg_edge.bench.classical_caps import classical_caps
+
+    path = _pairs_file(tmp_path, frames=((0, 40),))
+    with pytest.raises(InputError, match="--max-points: expected caps of at least 100 points, got \\[50\\]"):
+        classical_caps(path, caps=(50,))
+    with pytest.raises(InputError, match="no pair in the bins 3DLoMatch"):
+        classical_caps(path, bins=("3DLoMatch",))
