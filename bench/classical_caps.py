@@ -1,10 +1,12 @@
-"""What the classical second opinion's point cap costs and buys: its time and how often it is right.
+"""What the classical second opinion's caps cost and buy: its time and how often it is right.
 
-    dinoreg-edge bench classical-caps PAIRS.json [--max-points 6000 --max-points 4000] [--bin 3DLoMatch]
+    dinoreg-edge bench classical-caps PAIRS.json [--max-points 6000 --max-points 4000]
+        [--max-iterations 100000 --max-iterations 20000] [--bin 3DLoMatch]
 
 FPFH + RANSAC's cost grows with the points of the voxelised clouds (:mod:`runtime.classical`: the
-voxel grows by 1.25 until neither cloud keeps more than ``max_points``). For every pair of the file
-(or of its ``--bin``), each cap in turn on the same prepared frames - the runtime's dense clouds,
+voxel grows by 1.25 until neither cloud keeps more than ``max_points``) and, where few matches are
+right (low overlap), with RANSAC's iteration cap, which it then runs to. For every pair of the file
+(or of its ``--bin``), each combination of the caps in turn on the same prepared frames - the runtime's dense clouds,
 its FPFH + RANSAC, its ICP from the RANSAC pose (:meth:`runtime.pipeline.Registrar.refine_classical`)
 - is timed and scored against the pair's ground truth: right (RMSE < 0.2 m) and fine (RRE < 2 deg,
 RTE < 5 cm), whatever the verifier would say. The caps alternate in order from pair to pair, so
@@ -37,14 +39,18 @@ def classical_caps(
     pairs_path: Path,
     root: Path | None = None,
     caps: tuple[int, ...] = (6000, 4000),
+    iterations: tuple[int, ...] = (100000,),
     bins: tuple[str, ...] = (),
     bundle: Path = MODELS_DIR / "default-int8",
     threads: int = 2,
     json_out: Path | None = None,
 ) -> dict[str, Any]:
-    """Per bin and cap: pairs right / fine, and the classical candidate's time (module docstring)."""
+    """Per bin and caps (points, iterations): pairs right / fine, and the classical candidate's time."""
     if not caps or any(c < 100 for c in caps):
         raise InputError(f"--max-points: expected caps of at least 100 points, got {list(caps)}")
+    if not iterations or any(i < 1 for i in iterations):
+        raise InputError(f"--max-iterations: expected caps of at least 1 iteration, got {list(iterations)}")
+    variants = [(int(c), int(i)) for c in caps for i in iterations]
     pin_threads(threads)
     from dinoreg_edge.data.pairs import load_pairs, read_pair
     from dinoreg_edge.runtime.classical import classical_estimate
@@ -65,8 +71,8 @@ def classical_caps(
         )
         registrar.icp_target(ref)  # built once, outside the timed stages (a stream has it already)
         eval_cloud = M.rmse_source_cloud(pair.src_depth, spec.K)
-        for cap in caps if n % 2 else caps[::-1]:
-            settings = dataclasses.replace(registrar.classical, max_points=int(cap))
+        for cap, its in variants if n % 2 else variants[::-1]:
+            settings = dataclasses.replace(registrar.classical, max_points=cap, max_iterations=its)
             t1 = time.perf_counter()
             estimate = classical_estimate(registrar.dense_points(ref), registrar.dense_points(src), settings)
             t2 = time.perf_counter()
@@ -77,7 +83,8 @@ def classical_caps(
                 {
                     "pair": n - 1,
                     "bin": spec.bin,
-                    "cap": int(cap),
+                    "cap": cap,
+                    "iterations": its,
                     "right": right,
                     "fine": fine,
                     "points": list(estimate.points),
@@ -90,13 +97,14 @@ def classical_caps(
             print(f"{n}/{len(specs)} pairs, ETA {(len(specs) - n) / rate:.0f} s", flush=True)
     summary = []
     for bin_ in sorted({r["bin"] for r in rows}):
-        for cap in caps:
-            sel = [r for r in rows if r["bin"] == bin_ and r["cap"] == cap]
+        for cap, its in variants:
+            sel = [r for r in rows if r["bin"] == bin_ and (r["cap"], r["iterations"]) == (cap, its)]
             ms, icp = np.array([r["classical_ms"] for r in sel]), np.array([r["icp_ms"] for r in sel])
             summary.append(
                 {
                     "bin": bin_,
-                    "cap": int(cap),
+                    "cap": cap,
+                    "iterations": its,
                     "pairs": len(sel),
                     "right": sum(r["right"] for r in sel),
                     "fine": sum(r["fine"] for r in sel),
@@ -110,6 +118,7 @@ def classical_caps(
         "bundle": str(bundle),
         "threads": threads,
         "caps": list(caps),
+        "iterations": list(iterations),
         "summary": summary,
         "rows": rows,
     }
@@ -117,6 +126,7 @@ def classical_caps(
         (
             s["bin"],
             str(s["cap"]),
+            str(s["iterations"]),
             str(s["pairs"]),
             str(s["right"]),
             str(s["fine"]),
@@ -128,7 +138,7 @@ def classical_caps(
     emit(
         result,
         table,
-        ("bin", "max points", "pairs", "right", "fine", "FPFH + RANSAC ms p50 / p90", "ICP ms p50"),
+        ("bin", "max points", "max iterations", "pairs", "right", "fine", "FPFH + RANSAC ms p50 / p90", "ICP ms p50"),
         json_out,
     )
     return result

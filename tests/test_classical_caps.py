@@ -1,4 +1,4 @@
-"""`bench classical-caps`: the classical candidate at several point caps, scored against the ground truth.
+"""`bench classical-caps`: the classical candidate at several point and iteration caps, scored against the ground truth.
 
 On two real redkitchen pairs 40 frames apart (30-70 % overlap, which FPFH + RANSAC + ICP registers
 at either cap); bad caps and empty bins are one clear error.
@@ -52,5 +52,7 @@ def test_bad_caps_and_empty_bins_are_named(tmp_path) -> None:
     path = _pairs_file(tmp_path, frames=((0, 40),))
     with pytest.raises(InputError, match="--max-points: expected caps of at least 100 points, got \\[50\\]"):
         classical_caps(path, caps=(50,))
+    with pytest.raises(InputError, match="--max-iterations: expected caps of at least 1 iteration, got \\[0\\]"):
+        classical_caps(path, iterations=(0,))
     with pytest.raises(InputError, match="no pair in the bins 3DLoMatch"):
         classical_caps(path, bins=("3DLoMatch",))

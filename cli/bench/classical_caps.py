@@ -20,6 +20,12 @@ def command(
             "--max-points", help="A point cap of the classical clouds to compare (repeatable; default 6000 and 4000)."
         ),
     ] = None,
+    max_iterations: Annotated[
+        list[int] | None,
+        typer.Option(
+            "--max-iterations", help="A RANSAC iteration cap to compare (repeatable; default 100000, the runtime's)."
+        ),
+    ] = None,
     bins: Annotated[
         list[str] | None, typer.Option("--bin", help="Only pairs of this overlap bin (repeatable).")
     ] = None,
@@ -27,7 +33,16 @@ def command(
     threads: Threads = 2,
     json_out: JsonOut = None,
 ) -> None:
-    """Time and recall of the classical candidate (FPFH + RANSAC + ICP) at each point cap, on the same pairs."""
+    """Time and recall of the classical candidate (FPFH + RANSAC + ICP) at each point and iteration cap, on the same pairs."""
     from dinoreg_edge.bench.classical_caps import classical_caps
 
-    classical_caps(pairs, root, tuple(max_points or (6000, 4000)), tuple(bins or ()), bundle, threads, json_out)
+    classical_caps(
+        pairs,
+        root,
+        tuple(max_points or (6000, 4000)),
+        tuple(max_iterations or (100000,)),
+        tuple(bins or ()),
+        bundle,
+        threads,
+        json_out,
+    )
