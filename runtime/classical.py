@@ -9,7 +9,8 @@ towards the sensor at the origin: one view knows where its camera is, and consis
 keeps FPFH comparable across views), FPFH (radius 5 x voxel, 100 neighbours), then RANSAC with
 mutual filtering, max correspondence distance 1.5 x voxel, 3-point samples, the edge-length (0.9)
 and distance checkers and ``RANSACConvergenceCriteria(max_iterations, confidence)`` — the recipe of
-Open3D's global-registration tutorial, the one the ``fpfh`` baselines of ``bench`` run. The pipeline
+Open3D's global-registration tutorial, the one the ``fpfh`` baselines of ``bench`` run (here at half
+its iteration cap, :class:`ClassicalSettings`). The pipeline
 refines the RANSAC pose with its own ICP and judges it with the same dense view check as a tracked
 pose.
 
@@ -38,11 +39,18 @@ MIN_RANSAC_INLIERS = 3
 class ClassicalSettings:
     """FPFH + RANSAC parameters: ``voxel_m`` metres (2.5 cm: the benchmark baselines' voxel, fine
     enough for close range), made coarser until each voxelised cloud keeps at most ``max_points``;
-    RANSAC's iteration cap and confidence, its seed."""
+    RANSAC's iteration cap and confidence, its seed.
+
+    The iteration cap is what a low-overlap pair costs: there RANSAC never reaches its confidence and
+    runs to the cap (kitchen 10-30 %: 100 000 iterations 430 ms, 20 000 190 ms). 50 000 instead of
+    Open3D's tutorial 100 000 (``bench classical-caps``, docs/latency.md): 150 ms less on the pairs
+    that need the second opinion, and over three seeds 95 -> 92 of 108 desk and 39 -> 45 of 168
+    kitchen low-overlap poses right (a seed moves either by up to 5); fewer points instead (4 000)
+    cost the desk more (34 -> 30 of 36)."""
 
     voxel_m: float = 0.025
     max_points: int = 6000
-    max_iterations: int = 100000
+    max_iterations: int = 50000
     confidence: float = 0.999
     seed: int = 0
 
