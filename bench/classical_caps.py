@@ -1,7 +1,7 @@
 """What the classical second opinion's caps cost and buy: its time and how often it is right.
 
     dinoreg-edge bench classical-caps PAIRS.json [--max-points 6000 --max-points 4000]
-        [--max-iterations 100000 --max-iterations 20000] [--bin 3DLoMatch]
+        [--max-iterations 100000 --max-iterations 20000] [--bin 3DLoMatch] [--seed 0]
 
 FPFH + RANSAC's cost grows with the points of the voxelised clouds (:mod:`runtime.classical`: the
 voxel grows by 1.25 until neither cloud keeps more than ``max_points``) and, where few matches are
@@ -10,7 +10,8 @@ right (low overlap), with RANSAC's iteration cap, which it then runs to. For eve
 its FPFH + RANSAC, its ICP from the RANSAC pose (:meth:`runtime.pipeline.Registrar.refine_classical`)
 - is timed and scored against the pair's ground truth: right (RMSE < 0.2 m) and fine (RRE < 2 deg,
 RTE < 5 cm), whatever the verifier would say. The caps alternate in order from pair to pair, so
-that a slow spell of a shared machine does not fall on one of them. Prints JSON and a table per bin
+that a slow spell of a shared machine does not fall on one of them. RANSAC is seeded (``--seed``): a
+few pairs of a bin change outcome from one seed to the next, so compare caps over several seeds. Prints JSON and a table per bin
 and cap: pairs right, fine, p50 / p90 of the classical stage and of the ICP after it.
 """
 
@@ -39,16 +40,20 @@ def classical_caps(
     pairs_path: Path,
     root: Path | None = None,
     caps: tuple[int, ...] = (6000, 4000),
-    iterations: tuple[int, ...] = (100000,),
+    iterations: tuple[int, ...] = (),
     bins: tuple[str, ...] = (),
     bundle: Path = MODELS_DIR / "default-int8",
     threads: int = 2,
     json_out: Path | None = None,
+    seed: int = 0,
 ) -> dict[str, Any]:
     """Per bin and caps (points, iterations): pairs right / fine, and the classical candidate's time."""
     if not caps or any(c < 100 for c in caps):
         raise InputError(f"--max-points: expected caps of at least 100 points, got {list(caps)}")
-    if not iterations or any(i < 1 for i in iterations):
+    from dinoreg_edge.runtime.classical import ClassicalSettings
+
+    iterations = iterations or (ClassicalSettings().max_iterations,)  # the runtime's
+    if any(i < 1 for i in iterations):
         raise InputError(f"--max-iterations: expected caps of at least 1 iteration, got {list(iterations)}")
     variants = [(int(c), int(i)) for c in caps for i in iterations]
     pin_threads(threads)
@@ -72,7 +77,7 @@ def classical_caps(
         registrar.icp_target(ref)  # built once, outside the timed stages (a stream has it already)
         eval_cloud = M.rmse_source_cloud(pair.src_depth, spec.K)
         for cap, its in variants if n % 2 else variants[::-1]:
-            settings = dataclasses.replace(registrar.classical, max_points=cap, max_iterations=its)
+            settings = dataclasses.replace(registrar.classical, max_points=cap, max_iterations=its, seed=seed)
             t1 = time.perf_counter()
             estimate = classical_estimate(registrar.dense_points(ref), registrar.dense_points(src), settings)
             t2 = time.perf_counter()
@@ -119,6 +124,7 @@ def classical_caps(
         "threads": threads,
         "caps": list(caps),
         "iterations": list(iterations),
+        "seed": seed,
         "summary": summary,
         "rows": rows,
     }

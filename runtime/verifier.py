@@ -247,7 +247,9 @@ class PoseVerifier:
         if p >= self.threshold:
             return None
         x, terms = evidence.features(), self._terms(evidence)
-        against = sorted(terms, key=terms.__getitem__)[:2]
+        # name what weighs against the pose: a feature the fit gave no weight says nothing either way
+        weighed = [k for k in terms if self.weights[k] != 0.0] or list(terms)
+        against = sorted(weighed, key=terms.__getitem__)[:2]
         told = ", ".join(f"{k} {x[k]:.3g}" for k in against)
         return (
             f"not accepted: the verifier gives p(right) {p:.2f} (at least {self.threshold:.2f}); most against: "

@@ -14,6 +14,7 @@ from realdata import REDKITCHEN, require
 
 from dinoreg_edge.data.pairs import write_pairs
 from dinoreg_edge.errors import InputError
+from dinoreg_edge.runtime.classical import ClassicalSettings
 
 
 def _pairs_file(tmp_path, frames=((0, 40), (100, 140))):
@@ -36,7 +37,12 @@ def test_each_cap_is_scored_on_the_same_pairs_against_the_ground_truth(tmp_path,
 
     out = tmp_path / "caps.json"
     result = classical_caps(_pairs_file(tmp_path), caps=(6000, 3000), json_out=out)
-    assert json.loads(out.read_text())["caps"] == [6000, 3000]
+    written = json.loads(out.read_text())
+    assert (
+        written["caps"] == [6000, 3000]
+        and written["iterations"] == [ClassicalSettings().max_iterations]
+        and written["seed"] == 0
+    )
     by_cap = {s["cap"]: s for s in result["summary"]}
     assert set(by_cap) == {6000, 3000} and all(s["pairs"] == 2 for s in by_cap.values())
     assert by_cap[6000]["right"] == 2  # these overlapping kitchen pairs register classically
@@ -56,3 +62,14 @@ def test_bad_caps_and_empty_bins_are_named(tmp_path) -> None:
         classical_caps(path, iterations=(0,))
     with pytest.raises(InputError, match="no pair in the bins 3DLoMatch"):
         classical_caps(path, bins=("3DLoMatch",))
+
+
+def test_the_cli_names_the_runtimes_iteration_cap() -> None:
+    import inspect
+
+    from dinoreg_edge.cli.bench.classical_caps import command
+
+    help_text = str(inspect.signature(command).parameters["max_iterations"].default) + str(
+        inspect.signature(command).parameters["max_iterations"].annotation
+    )
+    assert f"the runtime's, {ClassicalSettings().max_iterations}" in help_text

@@ -118,6 +118,10 @@ def test_monotone_weights_keep_their_signs_where_a_free_fit_learns_a_shortcut() 
     worse = _evidence(free_space=0.02, dense_fit=0.03)  # the surfaces barely meet
     assert free.probability(worse) > free.probability(good)
     assert mono.probability(worse) <= mono.probability(good)
+    # a refusal names what weighs against the pose, never a feature the fit gave no weight
+    reason = mono.rejection(_evidence(free_space=0.4, dense_fit=0.03))
+    named = [k for k in FEATURES if f" {k} " in reason]
+    assert named and all(mono.weights[k] != 0.0 for k in named), reason
     with pytest.raises(ValueError, match="signs: expected 2 entries, got 1"):
         fit_logistic(np.zeros((4, 2)), np.r_[0.0, 1.0, 0.0, 1.0], signs=(1,))
 

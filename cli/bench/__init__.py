@@ -27,6 +27,7 @@ BENCH_COMMANDS: dict[str, str] = {
     "calibrate-neighbors": "calibrate_neighbors",
     "classical-caps": "classical_caps",
     "classical-memory": "classical_memory",
+    "focal-sweep": "focal_sweep",
     "forward-pass": "forward_pass",
     "geometry-speed": "geometry_speed",
     "icp-from-ground-truth": "icp_from_ground_truth",

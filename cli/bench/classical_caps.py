@@ -23,7 +23,7 @@ def command(
     max_iterations: Annotated[
         list[int] | None,
         typer.Option(
-            "--max-iterations", help="A RANSAC iteration cap to compare (repeatable; default 100000, the runtime's)."
+            "--max-iterations", help="A RANSAC iteration cap to compare (repeatable; default the runtime's, 50000)."
         ),
     ] = None,
     bins: Annotated[
@@ -32,6 +32,7 @@ def command(
     bundle: BundleDir = MODELS_DIR / "default-int8",
     threads: Threads = 2,
     json_out: JsonOut = None,
+    seed: Annotated[int, typer.Option("--seed", help="RANSAC's seed (compare caps over several).")] = 0,
 ) -> None:
     """Time and recall of the classical candidate (FPFH + RANSAC + ICP) at each point and iteration cap, on the same pairs."""
     from dinoreg_edge.bench.classical_caps import classical_caps
@@ -40,9 +41,10 @@ def command(
         pairs,
         root,
         tuple(max_points or (6000, 4000)),
-        tuple(max_iterations or (100000,)),
+        tuple(max_iterations or ()),
         tuple(bins or ()),
         bundle,
         threads,
         json_out,
+        seed,
     )
