@@ -49,7 +49,7 @@ RUNTIME_ORDER = ("learned", "learned_s1", "classical")
 DEFAULT_EVIDENCE = "frames+matches"  # docs/acceptance.md: the frames alone kept fewer right poses
 # how the weights are fitted: within runtime.verifier.FEATURE_SIGNS ("monotone") or unconstrained ("free")
 WEIGHT_MODES = ("monotone", "free")
-DEFAULT_WEIGHTS = "monotone"  # docs/acceptance.md: no mirror image through, as many right poses on unseen scenes
+DEFAULT_WEIGHTS = "free"  # docs/acceptance.md: monotone kept the unseen desk's right answers but lost the kitchen's
 L2_PENALTY = 1e-2
 
 

@@ -100,10 +100,10 @@ FEATURES = (
     "free_per_consistent",
 )
 # the direction in which each feature speaks for a pose: +1 more of it is better evidence, -1 less
-# is. ``bench verifier`` fits the weights within these signs (``--weights monotone``), so that no
-# accident of the calibration pairs makes worse evidence raise p(right): a free fit had given the
-# dense fit a negative weight (the planted poses that ICP locked onto a wall fit tightly), which let a
-# mirror image whose surfaces barely met (dense fit 0.03) through at p 0.98 (docs/acceptance.md)
+# is. ``bench verifier --weights monotone`` fits the weights within these signs, so that no accident
+# of the calibration pairs makes worse evidence raise p(right) (the free fit gives the dense fit a
+# negative weight: the planted poses that ICP locked onto a wall fit tightly). Measured, it kept the
+# unseen desk's right answers and lost the kitchen's, so the default fit is free (docs/acceptance.md)
 FEATURE_SIGNS = {
     "log_free_space": -1,
     "log_consistent": 1,

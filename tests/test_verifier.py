@@ -172,7 +172,7 @@ def test_a_verifier_of_the_frames_alone_reads_no_correspondence_and_round_trips(
     assert v.probability(supported) == v.probability(unsupported)
     full = fit_verifier(right + wrong, 0.02, features=EVIDENCE_SETS["frames+matches"], weights="free")
     assert full.features == FEATURES and full.weights["log_inliers"] < 0  # these rows teach the opposite
-    monotone = fit_verifier(right + wrong, 0.02, features=EVIDENCE_SETS["frames+matches"])
+    monotone = fit_verifier(right + wrong, 0.02, features=EVIDENCE_SETS["frames+matches"], weights="monotone")
     assert monotone.weights["log_inliers"] == 0.0  # which a monotone fit may not learn
     bad = v.to_json()
     bad["features"] = list(FEATURES)  # names more than it has weights for

@@ -72,10 +72,10 @@ def command(
         str,
         typer.Option(
             "--weights",
-            help="How the weights are fitted: 'monotone' (each feature may only speak for a pose in its own "
-            "direction: more free space never raises p(right)) or 'free' (unconstrained).",
+            help="How the weights are fitted: 'free' (unconstrained) or 'monotone' (each feature may only speak "
+            "for a pose in its own direction: more free space never raises p(right)).",
         ),
-    ] = "monotone",
+    ] = "free",
 ) -> None:
     """Fit the pose verifier on candidate poses of real pairs; its right-refused and wrong-accepted rates."""
     from dinoreg_edge.bench.verifier import calibrate_verifier
