@@ -28,3 +28,22 @@ def load_rgbd(scan: Path, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
     K = np.loadtxt(scan / "camera-intrinsics.txt")
     pose = np.loadtxt(scan / f"frame-{index:06d}.pose.txt")
     return color, depth, K, pose
+
+
+def scan_pairs_file(
+    scan: Path, frames: tuple[tuple[int, int], ...], path: Path, scene: str, bin_: str = "3DMatch"
+) -> Path:
+    """A pairs file of a 3DMatch-layout scan: one pair per (ref, src) frame index, T from the scan's poses."""
+    from dinoreg_edge.data.pairs import write_pairs
+
+    K = np.loadtxt(scan / "camera-intrinsics.txt")
+
+    def side(k: int) -> dict:
+        return {"color": str(scan / f"frame-{k:06d}.color.jpg"), "depth": str(scan / f"frame-{k:06d}.depth.png")}
+
+    pairs = []
+    for i, j in frames:
+        pi, pj = (np.loadtxt(scan / f"frame-{k:06d}.pose.txt") for k in (i, j))
+        T = (np.linalg.inv(pi) @ pj).tolist()
+        pairs.append({"ref": side(i), "src": side(j), "T": T, "overlap": 0.5, "bin": bin_, "scene": scene})
+    return write_pairs({"K": K.tolist(), "pairs": pairs, "params": {}}, path)

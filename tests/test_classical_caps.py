@@ -8,28 +8,15 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
-from realdata import REDKITCHEN, require
+from realdata import REDKITCHEN, require, scan_pairs_file
 
-from dinoreg_edge.data.pairs import write_pairs
 from dinoreg_edge.errors import InputError
 from dinoreg_edge.runtime.classical import ClassicalSettings
 
 
 def _pairs_file(tmp_path, frames=((0, 40), (100, 140))):
-    scan = require(REDKITCHEN)
-    K = np.loadtxt(scan / "camera-intrinsics.txt")
-
-    def side(k: int) -> dict:
-        return {"color": str(scan / f"frame-{k:06d}.color.jpg"), "depth": str(scan / f"frame-{k:06d}.depth.png")}
-
-    pairs = []
-    for i, j in frames:
-        pi, pj = (np.loadtxt(scan / f"frame-{k:06d}.pose.txt") for k in (i, j))
-        T = (np.linalg.inv(pi) @ pj).tolist()
-        pairs.append({"ref": side(i), "src": side(j), "T": T, "overlap": 0.5, "bin": "3DMatch", "scene": "redkitchen"})
-    return write_pairs({"K": K.tolist(), "pairs": pairs, "params": {}}, tmp_path / "pairs.json")
+    return scan_pairs_file(require(REDKITCHEN), frames, tmp_path / "pairs.json", "redkitchen")
 
 
 def test_each_cap_is_scored_on_the_same_pairs_against_the_ground_truth(tmp_path, capsys) -> None:

@@ -7,29 +7,16 @@ and empty bins are one clear error.
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
-from realdata import DATA, require
+from realdata import DATA, require, scan_pairs_file
 
-from dinoreg_edge.data.pairs import write_pairs
 from dinoreg_edge.errors import InputError
 
 ICL = DATA / "icl-livingroom-kt2"
 
 
 def _icl_pairs(tmp_path, frames=((240, 284), (252, 288), (256, 284))):
-    scan = require(ICL)
-    K = np.loadtxt(scan / "camera-intrinsics.txt")
-
-    def side(k: int) -> dict:
-        return {"color": str(scan / f"frame-{k:06d}.color.jpg"), "depth": str(scan / f"frame-{k:06d}.depth.png")}
-
-    pairs = []
-    for i, j in frames:
-        pi, pj = (np.loadtxt(scan / f"frame-{k:06d}.pose.txt") for k in (i, j))
-        T = (np.linalg.inv(pi) @ pj).tolist()
-        pairs.append({"ref": side(i), "src": side(j), "T": T, "overlap": 0.5, "bin": "3DMatch", "scene": "icl"})
-    return write_pairs({"K": K.tolist(), "pairs": pairs, "params": {}}, tmp_path / "icl.json")
+    return scan_pairs_file(require(ICL), frames, tmp_path / "icl.json", "icl")
 
 
 def test_the_rendered_room_agrees_with_its_published_focal_length(tmp_path) -> None:
