@@ -2,12 +2,14 @@
 
     dinoreg-edge bench verifier [--bundle models/default-int8] [--per-bin 15] [--unrelated 12]
         [--rows-out ROWS.json | --rows-in ROWS.json] [--json-out OUT.json] [--write-bundle]
+        [--evidence frames|frames+matches] [--weights free|monotone]
 
 The rows (:mod:`bench.verifier_rows`): every candidate pose of every pair, with its evidence and
 whether it is right. The verifier is a logistic regression of ``right`` on the standardised
 evidence (:data:`runtime.verifier.FEATURES`), fitted on the ``calibration`` split by L-BFGS on the
 L2-penalised log-loss (scipy.optimize: nine weights need no machine-learning library), classes
-weighted equally. Its threshold is the lowest p at which at most ``--max-false-accept`` of the
+weighted equally; ``--weights monotone`` bounds each weight to its feature's sign
+(:data:`runtime.verifier.FEATURE_SIGNS`). Its threshold is the lowest p at which at most ``--max-false-accept`` of the
 calibration split's wrong runtime candidates (of pairs of different places, and wrong candidates of
 true pairs) and at most 1 % of its deliberately misregistered poses are accepted.
 
