@@ -44,7 +44,7 @@ class ClassicalSettings:
     The iteration cap is what a low-overlap pair costs: there RANSAC never reaches its confidence and
     runs to the cap (kitchen 10-30 %: FPFH + RANSAC 647 ms p50 at 100 000, 404 ms at 20 000). 50 000 instead of
     Open3D's tutorial 100 000 (``bench classical-caps``, docs/latency.md): 150 ms less on the pairs
-    that need the second opinion, and over three seeds 95 -> 92 of 108 desk and 39 -> 45 of 168
+    that need the second opinion, and over three seeds 94 -> 92 of 108 desk and 39 -> 45 of 168
     kitchen low-overlap poses right (a seed moves either by up to 5); fewer points instead (4 000)
     cost the desk more (34 -> 30 of 36)."""
 
