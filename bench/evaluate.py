@@ -19,6 +19,7 @@ plus ``bin``, ``method``, ``scenes``, ``pair_mean`` and ``per_scene`` blocks and
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import time
@@ -197,6 +198,23 @@ def select_pairs(
     return pairs
 
 
+def with_focal_scale(pairs: Sequence[PairSpec], scale: float) -> list[PairSpec]:
+    """The pairs with fx and fy of each K (3, 3) times ``scale`` (principal point kept): what a camera whose
+    focal length is off by that factor reports. Everything downstream - the clouds, the images' mapping,
+    the metric's source cloud - then uses it (``bench focal-sweep`` finds the scale a scan agrees on)."""
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0.5 <= float(scale) <= 2.0:
+        raise InputError(f"--focal-scale: expected a factor in [0.5, 2], got {scale!r}")
+    if float(scale) == 1.0:
+        return list(pairs)
+    out = []
+    for p in pairs:
+        K = np.array(p.K, dtype=np.float64)
+        K[0, 0] *= float(scale)
+        K[1, 1] *= float(scale)
+        out.append(dataclasses.replace(p, K=K))
+    return out
+
+
 def run_benchmark(
     pairs_path: str | Path,
     root: str | Path | None = None,
@@ -206,6 +224,7 @@ def run_benchmark(
     seed: int = 0,
     threads: int = 2,
     progress: ProgressFn | None = None,
+    focal_scale: float = 1.0,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Run ``method`` on the pairs of a pairs file.
 
@@ -219,6 +238,7 @@ def run_benchmark(
         limit: evaluate a fixed-seed random sample of this many pairs (``seed``).
         threads: CPU threads the method runs on.
         progress: ``progress(done, total)`` after each pair.
+        focal_scale: every pair's fx and fy times this (:func:`with_focal_scale`; 1: the file's intrinsics).
 
     Returns:
         (summary dict, per-pair rows). See the module docstring for the keys.
@@ -229,7 +249,7 @@ def run_benchmark(
         raise InputError(f"--threads must be a positive integer, got {threads!r}")
     pin_threads(int(threads))
     pf = load_pairs(pairs_path, root)
-    chosen = select_pairs(pf.pairs, bin, limit, seed)
+    chosen = with_focal_scale(select_pairs(pf.pairs, bin, limit, seed), focal_scale)
     label, fn = _make_method(method, int(threads))
 
     results: list[M.PairMetrics] = []
@@ -301,6 +321,7 @@ def run_benchmark(
             "root": str(pf.root),
             "limit": limit,
             "seed": seed,
+            "focal_scale": float(focal_scale),
             "threads": int(threads),
             "pairs_in_file": len(pf.pairs),
         },

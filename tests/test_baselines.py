@@ -203,3 +203,18 @@ def test_bench_can_apply_the_bundles_acceptance_rule(tiny_pairs, tiny_bundle, tm
         bench_command(tiny_pairs, bundle=bundle, acceptance="on")
     bench_command(tiny_pairs, bundle=bundle, acceptance="bundle", limit=1, json_out=tmp_path / "a.json")
     assert E.read_runs(tmp_path / "a.json")[0]["method"] == f"bundle:{bundle} refine=icp acceptance=bundle"
+
+
+def test_focal_scale_scales_fx_and_fy_only_and_is_recorded(tiny_pairs):
+    from dinoreg_edge.data.pairs import load_pairs
+
+    pairs = load_pairs(tiny_pairs).pairs
+    scaled = E.with_focal_scale(pairs, 0.97)
+    for a, b in zip(pairs, scaled):
+        assert b.K[0, 0] == pytest.approx(0.97 * a.K[0, 0]) and b.K[1, 1] == pytest.approx(0.97 * a.K[1, 1])
+        assert np.array_equal(b.K[:, 2], a.K[:, 2]) and np.array_equal(b.T, a.T) and b.ref_depth == a.ref_depth
+    assert all(x is y for x, y in zip(E.with_focal_scale(pairs, 1.0), pairs))  # the file's own intrinsics
+    with pytest.raises(InputError, match="--focal-scale: expected a factor in \\[0.5, 2\\], got 3"):
+        E.with_focal_scale(pairs, 3)
+    summary, _ = E.run_benchmark(tiny_pairs, method=("baseline", "sift"), bin="3DLoMatch", focal_scale=0.97)
+    assert summary["settings"]["focal_scale"] == 0.97

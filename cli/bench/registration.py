@@ -55,6 +55,14 @@ def command(
     json_out: JsonOut = None,
     threads: Threads = 2,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the --limit sample.")] = 0,
+    focal_scale: Annotated[
+        float,
+        typer.Option(
+            "--focal-scale",
+            help="Every pair's fx and fy times this (what a camera whose focal length is that far off reports; "
+            "`bench focal-sweep` finds the one a scan's depth and poses agree on).",
+        ),
+    ] = 1.0,
 ) -> None:
     """Registration metrics of bundles, checkpoints and baselines on a pairs file (3DMatch protocol).
 
@@ -91,7 +99,11 @@ def command(
         for b in bins:
             label = " ".join(str(x) for x in method) + (f" [{b}]" if b else "")
             with progress(label, "pairs") as report:
-                runs.append(run_benchmark(pairs, root, method, b, limit, seed, threads, progress=report))
+                runs.append(
+                    run_benchmark(
+                        pairs, root, method, b, limit, seed, threads, progress=report, focal_scale=focal_scale
+                    )
+                )
     console = Console(width=None if sys.stdout.isatty() else 200)
     title = runs[0][0]["method"] if len(runs) == 1 else f"{len(chosen)} method(s) x {len(bins)} bin(s)"
     console.print(format_table([r[0] for r in runs], title=escape(f"{title} on {pairs}")))
