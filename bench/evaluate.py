@@ -199,20 +199,16 @@ def select_pairs(
 
 
 def with_focal_scale(pairs: Sequence[PairSpec], scale: float) -> list[PairSpec]:
-    """The pairs with fx and fy of each K (3, 3) times ``scale`` (principal point kept): what a camera whose
+    """The pairs with fx and fy of each K (3, 3) times ``scale`` (:func:`calib.perturb.scale_focal`): what a camera whose
     focal length is off by that factor reports. Everything downstream - the clouds, the images' mapping,
     the metric's source cloud - then uses it (``bench focal-sweep`` finds the scale a scan agrees on)."""
     if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0.5 <= float(scale) <= 2.0:
         raise InputError(f"--focal-scale: expected a factor in [0.5, 2], got {scale!r}")
     if float(scale) == 1.0:
         return list(pairs)
-    out = []
-    for p in pairs:
-        K = np.array(p.K, dtype=np.float64)
-        K[0, 0] *= float(scale)
-        K[1, 1] *= float(scale)
-        out.append(dataclasses.replace(p, K=K))
-    return out
+    from dinoreg_edge.calib.perturb import scale_focal
+
+    return [dataclasses.replace(p, K=scale_focal(p.K, float(scale))) for p in pairs]
 
 
 def run_benchmark(

@@ -39,6 +39,7 @@ def focal_sweep(
         raise InputError(f"--scale: expected focal scales in [0.5, 2], got {list(scales)}")
     if limit < 1:
         raise InputError(f"--limit: expected at least 1 pair per bin, got {limit}")
+    from dinoreg_edge.calib.perturb import scale_focal
     from dinoreg_edge.data.pairs import load_pairs, read_pair
     from dinoreg_edge.runtime.view_check import DepthView, view_agreement
 
@@ -56,9 +57,7 @@ def focal_sweep(
         for s in scales:
             free = []
             for pair in pairs:
-                K = pair.K.copy()
-                K[0, 0] *= s
-                K[1, 1] *= s
+                K = scale_focal(pair.K, s)
                 ref, src = DepthView.from_rgbd(None, pair.ref_depth, K), DepthView.from_rgbd(None, pair.src_depth, K)
                 if ref is not None and src is not None:
                     free.append(view_agreement(ref, src, pair.T).free_space)

@@ -44,17 +44,24 @@ def random_unit_vector(rng: RngLike) -> np.ndarray:
             return v / n
 
 
+def scale_focal(K: np.ndarray, factor: float | Sequence[float]) -> np.ndarray:
+    """A copy of K (3, 3) with fx, fy times ``factor`` (one number or (x, y)); skew scales with fx, the
+    principal point stays."""
+    f = np.broadcast_to(np.asarray(factor, dtype=np.float64), (2,))
+    K = np.array(K, dtype=np.float64)
+    K[0, 0] *= f[0]
+    K[0, 1] *= f[0]
+    K[1, 1] *= f[1]
+    return K
+
+
 def perturb_focal(camera: Camera, relative: float | Sequence[float]) -> Camera:
     """Camera with fx, fy scaled by (1 + relative): 0.02 = focal lengths 2 % too long.
 
     ``relative`` may be one number or (rel_x, rel_y). Skew scales with fx.
     """
     rel = np.broadcast_to(np.asarray(relative, dtype=np.float64), (2,))
-    K = np.array(camera.K)
-    K[0, 0] *= 1.0 + rel[0]
-    K[0, 1] *= 1.0 + rel[0]
-    K[1, 1] *= 1.0 + rel[1]
-    return camera.replace(K=K)
+    return camera.replace(K=scale_focal(camera.K, 1.0 + rel))
 
 
 def perturb_principal_point(camera: Camera, pixels: float | Sequence[float], rng: RngLike | None = None) -> Camera:
