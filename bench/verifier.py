@@ -9,8 +9,8 @@ whether it is right. The verifier is a logistic regression of ``right`` on the s
 evidence (:data:`runtime.verifier.FEATURES`), fitted on the ``calibration`` split by L-BFGS on the
 L2-penalised log-loss (scipy.optimize: nine weights need no machine-learning library), classes
 weighted equally; ``--weights monotone`` bounds each weight to its feature's sign
-(:data:`runtime.verifier.FEATURE_SIGNS`). Its threshold is the lowest p at which at most ``--max-false-accept`` of the
-calibration split's wrong runtime candidates (of pairs of different places, and wrong candidates of
+(:data:`runtime.verifier.FEATURE_SIGNS`). Its threshold is the lowest p at which at most
+``--max-false-accept`` of the calibration split's wrong runtime candidates (of pairs of different places, and wrong candidates of
 true pairs) and at most 1 % of its deliberately misregistered poses are accepted.
 
 It is rated on the ``test`` split (the validation splits' frames, which neither the model nor the
@@ -118,6 +118,14 @@ def fit_logistic(
     return theta[:-1], float(theta[-1])
 
 
+def weight_signs(weights: str, features: tuple[str, ...]) -> tuple[int, ...] | None:
+    """The sign bounds of ``features`` for ``weights`` (a :data:`WEIGHT_MODES` name): their
+    :data:`FEATURE_SIGNS` for 'monotone', None (unbounded) for 'free'; InputError otherwise."""
+    if weights not in WEIGHT_MODES:
+        raise InputError(f"--weights {weights!r}: expected one of {', '.join(WEIGHT_MODES)}")
+    return tuple(FEATURE_SIGNS[k] for k in features) if weights == "monotone" else None
+
+
 def is_planted(row: dict[str, Any]) -> bool:
     """Whether the row is a deliberately misregistered pose (not a candidate the runtime makes)."""
     return row.get("kind") == "true" and row.get("pose") not in RUNTIME_ORDER + ("gt", "lgr", "ransac")
@@ -136,11 +144,9 @@ def fit_verifier(
     poses pass: the planted poses are many and mostly far off, so a share of all wrong poses together
     would let the hard cases through. ``features``: the evidence it reads (:data:`EVIDENCE_SETS`);
     ``weights``: 'monotone' keeps each weight's sign as :data:`FEATURE_SIGNS` says, 'free' does not."""
-    if weights not in WEIGHT_MODES:
-        raise InputError(f"--weights {weights!r}: expected one of {', '.join(WEIGHT_MODES)}")
+    signs = weight_signs(weights, features)
     X, y = feature_matrix(rows, features), np.array([bool(r["right"]) for r in rows])
     mean, scale = X.mean(axis=0), X.std(axis=0) + 1e-6
-    signs = tuple(FEATURE_SIGNS[k] for k in features) if weights == "monotone" else None
     w, b = fit_logistic((X - mean) / scale, y.astype(np.float64), signs=signs)
     names = list(features)
     draft = PoseVerifier(dict(zip(names, w)), dict(zip(names, mean)), dict(zip(names, scale)), b, 0.5)
@@ -370,8 +376,7 @@ def calibrate_verifier(
     if evidence not in EVIDENCE_SETS:
         raise InputError(f"--evidence {evidence!r}: expected one of {', '.join(EVIDENCE_SETS)}")
     features = EVIDENCE_SETS[evidence]
-    if weights not in WEIGHT_MODES:
-        raise InputError(f"--weights {weights!r}: expected one of {', '.join(WEIGHT_MODES)}")
+    weight_signs(weights, features)  # checked before any pair is measured
     if leave_out is not None and leave_out not in SCENES:
         raise InputError(f"--leave-out {leave_out!r}: expected one of {', '.join(SCENES)}")
     if rule_from is not None:  # checked before the measurement, not after it
@@ -417,7 +422,10 @@ def calibrate_verifier(
         source = f"--rows-in {rows_in}" if rows_in else f"--per-bin {per_bin} --unrelated {unrelated} --seed {seed}"
         fold = "" if leave_out is None else f" --leave-out {leave_out}"
         base = "" if rule_from is None else f" --rule-from {rule_from}"
-        command = f"dinoreg-edge bench verifier --bundle {bundle} {source}{fold}{base} --evidence {evidence} --weights {weights} --write-bundle"
+        command = (
+            f"dinoreg-edge bench verifier --bundle {bundle} {source}{fold}{base} --evidence {evidence} "
+            f"--weights {weights} --write-bundle"
+        )
         write_verifier(bundle, verifier, result["test"]["verifier"], command, rule_from)
     emit(result, _table(result["test_pairs"], list(judges)), _HEADER, json_out)
     return result
