@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from dinoreg_edge.bench.common import emit
+from dinoreg_edge.bench.evaluate import binned_pairs
 from dinoreg_edge.core import metrics as M
 from dinoreg_edge.core.threads import pin_threads
 from dinoreg_edge.data.locations import MODELS_DIR
@@ -62,9 +63,7 @@ def classical_caps(
     from dinoreg_edge.runtime.pipeline import Registrar
 
     pf = load_pairs(pairs_path, root)
-    specs = [p for p in pf.pairs if p.bin is not None and (not bins or p.bin in bins)]
-    if not specs:
-        raise InputError(f"{pairs_path}: no pair in the bins {', '.join(bins) or 'of the file'}")
+    specs = binned_pairs(pf.pairs, bins, pairs_path)
     registrar = Registrar(bundle, threads=threads, fallback="off")
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()

@@ -198,6 +198,15 @@ def select_pairs(
     return pairs
 
 
+def binned_pairs(pairs: Sequence[PairSpec], bins: Sequence[str], where: str | Path) -> list[PairSpec]:
+    """The pairs of a bin among ``bins`` (every binned pair when empty); InputError naming ``where``
+    (the pairs file) when none is."""
+    chosen = [p for p in pairs if p.bin is not None and (not bins or p.bin in bins)]
+    if not chosen:
+        raise InputError(f"{where}: no pair in the bins {', '.join(bins) or 'of the file'}")
+    return chosen
+
+
 def with_focal_scale(pairs: Sequence[PairSpec], scale: float) -> list[PairSpec]:
     """The pairs with fx and fy of each K (3, 3) times ``scale`` (:func:`calib.perturb.scale_focal`): what a camera whose
     focal length is off by that factor reports. Everything downstream - the clouds, the images' mapping,

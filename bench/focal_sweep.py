@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from dinoreg_edge.bench.common import emit
+from dinoreg_edge.bench.evaluate import binned_pairs
 from dinoreg_edge.errors import InputError
 
 DEFAULT_SCALES = tuple(round(0.9 + 0.02 * k, 2) for k in range(11))  # 0.90 ... 1.10
@@ -45,11 +46,8 @@ def focal_sweep(
 
     pf = load_pairs(pairs_path, root)
     by_bin: dict[str, list[Any]] = {}
-    for spec in pf.pairs:
-        if spec.bin is not None and (not bins or spec.bin in bins):
-            by_bin.setdefault(spec.bin, []).append(spec)
-    if not by_bin:
-        raise InputError(f"{pairs_path}: no pair in the bins {', '.join(bins) or 'of the file'}")
+    for spec in binned_pairs(pf.pairs, bins, pairs_path):
+        by_bin.setdefault(spec.bin, []).append(spec)
     summary = []
     for bin_, specs in sorted(by_bin.items()):
         chosen = [specs[int(k)] for k in np.linspace(0, len(specs) - 1, min(limit, len(specs)))]
