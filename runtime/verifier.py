@@ -9,6 +9,9 @@ classical FPFH + RANSAC pose - is judged the same way (docs/design.md, step 11).
   small, and its two extra blurs cost a stream 4 ms a frame);
 * the learned correspondences (when the model got that far): the share and the number within the
   acceptance radius under the pose, and the mean matching confidence of those;
+* the handedness of those correspondences (:mod:`runtime.mirror_check`): how much better a
+  reflection fits them than a rigid motion - the one cue here that tells a view from its mirror
+  image, which a rigid pose can meet well in every other respect;
 * the dense clouds: the share of the source's ICP cloud with a reference point within a few
   centimetres under the pose (how tightly the surfaces meet), and the RMSE of those partners.
 
@@ -36,6 +39,7 @@ import numpy as np
 
 from dinoreg_edge.core.transforms import transform_points
 from dinoreg_edge.errors import ConfigError
+from dinoreg_edge.runtime.mirror_check import mirror_support
 from dinoreg_edge.runtime.view_check import DepthView, view_agreement
 
 DENSE_FIT_RADIUS_M = 0.025  # a source point "meets" the reference surface within this (Kinect noise ~1-2 cm)
@@ -55,6 +59,9 @@ class PoseEvidence:
         dense_fit: share of the source's dense points within :data:`DENSE_FIT_RADIUS_M` of a
             reference point.
         dense_rmse: RMSE of those partners over the radius (0 when none).
+        mirror_rigid: log((reflection's support + 1) / (rigid motion's support + 1)) of the learned
+            correspondences (:class:`runtime.mirror_check.MirrorSupport`; 0 with none): > 0 where
+            they look like a mirror image. The same for every pose of one set of correspondences.
     """
 
     free_space: float
@@ -66,6 +73,7 @@ class PoseEvidence:
     inlier_confidence: float
     dense_fit: float
     dense_rmse: float
+    mirror_rigid: float
 
     def features(self) -> dict[str, float]:
         """The verifier's inputs by name (:data:`FEATURES`). Shares enter as logarithms (a floor keeps
@@ -82,6 +90,7 @@ class PoseEvidence:
             "log_dense_fit": float(np.log(self.dense_fit + 0.01)),
             "dense_rmse": float(self.dense_rmse),
             "free_per_consistent": float(log_free - log_consistent),
+            "log_mirror_rigid": float(self.mirror_rigid),
         }
 
     def to_json(self) -> dict[str, float]:
@@ -98,6 +107,7 @@ FEATURES = (
     "log_dense_fit",
     "dense_rmse",
     "free_per_consistent",
+    "log_mirror_rigid",
 )
 # the direction in which each feature speaks for a pose: +1 more of it is better evidence, -1 less
 # is. ``bench verifier --weights monotone`` fits the weights within these signs, so that no accident
@@ -114,10 +124,11 @@ FEATURE_SIGNS = {
     "log_dense_fit": 1,
     "dense_rmse": -1,
     "free_per_consistent": -1,
+    "log_mirror_rigid": -1,
 }
 # what the learned correspondences say about a pose: it depends on the model that made them, so it
 # means less on a scene the model never saw, and it weighs a classical pose by its agreement with them
-MATCH_FEATURES = ("log_inlier_ratio", "log_inliers", "inlier_confidence")
+MATCH_FEATURES = ("log_inlier_ratio", "log_inliers", "inlier_confidence", "log_mirror_rigid")
 # what the two frames alone say about a pose: the same for any model and any candidate
 FRAME_FEATURES = tuple(k for k in FEATURES if k not in MATCH_FEATURES)
 # the evidence a verifier may be fitted on (``bench verifier --evidence``), by name
@@ -144,9 +155,10 @@ def pose_evidence(
             evenly spaced rows are used).
     """
     agreement = view_agreement(ref_view, src_view, T)
-    ratio, count, confidence = 0.0, 0, 0.0
+    ratio, count, confidence, mirror = 0.0, 0, 0.0, 0.0
     if correspondences is not None and len(correspondences[2]):
         ref_pts, src_pts, scores = correspondences
+        mirror = _handedness(correspondences, acceptance_radius_m)
         residual = np.linalg.norm(transform_points(T, np.asarray(src_pts, np.float64)) - ref_pts, axis=1)
         inlier = residual < acceptance_radius_m
         count = int(inlier.sum())
@@ -163,7 +175,24 @@ def pose_evidence(
         confidence,
         fit,
         rmse,
+        mirror,
     )
+
+
+# (the correspondences' three arrays, radius, log ratio) of the last call, one tuple so that a reader
+# sees one consistent entry
+_last_handedness: list[tuple[tuple, float, float]] = [((), 0.0, 0.0)]
+
+
+def _handedness(correspondences: tuple[np.ndarray, np.ndarray, np.ndarray], radius_m: float) -> float:
+    """:func:`runtime.mirror_check.mirror_support`'s log ratio; a pair's candidates share one set of
+    correspondences, so the last answer is kept (the arrays compared by identity; 5-10 ms a call)."""
+    arrays, radius, ratio = _last_handedness[0]
+    same = len(arrays) == 3 and all(a is b for a, b in zip(arrays, correspondences, strict=True))
+    if not same or radius != radius_m:
+        ratio = mirror_support(*correspondences, radius_m).log_ratio
+        _last_handedness[0] = (tuple(correspondences), radius_m, ratio)
+    return float(ratio)
 
 
 def _dense_fit(tree: Any, src_cloud: np.ndarray, T: np.ndarray) -> tuple[float, float]:

@@ -8,6 +8,7 @@ manifest form and its errors; on real frames, the evidence of the ground truth a
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -34,6 +35,7 @@ def _evidence(**changes: float) -> PoseEvidence:
         inlier_confidence=0.5,
         dense_fit=0.5,
         dense_rmse=0.4,
+        mirror_rigid=-0.8,
     )
     return PoseEvidence(**{**base, **changes})
 
@@ -204,6 +206,32 @@ def test_evidence_counts_inliers_and_dense_fit_in_closed_form() -> None:
     T[2, 3] = -0.5  # the wall moved 0.5 m towards the camera: all in free space, no dense partner
     off = pose_evidence(view, view, T, None, 0.1, tree, cloud)
     assert off.dense_fit == 0.0 and off.free_space == 1.0 and off.inliers == 0 and off.inlier_ratio == 0.0
+    assert off.mirror_rigid == 0.0  # no correspondences, no handedness
+
+
+def test_evidence_reads_the_handedness_of_the_correspondences_whatever_the_pose() -> None:
+    """Correspondences that a reflection explains (x mirrored) give mirror_rigid > 0 under any pose, and
+    the same correspondences moved rigidly < 0; the verifier's weight on it is the handedness check."""
+    from dinoreg_edge.runtime.mirror_check import mirror_support
+
+    K = np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]])
+    view = DepthView.from_rgbd(None, np.full((240, 320), 2.0, np.float32), K)
+    cloud = view.points.astype(np.float64)
+    rng = np.random.default_rng(3)
+    src = rng.uniform(-1, 1, (400, 3)) + [0.0, 0.0, 2.5]
+    scores = rng.uniform(0.1, 1.0, 400)
+    mirrored = (src * [-1.0, 1.0, 1.0], src, scores)
+    rigid = (src + [0.1, 0.0, 0.0], src, scores)
+    T = np.eye(4)
+    T[0, 3] = 0.3
+    values = [
+        pose_evidence(view, view, pose, mirrored, 0.05, cKDTree(cloud), cloud).mirror_rigid for pose in (np.eye(4), T)
+    ]
+    assert values[0] == values[1] == pytest.approx(mirror_support(*mirrored, 0.05).log_ratio) and values[0] > 1.0
+    assert pose_evidence(view, view, T, rigid, 0.05, cKDTree(cloud), cloud).mirror_rigid < -1.0
+    v = _verifier(0.5, log_mirror_rigid=-2.0)
+    e = pose_evidence(view, view, np.eye(4), rigid, 0.05, cKDTree(cloud), cloud)
+    assert v.probability(dataclasses.replace(e, mirror_rigid=1.0)) < v.probability(e)
 
 
 def test_evidence_on_real_frames_separates_the_truth_from_a_shifted_pose() -> None:
