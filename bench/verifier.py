@@ -284,7 +284,8 @@ def threshold_sweep(
 
 def pose_summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per scene and bin of the true pairs, for the ground truth, LGR, the learned (ICP-refined) and the
-    classical pose: medians of the free-space share, the dense fit and the errors, and the share that
+    classical pose: medians of the free-space share, the dense fit, the inlier ratio, the handedness
+    of the correspondences (``mirror_rigid``) and the errors, and the share that
     is fine (RRE < 2 deg, RTE < 5 cm) - whether a pose agrees with the depth better than the ground
     truth does, and what ICP does to it."""
     out = []
@@ -314,6 +315,7 @@ def _medians(sel: list[dict[str, Any]]) -> dict[str, Any]:
         "free_space": median("free_space"),
         "dense_fit": median("dense_fit"),
         "inlier_ratio": median("inlier_ratio"),
+        "mirror_rigid": median("mirror_rigid"),
         "rre_deg": median("rre"),
         "rte_m": median("rte"),
         "fine": float(np.mean([r["fine"] for r in sel])),

@@ -44,6 +44,10 @@ from dinoreg_edge.runtime.view_check import DepthView, view_agreement
 
 DENSE_FIT_RADIUS_M = 0.025  # a source point "meets" the reference surface within this (Kinect noise ~1-2 cm)
 MAX_EVIDENCE_POINTS = 3000  # source points the dense fit is measured on (the ICP's source cap)
+# the handedness speaks only towards a mirror image: below this log ratio (the rigid motion's support
+# 1.65 x the reflection's) how far below says how planar the scene is (a desk: -0.3, a kitchen:
+# -0.9), not how right the pose is, and a fit that rewarded it refused more of an unseen desk's pairs
+MIRROR_RIGID_FLOOR = -0.5
 
 
 @dataclass(frozen=True)
@@ -90,7 +94,7 @@ class PoseEvidence:
             "log_dense_fit": float(np.log(self.dense_fit + 0.01)),
             "dense_rmse": float(self.dense_rmse),
             "free_per_consistent": float(log_free - log_consistent),
-            "log_mirror_rigid": float(self.mirror_rigid),
+            "log_mirror_rigid": float(max(self.mirror_rigid, MIRROR_RIGID_FLOOR)),
         }
 
     def to_json(self) -> dict[str, float]:

@@ -430,3 +430,12 @@ def test_a_view_rule_chosen_on_the_verifiers_rows_refuses_their_wrong_candidates
     assert (rule.min_inliers, rule.min_inlier_ratio) == (5, 0.25) and rule.verifier is None
     assert 0.06 <= rule.view.max_free_space < 0.12  # between the right and the wrong rows' free space
     assert all(view_rule_accepts(rule, r) == r["right"] for r in rows)
+
+
+def test_the_handedness_counts_only_towards_a_mirror_image() -> None:
+    """Below the floor a more rigid fit says how planar the scene is, not how right the pose: a desk's
+    -0.3 and a kitchen's -0.9 must weigh the same, a reflection's +0.3 less."""
+    from dinoreg_edge.runtime.verifier import MIRROR_RIGID_FLOOR
+
+    planar, rigid, mirror = (_evidence(mirror_rigid=x).features()["log_mirror_rigid"] for x in (-0.5, -2.0, 0.3))
+    assert planar == rigid == MIRROR_RIGID_FLOOR and mirror == pytest.approx(0.3)
