@@ -405,6 +405,11 @@ def calibrate_verifier(
     judges = {"verifier": by_verifier}
     if current is not None:
         judges["view_rule"] = lambda r: view_rule_accepts(current, r)
+        # a candidate policy, rated and not applied: either judge, the view rule only where the
+        # correspondences fit a rigid motion better than a reflection (docs/acceptance.md)
+        judges["verifier_or_rigid_view_rule"] = lambda r: (
+            by_verifier(r) or (view_rule_accepts(current, r) and r["mirror_rigid"] < 0.0)
+        )
     refit = view_rule_on_rows(calibration, current)
     judges["view_rule_same_rows"] = lambda r: view_rule_accepts(refit, r)
     result = {
@@ -439,6 +444,7 @@ _HEADER = (
     "pairs",
     "verifier: right / wrong / refused",
     "view rule: right / wrong / refused",
+    "verifier or view rule where the matches are rigid",
     "view rule, same rows",
     "learned right (rule off)",
     "classical right (rule off)",
@@ -457,6 +463,7 @@ def _table(entries: list[dict[str, Any]], judges: list[str]) -> list[tuple[str, 
             str(e["pairs"]),
             cell(e, "verifier"),
             cell(e, "view_rule"),
+            cell(e, "verifier_or_rigid_view_rule"),
             cell(e, "view_rule_same_rows"),
             str(e["learned_rule_off_right"]),
             str(e["classical_rule_off_right"]),

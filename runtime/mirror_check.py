@@ -25,7 +25,7 @@ import numpy as np
 MAX_CORRESPONDENCES = 1000  # the most confident correspondences the check reads
 SAMPLES = 1000  # three-point samples per handedness
 PRESCORE_POINTS = 100  # every sample is first scored on this many correspondences ...
-KEEP_SAMPLES = 50  # ... and the best of them on all (a preemptive RANSAC: 2 ms, not 30)
+KEEP_SAMPLES = 50  # ... and the best of them on all (a preemptive RANSAC: a tenth of the work)
 SEED = 0
 
 

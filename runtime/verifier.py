@@ -190,7 +190,7 @@ _last_handedness: list[tuple[tuple, float, float]] = [((), 0.0, 0.0)]
 
 def _handedness(correspondences: tuple[np.ndarray, np.ndarray, np.ndarray], radius_m: float) -> float:
     """:func:`runtime.mirror_check.mirror_support`'s log ratio; a pair's candidates share one set of
-    correspondences, so the last answer is kept (the arrays compared by identity; 5-10 ms a call)."""
+    correspondences, so the last answer is kept (the arrays compared by identity; a call is about 10 ms, docs/latency.md)."""
     arrays, radius, ratio = _last_handedness[0]
     same = len(arrays) == 3 and all(a is b for a, b in zip(arrays, correspondences, strict=True))
     if not same or radius != radius_m:
