@@ -405,10 +405,10 @@ def calibrate_verifier(
     judges = {"verifier": by_verifier}
     if current is not None:
         judges["view_rule"] = lambda r: view_rule_accepts(current, r)
-        # a candidate policy, rated and not applied: either judge, the view rule only where the
-        # correspondences fit a rigid motion better than a reflection (docs/acceptance.md)
+        # what the runtime applies: the verifier, and the view rule where the verifier refuses and the
+        # correspondences fit a rigid motion better than a reflection (AcceptanceRule.keeps_rigid_view)
         judges["verifier_or_rigid_view_rule"] = lambda r: (
-            by_verifier(r) or (view_rule_accepts(current, r) and r["mirror_rigid"] < 0.0)
+            by_verifier(r) or current.keeps_rigid_view(evidence_of(r), r["pose"].startswith("learned"))
         )
     refit = view_rule_on_rows(calibration, current)
     judges["view_rule_same_rows"] = lambda r: view_rule_accepts(refit, r)

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from dinoreg_edge.errors import ConfigError
-from dinoreg_edge.runtime.verifier import PoseVerifier
+from dinoreg_edge.runtime.verifier import PoseEvidence, PoseVerifier
 from dinoreg_edge.runtime.view_check import ViewAgreement
 
 
@@ -109,6 +109,11 @@ def _check_range(rule: object, name: str, lo: float, hi: float) -> None:
         raise ConfigError(f"acceptance {name} must be a number in [{lo:g}, {hi:g}], got {value!r}")
 
 
+# the view rule keeps a pose the verifier refused only where the correspondences' handedness log ratio
+# (runtime.mirror_check) is below this: a rigid motion fits them better than a reflection does
+RIGID_MATCHES_BELOW = 0.0
+
+
 @dataclass(frozen=True)
 class AcceptanceRule:
     """The thresholds (see the module docstring); ratios are fractions in [0, 1].
@@ -116,7 +121,9 @@ class AcceptanceRule:
     ``view``: the rule for pairs whose frames both have a depth image (RGB-D); when it is set, such
     pairs are decided by it (after ``min_inliers``) and the sparse thresholds decide the others.
     ``verifier``: the pose verifier (:mod:`runtime.verifier`); when it is set, it decides every
-    candidate pose of an RGB-D pair instead of the view rule (which then judges tracked poses only).
+    candidate pose of an RGB-D pair, and the view rule keeps only what the verifier refused where the
+    learned correspondences fit a rigid motion better than a reflection (:meth:`keeps_rigid_view`; and
+    it judges tracked poses).
     """
 
     min_inliers: int
@@ -174,6 +181,24 @@ class AcceptanceRule:
         if self.verifier is not None:
             out["verifier"] = self.verifier.to_json()
         return out
+
+    def keeps_rigid_view(self, evidence: PoseEvidence, learned_pose: bool) -> bool:
+        """Whether the view rule's thresholds accept a pose the verifier refused: only where the
+        learned correspondences fit a rigid motion better than a reflection (``evidence.mirror_rigid``
+        below :data:`RIGID_MATCHES_BELOW`), so that a mirror-like pair never gets through this way.
+        A rule of thresholds generalises to a scene neither saw better than the logistic fit, which
+        learns its calibration scenes (docs/acceptance.md, *Either judge*). ``learned_pose``: the
+        learned estimate is judged with its correspondences' inlier tests too, another candidate (the
+        classical one) by the view tests alone, as :meth:`rejection` and a tracked pose are."""
+        if self.view is None or not evidence.mirror_rigid < RIGID_MATCHES_BELOW:
+            return False
+        agreement = ViewAgreement(
+            evidence.free_space, evidence.consistent, evidence.correlation, evidence.detail_correlation
+        )
+        if not learned_pose:
+            return self.view.view_rejection(agreement) is None
+        total = round(evidence.inliers / evidence.inlier_ratio) if evidence.inlier_ratio > 0 else 0
+        return self.rejection(evidence.inliers, total, None, lambda: agreement) is None
 
     def rejection(
         self,

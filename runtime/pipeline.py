@@ -378,10 +378,14 @@ class Registrar:
             result = RegistrationResult.registered(T, estimate, timer.ms, frames)
         return result if verdict is None else dataclasses.replace(result, verification=verdict.to_json())
 
-    def _verdict(self, ref: PreparedFrame, src: PreparedFrame, T: np.ndarray, corr: tuple | None) -> Verdict | None:
+    def _verdict(
+        self, ref: PreparedFrame, src: PreparedFrame, T: np.ndarray, corr: tuple | None, learned_pose: bool = True
+    ) -> Verdict | None:
         """The pose verifier's verdict on ``T`` (:mod:`runtime.verifier`) with the learned
-        correspondences ``corr`` (ref (C, 3), src (C, 3) metres, scores (C,)) or None; None when no
-        verifier is in force or a frame has no depth view (the rule's other tests decide then)."""
+        correspondences ``corr`` (ref (C, 3), src (C, 3) metres, scores (C,)) or None; a pose it refuses
+        the view rule may keep where those correspondences are rigid (:meth:`AcceptanceRule.keeps_rigid_view`;
+        ``learned_pose``: ``T`` is their own estimate). None when no verifier is in force or a frame
+        has no depth view (the rule's other tests decide then)."""
         verifier = None if self.acceptance is None else self.acceptance.verifier
         if verifier is None or ref.view is None or src.view is None:
             return None
@@ -390,7 +394,12 @@ class Registrar:
         evidence = pose_evidence(
             ref.view, src.view, T, learned, self.spec.acceptance_radius, self.icp_target(ref).tree, src_cloud
         )
-        return Verdict(verifier.probability(evidence), verifier.rejection(evidence) or "", evidence)
+        p, reason = verifier.probability(evidence), verifier.rejection(evidence)
+        if reason is None:
+            return Verdict(p, "", evidence, "verifier")
+        if self.acceptance.keeps_rigid_view(evidence, learned_pose):
+            return Verdict(p, "", evidence, "view rule")
+        return Verdict(p, reason, evidence)
 
     def _rejection(self, ref: PreparedFrame, src: PreparedFrame, T: np.ndarray, inliers: int, total: int) -> str | None:
         """The acceptance rule's reason to refuse ``T``, or None; its dense tests run only when asked."""
@@ -459,7 +468,7 @@ class Registrar:
             return None, None
         if ref.view is None or src.view is None or (self.acceptance.view is None and self.acceptance.verifier is None):
             return "no depth view of both frames to verify a classical pose", None
-        verdict = self._verdict(ref, src, T, learned)
+        verdict = self._verdict(ref, src, T, learned, learned_pose=False)
         if verdict is not None:
             return verdict.reason or None, verdict.p_right
         return self.acceptance.view.view_rejection(view_agreement(ref.view, src.view, T)), None

@@ -44,9 +44,9 @@ class RefineMode(_Mode):
 
 class AcceptanceMode(_Mode):
     """The bundle's calibrated acceptance rule (``failed`` for estimates it does not trust): all of it
-    (its pose verifier decides RGB-D pairs), its thresholds alone (the view rule: keeps more right
-    answers on scenes the verifier never saw, lets more mirror-like places through; docs/acceptance.md),
-    or none."""
+    (its pose verifier decides RGB-D pairs, its view rule keeps what the verifier refused where the
+    correspondences are rigid), its thresholds alone (the view rule: lets more mirror-like places
+    through; docs/acceptance.md), or none."""
 
     BUNDLE = "bundle"
     VIEW_RULE = "view-rule"

@@ -212,18 +212,21 @@ def _dense_fit(tree: Any, src_cloud: np.ndarray, T: np.ndarray) -> tuple[float, 
 
 @dataclass(frozen=True)
 class Verdict:
-    """The verifier on one pose: p(right), why it is refused ('' when accepted), the evidence."""
+    """The verifier on one pose: p(right), why it is refused ('' when accepted), the evidence, and
+    which judge accepted it ("verifier", or "view rule" for a pose the verifier refused and the view
+    rule's thresholds kept: runtime.acceptance.AcceptanceRule.keeps_rigid_view; "" when refused)."""
 
     p_right: float
     reason: str
     evidence: PoseEvidence
+    accepted_by: str = ""
 
     @property
     def accepted(self) -> bool:
         return not self.reason
 
     def to_json(self) -> dict[str, Any]:
-        return {"p_right": round(float(self.p_right), 4), **self.evidence.to_json()}
+        return {"p_right": round(float(self.p_right), 4), "accepted_by": self.accepted_by, **self.evidence.to_json()}
 
 
 @dataclass(frozen=True)

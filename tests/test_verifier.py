@@ -439,3 +439,49 @@ def test_the_handedness_counts_only_towards_a_mirror_image() -> None:
 
     planar, rigid, mirror = (_evidence(mirror_rigid=x).features()["log_mirror_rigid"] for x in (-0.5, -2.0, 0.3))
     assert planar == rigid == MIRROR_RIGID_FLOOR and mirror == pytest.approx(0.3)
+
+
+def test_the_view_rule_keeps_a_refused_pose_only_where_the_matches_are_rigid() -> None:
+    """AcceptanceRule.keeps_rigid_view: the thresholds decide a pose the verifier refused, unless the
+    correspondences fit a reflection at least as well; the classical pose by the view tests alone."""
+    from dinoreg_edge.runtime.acceptance import RIGID_MATCHES_BELOW, AcceptanceRule, ViewRule
+
+    rule = AcceptanceRule(3, 0.3, view=ViewRule(0.09, 0.08, 0.10, 0.6, -1.0))
+    good = _evidence(free_space=0.02, consistent=0.4, correlation=0.8, inlier_ratio=0.3, inliers=40)
+    assert rule.keeps_rigid_view(dataclasses.replace(good, mirror_rigid=-0.8), learned_pose=True)
+    assert not rule.keeps_rigid_view(dataclasses.replace(good, mirror_rigid=RIGID_MATCHES_BELOW), learned_pose=True)
+    assert not rule.keeps_rigid_view(dataclasses.replace(good, mirror_rigid=0.4), learned_pose=False)
+    few = dataclasses.replace(good, mirror_rigid=-0.8, inlier_ratio=0.05, inliers=2)
+    assert not rule.keeps_rigid_view(few, learned_pose=True)  # the learned estimate's inlier tests
+    assert rule.keeps_rigid_view(few, learned_pose=False)  # a classical pose: the view tests alone
+    assert not rule.keeps_rigid_view(dataclasses.replace(good, mirror_rigid=-0.8, free_space=0.2), learned_pose=True)
+    assert not AcceptanceRule(3, 0.3).keeps_rigid_view(dataclasses.replace(good, mirror_rigid=-0.8), True)
+
+
+def test_registrar_lets_the_view_rule_keep_a_right_pose_the_verifier_refuses(bundle_with_verifier, tmp_path) -> None:
+    """With a verifier that trusts nothing (threshold 0.9999), a real kitchen pair still comes back ok,
+    accepted by the view rule and right; a frame against its mirror image does not (its matches fit a
+    reflection)."""
+    from dinoreg_edge.runtime.bundle import update_manifest
+    from dinoreg_edge.runtime.pipeline import Registrar
+
+    def strict(acceptance: dict) -> dict:
+        acceptance["verifier"]["threshold"] = 0.9999
+        return acceptance
+
+    bundle = shutil.copytree(bundle_with_verifier, tmp_path / "strict")  # the fixture stays as it is
+    update_manifest(bundle, "acceptance", strict)
+    scan = require(REDKITCHEN)
+    c0, d0, K, p0 = load_rgbd(scan, 0)
+    c1, d1, _, p1 = load_rgbd(scan, 10)
+    registrar = Registrar(bundle, threads=2, fallback="off")
+    ref = registrar.prepare_rgbd(c0, d0, K)
+    result = registrar.register(ref, registrar.prepare_rgbd(c1, d1, K))
+    assert result.ok and result.verification["accepted_by"] == "view rule"
+    assert result.verification["p_right"] < 0.9999 and result.verification["mirror_rigid"] < 0.0
+    assert np.linalg.norm(result.T[:3, 3] - np.linalg.solve(p0, p1)[:3, 3]) < 0.05
+    Km = K.copy()
+    Km[0, 2] = c0.shape[1] - 1 - K[0, 2]
+    mirror = registrar.prepare_rgbd(np.ascontiguousarray(c0[:, ::-1]), np.ascontiguousarray(d0[:, ::-1]), Km)
+    refused = registrar.register(ref, mirror)
+    assert refused.status == "failed" and refused.verification["accepted_by"] == ""
