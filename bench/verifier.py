@@ -44,7 +44,6 @@ from dinoreg_edge.runtime.verifier import (
     PoseVerifier,
     lowest_threshold,
 )
-from dinoreg_edge.runtime.view_check import ViewAgreement
 
 # the candidates the runtime judges, in the order it asks for them (bench/verifier_rows.py)
 RUNTIME_ORDER = ("learned", "learned_s1", "classical")
@@ -159,15 +158,9 @@ def fit_verifier(
 
 
 def view_rule_accepts(rule: AcceptanceRule, row: dict[str, Any]) -> bool:
-    """Whether the bundle's current rule accepts the row's pose (the learned rule for learned poses,
-    the view tests alone for the other candidates, as the runtime judges them)."""
-    agreement = ViewAgreement(row["free_space"], row["consistent"], row["correlation"], row["detail_correlation"])
-    if rule.view is None:
-        return False
-    if row["pose"].startswith("learned"):
-        total = max(1, round(row["inliers"] / row["inlier_ratio"])) if row["inlier_ratio"] > 0 else 0
-        return rule.rejection(row["inliers"], total, None, lambda: agreement) is None
-    return rule.view.view_rejection(agreement) is None
+    """Whether the rule's view thresholds accept the row's pose, as the runtime judges it
+    (:meth:`AcceptanceRule.view_accepts`: learned poses with their inlier tests)."""
+    return rule.view_accepts(evidence_of(row), row["pose"].startswith("learned"))
 
 
 def view_rule_on_rows(calibration: list[dict[str, Any]], like: AcceptanceRule | None) -> AcceptanceRule:

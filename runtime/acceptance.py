@@ -182,15 +182,11 @@ class AcceptanceRule:
             out["verifier"] = self.verifier.to_json()
         return out
 
-    def keeps_rigid_view(self, evidence: PoseEvidence, learned_pose: bool) -> bool:
-        """Whether the view rule's thresholds accept a pose the verifier refused: only where the
-        learned correspondences fit a rigid motion better than a reflection (``evidence.mirror_rigid``
-        below :data:`RIGID_MATCHES_BELOW`), so that a mirror-like pair never gets through this way.
-        A rule of thresholds generalises to a scene neither saw better than the logistic fit, which
-        learns its calibration scenes (docs/acceptance.md, *Either judge*). ``learned_pose``: the
-        learned estimate is judged with its correspondences' inlier tests too, another candidate (the
-        classical one) by the view tests alone, as :meth:`rejection` and a tracked pose are."""
-        if self.view is None or not evidence.mirror_rigid < RIGID_MATCHES_BELOW:
+    def view_accepts(self, evidence: PoseEvidence, learned_pose: bool) -> bool:
+        """Whether the view rule's thresholds accept a pose, read from its evidence: the learned
+        estimate with its correspondences' inlier tests too, another candidate (the classical one) by
+        the view tests alone, as :meth:`rejection` and a tracked pose are. False without a view rule."""
+        if self.view is None:
             return False
         agreement = ViewAgreement(
             evidence.free_space, evidence.consistent, evidence.correlation, evidence.detail_correlation
@@ -199,6 +195,14 @@ class AcceptanceRule:
             return self.view.view_rejection(agreement) is None
         total = round(evidence.inliers / evidence.inlier_ratio) if evidence.inlier_ratio > 0 else 0
         return self.rejection(evidence.inliers, total, None, lambda: agreement) is None
+
+    def keeps_rigid_view(self, evidence: PoseEvidence, learned_pose: bool) -> bool:
+        """Whether the view rule keeps a pose the verifier refused: :meth:`view_accepts`, only where the
+        learned correspondences fit a rigid motion better than a reflection (``evidence.mirror_rigid``
+        below :data:`RIGID_MATCHES_BELOW`), so that a mirror-like pair never gets through this way.
+        A rule of thresholds generalises to a scene neither saw better than the logistic fit, which
+        learns its calibration scenes (docs/acceptance.md, *Either judge*)."""
+        return evidence.mirror_rigid < RIGID_MATCHES_BELOW and self.view_accepts(evidence, learned_pose)
 
     def rejection(
         self,
