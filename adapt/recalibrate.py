@@ -23,7 +23,7 @@ from dinoreg_edge.core import metrics as M
 from dinoreg_edge.core.misregistration import misregistered
 from dinoreg_edge.errors import GeometryError
 from dinoreg_edge.runtime.bundle import update_manifest
-from dinoreg_edge.runtime.verifier import PoseVerifier, lowest_threshold, pose_evidence
+from dinoreg_edge.runtime.verifier import PoseVerifier, handedness_of, lowest_threshold, pose_evidence
 
 MAX_WRONG_ACCEPT = 0.02
 MAX_PLANTED_ACCEPT = 0.01
@@ -62,9 +62,11 @@ def _pair_probabilities(
     corr = (result.ref_points, result.src_points, result.scores) if result.num_correspondences else None
     src_cloud = np.asarray(src.icp_cloud, np.float64)
     tree = registrar.icp_target(ref).tree
+    radius = registrar.spec.acceptance_radius
+    handedness = handedness_of(corr, radius)  # the correspondences', the same for every pose below
 
     def p_right(T: np.ndarray) -> float:
-        evidence = pose_evidence(ref.view, src.view, T, corr, registrar.spec.acceptance_radius, tree, src_cloud)
+        evidence = pose_evidence(ref.view, src.view, T, corr, radius, tree, src_cloud, handedness)
         return verifier.probability(evidence)
 
     out = {"planted": [p_right(T) for T in misregistered(spec.T, src_cloud, rng).values()]}

@@ -197,7 +197,7 @@ def measure_rows(
     from dinoreg_edge.errors import GeometryError, InputError
     from dinoreg_edge.runtime.icp import cap_points, coarse_to_fine_icp
     from dinoreg_edge.runtime.pipeline import Registrar
-    from dinoreg_edge.runtime.verifier import pose_evidence
+    from dinoreg_edge.runtime.verifier import handedness_of, pose_evidence
     from dinoreg_edge.runtime.view_check import DepthView
 
     registrar = Registrar(bundle, threads=threads, acceptance="off", fallback="off")
@@ -236,11 +236,14 @@ def measure_rows(
                 T_icp = coarse_to_fine_icp(registrar.icp_target(ref), cloud, T, registrar.icp, threads)[0]
                 poses[f"{name}_icp"] = (T_icp, first)
         eval_cloud = M.rmse_source_cloud(depth, p.src.K)
+        radius = registrar.spec.acceptance_radius
+        # the handedness is the correspondences', not the pose's: once per set (the poses share a few)
+        handedness = {id(corr): handedness_of(corr, radius) for _, corr in poses.values()}
         for name, (T, corr) in poses.items():
             if not np.isfinite(T).all():
                 continue
             evidence = pose_evidence(
-                ref.view, src.view, T, corr, registrar.spec.acceptance_radius, registrar.icp_target(ref).tree, src_cloud
+                ref.view, src.view, T, corr, radius, registrar.icp_target(ref).tree, src_cloud, handedness[id(corr)]
             )
             row = dict(base, **facts, pose=name, T=np.round(T, 6).tolist(), **evidence.to_json())
             if T_gt is not None:

@@ -147,6 +147,7 @@ def pose_evidence(
     acceptance_radius_m: float,
     ref_tree: Any,
     src_cloud: np.ndarray,
+    handedness: float | None = None,
 ) -> PoseEvidence:
     """The evidence for ``T`` (4, 4, src -> ref, metres).
 
@@ -157,12 +158,14 @@ def pose_evidence(
         ref_tree: a KD-tree (scipy ``cKDTree``) of the reference's dense cloud, metres.
         src_cloud: (N, 3) the source's dense cloud, metres (the first :data:`MAX_EVIDENCE_POINTS`
             evenly spaced rows are used).
+        handedness: the correspondences' :func:`handedness` when already known (it does not depend
+            on the pose: a caller judging many poses of one set computes it once); None computes it.
     """
     agreement = view_agreement(ref_view, src_view, T)
     ratio, count, confidence, mirror = 0.0, 0, 0.0, 0.0
     if correspondences is not None and len(correspondences[2]):
         ref_pts, src_pts, scores = correspondences
-        mirror = _handedness(correspondences, acceptance_radius_m)
+        mirror = handedness_of(correspondences, acceptance_radius_m) if handedness is None else handedness
         residual = np.linalg.norm(transform_points(T, np.asarray(src_pts, np.float64)) - ref_pts, axis=1)
         inlier = residual < acceptance_radius_m
         count = int(inlier.sum())
@@ -183,20 +186,13 @@ def pose_evidence(
     )
 
 
-# (the correspondences' three arrays, radius, log ratio) of the last call, one tuple so that a reader
-# sees one consistent entry
-_last_handedness: list[tuple[tuple, float, float]] = [((), 0.0, 0.0)]
-
-
-def _handedness(correspondences: tuple[np.ndarray, np.ndarray, np.ndarray], radius_m: float) -> float:
-    """:func:`runtime.mirror_check.mirror_support`'s log ratio; a pair's candidates share one set of
-    correspondences, so the last answer is kept (the arrays compared by identity; a call is about 10 ms, docs/latency.md)."""
-    arrays, radius, ratio = _last_handedness[0]
-    same = len(arrays) == 3 and all(a is b for a, b in zip(arrays, correspondences, strict=True))
-    if not same or radius != radius_m:
-        ratio = mirror_support(*correspondences, radius_m).log_ratio
-        _last_handedness[0] = (tuple(correspondences), radius_m, ratio)
-    return float(ratio)
+def handedness_of(correspondences: tuple[np.ndarray, np.ndarray, np.ndarray] | None, radius_m: float) -> float:
+    """:class:`PoseEvidence.mirror_rigid` of (ref (C, 3), src (C, 3) metres, scores (C,)) correspondences:
+    :func:`runtime.mirror_check.mirror_support`'s log ratio, 0 without any (about 10 ms,
+    docs/latency.md)."""
+    if correspondences is None or not len(correspondences[2]):
+        return 0.0
+    return mirror_support(*correspondences, radius_m).log_ratio
 
 
 def _dense_fit(tree: Any, src_cloud: np.ndarray, T: np.ndarray) -> tuple[float, float]:
