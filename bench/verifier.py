@@ -18,7 +18,8 @@ verifier saw) per scene and bin, beside the bundle's current view rule: right po
 poses accepted, pairs of different places accepted; and as the runtime would use it on each pair
 (learned at the pair's scale, then at scale 1, then the classical candidate: the first one
 accepted is returned). Leave-one-scene-out: fitted without a scene's calibration rows, rated on
-that scene's test rows.
+that scene's test rows. The JSON's ``refused_right`` says how far off the right candidates are that
+the runtime's judge refuses (:func:`refused_right`).
 """
 
 from __future__ import annotations
@@ -316,6 +317,43 @@ def _medians(sel: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def refused_right(rows: list[dict[str, Any]], accepts: Callable[[dict], bool]) -> list[dict[str, Any]]:
+    """Per split, scene and bin of the true pairs: how far off the right runtime candidates are that
+    ``accepts`` refuses, beside those it keeps - the medians of their rotation (deg) and translation
+    (m) errors and how many are fine (RRE < 2 deg, RTE < 5 cm). *Right* is RMSE < 0.2 m over the
+    source cloud, which at close range (a shelf bin a few decimetres across) admits poses tens of
+    degrees off: this table says whether a refusal costs a pose a user would call right."""
+
+    def median(sel: list[dict[str, Any]], key: str) -> float | None:
+        return float(np.median([r[key] for r in sel])) if sel else None
+
+    out = []
+    keys = sorted({(r["split"], r["scene"], r["bin"]) for r in rows if r["kind"] == "true"})
+    for split, scene, bin_ in keys:
+        right = [
+            r
+            for r in rows
+            if (r["split"], r["scene"], r["bin"]) == (split, scene, bin_) and r["pose"] in RUNTIME_ORDER and r["right"]
+        ]
+        refused = [r for r in right if not accepts(r)]
+        kept = [r for r in right if accepts(r)]
+        out.append(
+            {
+                "split": split,
+                "scene": scene,
+                "bin": bin_,
+                "right": len(right),
+                "refused": len(refused),
+                "refused_fine": sum(bool(r["fine"]) for r in refused),
+                "refused_rre_deg": median(refused, "rre"),
+                "refused_rte_m": median(refused, "rte"),
+                "kept_rre_deg": median(kept, "rre"),
+                "kept_rte_m": median(kept, "rte"),
+            }
+        )
+    return out
+
+
 def leave_one_scene_out(
     rows: list[dict[str, Any]], max_false_accept: float, features: tuple[str, ...], weights: str = DEFAULT_WEIGHTS
 ) -> list[dict[str, Any]]:
@@ -417,6 +455,8 @@ def calibrate_verifier(
         "leave_one_scene_out": leave_one_scene_out(rows, max_false_accept, features, weights),
         "threshold_sweep": threshold_sweep(calibration, test, verifier),
         "poses": pose_summary(rows),
+        # the runtime's judge: the verifier, and the view rule where the matches are rigid
+        "refused_right": refused_right(rows, judges.get("verifier_or_rigid_view_rule", by_verifier)),
     }
     if write_bundle:
         source = f"--rows-in {rows_in}" if rows_in else f"--per-bin {per_bin} --unrelated {unrelated} --seed {seed}"

@@ -485,3 +485,32 @@ def test_registrar_lets_the_view_rule_keep_a_right_pose_the_verifier_refuses(bun
     mirror = registrar.prepare_rgbd(np.ascontiguousarray(c0[:, ::-1]), np.ascontiguousarray(d0[:, ::-1]), Km)
     refused = registrar.register(ref, mirror)
     assert refused.status == "failed" and refused.verification["accepted_by"] == ""
+
+
+def test_refused_right_says_how_far_off_the_refused_right_poses_are() -> None:
+    """Medians and counts by hand: of three right learned poses of one bin, the judge refuses the two
+    far-off ones; wrong poses, planted ones and the ground truth are not counted."""
+    from dinoreg_edge.bench.verifier import refused_right
+
+    def row(pose: str, right: bool, rre: float, rte: float, split: str = "test") -> dict:
+        fine = rre < 2.0 and rte < 0.05
+        return dict(
+            kind="true", split=split, scene="apc", bin="3DMatch", pose=pose, right=right, fine=fine, rre=rre, rte=rte
+        )
+
+    rows = [
+        row("learned", True, 1.0, 0.01),
+        row("learned", True, 20.0, 0.3),
+        row("learned_s1", True, 10.0, 0.1),
+        row("classical", False, 90.0, 0.9),
+        row("rotated0", True, 5.0, 0.05),
+        row("gt", True, 0.0, 0.0),
+        row("learned", True, 1.5, 0.02, split="calibration"),
+    ]
+    summary = refused_right(rows, lambda r: r["rre"] < 5.0)
+    test = next(e for e in summary if e["split"] == "test")
+    assert (test["right"], test["refused"], test["refused_fine"]) == (3, 2, 0)
+    assert test["refused_rre_deg"] == pytest.approx(15.0) and test["refused_rte_m"] == pytest.approx(0.2)
+    assert test["kept_rre_deg"] == pytest.approx(1.0) and test["kept_rte_m"] == pytest.approx(0.01)
+    calibration = next(e for e in summary if e["split"] == "calibration")
+    assert (calibration["right"], calibration["refused"], calibration["refused_rre_deg"]) == (1, 0, None)
