@@ -65,6 +65,11 @@ reused without growing the RSS, and frees are not subtracted). It grows over the
 ONNX Runtime's memory arenas expand, so few repeats understate the steady state; for a clean
 per-bundle figure profile one bundle per process and read ``peak_rss_mb``.
 
+Pairwise, ``learned_settled_ms`` are the pairs the learned path settles (no classical second
+opinion), ``first_try_ms`` (``first_try_samples``) those of them settled at the first model scale,
+without a second try at scale 1, and ``fallback_ms`` (``fallback_samples``) the pairs that needed the
+classical second opinion.
+
 ``load_average`` gives the system's 1-minute load before and after: other processes compete for
 the pinned CPUs, so a load above ``threads`` means the latencies are inflated.
 
@@ -181,6 +186,7 @@ class Sample:
     tracked: bool = False
     overlap_ms: float = 0.0  # frame-stage time run side by side with the other frame's (pairwise)
     fallback: bool = False  # the classical second opinion ran (the learned answer was refused)
+    retried: bool = False  # the pair was registered again at scale 1 after its first model scale
 
     @classmethod
     def of(cls, result: RegistrationResult, wall_ms: float, cpu_s: float, overlap_ms: float = 0.0) -> Sample:
@@ -194,6 +200,7 @@ class Sample:
             result.tracked,
             overlap_ms,
             fallback=result.candidates is not None,
+            retried=result.first_model_scale is not None,
         )
 
 
@@ -495,6 +502,9 @@ class _Side:
             "overlap_ms": percentiles([s.overlap_ms for s in samples]),
             # the pairs the learned path settled, and those that needed the classical second opinion
             "learned_settled_ms": _percentiles_or_none([s.wall_ms for s in samples if not s.fallback]),
+            # of those, the ones settled at the first model scale (no second try at scale 1)
+            "first_try_ms": _percentiles_or_none([s.wall_ms for s in samples if not (s.fallback or s.retried)]),
+            "first_try_samples": sum(not (s.fallback or s.retried) for s in samples),
             "fallback_ms": _percentiles_or_none([s.wall_ms for s in samples if s.fallback]),
             "fallback_samples": sum(s.fallback for s in samples),
         }

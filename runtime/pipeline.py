@@ -210,7 +210,7 @@ class Registrar:
         self._both_frames(self.complete, (ref, again), (src, again))
         second = self.register_at(ref, src, again).after_first_try(first)
         if first.ok and not second.ok:  # ICP asked again, but only the first answer is trusted
-            return dataclasses.replace(first, pair_ms=second.pair_ms)
+            return dataclasses.replace(first, pair_ms=second.pair_ms, first_model_scale=first.model_scale)
         return second
 
     def register_at(self, ref: PreparedFrame, src: PreparedFrame, scale: float) -> RegistrationResult:

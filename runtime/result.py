@@ -65,7 +65,8 @@ class RegistrationResult:
             pose and the correspondences are in metres whatever it is.
         first_model_scale: the coarser scale tried first when ICP did not verify its estimate and the
             pair was registered again at ``model_scale`` (its pair stage timings are added to
-            ``pair_ms``); None when the pair ran at one scale.
+            ``pair_ms``); equal to ``model_scale`` when only the first answer was trusted and kept;
+            None when the pair ran at one scale.
         method: where ``T`` came from: 'learned' (the model), 'classical' (the FPFH + RANSAC second
             opinion, :mod:`runtime.classical`) or 'tracked' (a verified motion prediction).
         candidates: when the classical second opinion ran, each candidate's verdict

@@ -173,6 +173,7 @@ def test_a_trusted_first_answer_is_kept_when_the_second_opinion_is_refused(monke
     frame = SimpleNamespace(can_prepare_again=True)
     result = reg._learned(frame, frame)
     assert result.ok and result.model_scale == 2.0 and result.pair_ms["fusion"] == 3.0
+    assert result.first_model_scale == 2.0  # two tries ran: the timings and the result say so
 
 
 def test_without_icp_auto_keeps_scale_1_and_a_fixed_scale_stays():

@@ -358,3 +358,26 @@ def test_plot_without_matplotlib_says_so(monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ImportError
     with pytest.raises(InputError, match="needs matplotlib"):
         plot_profile({}, tmp_path / "x.png")
+
+
+def test_pairs_are_split_by_how_they_were_settled():
+    """First try, second try at scale 1, classical second opinion: each pair counted where it belongs."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from dinoreg_edge.bench.profile import Sample, _Side
+    from dinoreg_edge.runtime.result import RegistrationResult
+
+    ok = dataclasses.replace(RegistrationResult.failed("x", model_scale=2.0), status="ok", reason="")
+    retried = dataclasses.replace(ok, model_scale=1.0, first_model_scale=2.0)
+    classical = dataclasses.replace(ok, candidates={"learned": {}, "classical": {}})
+    samples = [Sample.of(ok, 100.0, 0.1), Sample.of(ok, 300.0, 0.1), Sample.of(retried, 700.0, 0.2)]
+    samples.append(Sample.of(classical, 2000.0, 0.5))
+    side = SimpleNamespace(
+        samples={"pairwise": samples}, bundle="b", label="b", preset="tiny", tracking=None, model_scale="auto"
+    )
+    side.rss_added_mb = None
+    block = _Side.block(side, "pairwise", 2)
+    assert block["first_try_samples"] == 2 and block["first_try_ms"]["p50"] == pytest.approx(200.0)
+    assert block["learned_settled_ms"]["p50"] == pytest.approx(300.0)
+    assert block["fallback_samples"] == 1 and block["fallback_ms"]["p50"] == pytest.approx(2000.0)
