@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +66,25 @@ class TrainingSet:
         return out
 
 
+# The pyramid's neighbour tables hold indices below a frame's point count (at most 30 000): int32 holds
+# them exactly and halves what every prepared view keeps in memory for the whole run (an RGB-D view:
+# 12.2 -> 6.6 MB; they are ~90 % of it). pyramid_to_tensors widens them to int64 at each step.
+_COMPACT_INDEX = np.int32
+
+
+def compact_view(frame: ModelFrame) -> ModelFrame:
+    """``frame`` with its pyramid's neighbour, subsampling and upsampling tables stored as int32 (the
+    same values; a frame whose indices do not fit is returned unchanged)."""
+    pyramid = frame.geometry.pyramid
+    tables = (pyramid.neighbors, pyramid.subsampling, pyramid.upsampling)
+    limit = np.iinfo(_COMPACT_INDEX).max
+    if any(len(a) and int(a.max()) > limit for stage in tables for a in stage):
+        return frame
+    narrow = [[a.astype(_COMPACT_INDEX) for a in stage] for stage in tables]
+    compact = replace(pyramid, neighbors=narrow[0], subsampling=narrow[1], upsampling=narrow[2])
+    return replace(frame, geometry=replace(frame.geometry, pyramid=compact))
+
+
 def scan_training_pairs(
     pairs_path: str | Path | Sequence[str | Path],
     config: DINORegConfig,
@@ -108,14 +127,11 @@ def scan_training_pairs(
         try:
             color = read_color(color_path) if config.has_visual else None
             depth = read_depth(depth_path, scale)
-            views = [frame_from_rgbd(color, depth, K, config)]
+            views = [compact_view(frame_from_rgbd(color, depth, K, config))]
             for v in range(1, sensor.views):
                 try:
-                    views.append(
-                        frame_from_rgbd(
-                            *augment_rgbd(color, depth, K, np.random.default_rng([seed, i, v]), sensor), config
-                        )
-                    )
+                    augmented = augment_rgbd(color, depth, K, np.random.default_rng([seed, i, v]), sensor)
+                    views.append(compact_view(frame_from_rgbd(*augmented, config)))
                 except GeometryError as exc:  # e.g. a small crop of a sparse frame: that view only
                     log.info("training frame %s: augmented view %d dropped: %s", depth_path, v, exc)
             frames[depth_path] = views
@@ -171,8 +187,8 @@ def synthetic_training_pairs(
             ref, src, T, measured = scene.sample_pair(overlap=target, rng=np.random.default_rng([base + i, 5]))
             out.pairs.append(
                 TrainingPair(
-                    frame_from_rgbd(ref.color if config.has_visual else None, ref.depth, ref.K, config),
-                    frame_from_rgbd(src.color if config.has_visual else None, src.depth, src.K, config),
+                    compact_view(frame_from_rgbd(ref.color if config.has_visual else None, ref.depth, ref.K, config)),
+                    compact_view(frame_from_rgbd(src.color if config.has_visual else None, src.depth, src.K, config)),
                     np.asarray(T, np.float64),
                     name,
                     "synthetic",

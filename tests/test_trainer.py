@@ -315,3 +315,33 @@ def test_frozen_vit_stays_put_while_the_rest_trains(kitchen_pairs, tmp_path):
     assert all(torch.equal(vit_before[k], v) for k, v in model.vit.state_dict().items())
     assert not all(torch.equal(backbone_before[k], v) for k, v in model.backbone.state_dict().items())
     assert all(not p.requires_grad for p in model.vit.parameters())
+
+
+def test_compact_views_train_exactly_as_the_full_ones_in_half_the_index_memory(
+    kitchen_pairs, tmp_path, deterministic_torch
+):
+    """Training frames keep their pyramid tables as int32 (model/train_data.compact_view): the same
+    indices, so two steps on compacted pairs end with the same losses and weights, bit for bit."""
+    from dinoreg_edge.model.train_data import compact_view
+
+    torch.set_num_threads(2)
+    cfg, pairs = kitchen_pairs
+    compact = [dataclasses.replace(p, ref=compact_view(p.ref), src=compact_view(p.src)) for p in pairs]
+
+    def table_bytes(frame) -> int:
+        pyramid = frame.geometry.pyramid
+        return sum(a.nbytes for stage in (pyramid.neighbors, pyramid.subsampling, pyramid.upsampling) for a in stage)
+
+    assert table_bytes(compact[0].ref) * 2 == table_bytes(pairs[0].ref)
+    assert all(
+        np.array_equal(a, b) and b.dtype == np.int32
+        for a, b in zip(pairs[0].ref.geometry.pyramid.neighbors, compact[0].ref.geometry.pyramid.neighbors)
+    )
+    tc = TrainConfig(steps=2, lr=1e-3, checkpoint_every=2, validate_every=0, seed=3)
+    full = Trainer(build_model(cfg, seed=1), pairs, tc, tmp_path / "full")
+    full.run()
+    small = Trainer(build_model(cfg, seed=1), compact, tc, tmp_path / "compact")
+    small.run()
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "ms"} for r in rows]  # noqa: E731
+    assert strip(full.history) == strip(small.history)
+    assert _max_difference(full.model.state_dict(), small.model.state_dict()) == 0.0
