@@ -98,6 +98,23 @@ def test_older_form_routes_to_registration_and_writes_runs_for_one_run(tmp_path:
     assert again.exit_code == 0 and json.loads(out.read_text())["runs"][0]["n"] == 1
 
 
+def test_a_bin_the_file_lacks_is_refused_before_any_pair_is_registered(tmp_path: Path, monkeypatch) -> None:
+    from dinoreg_edge.bench import evaluate
+
+    def registered(*args, **kwargs):
+        raise AssertionError("a pair was registered before the bins were checked")
+
+    monkeypatch.setattr(evaluate, "run_benchmark", registered)
+    pairs = _one_pair(tmp_path)  # one pair, in bin 3DMatch
+    result = _invoke(
+        "bench", "registration", pairs, "--root", REDKITCHEN, "--baseline", "sift", "--bin", "3DMatch",
+        "--bin", "3DLoMatch", "--json-out", tmp_path / "b.json",
+    )  # fmt: skip
+    assert result.exit_code == 2, result.output
+    assert "no pair in bin '3DLoMatch'; the file's bins are: 3DMatch" in result.stderr
+    assert "baseline:sift" not in result.stdout and not (tmp_path / "b.json").exists()
+
+
 def test_which_first_arguments_route_to_registration(tmp_path: Path) -> None:
     (tmp_path / "pairs").write_text("{}")
     for first in ("p.json", "--bundle", str(tmp_path / "pairs")):

@@ -73,7 +73,8 @@ def command(
     from rich.console import Console
     from rich.markup import escape
 
-    from dinoreg_edge.bench.evaluate import format_table, run_benchmark, write_outputs
+    from dinoreg_edge.bench.evaluate import format_table, run_benchmark, select_pairs, write_outputs
+    from dinoreg_edge.data.pairs import load_pairs
     from dinoreg_edge.runtime.model_scale import ModelScaleRule
     from dinoreg_edge.runtime.settings import parse_mode
 
@@ -94,6 +95,8 @@ def command(
     if not chosen:
         raise InputError("bench: give at least one of --bundle, --checkpoint, --baseline")
     bins = as_list(bin) or [None]
+    for b in bins:  # every bin checked before any pair is registered, not after the first runs
+        select_pairs(load_pairs(pairs, root).pairs, b)
     runs: list[tuple[dict[str, Any], list[dict[str, Any]]]] = []
     for method in chosen:
         for b in bins:
