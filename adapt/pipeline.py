@@ -92,6 +92,8 @@ class SiteAdapter:
             if step() is not False:  # a step whose result was there (resume) returns False and keeps its time
                 self.state.setdefault("seconds", {})[step.__name__] = round(time.monotonic() - t0, 1)
             self.state["peak_rss_mb"] = round(peak_rss_mb())  # of this process (a resumed run: since it resumed)
+            # the peak after each step: the step that raised it is where the memory went (docs/adapt.md)
+            self.state.setdefault("peak_rss_mb_after", {})[step.__name__] = self.state["peak_rss_mb"]
             self._save_state()
         return self.state
 

@@ -156,6 +156,9 @@ def test_adapt_on_a_synthetic_recording_writes_a_bundle_with_its_provenance_and_
         tmp_path / "rec", base_bundle, out, dataclasses.replace(settings, resume=True), say=lambda _m: None
     ).run()
     assert state["peak_rss_mb"] > 0
+    after = state["peak_rss_mb_after"]  # the peak so far after each step: it only grows, up to the run's
+    assert list(after) == ["estimate_poses", "build_pairs", "fine_tune", "make_bundle", "check", "record"]
+    assert list(after.values()) == sorted(after.values()) and after["record"] == state["peak_rss_mb"]
     assert again["seconds"] == dict(
         state["seconds"], check=again["seconds"]["check"], record=again["seconds"]["record"]
     )
