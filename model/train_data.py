@@ -76,10 +76,10 @@ def compact_view(frame: ModelFrame) -> ModelFrame:
     """``frame`` with its pyramid's neighbour, subsampling and upsampling tables stored as int32 (the
     same values; a frame whose indices do not fit is returned unchanged)."""
     pyramid = frame.geometry.pyramid
-    tables = (pyramid.neighbors, pyramid.subsampling, pyramid.upsampling)
-    limit = np.iinfo(_COMPACT_INDEX).max
-    if any(len(a) and int(a.max()) > limit for stage in tables for a in stage):
+    # every index is below its stage's point count or equal to it (the shadow index)
+    if max(len(p) for p in pyramid.points) >= np.iinfo(_COMPACT_INDEX).max:
         return frame
+    tables = (pyramid.neighbors, pyramid.subsampling, pyramid.upsampling)
     narrow = [[a.astype(_COMPACT_INDEX) for a in stage] for stage in tables]
     compact = replace(pyramid, neighbors=narrow[0], subsampling=narrow[1], upsampling=narrow[2])
     return replace(frame, geometry=replace(frame.geometry, pyramid=compact))

@@ -95,8 +95,9 @@ def command(
     if not chosen:
         raise InputError("bench: give at least one of --bundle, --checkpoint, --baseline")
     bins = as_list(bin) or [None]
+    listed = load_pairs(pairs, root).pairs
     for b in bins:  # every bin checked before any pair is registered, not after the first runs
-        select_pairs(load_pairs(pairs, root).pairs, b)
+        select_pairs(listed, b)
     runs: list[tuple[dict[str, Any], list[dict[str, Any]]]] = []
     for method in chosen:
         for b in bins:
