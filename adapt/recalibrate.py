@@ -6,7 +6,8 @@ different places and mirrors that a single recording cannot supply. What fine-tu
 learned part of the evidence (how many correspondences support a pose, how confident they are), so
 the threshold is chosen again on the site's own pairs, with the same rule ``bench verifier`` uses:
 the lowest p(right) at which at most 2 % of the adapted model's wrong answers and at most 1 % of
-deliberately misregistered poses (:mod:`core.misregistration`) pass. Right and wrong are judged
+the deliberately misregistered poses that do not register the pair (:mod:`core.misregistration`,
+:func:`wrong_misregistrations`) pass. Right and wrong are judged
 against the estimated poses. The threshold never drops below the base's: a lower one would be
 licensed only by pairs of the one place the recording shows.
 """
@@ -69,12 +70,28 @@ def _pair_probabilities(
         evidence = pose_evidence(ref.view, src.view, T, corr, radius, tree, src_cloud, handedness)
         return verifier.probability(evidence)
 
-    out = {"planted": [p_right(T) for T in misregistered(spec.T, src_cloud, rng).values()]}
+    eval_cloud = M.rmse_source_cloud(pair.src_depth, pair.K)
+    out = {"planted": [p_right(T) for T in wrong_misregistrations(spec.T, src_cloud, eval_cloud, rng)]}
     answer = result.T if result.ok else result.T_lgr
     if answer is not None and np.isfinite(answer).all():
-        rmse = M.registration_rmse(M.rmse_source_cloud(pair.src_depth, pair.K), answer, spec.T)
+        rmse = M.registration_rmse(eval_cloud, answer, spec.T)
         out["right" if M.is_registered(rmse) else "wrong"] = [p_right(answer)]
     return out
+
+
+def wrong_misregistrations(
+    T_true: np.ndarray, src_cloud: np.ndarray, eval_cloud: np.ndarray, rng: np.random.Generator
+) -> list[np.ndarray]:
+    """The misregistered poses near ``T_true`` ((4, 4) src -> ref, metres; :mod:`core.misregistration`,
+    drawn from the source cloud (N, 3) m) that do not register the pair: RR's RMSE over ``eval_cloud``
+    (M, 3) m, the source cloud the metric reads, is at least 0.2 m.
+
+    Why: a 5 deg turn or a 0.1 m shift of a close or small cloud stays within the metric's 0.2 m, and
+    a pose the metric calls right is not one the threshold must refuse (``bench verifier`` counts only
+    the wrong planted poses too). Counting them raised a room's site threshold until it refused the
+    adapted model's right answers."""
+    planted = misregistered(T_true, src_cloud, rng).values()
+    return [T for T in planted if not M.is_registered(M.registration_rmse(eval_cloud, T, T_true))]
 
 
 def recalibrated(base: PoseVerifier, p: dict[str, list[float]]) -> tuple[PoseVerifier, dict[str, Any]]:

@@ -11,7 +11,7 @@ import shutil
 import numpy as np
 import pytest
 
-from dinoreg_edge.adapt.recalibrate import recalibrated
+from dinoreg_edge.adapt.recalibrate import recalibrated, wrong_misregistrations
 from dinoreg_edge.adapt.self_check import is_better
 from dinoreg_edge.adapt.site_pairs import SitePairSettings, recording_scene, split_in_time
 from dinoreg_edge.errors import InputError
@@ -55,6 +55,27 @@ def test_the_site_threshold_passes_at_most_two_percent_of_wrong_answers_and_neve
     assert report["wrong_accepted"] == {"base": "47/100", "site": "2/100"}
     chosen, report = recalibrated(_verifier(0.9), {"right": [0.95], "wrong": [0.2], "planted": [0.3]})
     assert chosen.threshold == 0.9 and report["site_threshold"] < 0.9
+
+
+def test_the_site_threshold_is_chosen_on_misregistered_poses_that_do_not_register_the_pair() -> None:
+    """A 0.12 m shift of a room or a 5 deg turn of a shelf bin is right by RR's 0.2 m RMSE: such a
+    planted pose is not one the site threshold must refuse (closed form: RMSE of a pure shift is its length)."""
+    from dinoreg_edge.core import metrics as M
+    from dinoreg_edge.core.misregistration import misregistered
+
+    rng = np.random.default_rng(0)
+    T = np.eye(4)
+    T[:3, 3] = [0.2, 0.0, 0.1]
+    for size, depth in ((0.3, 0.6), (4.0, 3.0)):  # a shelf bin at 0.6 m, a room at 3 m
+        cloud = rng.uniform(-size / 2, size / 2, (2000, 3)) + [0.0, 0.0, depth]
+        planted = list(misregistered(T, cloud, np.random.default_rng(5)).values())
+        kept = wrong_misregistrations(T, cloud, cloud, np.random.default_rng(5))
+        rmse = [M.registration_rmse(cloud, P, T) for P in planted]
+        assert 0 < len(kept) < len(planted)  # some planted poses register (the 0.12 m shift at least)
+        assert all(M.registration_rmse(cloud, P, T) >= 0.2 for P in kept)
+        assert len(kept) == sum(r >= 0.2 for r in rmse)
+        shift = next(P for P in planted if np.allclose(P[:3, :3], T[:3, :3]) and not np.allclose(P, T))
+        assert M.registration_rmse(cloud, shift, T) == pytest.approx(np.linalg.norm(shift[:3, 3] - T[:3, 3]))
 
 
 def test_better_means_more_right_or_finer_or_better_matched_and_never_more_wrong_ok() -> None:
