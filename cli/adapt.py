@@ -92,7 +92,13 @@ def command(
         resume=resume,
         pairs=SitePairSettings(holdout=holdout, check_per_bin=check_pairs),
         training=FineTuneSettings(
-            steps=steps, minutes=minutes or None, lr=lr, replay_pairs=replay_pairs, device=device
+            steps=steps,
+            minutes=minutes or None,
+            lr=lr,
+            replay_pairs=replay_pairs,
+            synthetic=synthetic,
+            views=views,
+            device=device,
         ),
     )
     with contextlib.ExitStack() as stack:

@@ -227,6 +227,48 @@ def test_the_cli_draws_as_many_check_pairs_as_the_settings_do() -> None:
     assert inspect.signature(command).parameters["check_pairs"].default == SitePairSettings().check_per_bin
 
 
+def test_every_fine_tuning_option_of_the_cli_reaches_the_settings(tmp_path, monkeypatch) -> None:
+    """--synthetic, --views ... are what the fine-tuning gets (those two were once accepted and dropped),
+    and the CLI's defaults are the settings' own."""
+    import inspect
+
+    from typer.testing import CliRunner
+
+    from dinoreg_edge.adapt import pipeline
+    from dinoreg_edge.adapt.fine_tune import FineTuneSettings
+    from dinoreg_edge.cli import app
+    from dinoreg_edge.cli.adapt import command
+
+    seen = {}
+
+    class Captured(Exception):
+        pass
+
+    class FakeAdapter:
+        def __init__(self, recording, base, out, settings, say=print, progress=None) -> None:
+            seen["training"] = settings.training
+            raise Captured
+
+    monkeypatch.setattr(pipeline, "SiteAdapter", FakeAdapter)
+    args = ["adapt", str(tmp_path), "--out", str(tmp_path / "out"), "--device", "cpu"]
+    given = {
+        "--steps": "7",
+        "--minutes": "3",
+        "--lr": "0.0002",
+        "--replay-pairs": "5",
+        "--synthetic": "9",
+        "--views": "2",
+    }
+    result = CliRunner().invoke(app, args + [x for kv in given.items() for x in kv])
+    assert isinstance(result.exception, Captured), result.output
+    t = seen["training"]
+    assert (t.steps, t.minutes, t.lr, t.replay_pairs, t.synthetic, t.views) == (7, 3.0, 2e-4, 5, 9, 2)
+    defaults = FineTuneSettings()
+    params = inspect.signature(command).parameters
+    for name in ("steps", "minutes", "lr", "replay_pairs", "synthetic", "views"):
+        assert params[name].default == getattr(defaults, name), name
+
+
 @pytest.mark.parametrize(
     ("field", "value", "option"),
     [("steps", 0, "--steps"), ("minutes", -1.0, "--minutes"), ("lr", 0.0, "--lr"), ("replay_pairs", -1, "--replay")],
