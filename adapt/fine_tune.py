@@ -55,6 +55,8 @@ class FineTuneSettings:
             raise InputError(f"--lr: expected a positive learning rate, got {self.lr}")
         if self.replay_pairs < 0 or self.synthetic < 0:
             raise InputError("--replay-pairs and --synthetic must be >= 0")
+        if self.views < 1:  # checked here, before the poses and pairs, not when the training starts
+            raise InputError(f"--views: expected at least 1 (the frame as recorded), got {self.views}")
 
 
 def replay_sample(files: Sequence[Path], count: int, seed: int, out: Path, root: Path | None = None) -> Path | None:

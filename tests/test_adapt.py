@@ -271,7 +271,13 @@ def test_every_fine_tuning_option_of_the_cli_reaches_the_settings(tmp_path, monk
 
 @pytest.mark.parametrize(
     ("field", "value", "option"),
-    [("steps", 0, "--steps"), ("minutes", -1.0, "--minutes"), ("lr", 0.0, "--lr"), ("replay_pairs", -1, "--replay")],
+    [
+        ("steps", 0, "--steps"),
+        ("minutes", -1.0, "--minutes"),
+        ("lr", 0.0, "--lr"),
+        ("replay_pairs", -1, "--replay"),
+        ("views", 0, "--views"),
+    ],
 )
 def test_fine_tune_settings_name_the_option_a_bad_value_came_from(field, value, option) -> None:
     from dinoreg_edge.adapt.fine_tune import FineTuneSettings
